@@ -1,0 +1,68 @@
+"""``geoaac_gym.make`` and the registered ``geoaac_gym/Chunked-v0`` id."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+
+from geoaac_gym.wrappers import ChunkedExecutionWrapper
+
+__all__ = ["CHUNKED_ENV_ID", "make", "make_chunked_env"]
+
+#: The Gymnasium id of a chunked env: ``gym.make(CHUNKED_ENV_ID, env_id="Reacher-v5", ...)``.
+CHUNKED_ENV_ID = "geoaac_gym/Chunked-v0"
+
+_WRAPPER_ARGS = (
+    "chunk_size",
+    "denoising_steps",
+    "num_samples",
+    "layout",
+    "times",
+    "return_substeps",
+    "selector_kwargs",
+)
+
+
+def make(env_id: str, selector: Any = "geoaac", **kwargs: Any) -> ChunkedExecutionWrapper:
+    """A Gymnasium env wrapped for chunked execution.
+
+    ``kwargs`` named like :class:`ChunkedExecutionWrapper`'s arguments (``chunk_size``,
+    ``denoising_steps``, ``num_samples``, ``layout``, ``times``, ``return_substeps``,
+    ``selector_kwargs``) go to the wrapper; the rest go to ``gym.make(env_id, ...)``.
+
+    >>> import geoaac_gym
+    >>> env = geoaac_gym.make("Reacher-v5", selector="fixed-8", chunk_size=16, max_episode_steps=40)
+    >>> env.chunk_size, env.selector.label, env.spec.max_episode_steps
+    (16, 'fixed-8', 40)
+    """
+    wrapper_kwargs = {k: kwargs.pop(k) for k in _WRAPPER_ARGS if k in kwargs}
+    return ChunkedExecutionWrapper(gym.make(env_id, **kwargs), selector, **wrapper_kwargs)
+
+
+def make_chunked_env(
+    env_id: str,
+    selector: Any = "geoaac",
+    env_kwargs: dict[str, Any] | None = None,
+    **wrapper_kwargs: Any,
+) -> ChunkedExecutionWrapper:
+    """Entry point of ``geoaac_gym/Chunked-v0``: ``env_kwargs`` go to the inner ``gym.make``."""
+    unknown = set(wrapper_kwargs) - set(_WRAPPER_ARGS)
+    if unknown:
+        raise ValueError(
+            f"unknown argument(s) {sorted(unknown)} for {CHUNKED_ENV_ID}; wrapper arguments are "
+            f"{list(_WRAPPER_ARGS)} and inner-env arguments go in env_kwargs"
+        )
+    return ChunkedExecutionWrapper(
+        gym.make(env_id, **(env_kwargs or {})), selector, **wrapper_kwargs
+    )
+
+
+def register() -> None:
+    """Register :data:`CHUNKED_ENV_ID` with Gymnasium (idempotent)."""
+    if CHUNKED_ENV_ID not in gym.registry:
+        gym.register(
+            id=CHUNKED_ENV_ID,
+            entry_point="geoaac_gym.make:make_chunked_env",
+            disable_env_checker=True,
+        )

@@ -1,0 +1,41 @@
+"""Fixed-h: execute min(h, H) actions, every time."""
+
+from __future__ import annotations
+
+from geoaac_gym.selectors.base import HorizonSelector
+from geoaac_gym.types import ActionLayout, ChunkBatch, ChunkPrediction, Decision
+
+__all__ = ["Fixed"]
+
+
+class Fixed(HorizonSelector):
+    """Execute ``min(h, H)`` actions of every chunk (the usual ``n_action_steps``).
+
+    >>> import numpy as np
+    >>> from geoaac_gym import ChunkPrediction
+    >>> Fixed(8).select(ChunkPrediction(np.zeros((16, 4)))).horizon
+    8
+    >>> Fixed(32).select(ChunkPrediction(np.zeros((16, 4)))).horizon
+    16
+    """
+
+    name = "fixed"
+
+    def __init__(self, h: int = 8) -> None:
+        if isinstance(h, bool) or int(h) != h or h < 1:
+            raise ValueError(f"h must be an integer >= 1, got {h!r}")
+        self.h = int(h)
+
+    @property
+    def label(self) -> str:
+        return f"fixed-{self.h}"
+
+    def _select(self, pred: ChunkPrediction, layout: ActionLayout) -> Decision:
+        return Decision(min(self.h, pred.horizon), {})
+
+    def _select_batch(self, batch: ChunkBatch, layout: ActionLayout) -> list[Decision]:
+        horizon = min(self.h, batch.horizon)
+        return [Decision(horizon, {}) for _ in range(len(batch))]
+
+    def _repr_args(self) -> str:
+        return f"h={self.h}"

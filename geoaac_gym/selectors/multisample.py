@@ -1,0 +1,187 @@
+"""MS: multi-sampling action entropy (Liang et al., CVPR 2026, arXiv 2604.04161)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from geoaac_gym import geometry
+from geoaac_gym.selectors.base import HorizonSelector
+from geoaac_gym.types import ActionLayout, ChunkPrediction, Decision
+
+__all__ = ["MultiSample", "gaussian_entropy", "bernoulli_entropy", "step_entropy"]
+
+_LOG_2PI_E = float(np.log(2.0 * np.pi * np.e))
+
+
+def gaussian_entropy(values: np.ndarray, ridge: float = 1e-6) -> np.ndarray:
+    """Differential entropy of a Gaussian fitted per step: values (N, H, d) -> (H,).
+
+    ``½[d·ln(2πe) + ln det(Σ + ridge·I)]`` with Σ the sample covariance (ddof = 1);
+    a non-positive determinant gives -inf.
+
+    >>> x = np.array([[[0.0]], [[2.0]]])          # N=2, H=1, d=1: variance 2
+    >>> gaussian_entropy(x, ridge=0.0).round(6)   # ½(ln 2πe + ln 2)
+    array([1.765512])
+    """
+    count, _, dim = values.shape
+    centred = values - values.mean(axis=0)
+    cov = np.einsum("nhi,nhj->hij", centred, centred) / (count - 1) + ridge * np.eye(dim)
+    sign, logdet = np.linalg.slogdet(cov)
+    return np.where(sign > 0, 0.5 * (dim * _LOG_2PI_E + logdet), -np.inf)
+
+
+def bernoulli_entropy(gripper: np.ndarray) -> np.ndarray:
+    """Entropy in nats of p = fraction of samples with gripper > 0: (N, H) -> (H,).
+
+    >>> bernoulli_entropy(np.array([[1.0], [-1.0]])).round(6)   # p = ½: ln 2
+    array([0.693147])
+    """
+    p = np.clip((gripper > 0).mean(axis=0), 1e-9, 1.0 - 1e-9)
+    return -(p * np.log(p) + (1.0 - p) * np.log(1.0 - p))
+
+
+def step_entropy(
+    samples: np.ndarray, layout: ActionLayout, weights: tuple[float, float, float] = (1.0, 1.0, 1.0)
+) -> np.ndarray:
+    """MS step 2: ``H_t = w_pos·G(trans) + w_rot·G(rot) + w_grip·B(gripper)`` for t = 1..H.
+
+    ``samples`` (N, H, D), already normalised. Groups absent from the layout contribute 0.
+    """
+    entropy = np.zeros(samples.shape[1])
+    w_pos, w_rot, w_grip = weights
+    if layout.translation:
+        entropy = entropy + w_pos * gaussian_entropy(samples[..., list(layout.translation)])
+    if layout.rotation:
+        entropy = entropy + w_rot * gaussian_entropy(samples[..., list(layout.rotation)])
+    if layout.gripper is not None:
+        entropy = entropy + w_grip * bernoulli_entropy(samples[..., layout.gripper])
+    return entropy
+
+
+def _normalise(samples: np.ndarray, layout: ActionLayout) -> np.ndarray:
+    """Map to [-1, 1] with the layout's bounds where they are finite (MS step 1)."""
+    if layout.low is None:
+        return samples
+    low, high = layout.low, layout.high
+    finite = np.isfinite(low) & np.isfinite(high)
+    if not finite.any():
+        return samples
+    out = samples.copy()
+    out[..., finite] = (
+        2.0 * (samples[..., finite] - low[finite]) / (high[finite] - low[finite]) - 1.0
+    )
+    return out
+
+
+class MultiSample(HorizonSelector):
+    """MS: the horizon from the entropy of N stochastic chunks, floored by movement.
+
+    The exact rule of ``shared/specs/baselines.md`` (the authors' "gaussian_bernoulli"):
+
+    1. normalise the N samples to [-1, 1] with the layout's finite bounds;
+    2. per step, Gaussian entropy of the translational and rotational groups plus the
+       Bernoulli entropy of the gripper; 3. prefix means Ē_k;
+    4. ``k_ent = max(argmax_{k=1..H-1}(Ē_{k+1} - Ē_k), 2)`` — just before the largest rise;
+    5. ``k_move`` = first k >= 2 whose executed prefix has moved more than
+       ``move_threshold`` (translation + rotation angle + ``toggle_weight`` per gripper toggle),
+       else H; 6. ``horizon = max(k_move, k_ent)``, within [1, H].
+
+    Args:
+        move_threshold: the movement floor's threshold in env action units (default 3.0).
+        num_samples: N, the stochastic chunks a policy draws per decision (default 20);
+            the wrapper shapes its ``samples`` field with it. Cost: N samples per decision.
+        executed_sample: ``"first"`` executes the prediction's ``actions`` (by convention
+            ``samples[0]``); ``"mean"`` executes the sample nearest (L2) to the mean chunk and
+            returns it in :attr:`Decision.actions`.
+        weights: (w_pos, w_rot, w_grip) of step 2.
+        toggle_weight: movement added per gripper toggle in step 5 (the authors' 0.2; we
+            read their bracket as a count of toggles).
+
+    Non-finite entropy rises (only possible if a covariance degenerates despite the ridge)
+    are never the argmax. With H = 1 the horizon is 1. N < 2 is an error (no covariance).
+
+    Example:
+        >>> import numpy as np
+        >>> from geoaac_gym import ActionLayout, ChunkPrediction
+        >>> rng = np.random.default_rng(0)
+        >>> spread = np.r_[np.full(6, 0.01), np.full(10, 0.5)][None, :, None]  # diverge at 7
+        >>> samples = spread * rng.standard_normal((20, 16, 4))
+        >>> executed = np.zeros((16, 4)); executed[:, 0] = 0.5     # 0.5 per step along x
+        >>> d = MultiSample().select(ChunkPrediction(executed, samples=samples),
+        ...                          ActionLayout(gripper=3))
+        >>> d.diagnostics["k_ent"], d.diagnostics["k_move"], d.horizon   # 0.5·7 > 3.0
+        (6, 7, 7)
+    """
+
+    name = "ms"
+    required_fields = ("samples",)
+
+    def __init__(
+        self,
+        move_threshold: float = 3.0,
+        num_samples: int = 20,
+        executed_sample: str = "first",
+        weights: tuple[float, float, float] = (1.0, 1.0, 1.0),
+        toggle_weight: float = 0.2,
+    ) -> None:
+        if not (np.isfinite(move_threshold) and move_threshold >= 0):
+            raise ValueError(f"move_threshold must be a finite number >= 0, got {move_threshold!r}")
+        if isinstance(num_samples, bool) or int(num_samples) != num_samples or num_samples < 2:
+            raise ValueError(
+                f"num_samples must be an integer >= 2 (a covariance needs two), got {num_samples!r}"
+            )
+        if executed_sample not in ("first", "mean"):
+            raise ValueError(f"executed_sample must be 'first' or 'mean', got {executed_sample!r}")
+        if len(weights) != 3 or not all(np.isfinite(w) for w in weights):
+            raise ValueError(
+                f"weights must be three finite numbers (pos, rot, grip), got {weights!r}"
+            )
+        self.move_threshold = float(move_threshold)
+        self.samples_per_decision = int(num_samples)
+        self.executed_sample = executed_sample
+        self.weights = tuple(float(w) for w in weights)
+        self.toggle_weight = float(toggle_weight)
+
+    def _missing_hint(self, missing: list[str]) -> str:
+        return f"draw N >= 2 chunks per observation (e.g. policy.predict(obs, num_samples={self.samples_per_decision}))"
+
+    def check(self, pred) -> None:
+        super().check(pred)
+        count = pred.samples.shape[-3]
+        if count < 2:
+            raise ValueError(
+                f"MultiSample needs samples with N >= 2 chunks for a covariance, got N={count}"
+            )
+
+    def _select(self, pred: ChunkPrediction, layout: ActionLayout) -> Decision:
+        horizon = pred.horizon
+        samples = pred.samples
+        diag: dict = {}
+        executed = pred.actions
+        chosen_actions = None
+        if self.executed_sample == "mean":
+            distances = np.linalg.norm(
+                (samples - samples.mean(axis=0)).reshape(len(samples), -1), axis=1
+            )
+            index = int(np.argmin(distances))
+            executed = chosen_actions = samples[index]
+            diag["executed_sample"] = index
+        entropy = step_entropy(_normalise(samples, layout), layout, self.weights)
+        prefix = np.cumsum(entropy) / np.arange(1, horizon + 1)
+        with np.errstate(invalid="ignore"):
+            rise = np.diff(prefix)
+        rise = np.where(np.isnan(rise), -np.inf, rise)
+        k_ent = min(max(int(np.argmax(rise)) + 1, 2), horizon) if horizon > 1 else 1
+        movement = geometry.prefix_motion(executed, layout, self.toggle_weight)
+        over = np.flatnonzero(movement[1:] > self.move_threshold)
+        k_move = int(over[0]) + 2 if over.size else horizon
+        diag.update(
+            entropy=entropy, prefix_entropy=prefix, movement=movement, k_ent=k_ent, k_move=k_move
+        )
+        return Decision(min(max(k_move, k_ent), horizon), diag, chosen_actions)
+
+    def _repr_args(self) -> str:
+        return (
+            f"move_threshold={self.move_threshold}, num_samples={self.samples_per_decision}, "
+            f"executed_sample={self.executed_sample!r}"
+        )

@@ -1,0 +1,239 @@
+"""Chunked execution: one ``step`` takes a whole predicted chunk and runs the horizon a selector picks."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from geoaac_gym.selectors import HorizonSelector, make_selector
+from geoaac_gym.types import ActionLayout, ChunkPrediction
+
+__all__ = ["ChunkedExecutionWrapper"]
+
+
+def _positive_int(value: Any, name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    return int(value)
+
+
+class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Executes an action chunk for as many sub-steps as a horizon selector decides.
+
+    Each :meth:`step` takes one flow-matching generation — a
+    :class:`~geoaac_gym.types.ChunkPrediction` or the equivalent dict — asks the selector for
+    a horizon k (1 <= k <= H), runs the first k actions on the inner env (clipped to its
+    action space), and returns the observation after the last one, like Gymnasium's
+    ``RepeatAction`` but with the number of repeats chosen per chunk. It stops early when
+    the inner env terminates or truncates and never steps a finished episode.
+
+    The :attr:`action_space` is a ``Dict`` of exactly the fields the selector reads, shaped
+    from the inner ``Box(D,)`` action space, ``chunk_size`` H, ``denoising_steps`` T and
+    ``num_samples`` N: always ``actions`` (H, D); ``velocities`` (T, H, D) for GeoAAC;
+    ``samples`` (N, H, D) for MS; ``attention`` (H, H) for SA. The flow times of the trace
+    are a property of the policy's integrator, so they are a constructor argument
+    (``times``, default ``t / T``); a step dict may still carry its own ``"times"``.
+
+    The returned ``info`` is the last sub-step's info plus:
+
+    * ``horizon`` — what the selector chose; ``executed`` — sub-steps actually run
+      (``< horizon`` only if the episode ended inside the chunk);
+    * ``substep_rewards`` — a list of the ``executed`` rewards (the returned reward is their sum);
+    * ``success`` — whether any sub-step reported ``success`` or ``is_success``;
+    * ``diagnostics`` — the selector's intermediate quantities; ``selector`` — its label;
+    * with ``return_substeps=True``: ``substep_observations`` and ``substep_infos`` (lists).
+
+    Example:
+        >>> import gymnasium as gym, numpy as np
+        >>> from geoaac_gym import ChunkedExecutionWrapper
+        >>> env = ChunkedExecutionWrapper(gym.make("Reacher-v5"), "fixed-4", chunk_size=16)
+        >>> env.action_space
+        Dict('actions': Box(-1.0, 1.0, (16, 2), float32))
+        >>> obs, info = env.reset(seed=0)
+        >>> obs, reward, terminated, truncated, info = env.step({"actions": np.zeros((16, 2))})
+        >>> info["horizon"], info["executed"], len(info["substep_rewards"])
+        (4, 4, 4)
+        >>> env = ChunkedExecutionWrapper(gym.make("Reacher-v5"), "geoaac")
+        >>> sorted(env.action_space.keys())
+        ['actions', 'velocities']
+
+    Args:
+        env: the env to execute on; its action space must be a ``Box`` of shape (D,).
+        selector: a :class:`~geoaac_gym.selectors.HorizonSelector` or a name for
+            :func:`~geoaac_gym.selectors.make_selector` (``"geoaac"``, ``"fixed-8"``, ``"ms"``...).
+        chunk_size: H, the actions per predicted chunk.
+        denoising_steps: T, the integration steps of the velocity trace.
+        num_samples: N, stochastic chunks per decision (MS); default the selector's.
+        layout: the :class:`~geoaac_gym.types.ActionLayout`; ``None`` uses
+            :meth:`ActionLayout.for_box` (first three dims translational). Bounds missing
+            from the layout are taken from the action space.
+        times: (T,) flow times of the trace, ascending or descending; ``None`` = ``t / T``.
+        return_substeps: also return every sub-step's observation and info.
+        selector_kwargs: passed to :func:`make_selector` when ``selector`` is a name.
+
+    Change logs:
+        * v0.1.0 - Initially added.
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        selector: str | HorizonSelector = "geoaac",
+        chunk_size: int = 16,
+        denoising_steps: int = 8,
+        num_samples: int | None = None,
+        layout: ActionLayout | None = None,
+        times: Any = None,
+        return_substeps: bool = False,
+        selector_kwargs: dict[str, Any] | None = None,
+    ) -> None:
+        gym.utils.RecordConstructorArgs.__init__(
+            self,
+            selector=selector,
+            chunk_size=chunk_size,
+            denoising_steps=denoising_steps,
+            num_samples=num_samples,
+            layout=layout,
+            times=times,
+            return_substeps=return_substeps,
+            selector_kwargs=selector_kwargs,
+        )
+        gym.Wrapper.__init__(self, env)
+        inner = env.action_space
+        if not isinstance(inner, spaces.Box) or len(inner.shape) != 1:
+            raise ValueError(f"env.action_space must be a Box of shape (D,), got {inner}")
+        self.selector = make_selector(selector, **(selector_kwargs or {}))
+        self.chunk_size = _positive_int(chunk_size, "chunk_size")
+        self.denoising_steps = _positive_int(denoising_steps, "denoising_steps")
+        self.num_samples = _positive_int(
+            num_samples if num_samples is not None else max(self.selector.samples_per_decision, 2),
+            "num_samples",
+        )
+        layout = ActionLayout.for_box(inner) if layout is None else layout
+        if not isinstance(layout, ActionLayout):
+            raise ValueError(f"layout must be an ActionLayout or None, got {type(layout).__name__}")
+        if layout.low is None:
+            layout = layout.with_bounds(inner.low, inner.high)
+        layout.check(inner.shape[0])
+        self.layout = layout
+        self.times = None
+        if times is not None:
+            self.times = ChunkPrediction(
+                np.zeros((1, 1)), velocities=np.zeros((self.denoising_steps, 1, 1)), times=times
+            ).times
+        self.return_substeps = bool(return_substeps)
+
+        horizon, dim = self.chunk_size, inner.shape[0]
+        fields = set(self.selector.required_fields)
+        action_fields: dict[str, spaces.Space] = {
+            "actions": spaces.Box(
+                np.tile(inner.low, (horizon, 1)),
+                np.tile(inner.high, (horizon, 1)),
+                dtype=inner.dtype,
+            )
+        }
+        trace = (self.denoising_steps, horizon, dim)
+        if "velocities" in fields:
+            action_fields["velocities"] = spaces.Box(-np.inf, np.inf, trace, dtype=np.float32)
+        if "samples" in fields:
+            action_fields["samples"] = spaces.Box(
+                np.tile(inner.low, (self.num_samples, horizon, 1)),
+                np.tile(inner.high, (self.num_samples, horizon, 1)),
+                dtype=inner.dtype,
+            )
+        if "attention" in fields:
+            action_fields["attention"] = spaces.Box(0.0, 1.0, (horizon, horizon), dtype=np.float32)
+        self.action_space = spaces.Dict(action_fields)
+        self._expected = {
+            "actions": (horizon, dim),
+            "velocities": trace,
+            "samples": (self.num_samples, horizon, dim),
+            "attention": (horizon, horizon),
+        }
+        self._low, self._high, self._dtype = inner.low, inner.high, inner.dtype
+        self._episode_over = False
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
+        """Resets the inner env and the selector's per-episode state."""
+        self.selector.reset()
+        self._episode_over = False
+        return self.env.reset(seed=seed, options=options)
+
+    def _prediction(self, action: ChunkPrediction | Mapping[str, Any]) -> ChunkPrediction:
+        if isinstance(action, Mapping):
+            if (
+                self.times is not None
+                and "times" not in action
+                and action.get("velocities") is not None
+            ):
+                action = {**action, "times": self.times}
+            action = ChunkPrediction.from_dict(action)
+        elif not isinstance(action, ChunkPrediction):
+            raise ValueError(
+                f"step() takes a ChunkPrediction or a dict of its fields, got {type(action).__name__}"
+            )
+        elif self.times is not None and action.times is None and action.velocities is not None:
+            action = ChunkPrediction(
+                action.actions, action.velocities, self.times, action.samples, action.attention
+            )
+        for name in self.selector.required_fields + ("actions",):
+            value = getattr(action, name)
+            if value is not None and value.shape != self._expected[name]:
+                raise ValueError(
+                    f"{name} must have shape {self._expected[name]} for this wrapper "
+                    f"(chunk_size={self.chunk_size}, denoising_steps={self.denoising_steps}, "
+                    f"num_samples={self.num_samples}), got {value.shape}"
+                )
+        return action
+
+    def step(
+        self, action: ChunkPrediction | Mapping[str, Any]
+    ) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        """Runs the selector's horizon of the chunk; see the class docstring for ``info``."""
+        if self._episode_over:
+            raise RuntimeError(
+                "step() called after the episode terminated or truncated; call reset() first"
+            )
+        pred = self._prediction(action)
+        decision = self.selector.select(pred, self.layout)
+        chunk = pred.actions if decision.actions is None else decision.actions
+        chunk = np.clip(chunk[: decision.horizon], self._low, self._high).astype(
+            self._dtype, copy=False
+        )
+
+        rewards: list[float] = []
+        success = False
+        terminated = truncated = False
+        observations: list[Any] = []
+        infos: list[dict[str, Any]] = []
+        obs, info = None, {}
+        for sub_action in chunk:
+            obs, reward, terminated, truncated, info = self.env.step(sub_action)
+            rewards.append(float(reward))
+            success = success or bool(info.get("success", False) or info.get("is_success", False))
+            if self.return_substeps:
+                observations.append(obs)
+                infos.append(info)
+            if terminated or truncated:
+                break
+        self._episode_over = bool(terminated or truncated)
+
+        info = dict(info)
+        info.update(
+            horizon=decision.horizon,
+            executed=len(rewards),
+            substep_rewards=rewards,
+            success=success,
+            diagnostics=decision.diagnostics,
+            selector=self.selector.label,
+        )
+        if self.return_substeps:
+            info["substep_observations"] = observations
+            info["substep_infos"] = infos
+        return obs, sum(rewards), terminated, truncated, info
