@@ -255,6 +255,13 @@ def _compose_all(quats: np.ndarray) -> np.ndarray:
     return quats[..., 0, :]
 
 
+def _dims(actions: np.ndarray, indices: tuple[int, ...]) -> np.ndarray:
+    """``actions[..., indices]`` in C order. Fancy indexing returns a strided array whose
+    layout depends on the leading axes, and einsum/sum round differently on different
+    layouts: a contiguous copy makes one trace give bit for bit what it gives in a batch."""
+    return np.ascontiguousarray(actions[..., list(indices)])
+
+
 def chunk_motion(actions: np.ndarray, layout: Any) -> np.ndarray | float:
     """Eq. 11's M(A): net translation plus net rotation angle of a chunk of delta actions.
 
@@ -270,10 +277,10 @@ def chunk_motion(actions: np.ndarray, layout: Any) -> np.ndarray | float:
     actions = np.asarray(actions, dtype=np.float64)
     motion = np.zeros(actions.shape[:-2])
     if layout.translation:
-        net = actions[..., list(layout.translation)].sum(axis=-2)
+        net = _dims(actions, layout.translation).sum(axis=-2)
         motion = motion + np.sqrt(np.einsum("...i,...i->...", net, net))
     if layout.rotation:
-        quats = axis_angle_to_quaternion(actions[..., list(layout.rotation)])
+        quats = axis_angle_to_quaternion(_dims(actions, layout.rotation))
         motion = motion + quaternion_angle(_compose_all(quats))
     return float(motion) if motion.ndim == 0 else motion
 
@@ -292,10 +299,10 @@ def prefix_motion(actions: np.ndarray, layout: Any, toggle_weight: float = 0.2) 
     actions = np.asarray(actions, dtype=np.float64)
     motion = np.zeros(actions.shape[:-1])
     if layout.translation:
-        net = np.cumsum(actions[..., list(layout.translation)], axis=-2)
+        net = np.cumsum(_dims(actions, layout.translation), axis=-2)
         motion = motion + np.sqrt(np.einsum("...i,...i->...", net, net))
     if layout.rotation:
-        quats = axis_angle_to_quaternion(actions[..., list(layout.rotation)])
+        quats = axis_angle_to_quaternion(_dims(actions, layout.rotation))
         running = np.empty_like(quats)
         running[..., 0, :] = quats[..., 0, :]
         for k in range(1, quats.shape[-2]):

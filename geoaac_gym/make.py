@@ -53,9 +53,14 @@ def make_chunked_env(
             f"unknown argument(s) {sorted(unknown)} for {CHUNKED_ENV_ID}; wrapper arguments are "
             f"{list(_WRAPPER_ARGS)} and inner-env arguments go in env_kwargs"
         )
-    return ChunkedExecutionWrapper(
+    env = ChunkedExecutionWrapper(
         gym.make(env_id, **(env_kwargs or {})), selector, **wrapper_kwargs
     )
+    # gym.make(CHUNKED_ENV_ID) stores its spec on env.unwrapped (the inner env); the wrapper
+    # reports that spec as its own, so that gym.make(env.spec) rebuilds this env exactly
+    # instead of re-applying the inner env's TimeLimit / checker wrappers around it.
+    env._root_entry_points = (f"{__name__}:make_chunked_env", make_chunked_env)
+    return env
 
 
 def register() -> None:

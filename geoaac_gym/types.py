@@ -29,7 +29,11 @@ PREDICTION_FIELDS = ("actions", "velocities", "times", "samples", "attention")
 def _to_array(value: Any, name: str) -> np.ndarray:
     """Convert ``value`` (array-like or torch tensor) to a float64 array, naming ``name`` on failure."""
     if hasattr(value, "detach") and hasattr(value, "cpu"):  # a torch tensor; no torch import
-        value = value.detach().cpu().numpy()
+        value = value.detach().cpu()
+        try:
+            value = value.numpy()
+        except TypeError:  # a dtype NumPy lacks (bfloat16, the usual VLA dtype): widen first
+            value = value.double().numpy()
     try:
         array = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as exc:

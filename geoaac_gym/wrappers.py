@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Mapping
 from typing import Any, SupportsFloat
 
@@ -156,6 +157,23 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         }
         self._low, self._high, self._dtype = inner.low, inner.high, inner.dtype
         self._episode_over = False
+        #: Entry points that build this wrapper themselves (set by ``make_chunked_env``).
+        self._root_entry_points: tuple[Any, ...] = ()
+
+    @property
+    def spec(self) -> gym.envs.registration.EnvSpec | None:
+        """The spec ``gym.make(env.spec)`` rebuilds this env from.
+
+        A wrapper built by a registered entry point (``geoaac_gym/Chunked-v0``) *is* that
+        env: ``gym.make`` stored the registered spec on the innermost env, and that spec alone
+        (no inner wrappers, no extra ``additional_wrappers``) is what rebuilds it. Otherwise it
+        is the inner env's spec plus this wrapper, as for any Gymnasium wrapper.
+        """
+        if self._cached_spec is None and self._root_entry_points:
+            own = self.env.unwrapped.spec
+            if own is not None and any(own.entry_point == e for e in self._root_entry_points):
+                self._cached_spec = copy.deepcopy(own)
+        return super().spec
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None

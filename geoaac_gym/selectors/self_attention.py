@@ -39,7 +39,9 @@ def soft_pointer(
     reliable = entropy <= np.quantile(entropy, min(entropy_quantile, 0.999))
     step = np.diff(mu, prepend=0.0)
     holding = reliable & (step < hold_threshold)
-    if run_length > 1:  # rows i..i+run_length-1 all holding
+    if run_length > size:  # no run of run_length rows fits in H rows: none, stop = H - 1
+        windows = np.zeros(0, dtype=bool)
+    elif run_length > 1:  # rows i..i+run_length-1 all holding
         windows = np.lib.stride_tricks.sliding_window_view(holding, run_length).all(axis=1)
     else:
         windows = holding
