@@ -20,6 +20,7 @@ Example — the whole rule on a trace whose later actions vary more across denoi
 
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 from typing import Any
 
@@ -94,10 +95,16 @@ def _abs_time_steps(times: Any, velocities: np.ndarray) -> np.ndarray:
     return np.abs(np.diff(times, axis=-1))
 
 
+def _prefix_norms(x: np.ndarray) -> np.ndarray:
+    """``‖x_{1:k}‖_F`` over the last two axes (..., H, D) -> (..., H)."""
+    return np.sqrt(np.cumsum(np.einsum("...hd,...hd->...h", x, x), axis=-1))
+
+
 def local_variation(velocities: np.ndarray, times: Any = None, eps: float = EPS) -> np.ndarray:
     """Eq. 2: ``b_k^(t) = ‖(v^(t+1)_{1:k} - v^(t)_{1:k}) / (|Δτ_t| + ε)‖_F``.
 
     Returns (..., T-1, H): transition t on axis -2, prefix length k = 1..H on axis -1.
+    Computed as ``‖Δv_{1:k}‖ / (|Δτ_t| + ε)`` (the norm is homogeneous), which saves a pass.
 
     >>> v = np.zeros((2, 2, 1)); v[1] = [[3.0], [4.0]]
     >>> local_variation(v, times=[0.0, 1.0], eps=0.0)   # prefixes: |3|, ‖(3, 4)‖
@@ -105,14 +112,13 @@ def local_variation(velocities: np.ndarray, times: Any = None, eps: float = EPS)
     """
     velocities = np.asarray(velocities, dtype=np.float64)
     dtau = _abs_time_steps(times, velocities)
-    diff = (velocities[..., 1:, :, :] - velocities[..., :-1, :, :]) / (dtau + eps)[..., None, None]
-    return np.sqrt(np.cumsum(np.einsum("...hd,...hd->...h", diff, diff), axis=-1))
+    change = _prefix_norms(velocities[..., 1:, :, :] - velocities[..., :-1, :, :])
+    return change / (dtau + eps)[..., None]
 
 
 def prefix_velocity_norms(velocities: np.ndarray) -> np.ndarray:
     """``‖v^(t)_{1:k}‖_F`` for every step t and prefix k: (..., T, H)."""
-    velocities = np.asarray(velocities, dtype=np.float64)
-    return np.sqrt(np.cumsum(np.einsum("...hd,...hd->...h", velocities, velocities), axis=-1))
+    return _prefix_norms(np.asarray(velocities, dtype=np.float64))
 
 
 def prefix_geometry(
@@ -124,7 +130,8 @@ def prefix_geometry(
     """Eq. 3 (``weights=None``) or Eq. 5 (``weights=temporal_weights(T)``): the profile (..., H).
 
     ``U_k = T · Σ_t w_t b_k^(t) / (Σ_{t=0}^{T-1} ‖v^(t)_{1:k}‖ + ε)``. With T = 1 there is no
-    transition and the profile is all zeros (no geometry).
+    transition and the profile is all zeros (no geometry). The per-transition factors
+    ``T · w_t / (|Δτ_t| + ε)`` are applied to the (..., T-1, H) prefix norms, not to the trace.
 
     >>> v = np.zeros((2, 1, 1)); v[1] = 1.0      # T=2, dτ=1/2: b = 2, Σ‖v‖ = 1
     >>> prefix_geometry(v, eps=0.0)              # 2 · 2 / 1
@@ -134,17 +141,42 @@ def prefix_geometry(
     if velocities.ndim < 3:
         raise ValueError(f"velocities must have shape (..., T, H, D), got {velocities.shape}")
     steps = velocities.shape[-3]
-    variation = local_variation(velocities, times, eps)  # (..., T-1, H)
-    if weights is None:
-        numerator = variation.sum(axis=-2)
-    else:
+    if weights is not None:
         weights = np.asarray(weights, dtype=np.float64)
         if weights.shape != (steps - 1,):
             raise ValueError(
                 f"weights must have shape (T-1,) = ({steps - 1},), got {weights.shape}"
             )
-        numerator = np.einsum("t,...th->...h", weights, variation)
-    return steps * numerator / (prefix_velocity_norms(velocities).sum(axis=-2) + eps)
+    if times is None and (weights is None or weights is _temporal_weights(steps)):
+        reducer = _default_reducer(steps, weights is not None, eps)  # the common case, cached
+    else:
+        factor = steps / (_abs_time_steps(times, velocities) + eps)  # (T-1,) or (..., T-1)
+        reducer = _reducer(factor if weights is None else factor * weights)
+    # One pass of prefix norms over [Δv; v]: rows 0..T-2 are ‖Δv_{1:k}‖, rows T-1.. ‖v_{1:k}‖;
+    # one product with the (2, 2T-1) reducer gives numerator and denominator of Eq. 5.
+    stacked = np.concatenate(
+        [velocities[..., 1:, :, :] - velocities[..., :-1, :, :], velocities], axis=-3
+    )
+    sums = reducer @ _prefix_norms(stacked)
+    return sums[..., 0, :] / (sums[..., 1, :] + eps)
+
+
+def _reducer(factor: np.ndarray) -> np.ndarray:
+    """(..., 2, 2T-1): row 0 weights the T-1 transitions by ``factor``, row 1 sums the T steps."""
+    transitions = factor.shape[-1]
+    reducer = np.zeros((*factor.shape[:-1], 2, 2 * transitions + 1))
+    reducer[..., 0, :transitions] = factor
+    reducer[..., 1, transitions:] = 1.0
+    return reducer
+
+
+@lru_cache(maxsize=64)
+def _default_reducer(steps: int, corrected: bool, eps: float) -> np.ndarray:
+    """The reducer for the default times ``t / T``: factors ``T · w_t / (1/T + ε)``."""
+    factor = steps / (np.full(steps - 1, 1.0 / steps) + eps)
+    reducer = _reducer(factor * _temporal_weights(steps) if corrected else factor)
+    reducer.setflags(write=False)
+    return reducer
 
 
 def relative_growth(profile: np.ndarray, eps: float = EPS) -> np.ndarray:
@@ -170,36 +202,60 @@ def cumulative_evidence(evidence: np.ndarray) -> np.ndarray:
     >>> cumulative_evidence(np.array([1.0, 0.0, 3.0]))
     array([0.  , 0.25, 0.25, 1.  ])
     """
-    evidence = np.asarray(evidence, dtype=np.float64)
-    running = np.cumsum(evidence, axis=-1)
+    running = np.cumsum(np.asarray(evidence, dtype=np.float64), axis=-1)
     total = running[..., -1:] if running.shape[-1] else np.zeros((*running.shape[:-1], 1))
     if not np.isfinite(total).all():
         raise ValueError("the profile's relative growth overflowed; check the velocity scale")
-    with np.errstate(invalid="ignore", divide="ignore"):
-        fraction = np.where(total > 0, running / np.where(total > 0, total, 1.0), 0.0)
-    return np.concatenate([np.zeros((*fraction.shape[:-1], 1)), fraction], axis=-1)
+    cdf = np.zeros((*running.shape[:-1], running.shape[-1] + 1))
+    np.divide(running, total, out=cdf[..., 1:], where=total > 0.0)
+    return cdf
 
 
-def boundary(profile: np.ndarray, eps: float = EPS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _boundary_1d(profile: np.ndarray, eps: float) -> tuple[int, float, np.ndarray]:
+    """:func:`boundary` for one profile in plain floats: the same IEEE operations in the
+    same order as the vectorised path (hence bit-identical results), without its ~20 NumPy
+    calls on 16 numbers."""
+    values = profile.tolist()
+    horizon = len(values)
+    running, total, prev = [0.0], 0.0, values[0]
+    for cur in values[1:]:
+        growth = (cur - prev) / (abs(prev) + eps)  # Eq. 7; eps > 0 keeps it non-NaN
+        if growth > 0.0:  # Eq. 8, max(r, 0)
+            total += growth
+        running.append(total)
+        prev = cur
+    if not math.isfinite(total):
+        raise ValueError("the profile's relative growth overflowed; check the velocity scale")
+    if total <= 0.0:
+        return horizon, float(horizon), np.zeros(horizon)
+    cdf = [c / total for c in running]
+    first = next(i for i, f in enumerate(cdf) if f >= 0.5)
+    f_k, f_prev = cdf[first], cdf[first - 1]
+    k_hat = first + 1.0 if f_k == 0.5 else first + (0.5 - f_prev) / (f_k - f_prev)
+    return math.floor(k_hat + 0.5), k_hat, np.array(cdf)
+
+
+def boundary(profile: np.ndarray, eps: float = EPS) -> tuple[Any, Any, np.ndarray]:
     """Eqs. 7-10 with every intermediate: ``(k50, k_hat, F)``, shapes (...), (...), (..., H).
 
     No positive growth (or H = 1): ``k50 = k_hat = H``. Otherwise the first k with
     ``F_k >= 0.5``; ``k_hat = k`` if ``F_k = 0.5`` exactly, else the linear interpolation
     ``(k-1) + (0.5 - F_{k-1}) / (F_k - F_{k-1})`` (Eq. 10); ``k50 = ⌊k_hat + ½⌋``.
+    One profile (H,) gives ``(int, float, F)``.
     """
     profile = np.asarray(profile, dtype=np.float64)
+    if profile.ndim == 1 and eps > 0:  # eps = 0 can divide by zero: the NumPy path handles it
+        return _boundary_1d(profile, eps)
     horizon = profile.shape[-1]
     cdf = cumulative_evidence(positive_growth(relative_growth(profile, eps)))
-    has_evidence = cdf[..., -1] > 0
-    first = np.argmax(cdf >= 0.5, axis=-1)  # 0-based index of the first k with F_k >= 0.5
+    has_evidence = cdf[..., -1] > 0.0
+    first = np.argmax(cdf >= 0.5, axis=-1)
     f_k = np.take_along_axis(cdf, first[..., None], axis=-1)[..., 0]
     f_prev = np.take_along_axis(cdf, np.maximum(first - 1, 0)[..., None], axis=-1)[..., 0]
-    k = first + 1.0
-    with np.errstate(invalid="ignore", divide="ignore"):
-        interpolated = (k - 1.0) + (0.5 - f_prev) / (f_k - f_prev)
-    k_hat = np.where(has_evidence, np.where(f_k == 0.5, k, interpolated), float(horizon))
-    k50 = np.floor(k_hat + 0.5).astype(np.int64)
-    return k50, k_hat, cdf
+    k_hat = np.full(first.shape, float(horizon))
+    np.divide(0.5 - f_prev, f_k - f_prev, out=k_hat, where=has_evidence)
+    k_hat = np.where(has_evidence, np.where(f_k == 0.5, first + 1.0, first + k_hat), k_hat)
+    return np.floor(k_hat + 0.5).astype(np.int64), k_hat, cdf
 
 
 def k50_boundary(profile: np.ndarray, eps: float = EPS) -> tuple[Any, Any]:
@@ -224,42 +280,80 @@ def k50_boundary(profile: np.ndarray, eps: float = EPS) -> tuple[Any, Any]:
 def axis_angle_to_quaternion(rotvec: np.ndarray) -> np.ndarray:
     """Axis-angle vectors (..., 3) to unit quaternions (..., 4) as (w, x, y, z)."""
     rotvec = np.asarray(rotvec, dtype=np.float64)
+    cos_half, vector = _half_angle(rotvec)
+    return np.concatenate([cos_half[..., None], vector], axis=-1)
+
+
+def _half_angle(rotvec: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``cos(θ/2)`` and ``sin(θ/2)·r/θ`` of axis-angle vectors (..., 3); exact at θ = 0."""
     angle = np.sqrt(np.einsum("...i,...i->...", rotvec, rotvec))
-    # sin(θ/2)/θ = ½·sinc(θ/2π) is smooth at θ = 0, where the quaternion is the identity.
-    scale = 0.5 * np.sinc(angle / (2.0 * np.pi))
-    return np.concatenate([np.cos(angle / 2.0)[..., None], rotvec * scale[..., None]], axis=-1)
+    half = 0.5 * angle
+    # At θ = 0 the vector r is 0, so any finite scale gives the identity's (0, 0, 0).
+    scale = np.sin(half) / np.maximum(angle, 1e-300)
+    return np.cos(half), rotvec * scale[..., None]
 
 
 def quaternion_multiply(p: np.ndarray, q: np.ndarray) -> np.ndarray:
     """Hamilton product ``p ⊗ q`` (apply q, then p) of (..., 4) quaternions."""
-    pw, pv = p[..., :1], p[..., 1:]
-    qw, qv = q[..., :1], q[..., 1:]
-    w = pw * qw - np.einsum("...i,...i->...", pv, qv)[..., None]
-    v = pw * qv + qw * pv + np.cross(pv, qv)
-    return np.concatenate([w, v], axis=-1)
+    return (
+        _left_matrix(np.asarray(p, dtype=np.float64)) @ np.asarray(q, dtype=np.float64)[..., None]
+    )[..., 0]
 
 
 def quaternion_angle(q: np.ndarray) -> np.ndarray:
     """Rotation angle in [0, π] of (..., 4) quaternions: ``2·atan2(‖v‖, |w|)``."""
-    return 2.0 * np.arctan2(np.linalg.norm(q[..., 1:], axis=-1), np.abs(q[..., 0]))
+    vector = q[..., 1:]
+    return 2.0 * np.arctan2(np.sqrt(np.einsum("...i,...i->...", vector, vector)), np.abs(q[..., 0]))
 
 
-def _compose_all(quats: np.ndarray) -> np.ndarray:
-    """``q_H ⊗ ⋯ ⊗ q_1`` for (..., H, 4), by pairwise reduction (log2 H vectorised products)."""
-    while quats.shape[-2] > 1:
-        odd = quats.shape[-2] % 2
-        paired = quaternion_multiply(
-            quats[..., 1::2, :], quats[..., 0 : quats.shape[-2] - odd : 2, :]
-        )
-        quats = np.concatenate([paired, quats[..., -1:, :]], axis=-2) if odd else paired
-    return quats[..., 0, :]
+# p ⊗ q = L(p) q with L(p) linear in p: L(p) = Σ_i p_i · _LEFT[i] (4 x 4 each).
+_LEFT = np.array(
+    [
+        [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]],
+        [[0, -1, 0, 0], [1, 0, 0, 0], [0, 0, 0, -1], [0, 0, 1, 0]],
+        [[0, 0, -1, 0], [0, 0, 0, 1], [1, 0, 0, 0], [0, -1, 0, 0]],
+        [[0, 0, 0, -1], [0, 0, -1, 0], [0, 1, 0, 0], [1, 0, 0, 0]],
+    ],
+    dtype=np.float64,
+).reshape(4, 16)
+
+
+def _left_matrix(q: np.ndarray) -> np.ndarray:
+    """The 4 x 4 left-multiplication matrices L(q) of quaternions (..., 4): (..., 4, 4)."""
+    return (q @ _LEFT).reshape(*q.shape[:-1], 4, 4)
+
+
+def _rotation_matrices(rotvec: np.ndarray) -> np.ndarray:
+    """L(q) of the quaternions of axis-angle vectors (..., H, 3): (..., H, 4, 4)."""
+    return _left_matrix(axis_angle_to_quaternion(rotvec))
+
+
+def _compose_all(left: np.ndarray) -> np.ndarray:
+    """``L_H ⋯ L_1`` of (..., H, 4, 4) by pairwise products (log2 H batched matmuls)."""
+    count = left.shape[-3]
+    padded = 1 << (count - 1).bit_length()
+    if padded != count:  # identities on the left (later) change nothing
+        eye = np.broadcast_to(np.eye(4), (*left.shape[:-3], padded - count, 4, 4))
+        left = np.concatenate([left, eye], axis=-3)
+    while left.shape[-3] > 1:
+        left = left[..., 1::2, :, :] @ left[..., 0::2, :, :]
+    return left[..., 0, :, :]
 
 
 def _dims(actions: np.ndarray, indices: tuple[int, ...]) -> np.ndarray:
-    """``actions[..., indices]`` in C order. Fancy indexing returns a strided array whose
-    layout depends on the leading axes, and einsum/sum round differently on different
-    layouts: a contiguous copy makes one trace give bit for bit what it gives in a batch."""
+    """``actions[..., indices]``: a view for consecutive indices, else a C-order copy.
+
+    Fancy indexing returns a strided array whose layout depends on the leading axes, and
+    reductions round differently on different layouts; a view or a contiguous copy makes
+    one trace give bit for bit what it gives inside a batch."""
+    first = indices[0]
+    if indices == tuple(range(first, first + len(indices))):
+        return actions[..., first : first + len(indices)]
     return np.ascontiguousarray(actions[..., list(indices)])
+
+
+def _translation_norm(translation: np.ndarray) -> np.ndarray:
+    return np.sqrt(np.einsum("...i,...i->...", translation, translation))
 
 
 def chunk_motion(actions: np.ndarray, layout: Any) -> np.ndarray | float:
@@ -275,14 +369,15 @@ def chunk_motion(actions: np.ndarray, layout: Any) -> np.ndarray | float:
     5.75
     """
     actions = np.asarray(actions, dtype=np.float64)
-    motion = np.zeros(actions.shape[:-2])
+    motion = 0.0
     if layout.translation:
-        net = _dims(actions, layout.translation).sum(axis=-2)
-        motion = motion + np.sqrt(np.einsum("...i,...i->...", net, net))
+        motion = _translation_norm(_dims(actions, layout.translation).sum(axis=-2))
     if layout.rotation:
-        quats = axis_angle_to_quaternion(_dims(actions, layout.rotation))
-        motion = motion + quaternion_angle(_compose_all(quats))
-    return float(motion) if motion.ndim == 0 else motion
+        composed = _compose_all(_rotation_matrices(_dims(actions, layout.rotation)))
+        motion = motion + quaternion_angle(composed[..., :, 0])  # L(q) e_0 = q
+    if not layout.translation and not layout.rotation:
+        motion = np.zeros(actions.shape[:-2])
+    return float(motion) if np.ndim(motion) == 0 else motion
 
 
 def prefix_motion(actions: np.ndarray, layout: Any, toggle_weight: float = 0.2) -> np.ndarray:
@@ -299,14 +394,15 @@ def prefix_motion(actions: np.ndarray, layout: Any, toggle_weight: float = 0.2) 
     actions = np.asarray(actions, dtype=np.float64)
     motion = np.zeros(actions.shape[:-1])
     if layout.translation:
-        net = np.cumsum(_dims(actions, layout.translation), axis=-2)
-        motion = motion + np.sqrt(np.einsum("...i,...i->...", net, net))
+        motion = motion + _translation_norm(np.cumsum(_dims(actions, layout.translation), axis=-2))
     if layout.rotation:
-        quats = axis_angle_to_quaternion(_dims(actions, layout.rotation))
-        running = np.empty_like(quats)
-        running[..., 0, :] = quats[..., 0, :]
-        for k in range(1, quats.shape[-2]):
-            running[..., k, :] = quaternion_multiply(quats[..., k, :], running[..., k - 1, :])
+        left = _rotation_matrices(_dims(actions, layout.rotation))
+        running = np.empty(left.shape[:-2] + (4,))  # quaternion of each prefix product
+        product = left[..., 0, :, :]
+        running[..., 0, :] = product[..., :, 0]
+        for k in range(1, left.shape[-3]):
+            product = left[..., k, :, :] @ product
+            running[..., k, :] = product[..., :, 0]
         motion = motion + quaternion_angle(running)
     if layout.gripper is not None and toggle_weight:
         closed = actions[..., layout.gripper] > 0
@@ -319,6 +415,8 @@ def motion_level(motion: Any, alpha: float) -> Any:
     """Eq. 12: ``q = min(M / α, 1)``."""
     if not alpha > 0:
         raise ValueError(f"alpha must be > 0, got {alpha!r}")
+    if isinstance(motion, float):
+        return min(motion / alpha, 1.0)
     return np.minimum(np.asarray(motion, dtype=np.float64) / alpha, 1.0)
 
 
@@ -326,11 +424,14 @@ def motion_lower_bound(motion: Any, horizon: int, k_min: int, alpha: float) -> A
     """Eq. 13: ``k_motion = ⌊k_min + (1 - q)(H - k_min) + ½⌋`` with q from Eq. 12.
 
     ``k_min`` is clamped to [1, H] first, so the bound is always a valid horizon.
+    A float ``motion`` gives an int; an array gives an int array (same arithmetic).
 
     >>> motion_lower_bound(0.0, 16, 4, 3.0), motion_lower_bound(1.5, 16, 4, 3.0)
     (16, 10)
     """
     k_min = min(max(int(k_min), 1), horizon)
     q = motion_level(motion, alpha)
+    if isinstance(q, float):
+        return math.floor(k_min + (1.0 - q) * (horizon - k_min) + 0.5)
     bound = np.floor(k_min + (1.0 - q) * (horizon - k_min) + 0.5).astype(np.int64)
     return int(bound) if bound.ndim == 0 else bound

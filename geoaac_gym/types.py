@@ -349,6 +349,7 @@ class ActionLayout:
                 f"translation {self.translation}, rotation {self.rotation} and gripper {self.gripper} "
                 "must not share indices"
             )
+        set_(self, "_max_index", max(used, default=-1))  # checked on every decision: cache it
         for name in ("low", "high"):
             value = getattr(self, name)
             if value is not None:
@@ -386,12 +387,8 @@ class ActionLayout:
 
     @property
     def max_index(self) -> int:
-        used = (
-            *self.translation,
-            *self.rotation,
-            *(() if self.gripper is None else (self.gripper,)),
-        )
-        return max(used, default=-1)
+        """The largest action index the layout names (-1 if none)."""
+        return self._max_index
 
     def check(self, action_dim: int) -> None:
         """Raise a :class:`ValueError` unless this layout fits actions of dimension ``action_dim``."""
@@ -434,6 +431,28 @@ class Decision:
     actions: np.ndarray | None = None
 
     def __post_init__(self) -> None:
-        if isinstance(self.horizon, bool) or int(self.horizon) != self.horizon or self.horizon < 1:
-            raise ValueError(f"horizon must be an integer >= 1, got {self.horizon!r}")
-        object.__setattr__(self, "horizon", int(self.horizon))
+        horizon = self.horizon
+        if type(horizon) is int and horizon >= 1:  # the common case, cheaply
+            return
+        try:
+            valid = not isinstance(horizon, bool) and int(horizon) == horizon and horizon >= 1
+        except (TypeError, ValueError):
+            valid = False
+        if not valid:
+            raise ValueError(f"horizon must be an integer >= 1, got {horizon!r}")
+        object.__setattr__(self, "horizon", int(horizon))
+
+    @classmethod
+    def _batch(cls, horizons: list[int], columns: dict[str, Any]) -> list[Decision]:
+        """One decision per row of ``columns`` (each a sequence of B values): a selector's
+        batched path, which has already validated its horizons. Bypassing the frozen
+        dataclass's ``__init__`` saves ~1 µs per env, a fifth of the batched budget."""
+        names = list(columns)
+        out = []
+        for horizon, *row in zip(horizons, *columns.values(), strict=True):
+            decision = object.__new__(cls)
+            decision.__dict__.update(
+                horizon=horizon, diagnostics=dict(zip(names, row, strict=True)), actions=None
+            )
+            out.append(decision)
+        return out

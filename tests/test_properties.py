@@ -50,7 +50,10 @@ LAYOUTS = st.sampled_from(
         (ActionLayout(translation=(0, 1), low=[-1.0, -np.inf], high=[1.0, 2.0]), 2),
     ]
 )
-values = st.floats(-10, 10, allow_nan=False, allow_infinity=False)
+# Within ±10, and either 0 or at least 1e-100 in magnitude: squares of |x| < ~1e-154 fall into
+# float64's subnormal range, where every norm (ours and the reference's) loses relative
+# precision, so comparisons there would test rounding of underflow, not the equations.
+values = st.one_of(st.just(0.0), st.floats(1e-100, 10), st.floats(-10, -1e-100))
 
 
 def arrays(shape, elements=values):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from geoaac_gym import geometry
@@ -9,6 +11,9 @@ from geoaac_gym.selectors.base import HorizonSelector
 from geoaac_gym.types import ActionLayout, ChunkBatch, ChunkPrediction, Decision
 
 __all__ = ["GeoAAC"]
+
+# Without the motion bound the keys stay (NaN), so every decision has the same diagnostics.
+_NO_MOTION = {"k_motion": math.nan, "motion": math.nan, "q": math.nan}
 
 
 class GeoAAC(HorizonSelector):
@@ -35,7 +40,7 @@ class GeoAAC(HorizonSelector):
         eps: the ε of Eqs. 2, 5 and 7.
 
     Diagnostics: ``profile`` (H,), ``F`` (H,), ``k_hat``, ``k50``, ``k_motion``, ``motion``
-    (M) and ``q``; with T = 1, ``reason`` says why the horizon is H.
+    (M) and ``q`` (NaN without the motion bound); with T = 1, ``reason`` says why it is H.
 
     Example:
         >>> import numpy as np
@@ -83,72 +88,59 @@ class GeoAAC(HorizonSelector):
     def _missing_hint(self, missing: list[str]) -> str:
         return "record the velocity at every integration step (see geoaac_gym.policies.trace_euler)"
 
-    def _horizons(
-        self, actions: np.ndarray, velocities: np.ndarray, times, horizon: int, layout: ActionLayout
-    ) -> tuple[np.ndarray, dict]:
-        """Vectorised core: leading axes of actions (..., H, D) and velocities (..., T, H, D)."""
-        steps = velocities.shape[-3]
-        weights = geometry.temporal_weights(steps) if self.temporal_correction else None
-        profile = geometry.prefix_geometry(velocities, times, weights, self.eps)
-        k50, k_hat, cdf = geometry.boundary(profile, self.eps)
-        if self.motion_bound:
-            motion = np.asarray(geometry.chunk_motion(actions, layout))
-            q = geometry.motion_level(motion, self.alpha)
-            k_motion = np.asarray(
-                geometry.motion_lower_bound(motion, horizon, self.k_min, self.alpha)
-            )
-            chosen = np.maximum(k50, k_motion)
-        else:
-            motion = q = k_motion = np.full(np.shape(k50), np.nan)
-            chosen = k50
-        return np.clip(chosen, 1, horizon), {
-            "profile": profile,
-            "F": cdf,
-            "k_hat": k_hat,
-            "k50": k50,
-            "k_motion": k_motion,
-            "motion": motion,
-            "q": q,
-        }
-
     def _no_geometry(self, horizon: int) -> Decision:
         return Decision(
             horizon, {"reason": "T=1: one velocity, no denoising transition, no geometry"}
         )
 
+    def _profile(self, velocities: np.ndarray, times: np.ndarray | None) -> np.ndarray:
+        steps = velocities.shape[-3]
+        weights = geometry.temporal_weights(steps) if self.temporal_correction else None
+        return geometry.prefix_geometry(velocities, times, weights, self.eps)
+
     def _select(self, pred: ChunkPrediction, layout: ActionLayout) -> Decision:
+        # One decision sits on every chunk of every rollout: plain floats after the profile.
+        horizon = pred.horizon
         if pred.denoising_steps == 1:
-            return self._no_geometry(pred.horizon)
-        chosen, diag = self._horizons(
-            pred.actions, pred.velocities, pred.times, pred.horizon, layout
-        )
-        return Decision(int(chosen), _scalars(diag))
+            return self._no_geometry(horizon)
+        profile = self._profile(pred.velocities, pred.times)
+        k50, k_hat, cdf = geometry.boundary(profile, self.eps)
+        diagnostics = {"profile": profile, "F": cdf, "k_hat": k_hat, "k50": k50, **_NO_MOTION}
+        chosen = k50
+        if self.motion_bound:
+            motion = geometry.chunk_motion(pred.actions, layout)
+            k_motion = geometry.motion_lower_bound(motion, horizon, self.k_min, self.alpha)
+            q = geometry.motion_level(motion, self.alpha)
+            diagnostics.update(k_motion=k_motion, motion=motion, q=q)
+            chosen = max(k50, k_motion)
+        return Decision(min(max(chosen, 1), horizon), diagnostics)
 
     def _select_batch(self, batch: ChunkBatch, layout: ActionLayout) -> list[Decision]:
+        # The same arithmetic as _select, vectorised over the batch (tests hold them equal).
+        horizon = batch.horizon
         if batch.velocities.shape[1] == 1:
-            return [self._no_geometry(batch.horizon) for _ in range(len(batch))]
-        chosen, diag = self._horizons(
-            batch.actions, batch.velocities, batch.times, batch.horizon, layout
-        )
-        return [
-            Decision(int(chosen[i]), _scalars({k: v[i] for k, v in diag.items()}))
-            for i in range(len(batch))
-        ]
+            return [self._no_geometry(horizon) for _ in range(len(batch))]
+        profile = self._profile(batch.velocities, batch.times)
+        k50, k_hat, cdf = geometry.boundary(profile, self.eps)
+        nan = [math.nan] * len(batch)
+        columns = {
+            "profile": list(profile),
+            "F": list(cdf),
+            "k_hat": k_hat.tolist(),
+            "k50": k50.tolist(),
+            **dict.fromkeys(_NO_MOTION, nan),
+        }
+        chosen = k50
+        if self.motion_bound:
+            motion = geometry.chunk_motion(batch.actions, layout)
+            k_motion = geometry.motion_lower_bound(motion, horizon, self.k_min, self.alpha)
+            q = geometry.motion_level(motion, self.alpha)
+            columns.update(k_motion=k_motion.tolist(), motion=motion.tolist(), q=q.tolist())
+            chosen = np.maximum(k50, k_motion)
+        return Decision._batch(np.clip(chosen, 1, horizon).tolist(), columns)
 
     def _repr_args(self) -> str:
         return (
             f"k_min={self.k_min}, alpha={self.alpha}, temporal_correction={self.temporal_correction}, "
             f"motion_bound={self.motion_bound}, eps={self.eps}"
         )
-
-
-def _scalars(diag: dict) -> dict:
-    """Zero-dimensional entries as Python numbers; arrays stay arrays."""
-    out = {}
-    for key, value in diag.items():
-        if np.ndim(value) == 0:
-            value = (
-                float(value) if key in ("k_hat", "motion", "q") or np.isnan(value) else int(value)
-            )
-        out[key] = value
-    return out
