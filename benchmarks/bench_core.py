@@ -106,13 +106,17 @@ def inputs(seed: int = 0):
     return one(()), one((BATCH,))
 
 
-def time_call(fn, repeats: int, min_time: float) -> float:
-    """Median seconds per call over ``repeats`` timeit repeats of >= ``min_time`` each."""
+def time_call(fn, repeats: int, min_time: float) -> tuple[float, float]:
+    """(best, median) seconds per call over ``repeats`` timeit repeats of >= ``min_time`` each.
+
+    The best repeat is what the targets are judged on, as timeit advises: on a shared VM
+    interference only ever adds time. The median shows how much this run was disturbed."""
     timer = timeit.Timer(fn)
     number = 1
     while timer.timeit(number) < min_time:  # like Timer.autorange, with our own floor
         number *= 2
-    return statistics.median(t / number for t in timer.repeat(repeats, number))
+    per_call = [t / number for t in timer.repeat(repeats, number)]
+    return min(per_call), statistics.median(per_call)
 
 
 def bench_selectors(repeats: int, min_time: float) -> dict[str, dict[str, Any]]:
@@ -131,11 +135,17 @@ def bench_selectors(repeats: int, min_time: float) -> dict[str, dict[str, Any]]:
         chunks = ChunkBatch(**{k: batch[k] for k in fields})
         horizon = selector.select(pred, layout).horizon
         horizons = [d.horizon for d in selector.select_batch(chunks, layout)]
-        one = time_call(lambda s=selector, p=pred: s.select(p, layout), repeats, min_time)
-        many = time_call(lambda s=selector, b=chunks: s.select_batch(b, layout), repeats, min_time)
+        one, one_median = time_call(
+            lambda s=selector, p=pred: s.select(p, layout), repeats, min_time
+        )
+        many, many_median = time_call(
+            lambda s=selector, b=chunks: s.select_batch(b, layout), repeats, min_time
+        )
         results[name] = {
             "single_us": one * 1e6,
+            "single_us_median": one_median * 1e6,
             "batch_us_per_env": many * 1e6 / BATCH,
+            "batch_us_per_env_median": many_median * 1e6 / BATCH,
             "batch_us_total": many * 1e6,
             "horizon_single": horizon,
             "horizon_batch_mean": float(np.mean(horizons)),
@@ -280,7 +290,9 @@ def profile_geoaac(repeats: int, min_time: float) -> dict[str, dict[str, float]]
     out = {}
     for label, data, batched in (("single", single, False), ("batch", batch, True)):
         stages = _geoaac_stages(data["actions"], data["velocities"], batched)
-        out[label] = {name: time_call(fn, repeats, min_time) * 1e6 for name, fn in stages.items()}
+        out[label] = {
+            name: time_call(fn, repeats, min_time)[0] * 1e6 for name, fn in stages.items()
+        }
     return out
 
 
@@ -294,7 +306,7 @@ def verdict(value: float, target: float) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--json", metavar="PATH", help="also write the numbers to PATH")
-    parser.add_argument("--repeats", type=int, default=7, help="timeit repeats (median taken)")
+    parser.add_argument("--repeats", type=int, default=7, help="timeit repeats (best judged)")
     parser.add_argument("--min-time", type=float, default=0.2, help="seconds per repeat")
     parser.add_argument("--pairs", type=int, default=80, help="wrapper/loop block pairs")
     parser.add_argument("--chunks", type=int, default=25, help="chunks per timed block")
@@ -313,15 +325,18 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  {key:<14} {value}")
     print(
         f"\nSelector decision cost (H={H}, T={T}, D={D}, N={N}; batch of {BATCH}; "
-        f"median of {args.repeats} repeats)"
+        f"best / median of {args.repeats} repeats)"
     )
+    reference = np.ones(16)
+    numpy_call_us = time_call(lambda: reference + reference, args.repeats, args.min_time)[0] * 1e6
+    info["numpy_call_us"] = round(numpy_call_us, 3)
+    print(f"  (machine speed reference: one small NumPy ufunc call = {numpy_call_us:.2f} µs)")
     selectors = bench_selectors(args.repeats, args.min_time)
-    print(f"  {'selector':<20}{'µs / decision':>15}{'µs / env (B=64)':>18}{'horizon':>9}")
+    print(f"  {'selector':<20}{'µs / decision':>18}{'µs / env (B=64)':>20}{'horizon':>9}")
     for name, row in selectors.items():
-        print(
-            f"  {name:<20}{row['single_us']:>15.1f}{row['batch_us_per_env']:>18.2f}"
-            f"{row['horizon_single']:>9d}"
-        )
+        single = f"{row['single_us']:.1f} / {row['single_us_median']:.1f}"
+        batched = f"{row['batch_us_per_env']:.2f} / {row['batch_us_per_env_median']:.2f}"
+        print(f"  {name:<20}{single:>18}{batched:>20}{row['horizon_single']:>9d}")
 
     print(
         f"\nWrapper overhead on Reacher-v5, Fixed(16), chunks of 16 "

@@ -154,9 +154,11 @@ def prefix_geometry(
         reducer = _reducer(factor if weights is None else factor * weights)
     # One pass of prefix norms over [Δv; v]: rows 0..T-2 are ‖Δv_{1:k}‖, rows T-1.. ‖v_{1:k}‖;
     # one product with the (2, 2T-1) reducer gives numerator and denominator of Eq. 5.
-    stacked = np.concatenate(
-        [velocities[..., 1:, :, :] - velocities[..., :-1, :, :], velocities], axis=-3
+    stacked = np.empty((*velocities.shape[:-3], 2 * steps - 1, *velocities.shape[-2:]))
+    np.subtract(
+        velocities[..., 1:, :, :], velocities[..., :-1, :, :], out=stacked[..., : steps - 1, :, :]
     )
+    stacked[..., steps - 1 :, :, :] = velocities
     sums = reducer @ _prefix_norms(stacked)
     return sums[..., 0, :] / (sums[..., 1, :] + eps)
 
@@ -278,19 +280,18 @@ def k50_boundary(profile: np.ndarray, eps: float = EPS) -> tuple[Any, Any]:
 
 
 def axis_angle_to_quaternion(rotvec: np.ndarray) -> np.ndarray:
-    """Axis-angle vectors (..., 3) to unit quaternions (..., 4) as (w, x, y, z)."""
+    """Axis-angle vectors (..., 3) to unit quaternions (..., 4) as (w, x, y, z).
+
+    ``(cos(θ/2), sin(θ/2)·r/θ)``; at θ = 0 the vector r is 0, so any finite scale gives the
+    identity.
+    """
     rotvec = np.asarray(rotvec, dtype=np.float64)
-    cos_half, vector = _half_angle(rotvec)
-    return np.concatenate([cos_half[..., None], vector], axis=-1)
-
-
-def _half_angle(rotvec: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``cos(θ/2)`` and ``sin(θ/2)·r/θ`` of axis-angle vectors (..., 3); exact at θ = 0."""
     angle = np.sqrt(np.einsum("...i,...i->...", rotvec, rotvec))
     half = 0.5 * angle
-    # At θ = 0 the vector r is 0, so any finite scale gives the identity's (0, 0, 0).
-    scale = np.sin(half) / np.maximum(angle, 1e-300)
-    return np.cos(half), rotvec * scale[..., None]
+    quats = np.empty((*rotvec.shape[:-1], 4))
+    np.cos(half, out=quats[..., 0])
+    np.multiply(rotvec, (np.sin(half) / np.maximum(angle, 1e-300))[..., None], out=quats[..., 1:])
+    return quats
 
 
 def quaternion_multiply(p: np.ndarray, q: np.ndarray) -> np.ndarray:
