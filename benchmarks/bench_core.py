@@ -249,7 +249,6 @@ def _geoaac_stages(actions: np.ndarray, velocities: np.ndarray, batched: bool) -
     motion = geometry.chunk_motion(actions, layout)
     rotations = np.ascontiguousarray(actions[..., [3, 4, 5]])
     quats = geometry.axis_angle_to_quaternion(rotations)
-    left, right = quats[..., 1::2, :], quats[..., 0::2, :]
     decide = selector.select_batch if batched else selector.select
     stages = {
         "select (whole decision)": lambda: decide(pred, layout),
@@ -264,22 +263,13 @@ def _geoaac_stages(actions: np.ndarray, velocities: np.ndarray, batched: bool) -
         "  translation part only": lambda: geometry.chunk_motion(actions, ActionLayout()),
         "  axis_angle_to_quaternion": lambda: geometry.axis_angle_to_quaternion(rotations),
     }
-    compose = getattr(geometry, "_compose_all", None)  # private helpers: skipped if renamed
-    if compose is not None:
-        stages["  _compose_all (log2 H products)"] = lambda: compose(quats)
-    stages["    quaternion_multiply (H/2 pairs)"] = lambda: geometry.quaternion_multiply(
-        left, right
-    )
-    stages["      of which np.cross"] = lambda: np.cross(left[..., 1:], right[..., 1:])
+    stages["  left-multiplication matrices L(q)"] = lambda: geometry._left_matrix(quats)
+    left = geometry._left_matrix(quats)
+    stages["  _compose_all (log2 H matmuls)"] = lambda: geometry._compose_all(left)
     stages["motion_level + motion_lower_bound"] = lambda: (
         geometry.motion_level(motion, 3.0),
         geometry.motion_lower_bound(motion, H, 4, 3.0),
     )
-    core = getattr(selector, "_horizons", None)
-    if core is not None:
-        stages["GeoAAC._horizons (vectorised core)"] = lambda: core(
-            actions, velocities, None, H, layout
-        )
     return stages
 
 

@@ -34,6 +34,7 @@ __all__ = [
     "cumulative_evidence",
     "default_flow_times",
     "k50_boundary",
+    "level_lower_bound",
     "local_variation",
     "motion_level",
     "motion_lower_bound",
@@ -430,8 +431,12 @@ def motion_lower_bound(motion: Any, horizon: int, k_min: int, alpha: float) -> A
     >>> motion_lower_bound(0.0, 16, 4, 3.0), motion_lower_bound(1.5, 16, 4, 3.0)
     (16, 10)
     """
+    return level_lower_bound(motion_level(motion, alpha), horizon, k_min)
+
+
+def level_lower_bound(q: Any, horizon: int, k_min: int) -> Any:
+    """Eq. 13 from the motion level q of Eq. 12 (for callers that keep q too)."""
     k_min = min(max(int(k_min), 1), horizon)
-    q = motion_level(motion, alpha)
     if isinstance(q, float):
         return math.floor(k_min + (1.0 - q) * (horizon - k_min) + 0.5)
     bound = np.floor(k_min + (1.0 - q) * (horizon - k_min) + 0.5).astype(np.int64)

@@ -26,8 +26,25 @@ __all__ = ["ActionLayout", "ChunkBatch", "ChunkPrediction", "Decision", "PREDICT
 PREDICTION_FIELDS = ("actions", "velocities", "times", "samples", "attention")
 
 
+_FIELD_SET = frozenset(PREDICTION_FIELDS)
+
+
+def _fields_of(data: Mapping[str, Any]) -> dict[str, Any]:
+    """The prediction fields of a dict, ``None`` where absent; unknown keys are an error."""
+    if not isinstance(data, Mapping):
+        raise ValueError(f"expected a mapping of prediction fields, got {type(data).__name__}")
+    if not _FIELD_SET.issuperset(data):
+        unknown = sorted(set(data) - _FIELD_SET)
+        raise ValueError(
+            f"unknown prediction field(s) {unknown}; expected a subset of {list(PREDICTION_FIELDS)}"
+        )
+    return {k: data.get(k) for k in PREDICTION_FIELDS}
+
+
 def _to_array(value: Any, name: str) -> np.ndarray:
     """Convert ``value`` (array-like or torch tensor) to a float64 array, naming ``name`` on failure."""
+    if type(value) is np.ndarray and value.dtype.kind == "f":  # the hot path: one call per step
+        return np.asarray(value, dtype=np.float64)
     if hasattr(value, "detach") and hasattr(value, "cpu"):  # a torch tensor; no torch import
         value = value.detach().cpu()
         try:
@@ -55,6 +72,34 @@ def _shape_str(shape: Sequence[Any]) -> str:
     return "(" + ", ".join(str(s) for s in shape) + (",)" if len(shape) == 1 else ")")
 
 
+def _checked_field(
+    value: Any,
+    name: str,
+    lead: tuple[str, ...],
+    lead_shape: tuple[int, ...],
+    symbolic: tuple[Any, ...],
+    concrete: tuple[int | None, ...],
+) -> np.ndarray:
+    """One optional field as a finite float64 array of shape ``lead_shape + concrete``."""
+    array = _to_array(value, name)
+    expected = (*lead_shape, *concrete)
+    ok = array.ndim == len(expected) and all(
+        e is None or e == a for e, a in zip(expected, array.shape, strict=False)
+    )
+    if not ok:
+        shown = (*lead, *symbolic)
+        known = ", ".join(
+            f"{s}={c}" for s, c in zip(shown, expected, strict=False) if c is not None
+        )
+        raise ValueError(
+            f"{name} must have shape {_shape_str(shown)} ({known}), got {_shape_str(array.shape)}"
+        )
+    if 0 in array.shape[len(lead) :]:
+        raise ValueError(f"{name} must not be empty, got shape {_shape_str(array.shape)}")
+    _check_finite(array, name)
+    return array
+
+
 def _validate_fields(fields: dict[str, Any], lead: tuple[str, ...]) -> dict[str, np.ndarray | None]:
     """Validate prediction fields that carry the leading axes named in ``lead``.
 
@@ -79,26 +124,8 @@ def _validate_fields(fields: dict[str, Any], lead: tuple[str, ...]) -> dict[str,
     out["actions"] = actions
 
     def check(name: str, symbolic: tuple[Any, ...], concrete: tuple[int | None, ...]) -> None:
-        value = fields.get(name)
-        if value is None:
-            return
-        array = _to_array(value, name)
-        expected = (*lead_shape, *concrete)
-        ok = array.ndim == len(expected) and all(
-            e is None or e == a for e, a in zip(expected, array.shape, strict=False)
-        )
-        if not ok:
-            shown = (*lead, *symbolic)
-            known = ", ".join(
-                f"{s}={c}" for s, c in zip(shown, expected, strict=False) if c is not None
-            )
-            raise ValueError(
-                f"{name} must have shape {_shape_str(shown)} ({known}), got {_shape_str(array.shape)}"
-            )
-        if 0 in array.shape[nlead:]:
-            raise ValueError(f"{name} must not be empty, got shape {_shape_str(array.shape)}")
-        _check_finite(array, name)
-        out[name] = array
+        if fields.get(name) is not None:
+            out[name] = _checked_field(fields[name], name, lead, lead_shape, symbolic, concrete)
 
     check("velocities", ("T", "H", "D"), (None, horizon, dim))
     steps = None if out["velocities"] is None else out["velocities"].shape[nlead]
@@ -189,14 +216,7 @@ class ChunkPrediction:
 
         Unknown keys raise a :class:`ValueError`; missing optional keys are ``None``.
         """
-        if not isinstance(data, Mapping):
-            raise ValueError(f"expected a mapping of prediction fields, got {type(data).__name__}")
-        unknown = set(data) - set(PREDICTION_FIELDS)
-        if unknown:
-            raise ValueError(
-                f"unknown prediction field(s) {sorted(unknown)}; expected a subset of {list(PREDICTION_FIELDS)}"
-            )
-        return cls(**{k: data.get(k) for k in PREDICTION_FIELDS})
+        return cls(**_fields_of(data))
 
     def to_dict(self, dtype: Any = None) -> dict[str, np.ndarray]:
         """The fields that are set, as a dict (cast to ``dtype`` if given, e.g. ``np.float32``)."""
@@ -282,12 +302,7 @@ class ChunkBatch:
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> ChunkBatch:
         """Build from a dict of stacked arrays, e.g. a vector env's batched Dict action."""
-        unknown = set(data) - set(PREDICTION_FIELDS)
-        if unknown:
-            raise ValueError(
-                f"unknown prediction field(s) {sorted(unknown)}; expected a subset of {list(PREDICTION_FIELDS)}"
-            )
-        return cls(**{k: data.get(k) for k in PREDICTION_FIELDS})
+        return cls(**_fields_of(data))
 
 
 def _index_tuple(value: Any, name: str) -> tuple[int, ...]:

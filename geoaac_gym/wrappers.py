@@ -221,21 +221,24 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         pred = self._prediction(action)
         decision = self.selector.select(pred, self.layout)
         chunk = pred.actions if decision.actions is None else decision.actions
-        chunk = np.clip(chunk[: decision.horizon], self._low, self._high).astype(
-            self._dtype, copy=False
-        )
+        # Clip with two ufuncs (np.clip's Python layer costs more than both on 16 x D values).
+        chunk = np.minimum(np.maximum(chunk[: decision.horizon], self._low), self._high)
+        chunk = chunk.astype(self._dtype, copy=False)
 
         rewards: list[float] = []
         success = False
         terminated = truncated = False
+        keep = self.return_substeps
         observations: list[Any] = []
         infos: list[dict[str, Any]] = []
         obs, info = None, {}
+        step = self.env.step
         for sub_action in chunk:
-            obs, reward, terminated, truncated, info = self.env.step(sub_action)
+            obs, reward, terminated, truncated, info = step(sub_action)
             rewards.append(float(reward))
-            success = success or bool(info.get("success", False) or info.get("is_success", False))
-            if self.return_substeps:
+            if not success and (info.get("success") or info.get("is_success")):
+                success = True
+            if keep:
                 observations.append(obs)
                 infos.append(info)
             if terminated or truncated:

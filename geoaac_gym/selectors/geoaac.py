@@ -94,8 +94,8 @@ class GeoAAC(HorizonSelector):
         )
 
     def _profile(self, velocities: np.ndarray, times: np.ndarray | None) -> np.ndarray:
-        steps = velocities.shape[-3]
-        weights = geometry.temporal_weights(steps) if self.temporal_correction else None
+        steps = velocities.shape[-3]  # validated by ChunkPrediction: the cached weights directly
+        weights = geometry._temporal_weights(steps) if self.temporal_correction else None
         return geometry.prefix_geometry(velocities, times, weights, self.eps)
 
     def _select(self, pred: ChunkPrediction, layout: ActionLayout) -> Decision:
@@ -109,8 +109,8 @@ class GeoAAC(HorizonSelector):
         chosen = k50
         if self.motion_bound:
             motion = geometry.chunk_motion(pred.actions, layout)
-            k_motion = geometry.motion_lower_bound(motion, horizon, self.k_min, self.alpha)
             q = geometry.motion_level(motion, self.alpha)
+            k_motion = geometry.level_lower_bound(q, horizon, self.k_min)
             diagnostics.update(k_motion=k_motion, motion=motion, q=q)
             chosen = max(k50, k_motion)
         return Decision(min(max(chosen, 1), horizon), diagnostics)
@@ -133,8 +133,8 @@ class GeoAAC(HorizonSelector):
         chosen = k50
         if self.motion_bound:
             motion = geometry.chunk_motion(batch.actions, layout)
-            k_motion = geometry.motion_lower_bound(motion, horizon, self.k_min, self.alpha)
             q = geometry.motion_level(motion, self.alpha)
+            k_motion = geometry.level_lower_bound(q, horizon, self.k_min)
             columns.update(k_motion=k_motion.tolist(), motion=motion.tolist(), q=q.tolist())
             chosen = np.maximum(k50, k_motion)
         return Decision._batch(np.clip(chosen, 1, horizon).tolist(), columns)
