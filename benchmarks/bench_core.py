@@ -296,8 +296,8 @@ def verdict(value: float, target: float) -> str:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--json", metavar="PATH", help="also write the numbers to PATH")
-    parser.add_argument("--repeats", type=int, default=7, help="timeit repeats (best judged)")
-    parser.add_argument("--min-time", type=float, default=0.2, help="seconds per repeat")
+    parser.add_argument("--repeats", type=int, default=15, help="timeit repeats (best judged)")
+    parser.add_argument("--min-time", type=float, default=0.1, help="seconds per repeat")
     parser.add_argument("--pairs", type=int, default=80, help="wrapper/loop block pairs")
     parser.add_argument("--chunks", type=int, default=25, help="chunks per timed block")
     parser.add_argument("--quick", action="store_true", help="3 repeats of 0.05 s (smoke test)")

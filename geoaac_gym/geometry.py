@@ -342,16 +342,23 @@ def _compose_all(left: np.ndarray) -> np.ndarray:
     return left[..., 0, :, :]
 
 
+@lru_cache(maxsize=256)
+def _index(indices: tuple[int, ...]) -> slice | list[int]:
+    first = indices[0]
+    consecutive = indices == tuple(range(first, first + len(indices)))
+    return slice(first, first + len(indices)) if consecutive else list(indices)
+
+
 def _dims(actions: np.ndarray, indices: tuple[int, ...]) -> np.ndarray:
     """``actions[..., indices]``: a view for consecutive indices, else a C-order copy.
 
     Fancy indexing returns a strided array whose layout depends on the leading axes, and
     reductions round differently on different layouts; a view or a contiguous copy makes
     one trace give bit for bit what it gives inside a batch."""
-    first = indices[0]
-    if indices == tuple(range(first, first + len(indices))):
-        return actions[..., first : first + len(indices)]
-    return np.ascontiguousarray(actions[..., list(indices)])
+    index = _index(indices)
+    if type(index) is slice:
+        return actions[..., index]
+    return np.ascontiguousarray(actions[..., index])
 
 
 def _translation_norm(translation: np.ndarray) -> np.ndarray:
@@ -379,7 +386,7 @@ def chunk_motion(actions: np.ndarray, layout: Any) -> np.ndarray | float:
         motion = motion + quaternion_angle(composed[..., :, 0])  # L(q) e_0 = q
     if not layout.translation and not layout.rotation:
         motion = np.zeros(actions.shape[:-2])
-    return float(motion) if np.ndim(motion) == 0 else motion
+    return float(motion) if motion.ndim == 0 else motion
 
 
 def prefix_motion(actions: np.ndarray, layout: Any, toggle_weight: float = 0.2) -> np.ndarray:
