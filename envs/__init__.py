@@ -1,4 +1,43 @@
 """Environment integrations for geoaac-gym (installed as ``geoaac_gym.envs``).
 
-The task registry, suites, perturbations and experts arrive with the environments issue.
+* :mod:`~geoaac_gym.envs.registry` — one name scheme for MetaWorld, Gymnasium-Robotics and
+  Gymnasium MuJoCo tasks (``metaworld/push-v3``, ``robotics/FetchPush-v4``,
+  ``mujoco/Pusher-v5``), suites, layouts, uniform success and exact seeding;
+* :mod:`~geoaac_gym.envs.perturbations` — position shifts, object disturbances, noise;
+* :mod:`~geoaac_gym.envs.experts` — scripted and SAC experts.
+
+Importing this package sets ``MUJOCO_GL=egl`` when it is unset (headless rendering); set it
+yourself before importing MuJoCo to choose another backend.
 """
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from geoaac_gym.envs.registry import (  # noqa: E402 - after MUJOCO_GL
+    SUITES,
+    TASKS,
+    TaskSpec,
+    episode_seed,
+    make_env,
+    register_tasks,
+    suite_tasks,
+    task_layout,
+    task_spec,
+)
+
+__all__ = [
+    "SUITES",
+    "TASKS",
+    "TaskSpec",
+    "episode_seed",
+    "make_env",
+    "register_tasks",
+    "suite_tasks",
+    "task_layout",
+    "task_spec",
+]
+
+register_tasks()

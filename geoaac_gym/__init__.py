@@ -5,7 +5,8 @@
 >>> geoaac_gym.make_selector("geoaac").select(pred).horizon
 16
 
-Importing the package registers ``geoaac_gym/Chunked-v0`` with Gymnasium. It imports NumPy
+Importing the package registers ``geoaac_gym/Chunked-v0`` and the task ids of
+:mod:`geoaac_gym.envs` with Gymnasium. It imports NumPy
 and Gymnasium only: torch and MuJoCo are imported by the code that needs them.
 """
 
@@ -31,3 +32,7 @@ __all__ = [
 ]
 
 register()
+
+# Registers the task ids (metaworld/..., robotics/..., mujoco/...): cheap, imports neither
+# MetaWorld nor MuJoCo, which load when a task is made.
+import geoaac_gym.envs  # noqa: E402, F401

@@ -1,0 +1,450 @@
+"""One name scheme for MetaWorld, Gymnasium-Robotics and Gymnasium MuJoCo tasks.
+
+A task is ``<family>/<env>``: ``metaworld/push-v3``, ``robotics/FetchPush-v4``,
+``mujoco/Pusher-v5``; a perturbed task appends ``@<perturbation>`` specs, e.g.
+``metaworld/push-v3@shift-0.3`` (see :mod:`geoaac_gym.envs.perturbations`). Suites name lists
+of tasks: ``metaworld-mt10``, ``metaworld-mt50``, ``fetch``, ``mujoco``, and take the same
+suffix: ``metaworld-mt10@shift-0.3``.
+
+Every task built by :func:`make_env` has, whatever its family:
+
+* ``info["success"]`` — a bool on every step (MetaWorld's float ``success``, Fetch's
+  ``is_success``; for Reacher/Pusher the criterion below);
+* exact seeding — ``reset(seed=s)`` starts from the same initial state every time. MetaWorld
+  ignores ``reset(seed=...)``: :class:`MetaWorldSeeding` re-seeds the Sawyer env's generator
+  and samples object/goal positions from it (``seeded_rand_vec``), as LeRobot had to;
+* an episode limit (MetaWorld 500, Fetch 50, Reacher 50, Pusher 100 steps by default);
+* an :class:`~geoaac_gym.types.ActionLayout` (:func:`task_layout`) used by
+  ``geoaac_gym.make(task, selector=...)``;
+* optional flat observations for dict-observation envs (Fetch): ``flat_obs=True`` gives
+  ``concatenate([obs["observation"], obs["desired_goal"]])``.
+
+Action layouts:
+
+* MetaWorld and Fetch: xyz end-effector deltas (dims 0-2, translation) + gripper (dim 3).
+* Reacher-v5 (2 joint torques) and Pusher-v5 (7 joint torques): joint-torque tasks have no
+  Cartesian delta; every torque dim counts as "translation", so GeoAAC's and MS's motion
+  term M is the norm of the chunk's summed torque (how hard the chunk drives the arm), no
+  rotation, no gripper.
+
+Success for the torque tasks (Gymnasium defines none): Reacher-v5 — fingertip within 0.02 of
+the target; Pusher-v5 — object within 0.05 of the goal (both in metres, MuJoCo body
+positions).
+
+>>> env = make_env("mujoco/Reacher-v5")
+>>> _ = env.reset(seed=0); _, _, _, _, info = env.step(env.action_space.sample())
+>>> type(info["success"]).__name__, env.spec.max_episode_steps
+('bool', 50)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from geoaac_gym.types import ActionLayout
+
+__all__ = [
+    "FAMILIES",
+    "METAWORLD_MT10",
+    "METAWORLD_MT50",
+    "SUITES",
+    "TASKS",
+    "FlattenGoalObservation",
+    "MetaWorldSeeding",
+    "SuccessInfo",
+    "TaskSpec",
+    "episode_seed",
+    "make_env",
+    "register_tasks",
+    "split_name",
+    "suite_tasks",
+    "task_layout",
+    "task_spec",
+]
+
+#: The ten MT10 tasks, in MetaWorld's order.
+METAWORLD_MT10 = (
+    "reach-v3", "push-v3", "pick-place-v3", "door-open-v3", "drawer-open-v3", "drawer-close-v3",
+    "button-press-topdown-v3", "peg-insert-side-v3", "window-open-v3", "window-close-v3",
+)  # fmt: skip
+
+#: All fifty MetaWorld v3 tasks (MT50), as in ``metaworld.MT50().train_classes``.
+METAWORLD_MT50 = (
+    "assembly-v3", "basketball-v3", "bin-picking-v3", "box-close-v3", "button-press-topdown-v3",
+    "button-press-topdown-wall-v3", "button-press-v3", "button-press-wall-v3", "coffee-button-v3",
+    "coffee-pull-v3", "coffee-push-v3", "dial-turn-v3", "disassemble-v3", "door-close-v3",
+    "door-lock-v3", "door-open-v3", "door-unlock-v3", "hand-insert-v3", "drawer-close-v3",
+    "drawer-open-v3", "faucet-open-v3", "faucet-close-v3", "hammer-v3", "handle-press-side-v3",
+    "handle-press-v3", "handle-pull-side-v3", "handle-pull-v3", "lever-pull-v3",
+    "pick-place-wall-v3", "pick-out-of-hole-v3", "pick-place-v3", "plate-slide-v3",
+    "plate-slide-side-v3", "plate-slide-back-v3", "plate-slide-back-side-v3", "peg-insert-side-v3",
+    "peg-unplug-side-v3", "soccer-v3", "stick-push-v3", "stick-pull-v3", "push-v3",
+    "push-wall-v3", "push-back-v3", "reach-v3", "reach-wall-v3", "shelf-place-v3",
+    "sweep-into-v3", "sweep-v3", "window-open-v3", "window-close-v3",
+)  # fmt: skip
+
+FETCH_TASKS = ("FetchReach-v4", "FetchPush-v4", "FetchPickAndPlace-v4", "FetchSlide-v4")
+MUJOCO_TASKS = ("Reacher-v5", "Pusher-v5")
+FAMILIES = ("metaworld", "robotics", "mujoco")
+
+# MetaWorld's corner cameras render upside down (stack.md): their frames are flipped.
+_FLIPPED_CAMERAS = frozenset({"corner", "corner2", "corner3", "corner4"})
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskSpec:
+    """What the registry knows about one task."""
+
+    name: str  #: "metaworld/push-v3"
+    family: str  #: "metaworld" | "robotics" | "mujoco"
+    env_name: str  #: the family's own name: "push-v3", "FetchPush-v4", "Pusher-v5"
+    max_episode_steps: int  #: the default episode limit
+    layout: ActionLayout  #: action layout, without bounds (the env's space gives them)
+    dict_obs: bool = False  #: observations are dicts (Fetch)
+
+
+def _spec(family: str, env_name: str) -> TaskSpec:
+    if family == "metaworld":
+        return TaskSpec(f"metaworld/{env_name}", family, env_name, 500, ActionLayout(gripper=3))
+    if family == "robotics":
+        return TaskSpec(
+            f"robotics/{env_name}", family, env_name, 50, ActionLayout(gripper=3), dict_obs=True
+        )
+    torques = 2 if env_name.startswith("Reacher") else 7
+    steps = 50 if env_name.startswith("Reacher") else 100
+    return TaskSpec(
+        f"mujoco/{env_name}",
+        family,
+        env_name,
+        steps,
+        ActionLayout(translation=tuple(range(torques))),
+    )
+
+
+#: Every task by name.
+TASKS: dict[str, TaskSpec] = {
+    spec.name: spec
+    for spec in (
+        *(_spec("metaworld", n) for n in METAWORLD_MT50),
+        *(_spec("robotics", n) for n in FETCH_TASKS),
+        *(_spec("mujoco", n) for n in MUJOCO_TASKS),
+    )
+}
+
+#: Named suites: lists of task names.
+SUITES: dict[str, tuple[str, ...]] = {
+    "metaworld-mt10": tuple(f"metaworld/{n}" for n in METAWORLD_MT10),
+    "metaworld-mt50": tuple(f"metaworld/{n}" for n in METAWORLD_MT50),
+    "fetch": tuple(f"robotics/{n}" for n in FETCH_TASKS),
+    "mujoco": tuple(f"mujoco/{n}" for n in MUJOCO_TASKS),
+}
+
+
+def split_name(name: str) -> tuple[str, tuple[str, ...]]:
+    """``"metaworld/push-v3@shift-0.3@obsnoise-0.01"`` -> ``("metaworld/push-v3", ("shift-0.3", ...))``."""
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"a task or suite name must be a non-empty string, got {name!r}")
+    base, *perturbations = name.split("@")
+    if any(not p for p in perturbations):
+        raise ValueError(f"empty perturbation in {name!r}: write 'task@shift-0.3'")
+    return base, tuple(perturbations)
+
+
+def task_spec(name: str) -> TaskSpec:
+    """The :class:`TaskSpec` of a task (a perturbation suffix is allowed and ignored)."""
+    base, _ = split_name(name)
+    if base not in TASKS:
+        families = ", ".join(f"{f}/..." for f in FAMILIES)
+        raise ValueError(
+            f"unknown task {base!r}; tasks are {families} — e.g. metaworld/push-v3, "
+            f"robotics/FetchPush-v4, mujoco/Pusher-v5. All: {', '.join(TASKS)}"
+        )
+    return TASKS[base]
+
+
+def suite_tasks(suite: str) -> tuple[str, ...]:
+    """The task names of a suite; a suite's ``@`` perturbations are carried to every task.
+
+    >>> suite_tasks("mujoco@shift-0.2")
+    ('mujoco/Reacher-v5@shift-0.2', 'mujoco/Pusher-v5@shift-0.2')
+    """
+    base, perturbations = split_name(suite)
+    if base not in SUITES:
+        raise ValueError(f"unknown suite {base!r}; suites are {', '.join(SUITES)}")
+    _check_perturbations(perturbations)
+    suffix = "".join("@" + p for p in perturbations)
+    return tuple(task + suffix for task in SUITES[base])
+
+
+def task_layout(name: str) -> ActionLayout:
+    """The task's :class:`~geoaac_gym.types.ActionLayout` (bounds are the action space's)."""
+    return task_spec(name).layout
+
+
+def episode_seed(run_seed: int, episode: int) -> int:
+    """The reset seed of episode ``episode`` of a run seeded ``run_seed``.
+
+    Derived with NumPy's ``SeedSequence`` so that seeds of different runs do not overlap and
+    any worker computes the same seed for the same episode, whatever ran before it.
+
+    >>> episode_seed(0, 3) == episode_seed(0, 3) != episode_seed(1, 3)
+    True
+    """
+    for value, label in ((run_seed, "run_seed"), (episode, "episode")):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+            raise ValueError(f"{label} must be an integer >= 0, got {value!r}")
+    return int(np.random.SeedSequence([int(run_seed), int(episode)]).generate_state(1)[0])
+
+
+# --- wrappers that make the families uniform -------------------------------------------------
+
+
+class SuccessInfo(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Sets ``info["success"]`` to a bool on every step, whatever the family reports.
+
+    ``criterion`` is ``"success"`` (MetaWorld's float), ``"is_success"`` (Fetch), or
+    ``"reacher"`` / ``"pusher"`` (distances measured in the MuJoCo model, see the module).
+    """
+
+    _CRITERIA = ("success", "is_success", "reacher", "pusher")
+
+    def __init__(self, env: gym.Env, criterion: str) -> None:
+        if criterion not in self._CRITERIA:
+            raise ValueError(f"criterion must be one of {self._CRITERIA}, got {criterion!r}")
+        gym.utils.RecordConstructorArgs.__init__(self, criterion=criterion)
+        gym.Wrapper.__init__(self, env)
+        self.criterion = criterion
+
+    def _success(self, info: dict[str, Any]) -> bool:
+        if self.criterion in ("success", "is_success"):
+            return bool(info.get(self.criterion, 0.0) >= 1.0)
+        sim = self.env.unwrapped
+        if self.criterion == "reacher":
+            gap = sim.get_body_com("fingertip") - sim.get_body_com("target")
+            return bool(np.linalg.norm(gap[:2]) < 0.02)
+        gap = sim.get_body_com("object") - sim.get_body_com("goal")
+        return bool(np.linalg.norm(gap[:2]) < 0.05)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        info = dict(info)
+        info["success"] = self._success(info) if self.criterion in ("reacher", "pusher") else False
+        return obs, info
+
+    def step(self, action: Any):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        info = dict(info)
+        info["success"] = self._success(info)
+        return obs, reward, terminated, truncated, info
+
+
+class FlattenGoalObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
+    """Dict goal observations as one vector: ``[observation, desired_goal]`` (in this order).
+
+    ``achieved_goal`` is left out: for Fetch it is a slice of ``observation`` already (the
+    object position, or the gripper position for FetchReach).
+    """
+
+    def __init__(self, env: gym.Env) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self)
+        gym.ObservationWrapper.__init__(self, env)
+        space = env.observation_space
+        if not isinstance(space, gym.spaces.Dict) or not {"observation", "desired_goal"} <= set(
+            space
+        ):
+            raise ValueError(
+                f"FlattenGoalObservation needs a Dict space with 'observation' and 'desired_goal', got {space}"
+            )
+        parts = (space["observation"], space["desired_goal"])
+        self.observation_space = gym.spaces.Box(
+            np.concatenate([p.low for p in parts]),
+            np.concatenate([p.high for p in parts]),
+            dtype=np.float64,
+        )
+
+    def observation(self, observation: dict[str, np.ndarray]) -> np.ndarray:
+        return np.concatenate([observation["observation"], observation["desired_goal"]])
+
+
+class MetaWorldSeeding(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Makes ``reset(seed=s)`` reproducible on a MetaWorld Sawyer env.
+
+    The Sawyer env ignores ``reset(seed=...)`` and, by default, replays one frozen task. This
+    wrapper unfreezes it (``_freeze_rand_vec = False``, ``seeded_rand_vec = True``) so that the
+    object and goal positions are drawn from the env's own generator, and re-seeds that
+    generator on every ``reset(seed=s)``: the same seed gives the same initial state, and a
+    reset without a seed continues the generator.
+    """
+
+    def __init__(self, env: gym.Env) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self)
+        gym.Wrapper.__init__(self, env)
+        sawyer = env.unwrapped
+        if not hasattr(sawyer, "seeded_rand_vec"):
+            raise ValueError(
+                f"MetaWorldSeeding needs a MetaWorld Sawyer env, got {type(sawyer).__name__}"
+            )
+        sawyer._freeze_rand_vec = False
+        sawyer.seeded_rand_vec = True
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        if seed is not None:
+            self.env.unwrapped.seed(int(seed))
+        return self.env.reset(options=options)
+
+
+class FlipRender(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Flips rendered frames upside down (MetaWorld's corner cameras)."""
+
+    def __init__(self, env: gym.Env) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self)
+        gym.Wrapper.__init__(self, env)
+
+    def render(self) -> Any:
+        frame = self.env.render()
+        return None if frame is None else np.ascontiguousarray(frame[::-1])
+
+
+# --- factories ---------------------------------------------------------------------------------
+
+
+def _metaworld_env(
+    spec: TaskSpec, render_mode: str | None, camera: str | None, **kwargs: Any
+) -> gym.Env:
+    import pickle
+
+    from metaworld import Task, env_dict
+
+    env_cls = env_dict.ALL_V3_ENVIRONMENTS[spec.env_name]
+    env = env_cls(render_mode=render_mode, camera_name=camera, **kwargs)
+    # The task MT1 would set, without MT1's 50 resets (~1 s): goal observable, as in the
+    # MT benchmarks. Its rand_vec is a placeholder — MetaWorldSeeding draws the positions.
+    task_kwargs = dict(env_dict.MT50_V3_ARGS_KWARGS[spec.env_name]["kwargs"])
+    task_kwargs.pop("task_id", None)
+    data = {
+        **task_kwargs,
+        "env_cls": env_cls,
+        "rand_vec": np.zeros(env._random_reset_space.shape),
+        "partially_observable": False,
+    }
+    env.set_task(Task(env_name=spec.env_name, data=pickle.dumps(data)))  # our own bytes
+    if render_mode is not None:
+        env.model.vis.quality.shadowsize = 0  # ~100 ms -> ~20 ms a frame (stack.md)
+    return env
+
+
+def _make_family_env(
+    spec: TaskSpec, render_mode: str | None, camera: str | None, **kwargs: Any
+) -> gym.Env:
+    if spec.family == "metaworld":
+        env = _metaworld_env(spec, render_mode, camera, **kwargs)
+        env = MetaWorldSeeding(env)
+        return FlipRender(env) if camera in _FLIPPED_CAMERAS else env
+    if spec.family == "robotics":
+        import gymnasium_robotics
+
+        gym.register_envs(gymnasium_robotics)
+        if camera is not None:
+            raise ValueError(
+                "camera names are not supported for Fetch tasks; pass default_camera_config={...}"
+            )
+        return gym.make(
+            spec.env_name, render_mode=render_mode, disable_env_checker=True, **kwargs
+        ).unwrapped
+    if camera is not None:
+        kwargs["camera_name"] = camera
+    return gym.make(
+        spec.env_name, render_mode=render_mode, disable_env_checker=True, **kwargs
+    ).unwrapped
+
+
+def make_env(
+    task: str,
+    *,
+    render_mode: str | None = None,
+    camera: str | None = None,
+    max_episode_steps: int | None = None,
+    flat_obs: bool = False,
+    perturbations: tuple[str, ...] | list[str] = (),
+    time_limit: bool = True,
+    **kwargs: Any,
+) -> gym.Env:
+    """The base env of a task, uniform across families (see the module docstring).
+
+    Args:
+        task: a task name, optionally with ``@`` perturbations (``"metaworld/push-v3@shift-0.3"``).
+        render_mode: ``None`` or ``"rgb_array"`` (offscreen, ``MUJOCO_GL=egl``).
+        camera: a camera name of the model (MetaWorld: ``"corner"``, ``"topview"``, ...).
+        max_episode_steps: the episode limit; default the task's.
+        flat_obs: for dict-observation tasks, ``[observation, desired_goal]`` as one vector.
+        perturbations: perturbation specs applied after those in the name, in order.
+        time_limit: wrap in ``TimeLimit(max_episode_steps)``; ``gym.make(task)`` passes False
+            and adds Gymnasium's own (so ``gym.make(..., max_episode_steps=n)`` works).
+        kwargs: passed to the family's constructor (e.g. ``width``, ``height``).
+    """
+    spec = task_spec(task)
+    if isinstance(perturbations, str):
+        raise ValueError(f"perturbations must be a list of specs, got the string {perturbations!r}")
+    perturbations = split_name(task)[1] + tuple(perturbations)
+    limit = spec.max_episode_steps if max_episode_steps is None else max_episode_steps
+    if isinstance(limit, bool) or not isinstance(limit, (int, np.integer)) or limit < 1:
+        raise ValueError(f"max_episode_steps must be an integer >= 1, got {max_episode_steps!r}")
+    if spec.family == "metaworld" and limit > 500:
+        raise ValueError(
+            f"MetaWorld episodes end at 500 steps; max_episode_steps={limit} is too long"
+        )
+    if render_mode not in (None, "rgb_array", "depth_array"):
+        raise ValueError(
+            f"render_mode must be None, 'rgb_array' or 'depth_array', got {render_mode!r}"
+        )
+    if flat_obs and not spec.dict_obs:
+        raise ValueError(
+            f"flat_obs=True is for dict-observation tasks; {spec.name} has Box observations"
+        )
+
+    env = _make_family_env(spec, render_mode, camera, **kwargs)
+    if time_limit:
+        env = gym.wrappers.TimeLimit(env, int(limit))
+    criterion = {"metaworld": "success", "robotics": "is_success"}.get(
+        spec.family, "reacher" if spec.env_name.startswith("Reacher") else "pusher"
+    )
+    env = SuccessInfo(env, criterion)
+    for perturbation in perturbations:
+        env = _perturbation(perturbation)(env)
+    if flat_obs:
+        env = FlattenGoalObservation(env)
+    return env
+
+
+def _perturbation(spec: str) -> Callable[[gym.Env], gym.Env]:
+    try:
+        from geoaac_gym.envs.perturbations import parse_perturbation
+    except ImportError as exc:  # pragma: no cover - the module ships with the package
+        raise ValueError(
+            f"perturbation {spec!r} needs geoaac_gym.envs.perturbations: {exc}"
+        ) from exc
+    return parse_perturbation(spec)
+
+
+def _check_perturbations(perturbations: tuple[str, ...]) -> None:
+    for perturbation in perturbations:
+        _perturbation(perturbation)
+
+
+def register_tasks() -> None:
+    """Register every task name with Gymnasium: ``gym.make("metaworld/push-v3")`` (idempotent)."""
+    for name in TASKS:
+        if name not in gym.registry:
+            gym.register(
+                id=name,
+                entry_point="geoaac_gym.envs.registry:make_env",
+                kwargs={"task": name, "time_limit": False},
+                max_episode_steps=TASKS[name].max_episode_steps,
+                disable_env_checker=True,
+                order_enforce=False,
+            )
