@@ -263,3 +263,21 @@ def test_every_task_of_every_suite_builds_resets_and_steps(suite):
 def test_tasks_registry_has_every_family():
     assert {spec.family for spec in TASKS.values()} == {"metaworld", "robotics", "mujoco"}
     assert len(TASKS) == 50 + 4 + 2
+
+
+def test_perturbed_names_reach_the_wrappers():
+    from geoaac_gym.envs.perturbations import ObservationNoise, PositionShift
+
+    tasks = suite_tasks("metaworld-mt10@shift-0.3")
+    assert tasks[1] == "metaworld/push-v3@shift-0.3"
+    env = make_env("metaworld/push-v3@shift-0.3@obsnoise-0.01")
+    assert isinstance(env, ObservationNoise) and isinstance(env.env, PositionShift)
+    shifted, _ = env.reset(seed=2)
+    plain, _ = make_env("metaworld/push-v3").reset(seed=2)
+    assert not np.allclose(shifted, plain)
+    chunked = geoaac_gym.make("metaworld/push-v3@shift-0.2", selector="fixed-4")
+    assert chunked.get_wrapper_attr("level") == 0.2
+    rebuilt = gym.make(chunked.spec)
+    np.testing.assert_array_equal(rebuilt.reset(seed=1)[0], chunked.reset(seed=1)[0])
+    with pytest.raises(ValueError, match="shift-<level>"):
+        suite_tasks("fetch@shift-big")
