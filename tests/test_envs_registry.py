@@ -159,12 +159,13 @@ def test_metaworld_reset_without_seed_continues_the_generator():
 def test_metaworld_truncates_at_500_and_success_is_bool():
     env = make_env("metaworld/reach-v3")
     env.reset(seed=0)
-    for step in range(1, 501):
+    steps, truncated = 0, False
+    while not truncated:
         _, _, terminated, truncated, info = env.step(np.zeros(4))
-        assert isinstance(info["success"], bool)
-        if truncated:
-            break
-    assert step == 500 and truncated
+        steps += 1
+        assert isinstance(info["success"], bool) and not terminated
+        assert steps <= 500
+    assert steps == 500
 
 
 def test_reacher_success_criterion():

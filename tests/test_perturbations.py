@@ -27,6 +27,7 @@ import gymnasium_robotics
 import metaworld
 import numpy as np
 import pytest
+
 from geoaac_gym.envs.perturbations import (
     OBJECT_DISTURBANCE_METAWORLD_TASKS,
     VALID_FORMS,
