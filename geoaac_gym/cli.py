@@ -1,0 +1,87 @@
+"""The ``geoaac-gym`` command line: one subcommand per job (``collect`` for now).
+
+Each subcommand lives in its own module, which defines ``add_<name>_parser(subparsers)``:
+that function adds the subcommand's parser to ``subparsers`` (an ``argparse`` sub-parsers
+action) and sets ``func`` — a callable taking the parsed ``argparse.Namespace`` and returning
+the exit status — with ``parser.set_defaults(func=...)``. To add a command, add one line to
+:data:`COMMANDS`.
+
+The modules are imported lazily: ``geoaac-gym --help`` lists the commands from
+:data:`COMMANDS` alone, and ``geoaac-gym collect ...`` imports only the collect module (whose
+heavy imports, MuJoCo, MetaWorld and Minari, happen when it runs).
+
+>>> main(["--help"])  # doctest: +ELLIPSIS
+usage: geoaac-gym [-h] [--version] COMMAND ...
+...
+0
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+__all__ = ["COMMANDS", "build_parser", "main"]
+
+#: Subcommands: name -> (module defining ``add_<name>_parser``, one-line help).
+COMMANDS: dict[str, tuple[str, str]] = {
+    "collect": (
+        "geoaac_gym.envs.collect",
+        "collect expert demonstrations of tasks or suites as Minari datasets",
+    ),
+}
+
+
+def _requested_command(argv: Sequence[str]) -> str | None:
+    """The subcommand named in ``argv``: its first argument that is not an option."""
+    for arg in argv:
+        if arg == "--":
+            return None
+        if not arg.startswith("-"):
+            return arg if arg in COMMANDS else None
+    return None
+
+
+def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
+    """The parser; the module of the subcommand named in ``argv`` is imported, no other."""
+    from geoaac_gym import __version__
+
+    parser = argparse.ArgumentParser(
+        prog="geoaac-gym",
+        description="geoaac-gym: demonstrations, evaluation and tools for chunked-action policies.",
+        epilog="Run 'geoaac-gym COMMAND --help' for the options of a command.",
+    )
+    parser.add_argument("--version", action="version", version=f"geoaac-gym {__version__}")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", title="commands")
+    wanted = _requested_command(argv)
+    for name, (module, help_text) in COMMANDS.items():
+        if name == wanted:
+            add_parser = getattr(importlib.import_module(module), f"add_{name}_parser")
+            add_parser(subparsers)
+        else:  # a placeholder: listed in --help, replaced when the command is requested
+            subparsers.add_parser(name, help=help_text, add_help=False)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``geoaac-gym`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help, --version, usage errors
+        return int(exc.code or 0) if not isinstance(exc.code, str) else 2
+    if getattr(args, "func", None) is None:
+        parser.print_help()
+        return 2
+    args._argv = argv  # the command line, for commands that record it
+    try:
+        return int(args.func(args) or 0)
+    except SystemExit as exc:  # a command's parser.error()
+        return exc.code if isinstance(exc.code, int) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
