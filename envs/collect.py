@@ -168,43 +168,15 @@ def resolve_tasks(suites: Sequence[str] = (), tasks: Sequence[str] = ()) -> list
 # --- experts ---------------------------------------------------------------------------------
 
 
-class _ScriptedMetaWorld:
-    """MetaWorld's scripted policy (the fallback when ``geoaac_gym.envs.experts`` is absent)."""
-
-    def __init__(self, env_name: str) -> None:
-        from metaworld.policies import ENV_POLICY_MAP
-
-        if env_name not in ENV_POLICY_MAP:
-            raise ValueError(f"MetaWorld has no scripted policy for {env_name!r}")
-        self._policy = ENV_POLICY_MAP[env_name]()
-        self.name = f"metaworld-scripted/{env_name}"
-
-    def reset(self) -> None:
-        pass
-
-    def __call__(self, obs: Any) -> np.ndarray:
-        action = self._policy.get_action(np.asarray(obs, dtype=np.float64))
-        return np.clip(np.asarray(action, dtype=np.float32), -1.0, 1.0)
-
-
 def expert_for_task(task: str) -> Any:
     """The expert of ``task`` (a perturbation suffix is allowed): ``expert(obs) -> action``.
 
-    Uses :func:`geoaac_gym.envs.experts.expert_for`; without that module, MetaWorld's scripted
-    policies. Raises ``ValueError`` for a task without an expert.
+    :func:`geoaac_gym.envs.experts.expert_for` of the unperturbed task (the expert sees the
+    perturbed env and corrects). Raises ``ValueError`` for a task without an expert.
     """
-    base, _ = split_name(task)
-    try:
-        from geoaac_gym.envs.experts import expert_for
-    except ImportError:  # pragma: no cover - the experts module ships with the package
-        spec = task_spec(base)
-        if spec.family != "metaworld":
-            raise ValueError(
-                f"no expert for {task!r}: geoaac_gym.envs.experts is not installed and only "
-                "MetaWorld's scripted policies are available without it"
-            ) from None
-        return _ScriptedMetaWorld(spec.env_name)
-    return expert_for(base)
+    from geoaac_gym.envs.experts import expert_for
+
+    return expert_for(split_name(task)[0])
 
 
 def _expert_name(expert: Any) -> str:

@@ -1,0 +1,289 @@
+"""Train a Stable-Baselines3 SAC expert for a Gymnasium MuJoCo task and export its actor.
+
+Run it as a module::
+
+    python -m geoaac_gym.envs.train_sac_expert --env Reacher-v5 --steps 30000 --seed 0 \
+        --out envs/experts_data/
+
+What is saved (the only files meant for the repository):
+
+``<out>/sac_<env>.npz``
+    float32 weights of the *deterministic* SAC actor, loaded with ``allow_pickle=False``:
+    ``W0, b0, W1, b1, ...`` for the latent MLP (ReLU after every layer), ``W_mu, b_mu`` for
+    the mean layer, and ``action_low, action_high``. The deterministic action is
+    ``low + (tanh(mu(latent(obs))) + 1) / 2 * (high - low)``, which is what
+    ``model.predict(obs, deterministic=True)`` returns. Before saving, that NumPy forward pass
+    is checked against SB3 on a batch of observations (max abs error must be below 1e-5).
+``<out>/sac_<env>.json``
+    architecture, env id, training steps, seed, wall time, the final evaluation (mean return,
+    success rate over seeded episodes), the success criterion, and five observation / SB3
+    action pairs that tests compare the NumPy actor against.
+
+SB3's own ``.zip`` checkpoint contains pickles: it is written only to ``--ckpt-dir``
+(``/tmp/geoaac_sac`` by default) together with the replay buffer, so that a run can be
+continued with ``--resume``; it is never meant to be committed.
+
+Success criteria (measured on the final state of an episode, deterministic policy):
+
+* ``Reacher-v5`` (50 steps): ``||fingertip - target||_xy < 0.02``; ``obs[8:10]`` is
+  ``fingertip - target`` in the plane.
+* ``Pusher-v5`` (100 steps): ``||object - goal||_xy < 0.05`` from
+  ``env.unwrapped.get_body_com("object")`` and ``get_body_com("goal")``. The object starts
+  more than 0.17 from the goal, so 0.05 means it was really pushed there (the cylinder's
+  radius is about 0.05).
+
+Progress is printed by a small callback (tqdm / rich, which SB3's ``progress_bar=True``
+needs, are not dependencies of this project).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+SUCCESS_THRESHOLDS = {"Reacher-v5": 0.02, "Pusher-v5": 0.05}
+SUCCESS_CRITERIA = {
+    "Reacher-v5": "final ||fingertip - target||_xy < 0.02 (obs[8:10])",
+    "Pusher-v5": "final ||object - goal||_xy < 0.05 (get_body_com('object') - get_body_com('goal'))",
+}
+DEFAULT_LEARNING_STARTS = {"Reacher-v5": 1000, "Pusher-v5": 5000}
+
+
+def final_distance(env_id: str, env: gym.Env, obs: np.ndarray) -> float:
+    """The distance the success criterion of ``env_id`` thresholds, on the current state."""
+    if env_id.startswith("Reacher"):
+        return float(np.linalg.norm(np.asarray(obs)[8:10]))
+    if env_id.startswith("Pusher"):
+        u = env.unwrapped
+        return float(np.linalg.norm((u.get_body_com("object") - u.get_body_com("goal"))[:2]))
+    raise ValueError(f"no success criterion for {env_id!r}")
+
+
+def evaluate(env_id: str, act, episodes: int, seed0: int = 0) -> dict:
+    """Run ``act(obs) -> action`` for ``episodes`` episodes, reset with seeds ``seed0 + i``."""
+    env = gym.make(env_id)
+    returns, successes, dists = [], [], []
+    for i in range(episodes):
+        obs, _ = env.reset(seed=seed0 + i)
+        ret, done = 0.0, False
+        while not done:
+            obs, r, term, trunc, _ = env.step(act(obs))
+            ret += float(r)
+            done = term or trunc
+        d = final_distance(env_id, env, obs)
+        returns.append(ret)
+        dists.append(d)
+        successes.append(d < SUCCESS_THRESHOLDS[env_id])
+    env.close()
+    return {
+        "episodes": episodes,
+        "seeds": [seed0, seed0 + episodes - 1],
+        "mean_return": float(np.mean(returns)),
+        "std_return": float(np.std(returns)),
+        "success_rate": float(np.mean(successes)),
+        "mean_final_distance": float(np.mean(dists)),
+    }
+
+
+def export_actor(model) -> tuple[dict[str, np.ndarray], list[int]]:
+    """The deterministic actor's weights as float32 arrays, and the hidden sizes."""
+    import torch.nn as nn
+
+    actor = model.actor
+    if not isinstance(actor.mu, nn.Linear):
+        raise TypeError("only the plain (non-gSDE, unclipped) SAC actor can be exported")
+    if type(actor.features_extractor).__name__ != "FlattenExtractor":
+        raise TypeError("only Box observations with the FlattenExtractor can be exported")
+    arrays: dict[str, np.ndarray] = {}
+    hidden: list[int] = []
+    linears = [m for m in actor.latent_pi if isinstance(m, nn.Linear)]
+    for m in actor.latent_pi:
+        if not isinstance(m, (nn.Linear, nn.ReLU)):
+            raise TypeError(f"unexpected layer {m!r} (only Linear + ReLU are exported)")
+    for i, lin in enumerate(linears):
+        arrays[f"W{i}"] = lin.weight.detach().cpu().numpy().astype(np.float32)
+        arrays[f"b{i}"] = lin.bias.detach().cpu().numpy().astype(np.float32)
+        hidden.append(int(lin.out_features))
+    arrays["W_mu"] = actor.mu.weight.detach().cpu().numpy().astype(np.float32)
+    arrays["b_mu"] = actor.mu.bias.detach().cpu().numpy().astype(np.float32)
+    arrays["action_low"] = np.asarray(model.action_space.low, dtype=np.float32)
+    arrays["action_high"] = np.asarray(model.action_space.high, dtype=np.float32)
+    return arrays, hidden
+
+
+def numpy_actor(arrays: dict[str, np.ndarray], obs: np.ndarray) -> np.ndarray:
+    """The same forward pass as ``geoaac_gym.envs.experts.MLPActor`` (kept dependency-free)."""
+    h = np.asarray(obs, dtype=np.float32)
+    i = 0
+    while f"W{i}" in arrays:
+        h = np.maximum(h @ arrays[f"W{i}"].T + arrays[f"b{i}"], 0.0)
+        i += 1
+    a = np.tanh(h @ arrays["W_mu"].T + arrays["b_mu"])
+    low, high = arrays["action_low"], arrays["action_high"]
+    return low + 0.5 * (a + 1.0) * (high - low)
+
+
+class PrintProgress:
+    """A tiny progress 'bar' as an SB3 callback: one line every ``every`` steps."""
+
+    def __new__(cls, total: int, every: int = 1000):
+        from stable_baselines3.common.callbacks import BaseCallback
+
+        class _Cb(BaseCallback):
+            def _on_training_start(self) -> None:
+                self.t0 = time.time()
+                self.n0 = self.model.num_timesteps
+
+            def _on_step(self) -> bool:
+                n = self.model.num_timesteps
+                if n % every == 0 or n == total:
+                    done = n - self.n0
+                    dt = max(time.time() - self.t0, 1e-9)
+                    rate = done / dt
+                    eta = (total - n) / rate if rate > 0 else float("nan")
+                    frac = n / total
+                    bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
+                    buf = self.model.ep_info_buffer
+                    ret = np.mean([e["r"] for e in buf]) if buf else float("nan")
+                    print(
+                        f"[{bar}] {n}/{total} {100 * frac:5.1f}% {rate:6.1f} steps/s "
+                        f"eta {eta / 60:5.1f} min  ep_return(last {len(buf)}) {ret:8.2f}",
+                        flush=True,
+                    )
+                return True
+
+        return _Cb()
+
+
+def save_expert(model, env_id: str, out: Path, meta: dict, eval_episodes: int) -> dict:
+    """Verify the NumPy actor against SB3, evaluate it, write ``.npz`` + ``.json``."""
+    arrays, hidden = export_actor(model)
+    rng = np.random.default_rng(0)
+    env = gym.make(env_id)
+    # Reference observations: states the policy actually visits, plus a few random ones.
+    obs_list = []
+    o, _ = env.reset(seed=12345)
+    for _ in range(60):
+        obs_list.append(o)
+        a, _ = model.predict(o, deterministic=True)
+        o, *_ = env.step(a)
+    env.close()
+    obs_batch = np.concatenate(
+        [np.asarray(obs_list), rng.normal(size=(20, len(obs_list[0])))], axis=0
+    ).astype(np.float32)
+    sb3_actions, _ = model.predict(obs_batch, deterministic=True)
+    np_actions = numpy_actor(arrays, obs_batch)
+    err = float(np.max(np.abs(sb3_actions - np_actions)))
+    if err > 1e-5:
+        raise RuntimeError(f"NumPy actor differs from SB3 predict by {err:.2e} > 1e-5")
+    ev = evaluate(env_id, lambda ob: numpy_actor(arrays, ob), eval_episodes)
+    out.mkdir(parents=True, exist_ok=True)
+    stem = f"sac_{env_id}"
+    np.savez(out / f"{stem}.npz", **arrays)
+    ref_idx = [0, 10, 25, 50, 70]
+    info = {
+        "env_id": env_id,
+        "algorithm": "stable_baselines3.SAC (MlpPolicy)",
+        "architecture": {
+            "obs_dim": int(obs_batch.shape[1]),
+            "hidden": hidden,
+            "activation": "relu",
+            "action_dim": int(arrays["W_mu"].shape[0]),
+            "output": "low + (tanh(W_mu h + b_mu) + 1) / 2 * (high - low)",
+            "dtype": "float32",
+            "n_params": int(sum(v.size for k, v in arrays.items() if not k.startswith("action"))),
+        },
+        **meta,
+        "success_criterion": SUCCESS_CRITERIA[env_id],
+        "success_threshold": SUCCESS_THRESHOLDS[env_id],
+        "final_eval": ev,
+        "numpy_vs_sb3_max_abs_err": err,
+        "reference": {
+            "obs": obs_batch[ref_idx].astype(float).tolist(),
+            "sb3_action": np.asarray(sb3_actions)[ref_idx].astype(float).tolist(),
+        },
+    }
+    (out / f"{stem}.json").write_text(json.dumps(info, indent=2) + "\n")
+    print(
+        f"saved {out / stem}.npz/.json: return {ev['mean_return']:.2f} "
+        f"success {ev['success_rate']:.2f} (numpy vs sb3 err {err:.1e})",
+        flush=True,
+    )
+    return info
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--env", required=True, choices=sorted(SUCCESS_THRESHOLDS))
+    p.add_argument("--steps", type=int, required=True, help="total training steps")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=Path(__file__).parent / "experts_data")
+    p.add_argument("--ckpt-dir", type=Path, default=Path("/tmp/geoaac_sac"))
+    p.add_argument(
+        "--resume", action="store_true", help="continue from <ckpt-dir>/<env>.zip + buffer"
+    )
+    p.add_argument("--save-every", type=int, default=25000, help="checkpoint + export period")
+    p.add_argument("--eval-episodes", type=int, default=50)
+    p.add_argument("--learning-starts", type=int, default=None)
+    p.add_argument("--threads", type=int, default=1, help="torch threads")
+    args = p.parse_args(argv)
+
+    import torch
+    from stable_baselines3 import SAC
+
+    torch.set_num_threads(args.threads)
+    env_id = args.env
+    args.ckpt_dir.mkdir(parents=True, exist_ok=True)
+    zip_path = args.ckpt_dir / f"{env_id}.zip"
+    buf_path = args.ckpt_dir / f"{env_id}_buffer.pkl"
+    meta_path = args.ckpt_dir / f"{env_id}_meta.json"
+
+    env = gym.make(env_id)
+    prev_wall, prev_commands = 0.0, []
+    if args.resume:
+        model = SAC.load(zip_path, env=env, seed=args.seed)
+        model.load_replay_buffer(buf_path)
+        prev = json.loads(meta_path.read_text())
+        prev_wall = prev["wall_time_s"]
+        prev_commands = prev.get("commands", [prev.get("command", "")])
+        print(f"resumed {zip_path} at {model.num_timesteps} steps", flush=True)
+    else:
+        ls = args.learning_starts or DEFAULT_LEARNING_STARTS[env_id]
+        model = SAC("MlpPolicy", env, seed=args.seed, learning_starts=ls, verbose=0)
+    callback = PrintProgress(args.steps)
+    command = "python -m geoaac_gym.envs.train_sac_expert " + " ".join(
+        sys.argv[1:] if argv is None else argv
+    )
+    t0 = time.time()
+
+    def meta() -> dict:
+        return {
+            "training_steps": int(model.num_timesteps),
+            "seed": args.seed,
+            "wall_time_s": round(prev_wall + time.time() - t0, 1),
+            "learning_starts": int(model.learning_starts),
+            "hyperparameters": "SB3 SAC defaults (lr 3e-4, batch 256, buffer 1e6, gamma 0.99, "
+            "tau 0.005, auto entropy), net_arch [256, 256]",
+            "torch_threads": args.threads,
+            "commands": [*prev_commands, command],
+        }
+
+    while model.num_timesteps < args.steps:
+        chunk = min(args.save_every, args.steps - model.num_timesteps)
+        model.learn(chunk, callback=callback, reset_num_timesteps=False)
+        model.save(zip_path)
+        model.save_replay_buffer(buf_path)
+        m = meta()
+        meta_path.write_text(json.dumps(m))
+        save_expert(model, env_id, args.out, m, args.eval_episodes)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
