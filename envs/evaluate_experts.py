@@ -4,20 +4,14 @@
 
     python -m geoaac_gym.envs.evaluate_experts --episodes 50 [--json PATH] [--tasks T ...]
 
-Episode ``i`` is reset with seed ``i`` (``--seed0`` shifts them). The environments are built
-here directly (not through the task registry) so that the numbers depend on nothing but the
-upstream envs:
+Episode ``i`` is reset with seed ``i`` (``--seed0`` shifts them), on the registry's envs
+(:func:`geoaac_gym.envs.make_env`: exact seeding, MetaWorld included, and a bool
+``info["success"]`` with the registry's criteria):
 
-* MetaWorld: ``metaworld.MT1(name, seed=0)``, the task class with ``set_task(train_tasks[0])``
-  (goal observable, as in MT1), then ``_freeze_rand_vec = False`` and
-  ``seeded_rand_vec = True``; before every reset ``env.seed(i)``, so object and goal positions
-  come from the seeded generator (the Sawyer env ignores ``reset(seed=...)``). Success:
-  ``info["success"] == 1.0`` at any step; the episode ends at the first success (as MetaWorld's
+* MetaWorld: success at any step; the episode ends at the first success (as MetaWorld's
   ``terminate_on_success`` does) or after 500 steps, so ``length`` is steps to success.
-* Fetch: ``gym.make("FetchPush-v4")`` etc., ``reset(seed=i)``, all 50 steps; success is
-  ``info["is_success"]`` at the *last* step (the object is still on the goal at the end).
-* Reacher-v5 / Pusher-v5: ``gym.make(env_id)``, ``reset(seed=i)``, full episodes (50 / 100
-  steps); success on the final state: fingertip-target < 0.02, object-goal (xy) < 0.05.
+* Fetch, Reacher-v5, Pusher-v5: full episodes (50 / 50 / 100 steps); success is the criterion
+  on the *last* step (the object is still on the goal, the fingertip still on the target).
 
 Every row also gives ``success_any_step``: the criterion met at some step of the episode
 (for MetaWorld the same as ``success``).
@@ -34,93 +28,43 @@ import platform
 import time
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 
 from geoaac_gym.envs.experts import expert_for
+from geoaac_gym.envs.registry import METAWORLD_MT10, make_env, task_spec
 
-MT10 = (
-    "reach-v3",
-    "push-v3",
-    "pick-place-v3",
-    "door-open-v3",
-    "drawer-open-v3",
-    "drawer-close-v3",
-    "button-press-topdown-v3",
-    "peg-insert-side-v3",
-    "window-open-v3",
-    "window-close-v3",
-)
 DEFAULT_TASKS = (
-    *(f"metaworld/{n}" for n in MT10),
+    *(f"metaworld/{n}" for n in METAWORLD_MT10),
     "robotics/FetchReach-v4",
     "robotics/FetchPush-v4",
     "robotics/FetchPickAndPlace-v4",
     "mujoco/Reacher-v5",
     "mujoco/Pusher-v5",
 )
-_MAX_STEPS = {"metaworld": 500}
-
-
-def make_metaworld(name: str) -> Any:
-    """An unwrapped Sawyer env whose resets follow ``env.seed(s)`` (see the module)."""
-    import metaworld
-
-    mt1 = metaworld.MT1(name, seed=0)
-    env = mt1.train_classes[name]()
-    env.set_task(mt1.train_tasks[0])
-    env._freeze_rand_vec = False
-    env.seeded_rand_vec = True
-    return env
-
-
-def _mujoco_success(env_id: str, env: gym.Env) -> bool:
-    u = env.unwrapped
-    if env_id.startswith("Reacher"):
-        gap, thr = u.get_body_com("fingertip") - u.get_body_com("target"), 0.02
-    else:
-        gap, thr = u.get_body_com("object") - u.get_body_com("goal"), 0.05
-    return bool(np.linalg.norm(gap[:2]) < thr)
 
 
 def evaluate_task(task: str, episodes: int, seed0: int = 0) -> dict[str, Any]:
     """Success rate, mean return and mean length of ``expert_for(task)`` over seeded episodes."""
-    family, _, name = task.partition("/")
+    family = task_spec(task).family
     expert = expert_for(task)
-    if family == "metaworld":
-        env = make_metaworld(name)
-    else:
-        if family == "robotics":
-            import gymnasium_robotics
-
-            gym.register_envs(gymnasium_robotics)
-        env = gym.make(name)
+    env = make_env(task)
     successes, evers, returns, lengths = [], [], [], []
     t0 = time.time()
     for i in range(episodes):
         seed = seed0 + i
-        if family == "metaworld":
-            env.seed(seed)
-            obs, _ = env.reset()
-        else:
-            obs, _ = env.reset(seed=seed)
+        obs, _ = env.reset(seed=seed)
         expert.reset()
         ret, steps, success, ever = 0.0, 0, False, False
         while True:
             obs, reward, terminated, truncated, info = env.step(expert(obs))
             ret += float(reward)
             steps += 1
-            if family == "metaworld":
-                if info["success"] >= 1.0:
-                    success = ever = True
-                    break
-                if truncated or terminated or steps >= _MAX_STEPS["metaworld"]:
-                    break
-                continue
-            now = bool(info["is_success"]) if family == "robotics" else _mujoco_success(name, env)
-            ever = ever or now
+            ever = ever or info["success"]
+            if family == "metaworld" and info["success"]:
+                success = True
+                break
             if terminated or truncated:
-                success = now
+                success = info["success"] if family != "metaworld" else ever
                 break
         successes.append(success)
         evers.append(ever)

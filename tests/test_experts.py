@@ -9,8 +9,8 @@ import gymnasium_robotics
 import numpy as np
 import pytest
 
-from geoaac_gym.envs import experts
-from geoaac_gym.envs.evaluate_experts import evaluate_task, make_metaworld
+from geoaac_gym.envs import experts, make_env
+from geoaac_gym.envs.evaluate_experts import evaluate_task
 from geoaac_gym.envs.experts import Expert, MLPActor, expert_for, expert_tasks
 
 gym.register_envs(gymnasium_robotics)
@@ -48,17 +48,16 @@ def test_fetch_expert_takes_flat_observation():
 
 @pytest.mark.parametrize("name", ["reach-v3", "push-v3"])
 def test_metaworld_expert_succeeds(name):
-    env = make_metaworld(name)
+    env = make_env(f"metaworld/{name}")
     expert = expert_for(f"metaworld/{name}")
     for seed in range(3):
-        env.seed(seed)
-        obs, _ = env.reset()
+        obs, _ = env.reset(seed=seed)
         success = False
         for _ in range(500):
             a = expert(obs)
             assert env.action_space.contains(a)
             obs, _, _, truncated, info = env.step(a)
-            if info["success"] >= 1.0:
+            if info["success"]:
                 success = True
                 break
             if truncated:
