@@ -54,11 +54,13 @@ __all__ = [
     "METAWORLD_MT50",
     "SUITES",
     "TASKS",
+    "SUCCESS_RADIUS",
     "FlattenGoalObservation",
     "MetaWorldSeeding",
     "SuccessInfo",
     "TaskSpec",
     "episode_seed",
+    "goal_distance",
     "make_env",
     "register_tasks",
     "split_name",
@@ -203,6 +205,19 @@ def episode_seed(run_seed: int, episode: int) -> int:
 
 # --- wrappers that make the families uniform -------------------------------------------------
 
+#: Success radius in metres of the torque tasks, which Gymnasium gives no success signal.
+SUCCESS_RADIUS = {"Reacher-v5": 0.02, "Pusher-v5": 0.05}
+
+
+def goal_distance(sim: Any, env_name: str) -> float:
+    """The planar distance :data:`SUCCESS_RADIUS` thresholds: fingertip-target (Reacher) or
+    object-goal (Pusher), from the MuJoCo body positions of the unwrapped env ``sim``."""
+    bodies = {"Reacher-v5": ("fingertip", "target"), "Pusher-v5": ("object", "goal")}
+    if env_name not in bodies:
+        raise ValueError(f"no success distance for {env_name!r}; tasks with one: {list(bodies)}")
+    first, second = bodies[env_name]
+    return float(np.linalg.norm((sim.get_body_com(first) - sim.get_body_com(second))[:2]))
+
 
 class SuccessInfo(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Sets ``info["success"]`` to a bool on every step, whatever the family reports.
@@ -223,12 +238,8 @@ class SuccessInfo(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def _success(self, info: dict[str, Any]) -> bool:
         if self.criterion in ("success", "is_success"):
             return bool(info.get(self.criterion, 0.0) >= 1.0)
-        sim = self.env.unwrapped
-        if self.criterion == "reacher":
-            gap = sim.get_body_com("fingertip") - sim.get_body_com("target")
-            return bool(np.linalg.norm(gap[:2]) < 0.02)
-        gap = sim.get_body_com("object") - sim.get_body_com("goal")
-        return bool(np.linalg.norm(gap[:2]) < 0.05)
+        env_name = "Reacher-v5" if self.criterion == "reacher" else "Pusher-v5"
+        return goal_distance(self.env.unwrapped, env_name) < SUCCESS_RADIUS[env_name]
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         obs, info = self.env.reset(seed=seed, options=options)

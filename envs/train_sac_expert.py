@@ -47,7 +47,9 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 
-SUCCESS_THRESHOLDS = {"Reacher-v5": 0.02, "Pusher-v5": 0.05}
+from geoaac_gym.envs.registry import SUCCESS_RADIUS, goal_distance
+
+SUCCESS_THRESHOLDS = SUCCESS_RADIUS  # the registry's criterion, so info["success"] agrees
 SUCCESS_CRITERIA = {
     "Reacher-v5": "final ||fingertip - target||_xy < 0.02 (obs[8:10])",
     "Pusher-v5": "final ||object - goal||_xy < 0.05 (get_body_com('object') - get_body_com('goal'))",
@@ -57,12 +59,7 @@ DEFAULT_LEARNING_STARTS = {"Reacher-v5": 1000, "Pusher-v5": 5000}
 
 def final_distance(env_id: str, env: gym.Env, obs: np.ndarray) -> float:
     """The distance the success criterion of ``env_id`` thresholds, on the current state."""
-    if env_id.startswith("Reacher"):
-        return float(np.linalg.norm(np.asarray(obs)[8:10]))
-    if env_id.startswith("Pusher"):
-        u = env.unwrapped
-        return float(np.linalg.norm((u.get_body_com("object") - u.get_body_com("goal"))[:2]))
-    raise ValueError(f"no success criterion for {env_id!r}")
+    return goal_distance(env.unwrapped, env_id)
 
 
 def evaluate(env_id: str, act, episodes: int, seed0: int = 0) -> dict:
