@@ -8,35 +8,17 @@ reference reports that a threshold sits within floating-point noise (``fragile``
 
 from __future__ import annotations
 
-import importlib.util
 import math
-import sys
-from pathlib import Path
 
 import hypothesis.extra.numpy as hnp
 import numpy as np
+import reference as ref  # noqa: E402 - tests/ is put on sys.path by conftest.py
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from geoaac_gym import ActionLayout, ChunkBatch, ChunkPrediction, geometry
 from geoaac_gym.selectors import Fixed, GeoAAC, MultiSample, SelfAttention
 from geoaac_gym.selectors.self_attention import soft_pointer
-
-
-def _load_reference():
-    """tests/reference.py by path: pytest runs with --import-mode=importlib, tests is no package."""
-    name = "geoaac_tests_reference"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(
-            name, Path(__file__).with_name("reference.py")
-        )
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module
-        spec.loader.exec_module(module)
-    return sys.modules[name]
-
-
-ref = _load_reference()
 
 FAST = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 FULL = ActionLayout(translation=(0, 1, 2), rotation=(3, 4, 5), gripper=6)  # D = 7

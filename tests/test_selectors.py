@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-import importlib.util
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
+import reference as ref  # noqa: E402 - tests/ is put on sys.path by conftest.py
 
 from geoaac_gym import ActionLayout, ChunkBatch, ChunkPrediction, Decision
 from geoaac_gym.selectors import (
@@ -22,22 +20,6 @@ from geoaac_gym.selectors import (
 )
 from geoaac_gym.selectors.multisample import bernoulli_entropy, gaussian_entropy, step_entropy
 from geoaac_gym.selectors.self_attention import soft_pointer
-
-
-def _load_reference():
-    """tests/reference.py by path: pytest runs with --import-mode=importlib, tests is no package."""
-    name = "geoaac_tests_reference"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(
-            name, Path(__file__).with_name("reference.py")
-        )
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module
-        spec.loader.exec_module(module)
-    return sys.modules[name]
-
-
-ref = _load_reference()
 
 LOG_2PI_E = math.log(2 * math.pi * math.e)
 RT = dict(rtol=1e-7, atol=0)
