@@ -12,7 +12,7 @@ import math
 
 import hypothesis.extra.numpy as hnp
 import numpy as np
-import reference as ref  # noqa: E402 - tests/ is put on sys.path by conftest.py
+import reference as ref  # tests/reference.py, on sys.path through conftest.py
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 

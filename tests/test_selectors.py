@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-import reference as ref  # noqa: E402 - tests/ is put on sys.path by conftest.py
+import reference as ref  # tests/reference.py, on sys.path through conftest.py
 
 from geoaac_gym import ActionLayout, ChunkBatch, ChunkPrediction, Decision
 from geoaac_gym.selectors import (
