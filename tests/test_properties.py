@@ -90,7 +90,7 @@ def selectors():
         st.builds(
             MultiSample,
             move_threshold=st.floats(0, 10),
-            executed_sample=st.sampled_from(["first", "mean"]),
+            executed_sample=st.sampled_from(["first", "mean"]),  # backward: stateful, own tests
         ),
         st.builds(
             SelfAttention,

@@ -439,7 +439,7 @@ def test_ms_needs_two_samples():
         MultiSample().select_batch(ChunkBatch(np.zeros((2, 4, 3)), samples=np.zeros((2, 1, 4, 3))))
     with pytest.raises(ValueError, match=r"needs ChunkPrediction field\(s\) \['samples'\]"):
         MultiSample().select(ChunkPrediction(np.zeros((4, 3))))
-    for kwargs in ({"num_samples": 1}, {"move_threshold": -1.0}, {"executed_sample": "backward"},
+    for kwargs in ({"num_samples": 1}, {"move_threshold": -1.0}, {"executed_sample": "last"},
                    {"weights": (1.0, 1.0)}, {"move_threshold": float("nan")}):  # fmt: skip
         with pytest.raises(ValueError):
             MultiSample(**kwargs)
@@ -686,3 +686,31 @@ def test_a_selector_out_of_range_is_a_bug_not_a_silent_horizon():
 
     with pytest.raises(AssertionError, match=r"outside \[1, 4\]"):
         Rogue().select(ChunkPrediction(np.zeros((4, 3))))
+
+
+def test_ms_backward_picks_the_sample_nearest_the_previous_tail():
+    ms = MultiSample(executed_sample="backward")
+    samples = np.zeros((3, 4, 1))
+    samples[1, :2, 0] = [1.0, 0.0]
+    samples[2, :2, 0] = [1.2, 2.1]
+    ms._tail = np.array([[1.0], [2.0]])
+    # discounted L2 over the 2-step overlap: s0 1 + 0.99*2 = 2.98, s1 0 + 0.99*2 = 1.98,
+    # s2 0.2 + 0.99*0.1 = 0.299 -> sample 2
+    assert ms._nearest_to_tail(samples) == 2
+    ms._tail = np.array([[1.0], [0.0]])  # s1 matches exactly
+    assert ms._nearest_to_tail(samples) == 1
+    ms.reset()
+    assert ms._nearest_to_tail(samples) == 0  # no previous chunk: the first sample
+
+
+def test_ms_backward_keeps_the_unexecuted_tail_and_refuses_batches():
+    rng = np.random.default_rng(3)
+    layout = ActionLayout(translation=(0,))
+    samples = rng.normal(size=(5, 6, 1))
+    ms = MultiSample(executed_sample="backward", move_threshold=0.0)
+    first = ms.select(ChunkPrediction(samples[0], samples=samples), layout)
+    assert first.diagnostics["executed_sample"] == 0
+    np.testing.assert_array_equal(first.actions, samples[0])
+    np.testing.assert_array_equal(ms._tail, samples[0][first.horizon :])
+    with pytest.raises(ValueError, match="one selector per env"):
+        ms.select_batch([ChunkPrediction(samples[0], samples=samples)], layout)

@@ -6,7 +6,7 @@ import numpy as np
 
 from geoaac_gym import geometry
 from geoaac_gym.selectors.base import HorizonSelector
-from geoaac_gym.types import ActionLayout, ChunkPrediction, Decision
+from geoaac_gym.types import ActionLayout, ChunkBatch, ChunkPrediction, Decision
 
 __all__ = ["MultiSample", "gaussian_entropy", "bernoulli_entropy", "step_entropy"]
 
@@ -91,8 +91,10 @@ class MultiSample(HorizonSelector):
         num_samples: N, the stochastic chunks a policy draws per decision (default 20);
             the wrapper shapes its ``samples`` field with it. Cost: N samples per decision.
         executed_sample: ``"first"`` executes the prediction's ``actions`` (by convention
-            ``samples[0]``); ``"mean"`` executes the sample nearest (L2) to the mean chunk and
-            returns it in :attr:`Decision.actions`.
+            ``samples[0]``); ``"mean"`` executes the sample nearest (L2) to the mean chunk;
+            ``"backward"`` the sample nearest, by 0.99-discounted L2, to the unexecuted tail of
+            the previous chunk (sample 0 at an episode's first decision; stateful, so one
+            selector per env). The chosen sample is returned in :attr:`Decision.actions`.
         weights: (w_pos, w_rot, w_grip) of step 2.
         toggle_weight: movement added per gripper toggle in step 5 (the authors' 0.2; we
             read their bracket as a count of toggles).
@@ -130,8 +132,10 @@ class MultiSample(HorizonSelector):
             raise ValueError(
                 f"num_samples must be an integer >= 2 (a covariance needs two), got {num_samples!r}"
             )
-        if executed_sample not in ("first", "mean"):
-            raise ValueError(f"executed_sample must be 'first' or 'mean', got {executed_sample!r}")
+        if executed_sample not in ("first", "mean", "backward"):
+            raise ValueError(
+                f"executed_sample must be 'first', 'mean' or 'backward', got {executed_sample!r}"
+            )
         if len(weights) != 3 or not all(np.isfinite(w) for w in weights):
             raise ValueError(
                 f"weights must be three finite numbers (pos, rot, grip), got {weights!r}"
@@ -141,6 +145,11 @@ class MultiSample(HorizonSelector):
         self.executed_sample = executed_sample
         self.weights = tuple(float(w) for w in weights)
         self.toggle_weight = float(toggle_weight)
+        self._tail: np.ndarray | None = None  # "backward": the previous chunk's unexecuted rest
+
+    def reset(self) -> None:
+        """Forget the previous chunk (``executed_sample="backward"`` keeps it between decisions)."""
+        self._tail = None
 
     def _missing_hint(self, missing: list[str]) -> str:
         return f"draw N >= 2 chunks per observation (e.g. policy.predict(obs, num_samples={self.samples_per_decision}))"
@@ -166,6 +175,10 @@ class MultiSample(HorizonSelector):
             index = int(np.argmin(distances))
             executed = chosen_actions = samples[index]
             diag["executed_sample"] = index
+        elif self.executed_sample == "backward":
+            index = self._nearest_to_tail(samples)
+            executed = chosen_actions = samples[index]
+            diag["executed_sample"] = index
         entropy = step_entropy(_normalise(samples, layout), layout, self.weights)
         prefix = np.cumsum(entropy) / np.arange(1, horizon + 1)
         with np.errstate(invalid="ignore"):
@@ -178,7 +191,27 @@ class MultiSample(HorizonSelector):
         diag.update(
             entropy=entropy, prefix_entropy=prefix, movement=movement, k_ent=k_ent, k_move=k_move
         )
-        return Decision(min(max(k_move, k_ent), horizon), diag, chosen_actions)
+        chosen = min(max(k_move, k_ent), horizon)
+        if self.executed_sample == "backward":
+            self._tail = executed[chosen:].copy()
+        return Decision(chosen, diag, chosen_actions)
+
+    def _nearest_to_tail(self, samples: np.ndarray) -> int:
+        """The sample whose first actions are nearest the previous chunk's unexecuted tail:
+        ``argmin_i Σ_k 0.99^k ‖s_i[k] - tail[k]‖`` over the overlap; sample 0 without a tail."""
+        if self._tail is None or len(self._tail) == 0:
+            return 0
+        overlap = min(len(self._tail), samples.shape[1])
+        gaps = np.linalg.norm(samples[:, :overlap] - self._tail[:overlap], axis=-1)  # (N, k)
+        return int(np.argmin(gaps @ (0.99 ** np.arange(overlap))))
+
+    def _select_batch(self, batch: ChunkBatch, layout: ActionLayout) -> list[Decision]:
+        if self.executed_sample == "backward":
+            raise ValueError(
+                "MultiSample(executed_sample='backward') keeps one previous chunk, so it cannot "
+                "decide for a batch of envs; use one selector per env (one wrapper each)"
+            )
+        return super()._select_batch(batch, layout)
 
     def _repr_args(self) -> str:
         return (
