@@ -1,4 +1,4 @@
-"""The ``geoaac-gym`` command line: one subcommand per job (``collect`` for now).
+"""The ``geoaac-gym`` command line: one subcommand per job (``collect``, ``train``).
 
 Each subcommand lives in its own module, which defines ``add_<name>_parser(subparsers)``:
 that function adds the subcommand's parser to ``subparsers`` (an ``argparse`` sub-parsers
@@ -30,6 +30,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "collect": (
         "geoaac_gym.envs.collect",
         "collect expert demonstrations of tasks or suites as Minari datasets",
+    ),
+    "train": (
+        "geoaac_gym.policies.train",
+        "train the reference flow-matching policy on collected demonstrations",
     ),
 }
 

@@ -23,7 +23,7 @@ import numpy as np
 __all__ = ["ActionLayout", "ChunkBatch", "ChunkPrediction", "Decision", "PREDICTION_FIELDS"]
 
 #: The field names of a prediction, in the order of the dict form.
-PREDICTION_FIELDS = ("actions", "velocities", "times", "samples", "attention")
+PREDICTION_FIELDS = ("actions", "velocities", "times", "samples", "attention", "noise")
 
 
 _FIELD_SET = frozenset(PREDICTION_FIELDS)
@@ -141,6 +141,9 @@ def _validate_fields(fields: dict[str, Any], lead: tuple[str, ...]) -> dict[str,
             )
     check("samples", ("N", "H", "D"), (None, horizon, dim))
     check("attention", ("H", "H"), (horizon, horizon))
+    check("noise", ("H", "D"), (horizon, dim))
+    if out["noise"] is not None and out["velocities"] is None:
+        raise ValueError("noise was given without velocities; noise is where the trace starts")
     if out["attention"] is not None and (out["attention"] < 0).any():
         raise ValueError("attention must be non-negative (post-softmax weights)")
     return out
@@ -158,6 +161,11 @@ class ChunkPrediction:
             (openpi/LeRobot); ``None`` means ``t / T``. Only ``|Δτ|`` is ever used.
         samples: (N, H, D) stochastic chunks for the same observation (for MS).
         attention: (H, H) post-softmax action-to-action self-attention (for SA).
+        noise: (H, D) the point the integration started from (x at the first evaluation), in
+            the units of ``actions``; with it the trace can be checked: an Euler sampler gives
+            ``actions == noise + sum_t dτ_t velocities[t]`` with the signed steps
+            ``dτ_t = τ_{t+1} - τ_t`` and ``τ_T`` the data end (1 ascending, 0 descending), see
+            :func:`geoaac_gym.policies.reintegrate`. No selector needs it.
 
     Example:
         >>> import numpy as np
@@ -175,6 +183,7 @@ class ChunkPrediction:
     times: np.ndarray | None = None
     samples: np.ndarray | None = None
     attention: np.ndarray | None = None
+    noise: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         checked = _validate_fields({f: getattr(self, f) for f in PREDICTION_FIELDS}, ())
@@ -246,6 +255,7 @@ class ChunkBatch:
     times: np.ndarray | None = None
     samples: np.ndarray | None = None
     attention: np.ndarray | None = None
+    noise: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         fields = {f: getattr(self, f) for f in PREDICTION_FIELDS}

@@ -22,6 +22,7 @@ def full_fields(seed: int = 0) -> dict[str, np.ndarray]:
         "times": np.array([0.0, 0.25, 1.0]),
         "samples": rng.normal(size=(N, H, D)),
         "attention": rng.uniform(size=(H, H)),
+        "noise": rng.normal(size=(H, D)),
     }
 
 
@@ -392,3 +393,16 @@ def test_decision_accepts_integer_like():
     d = Decision(np.int64(3))
     assert d.horizon == 3 and type(d.horizon) is int and d.diagnostics == {} and d.actions is None
     assert Decision(4.0).horizon == 4
+
+
+def test_noise_field_is_checked():
+    with pytest.raises(
+        ValueError, match=r"noise must have shape \(H, D\) \(H=4, D=3\), got \(4, 2\)"
+    ):
+        ChunkPrediction(np.zeros((4, 3)), velocities=np.zeros((2, 4, 3)), noise=np.zeros((4, 2)))
+    with pytest.raises(ValueError, match="noise was given without velocities"):
+        ChunkPrediction(np.zeros((4, 3)), noise=np.zeros((4, 3)))
+    batch = ChunkBatch(
+        np.zeros((2, 4, 3)), velocities=np.zeros((2, 5, 4, 3)), noise=np.ones((2, 4, 3))
+    )
+    np.testing.assert_array_equal(batch[1].noise, np.ones((4, 3)))

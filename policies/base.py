@@ -1,0 +1,68 @@
+"""The policy protocol every evaluation uses.
+
+A chunk policy maps an observation to a :class:`~geoaac_gym.ChunkPrediction` (one
+generation: the chunk and, as the selectors need them, the velocity trace, samples and
+attention) and a batch of observations to a :class:`~geoaac_gym.ChunkBatch` in one pass.
+:class:`~geoaac_gym.policies.FlowMatchingPolicy` implements it; so can a user's policy, e.g.
+with the adapters of :mod:`geoaac_gym.policies.adapters`. ``isinstance(obj, ChunkPolicy)``
+checks the methods and attributes exist (not their signatures).
+
+Conventions:
+
+* ``predict(obs, *, task=None, num_samples=1, record_attention=False,
+  attention_step=3, rng=None)``: with ``num_samples=N > 1`` the N stochastic chunks are
+  returned as ``samples`` (N, H, D) and ``actions`` is sample 0; ``record_attention``
+  asks for the (H, H) action self-attention at ``attention_step`` (1-indexed);
+  ``rng`` is a ``numpy.random.Generator`` (or seed) for the noise.
+* ``predict_batch(obs (B, ...), *, tasks=None, ..., rngs=None)``: row b as
+  ``predict(obs[b], rng=rngs[b])`` would give it.
+* ``reset(seed=None)``: start an episode (stateful policies clear their state); a seed
+  reseeds the policy's own generator.
+* ``chunk_size`` (H) and ``action_dim`` (D); a multi-task policy also has ``tasks``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from geoaac_gym.types import ChunkBatch, ChunkPrediction
+
+__all__ = ["ChunkPolicy"]
+
+
+@runtime_checkable
+class ChunkPolicy(Protocol):
+    """What :func:`geoaac_gym.evaluation.evaluate` needs of a policy (see the module doc)."""
+
+    @property
+    def chunk_size(self) -> int: ...
+
+    @property
+    def action_dim(self) -> int: ...
+
+    def predict(
+        self,
+        obs: Any,
+        *,
+        task: str | None = None,
+        num_samples: int = 1,
+        record_attention: bool = False,
+        attention_step: int = 3,
+        rng: np.random.Generator | int | None = None,
+    ) -> ChunkPrediction: ...
+
+    def predict_batch(
+        self,
+        obs: Any,
+        *,
+        tasks: str | Sequence[str | None] | None = None,
+        num_samples: int = 1,
+        record_attention: bool = False,
+        attention_step: int = 3,
+        rngs: Sequence[np.random.Generator | int] | None = None,
+    ) -> ChunkBatch: ...
+
+    def reset(self, seed: int | None = None) -> None: ...

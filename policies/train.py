@@ -1,0 +1,537 @@
+"""Training the reference flow policy on collected demonstrations: ``geoaac-gym train``.
+
+``geoaac-gym train --data DIR --out CKPT`` reads the Minari datasets that ``geoaac-gym
+collect`` wrote into ``DIR`` (one or many tasks; several tasks make a multi-task policy with a
+task embedding), fits the normalisation, and trains the velocity network with the
+rectified-flow loss. Everything is seeded and a pure function of the options:
+
+* step ``s`` draws its minibatch indices, noise and flow times from generators seeded by
+  ``(seed, s)`` alone, so a run resumed after an interruption takes exactly the steps an
+  uninterrupted run takes (tested bit for bit);
+* every ``--save-every`` steps the averaged (EMA) weights are written to ``CKPT`` as a
+  loadable checkpoint and the raw weights + optimizer state to ``CKPT/train/``; rerunning the
+  same command resumes from there (``--overwrite`` starts over);
+* ``CKPT/train/losses.jsonl`` logs the mean loss of every ``--log-every`` steps and
+  ``CKPT/train/loss.png`` plots it;
+* at the end the policy is evaluated on every task at one fixed horizon
+  (``--eval-horizon``, ``--eval-episodes``, evaluation seed ``--eval-seed``, kept apart from
+  the demonstration seeds) and the results go into the checkpoint's metadata.
+
+The checkpoint (``CKPT/config.json`` + ``CKPT/model.safetensors``) loads with
+``geoaac_gym.policies.load(CKPT)``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import copy
+import dataclasses
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["TrainConfig", "add_train_parser", "build_chunks", "train"]
+
+TRAIN_DIR = "train"
+STATE_FILE = "training_state"
+RAW_DIR = "raw"
+LOSSES = "losses.jsonl"
+LOSS_PLOT = "loss.png"
+RUN_CONFIG = "train_config.json"
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Options of a training run (see ``geoaac-gym train --help``)."""
+
+    steps: int = 20_000
+    batch_size: int = 256
+    lr: float = 3e-4
+    weight_decay: float = 1e-4
+    warmup_steps: int = 500
+    min_lr_ratio: float = 0.1
+    grad_clip: float = 1.0
+    ema_decay: float = 0.999
+    seed: int = 0
+    save_every: int = 1000
+    log_every: int = 50
+    # the network (FlowPolicyConfig fields)
+    chunk_size: int = 16
+    denoising_steps: int = 8
+    d_model: int = 128
+    num_layers: int = 4
+    num_heads: int = 4
+    ff_mult: int = 2
+    obs_hidden: int = 256
+    time_sampling: str = "beta"
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "batch_size", "warmup_steps", "save_every", "log_every"):
+            value = getattr(self, name)
+            if (
+                isinstance(value, bool)
+                or not isinstance(value, int)
+                or value < (0 if name == "warmup_steps" else 1)
+            ):
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise ValueError(f"lr must be a positive number, got {self.lr!r}")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay!r}")
+        if not 0.0 <= self.min_lr_ratio <= 1.0:
+            raise ValueError(f"min_lr_ratio must be in [0, 1], got {self.min_lr_ratio!r}")
+
+    def model_fields(self) -> dict[str, Any]:
+        names = (
+            "chunk_size",
+            "denoising_steps",
+            "d_model",
+            "num_layers",
+            "num_heads",
+            "ff_mult",
+            "obs_hidden",
+            "time_sampling",
+        )
+        return {n: getattr(self, n) for n in names}
+
+    def learning_rate(self, step: int) -> float:
+        """Linear warm-up, then cosine decay to ``min_lr_ratio · lr``."""
+        if step < self.warmup_steps:
+            return self.lr * (step + 1) / self.warmup_steps
+        progress = (step - self.warmup_steps) / max(1, self.steps - self.warmup_steps)
+        cosine = 0.5 * (1 + math.cos(math.pi * min(1.0, progress)))
+        return self.lr * (self.min_lr_ratio + (1 - self.min_lr_ratio) * cosine)
+
+
+# --- data ------------------------------------------------------------------------------------
+
+
+def build_chunks(
+    episodes: Sequence[dict[str, Any]], chunk_size: int, tasks: Sequence[str]
+) -> dict[str, np.ndarray]:
+    """Training samples: for every step t of every episode, obs_t and actions t..t+H-1.
+
+    A chunk that runs past the episode's end is padded with its last action and the padded
+    entries are marked invalid (LeRobot's ``action_is_pad``), so they add nothing to the loss.
+    Returns ``obs`` (M, obs_dim) float32, ``actions`` (M, H, D) float32, ``valid`` (M, H)
+    float32 and ``task`` (M,) int64 (the index into ``tasks``).
+    """
+    obs_parts, act_parts, valid_parts, task_parts = [], [], [], []
+    offsets = np.arange(chunk_size)
+    for ep in episodes:
+        obs = ep["observations"]
+        if isinstance(obs, dict):
+            raise ValueError(
+                f"{ep['task']}: dict observations; collect with --flat-obs to train on them"
+            )
+        actions = np.asarray(ep["actions"], dtype=np.float32)
+        steps = len(actions)
+        if steps == 0:
+            continue
+        index = np.arange(steps)[:, None] + offsets[None, :]
+        valid = index < steps
+        obs_parts.append(np.asarray(obs[:steps], dtype=np.float32))
+        act_parts.append(actions[np.minimum(index, steps - 1)])
+        valid_parts.append(valid.astype(np.float32))
+        task_parts.append(np.full(steps, tasks.index(ep["task"]), dtype=np.int64))
+    if not obs_parts:
+        raise ValueError("the demonstrations hold no steps to train on")
+    return {
+        "obs": np.concatenate(obs_parts),
+        "actions": np.concatenate(act_parts),
+        "valid": np.concatenate(valid_parts),
+        "task": np.concatenate(task_parts),
+    }
+
+
+def _step_seed(seed: int, step: int, stream: int) -> int:
+    return int(np.random.SeedSequence([seed, step, stream]).generate_state(1)[0])
+
+
+# --- files -----------------------------------------------------------------------------------
+
+
+def _read_losses(path: Path, upto: int) -> list[dict[str, Any]]:
+    if not path.exists():
+        return []
+    rows = []
+    for line in path.read_text().splitlines():
+        with contextlib.suppress(json.JSONDecodeError):  # a line cut by an interruption
+            row = json.loads(line)
+            if row["step"] <= upto:
+                rows.append(row)
+    return rows
+
+
+def _write_losses(path: Path, rows: list[dict[str, Any]]) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    os.replace(tmp, path)
+
+
+def plot_losses(rows: list[dict[str, Any]], path: Path, title: str) -> None:
+    """The loss curve as a PNG (matplotlib, Agg backend)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5), dpi=120)
+    ax.plot([r["step"] for r in rows], [r["loss"] for r in rows], lw=1)
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_ylabel("flow-matching loss")
+    ax.set_title(title, fontsize=9)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+# --- training --------------------------------------------------------------------------------
+
+
+def train(
+    data: str | os.PathLike,
+    out: str | os.PathLike,
+    config: TrainConfig = TrainConfig(),
+    *,
+    tasks: Sequence[str] = (),
+    overwrite: bool = False,
+    progress: bool = True,
+    eval_episodes: int = 10,
+    eval_horizon: int = 8,
+    eval_seed: int = 1000,
+    command: Sequence[str] | None = None,
+    stop_after: int | None = None,
+) -> dict[str, Any]:
+    """Train (or resume training) a flow policy on the demonstrations in ``data``.
+
+    Args:
+        data: a ``geoaac-gym collect`` output directory.
+        out: the checkpoint directory (``out/train/`` holds the resumable state).
+        config: the training options.
+        tasks: train on these tasks of ``data`` only (default all).
+        overwrite: discard a previous run in ``out`` instead of resuming it.
+        progress: a tqdm bar with the loss.
+        eval_episodes: episodes per task of the final evaluation (0: none).
+        eval_horizon: the fixed horizon of the final evaluation.
+        eval_seed: the run seed of the final evaluation.
+        command: the command line, recorded in the metadata.
+        stop_after: stop (as if interrupted) after this many steps of this call; for tests.
+
+    Returns the checkpoint's metadata.
+    """
+    import torch
+
+    from geoaac_gym.envs.collect import load_demonstrations
+    from geoaac_gym.policies.checkpoint import load_training_state, save_training_state
+    from geoaac_gym.policies.configuration_flow import FlowPolicyConfig
+    from geoaac_gym.policies.modeling_flow import FlowActionHead, FlowMatchingPolicy
+    from geoaac_gym.policies.pretrained import load_policy, save_policy
+    from geoaac_gym.policies.processing_flow import fit_normalization
+
+    out = Path(out)
+    train_dir = out / TRAIN_DIR
+    started = time.perf_counter()
+    episodes = load_demonstrations(data)
+    names = list(dict.fromkeys(ep["task"] for ep in episodes))
+    if tasks:
+        missing = sorted(set(tasks) - set(names))
+        if missing:
+            raise ValueError(f"{data} has no demonstrations of {missing}; it has {names}")
+        names = [t for t in names if t in set(tasks)]
+        episodes = [ep for ep in episodes if ep["task"] in set(tasks)]
+    if not episodes:
+        raise ValueError(f"{data} holds no finished demonstrations")
+    samples = build_chunks(episodes, config.chunk_size, names)
+    model_config = FlowPolicyConfig(
+        obs_dim=samples["obs"].shape[1],
+        action_dim=samples["actions"].shape[2],
+        tasks=tuple(names),
+        **config.model_fields(),
+    )
+    run = {
+        "train": dataclasses.asdict(config),
+        "model": model_config.to_dict(),
+        "data": str(Path(data).resolve()),
+        "samples": int(len(samples["obs"])),
+        "episodes": len(episodes),
+    }
+
+    if overwrite and train_dir.exists():
+        shutil.rmtree(train_dir)
+    state_path = train_dir / STATE_FILE
+    torch.manual_seed(config.seed)
+    model = FlowActionHead(model_config)
+    model.set_normalization(
+        fit_normalization(samples["obs"], samples["actions"], samples["valid"] > 0)
+    )
+    ema = copy.deepcopy(model)
+    optimizer = torch.optim.AdamW(
+        model.parameters(), lr=config.lr, weight_decay=config.weight_decay, betas=(0.9, 0.95)
+    )
+    start_step, elapsed = 0, 0.0
+    window: list[float] = []  # losses since the last log line (kept across a resume)
+    if (train_dir / RUN_CONFIG).exists() and _state_exists(state_path):
+        previous = json.loads((train_dir / RUN_CONFIG).read_text())
+        if previous != run:
+            changed = sorted(k for k in run if previous.get(k) != run[k])
+            raise ValueError(
+                f"{out} holds a training run with different options ({', '.join(changed)} differ); "
+                "rerun with the same options to resume it, or pass --overwrite to start over"
+            )
+        state = load_training_state(state_path)
+        raw = load_policy(train_dir / RAW_DIR)
+        model.load_state_dict(raw.model.state_dict())
+        ema.load_state_dict(load_policy(out).model.state_dict())
+        optimizer.load_state_dict(state["optimizer_state"])
+        start_step = int(state["step"])
+        elapsed = float(state["extra"].get("seconds", 0.0))
+        window = [float(x) for x in state["extra"].get("window", [])]
+    else:
+        train_dir.mkdir(parents=True, exist_ok=True)
+        (train_dir / RUN_CONFIG).write_text(json.dumps(run, indent=2))
+    losses = _read_losses(train_dir / LOSSES, start_step)
+
+    tensors = {k: torch.as_tensor(v) for k, v in samples.items()}
+    count = len(samples["obs"])
+    ema_params = list(ema.parameters())
+    params = list(model.parameters())
+
+    def save(step: int) -> None:
+        metadata = {"training": {"step": step, "steps": config.steps, "seconds": round(elapsed, 1)}}
+        save_policy(model, train_dir / RAW_DIR, metadata)
+        save_policy(ema, out, metadata)
+        save_training_state(
+            state_path,
+            step=step,
+            optimizer_state=optimizer.state_dict(),
+            rng_state={},
+            extra={"seconds": elapsed, "window": window},
+        )
+        _write_losses(train_dir / LOSSES, losses)
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(
+            total=config.steps,
+            initial=start_step,
+            desc="train",
+            dynamic_ncols=True,
+            file=sys.stderr,
+        )
+    model.train()
+    last_save = start_step
+    clock = time.perf_counter()
+    end = config.steps if stop_after is None else min(config.steps, start_step + stop_after)
+    for step in range(start_step, end):
+        rng = np.random.default_rng(_step_seed(config.seed, step, 0))
+        index = torch.as_tensor(rng.integers(count, size=config.batch_size))
+        generator = torch.Generator().manual_seed(_step_seed(config.seed, step, 1))
+        for group in optimizer.param_groups:
+            group["lr"] = config.learning_rate(step)
+        loss = model.loss(
+            tensors["obs"][index],
+            tensors["task"][index],
+            tensors["actions"][index],
+            tensors["valid"][index],
+            generator,
+        )
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
+        optimizer.step()
+        with torch.no_grad():
+            decay = min(config.ema_decay, (1 + step) / (10 + step))
+            for p_ema, p in zip(ema_params, params, strict=True):
+                p_ema.lerp_(p, 1 - decay)
+        window.append(loss.item())
+        done = step + 1
+        if done % config.log_every == 0 or done == config.steps:
+            losses.append(
+                {"step": done, "loss": float(np.mean(window)), "lr": config.learning_rate(step)}
+            )
+            window = []
+            if bar is not None:
+                bar.set_postfix(loss=f"{losses[-1]['loss']:.4f}")
+        if bar is not None:
+            bar.update(1)
+        if done % config.save_every == 0 or done == config.steps:
+            now = time.perf_counter()
+            elapsed += now - clock
+            clock = now
+            save(done)
+            last_save = done
+    if bar is not None:
+        bar.close()
+    if last_save < end:  # stopped early (stop_after): keep what was done
+        elapsed += time.perf_counter() - clock
+        save(end)
+    if end < config.steps:
+        return {"training": {"step": end, "steps": config.steps}}
+
+    plot_losses(losses, train_dir / LOSS_PLOT, f"{out.name}: {len(names)} task(s), {count} samples")
+    metadata: dict[str, Any] = {
+        "training": {
+            "command": list(command) if command is not None else None,
+            "step": config.steps,
+            "seconds": round(elapsed, 1),
+            "final_loss": losses[-1]["loss"] if losses else None,
+            "options": dataclasses.asdict(config),
+            "torch_threads": torch.get_num_threads(),
+        },
+        "data": {"path": run["data"], "tasks": names, "episodes": len(episodes), "samples": count},
+        "parameters": int(sum(p.numel() for p in model.parameters())),
+    }
+    policy = FlowMatchingPolicy(ema)
+    if eval_episodes > 0:
+        from geoaac_gym.evaluation import evaluate
+
+        results = {}
+        for name in names:
+            result = evaluate(
+                policy,
+                name,
+                f"fixed-{eval_horizon}",
+                episodes=eval_episodes,
+                seed=eval_seed,
+                num_envs=min(eval_episodes, 10),
+            )
+            results[name] = result.success_rate
+            if progress:
+                print(
+                    f"eval {name} fixed-{eval_horizon}: {result.success_rate:.2f}", file=sys.stderr
+                )
+        metadata["evaluation"] = {
+            "selector": f"fixed-{eval_horizon}",
+            "episodes": eval_episodes,
+            "seed": eval_seed,
+            "success": results,
+            "mean_success": float(np.mean(list(results.values()))),
+        }
+    save_policy(policy, out, metadata)
+    metadata["wall_seconds"] = round(time.perf_counter() - started, 1)
+    return metadata
+
+
+def _state_exists(path: Path) -> bool:
+    return any(path.parent.glob(path.name + "*")) if path.parent.exists() else False
+
+
+# --- command line ----------------------------------------------------------------------------
+
+
+def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Add ``train`` to the ``geoaac-gym`` sub-parsers (see :mod:`geoaac_gym.cli`)."""
+    defaults = TrainConfig()
+    p = subparsers.add_parser(
+        "train",
+        help="train the reference flow-matching policy on collected demonstrations",
+        description=__doc__.split("\n\n")[1],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--data", required=True, metavar="DIR", help="a `geoaac-gym collect` output directory"
+    )
+    p.add_argument("--out", required=True, metavar="CKPT", help="the checkpoint directory")
+    p.add_argument(
+        "--task",
+        action="append",
+        default=[],
+        metavar="TASK",
+        help="train on this task of DIR only (repeatable; default all)",
+    )
+    for field in dataclasses.fields(TrainConfig):
+        flag = "--" + field.name.replace("_", "-")
+        kind = type(getattr(defaults, field.name))
+        p.add_argument(
+            flag,
+            type=kind,
+            default=getattr(defaults, field.name),
+            help=f"(default {getattr(defaults, field.name)})",
+        )
+    p.add_argument(
+        "--threads", type=int, default=None, help="torch threads (default: torch's choice)"
+    )
+    p.add_argument(
+        "--eval-episodes",
+        type=int,
+        default=10,
+        help="episodes per task of the final evaluation (0: skip; default 10)",
+    )
+    p.add_argument(
+        "--eval-horizon",
+        type=int,
+        default=8,
+        help="fixed horizon of the final evaluation (default 8)",
+    )
+    p.add_argument(
+        "--eval-seed",
+        type=int,
+        default=1000,
+        help="run seed of the final evaluation (default 1000)",
+    )
+    p.add_argument(
+        "--overwrite", action="store_true", help="start over instead of resuming a run in CKPT"
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=lambda args: _main(args, p))
+    return p
+
+
+def _main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    import torch
+
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    try:
+        config = TrainConfig(
+            **{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)}
+        )
+    except ValueError as exc:
+        parser.error(str(exc))
+    if not (Path(args.data) / "manifest.json").exists():
+        parser.error(
+            f"--data {args.data}: no manifest.json there; is it a `geoaac-gym collect` output?"
+        )
+    argv = getattr(args, "_argv", None)
+    command = ["geoaac-gym", *(sys.argv[1:] if argv is None else argv)]
+    try:
+        metadata = train(
+            args.data,
+            args.out,
+            config,
+            tasks=args.task,
+            overwrite=args.overwrite,
+            progress=not args.quiet,
+            eval_episodes=args.eval_episodes,
+            eval_horizon=args.eval_horizon,
+            eval_seed=args.eval_seed,
+            command=command,
+        )
+    except ValueError as exc:
+        parser.error(str(exc))
+    training = metadata["training"]
+    print(
+        f"trained {training['step']} steps in {training.get('seconds')} s; final loss {training.get('final_loss')}; -> {args.out}"
+    )
+    if "evaluation" in metadata:
+        ev = metadata["evaluation"]
+        print(
+            f"{ev['selector']} success over {ev['episodes']} episodes/task: mean {ev['mean_success']:.3f}"
+        )
+        for task, rate in ev["success"].items():
+            print(f"  {task}: {rate:.2f}")
+    return 0

@@ -1,0 +1,141 @@
+"""``geoaac-gym train``: the loss falls, checkpoints round-trip, an interrupted run resumes."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from geoaac_gym.cli import main
+from geoaac_gym.envs.collect import CollectConfig, collect
+from geoaac_gym.policies import load, load_policy
+from geoaac_gym.policies.checkpoint import CheckpointError
+from geoaac_gym.policies.train import TrainConfig, build_chunks, train
+
+TASKS = ["metaworld/reach-v3", "metaworld/button-press-topdown-v3"]
+TINY = dict(
+    d_model=16,
+    num_layers=1,
+    num_heads=2,
+    ff_mult=1,
+    obs_hidden=16,
+    batch_size=32,
+    warmup_steps=5,
+    log_every=5,
+    lr=3e-3,
+)
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demos")
+    collect(out, TASKS, CollectConfig(episodes=2, seed=0, stop_on_success=True), progress=False)
+    return out
+
+
+def state_of(directory):
+    return {k: v.clone() for k, v in load_policy(directory).model.state_dict().items()}
+
+
+def test_build_chunks_pads_with_the_last_action_and_masks_it():
+    episode = {
+        "task": "t",
+        "observations": np.arange(4 * 2, dtype=np.float64).reshape(4, 2),
+        "actions": np.array([[1.0], [2.0], [3.0]]),
+    }
+    out = build_chunks([episode], chunk_size=4, tasks=["t"])
+    assert out["obs"].shape == (3, 2) and out["actions"].shape == (3, 4, 1)
+    np.testing.assert_array_equal(
+        out["obs"], [[0, 1], [2, 3], [4, 5]]
+    )  # the last obs has no action
+    np.testing.assert_array_equal(out["actions"][1, :, 0], [2, 3, 3, 3])
+    np.testing.assert_array_equal(out["valid"][1], [1, 1, 0, 0])
+    np.testing.assert_array_equal(out["valid"][2], [1, 0, 0, 0])
+    with pytest.raises(ValueError, match="dict observations; collect with --flat-obs"):
+        build_chunks(
+            [{**episode, "observations": {"observation": episode["observations"]}}], 4, ["t"]
+        )
+
+
+def test_training_lowers_the_loss_and_saves_a_loadable_checkpoint(demos, tmp_path):
+    out = tmp_path / "ckpt"
+    config = TrainConfig(steps=60, save_every=30, seed=1, **TINY)
+    metadata = train(demos, out, config, progress=False, eval_episodes=1, eval_horizon=8)
+    losses = [
+        json.loads(line)["loss"]
+        for line in (out / "train" / "losses.jsonl").read_text().splitlines()
+    ]
+    assert len(losses) == 12 and losses[-1] < 0.6 * losses[0]
+    assert (out / "train" / "loss.png").stat().st_size > 1000
+    assert metadata["data"]["tasks"] == TASKS and set(metadata["evaluation"]["success"]) == set(
+        TASKS
+    )
+    policy = load(out)  # a directory works as well as a bundled name
+    assert policy.tasks == tuple(TASKS) and policy.metadata["training"]["step"] == 60
+    # Save/load is bit-exact: same weights, same predictions.
+    again = load_policy(out)
+    for key, value in policy.model.state_dict().items():
+        assert torch.equal(value, again.model.state_dict()[key]), key
+    obs = np.zeros(policy.config.obs_dim)
+    np.testing.assert_array_equal(
+        policy.predict(obs, task=TASKS[0], rng=4).actions,
+        again.predict(obs, task=TASKS[0], rng=4).actions,
+    )
+
+
+def test_an_interrupted_run_resumes_bit_for_bit(demos, tmp_path):
+    config = TrainConfig(steps=40, save_every=10, seed=2, **TINY)
+    whole, parts = tmp_path / "whole", tmp_path / "parts"
+    train(demos, whole, config, progress=False, eval_episodes=0)
+    partial = train(demos, parts, config, progress=False, eval_episodes=0, stop_after=17)
+    assert partial["training"]["step"] == 17
+    train(demos, parts, config, progress=False, eval_episodes=0)  # the same call resumes
+    for name in ("", "train/raw"):
+        a, b = state_of(whole / name), state_of(parts / name)
+        for key in a:
+            assert torch.equal(a[key], b[key]), (name, key)
+    assert (whole / "train" / "losses.jsonl").read_text() == (
+        parts / "train" / "losses.jsonl"
+    ).read_text()
+    with pytest.raises(ValueError, match=r"different options \(train differ\).*--overwrite"):
+        train(
+            demos,
+            parts,
+            TrainConfig(steps=41, save_every=10, seed=2, **TINY),
+            progress=False,
+            eval_episodes=0,
+        )
+
+
+def test_a_corrupted_checkpoint_is_refused(demos, tmp_path):
+    out = tmp_path / "ckpt"
+    train(demos, out, TrainConfig(steps=5, save_every=5, **TINY), progress=False, eval_episodes=0)
+    weights = out / "model.safetensors"
+    data = bytearray(weights.read_bytes())
+    data[-3] ^= 0xFF
+    weights.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match="model.safetensors"):
+        load_policy(out)
+
+
+def test_a_config_that_does_not_match_the_weights_is_refused(demos, tmp_path):
+    out = tmp_path / "ckpt"
+    train(demos, out, TrainConfig(steps=5, save_every=5, **TINY), progress=False, eval_episodes=0)
+    config = json.loads((out / "config.json").read_text())
+    config["config"]["d_model"] = 32
+    (out / "config.json").write_text(json.dumps(config))
+    with pytest.raises(CheckpointError, match="shape"):
+        load_policy(out)
+
+
+def test_cli_errors_are_clear(tmp_path, capsys):
+    assert main(["train", "--data", str(tmp_path / "nowhere"), "--out", str(tmp_path / "o")]) == 2
+    assert "no manifest.json" in capsys.readouterr().err
+    assert (
+        main(["train", "--data", str(tmp_path), "--out", str(tmp_path / "o"), "--steps", "0"]) == 2
+    )
+    assert "steps must be a positive integer, got 0" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="no bundled policy or checkpoint directory 'nope'"):
+        load("nope")
