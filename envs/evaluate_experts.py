@@ -26,6 +26,7 @@ import argparse
 import json
 import platform
 import time
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -43,15 +44,24 @@ DEFAULT_TASKS = (
 )
 
 
-def evaluate_task(task: str, episodes: int, seed0: int = 0) -> dict[str, Any]:
-    """Success rate, mean return and mean length of ``expert_for(task)`` over seeded episodes."""
+def evaluate_task(
+    task: str, episodes: int, seed0: int = 0, seeds: Sequence[int] | None = None
+) -> dict[str, Any]:
+    """Success rate, mean return and mean length of ``expert_for(task)`` over seeded episodes.
+
+    Episode ``i`` is reset with ``seed0 + i``, or with ``seeds[i]`` when given (e.g. the
+    ``episode_seed(run_seed, i)`` seeds of :func:`geoaac_gym.evaluation.evaluate`).
+    """
     family = task_spec(task).family
     expert = expert_for(task)
     env = make_env(task)
+    if seeds is None:
+        seeds = range(seed0, seed0 + episodes)
+    elif len(seeds) != episodes:
+        raise ValueError(f"seeds must hold {episodes} seeds (one per episode), got {len(seeds)}")
     successes, evers, returns, lengths = [], [], [], []
     t0 = time.time()
-    for i in range(episodes):
-        seed = seed0 + i
+    for seed in seeds:
         obs, _ = env.reset(seed=seed)
         expert.reset()
         ret, steps, success, ever = 0.0, 0, False, False
@@ -75,7 +85,7 @@ def evaluate_task(task: str, episodes: int, seed0: int = 0) -> dict[str, Any]:
         "task": task,
         "expert": expert.name,
         "episodes": episodes,
-        "seeds": [seed0, seed0 + episodes - 1],
+        "seeds": [int(seeds[0]), int(seeds[-1])],
         "success_rate": float(np.mean(successes)),
         "n_success": int(np.sum(successes)),
         "success_any_step": float(np.mean(evers)),

@@ -141,7 +141,9 @@ def evaluate(
         episodes: how many episodes; episode ``i`` is reset with ``episode_seed(seed, i)``.
         seed: the run seed. Keep evaluation seeds apart from the demonstration seed (0)
             and from any seeds used to tune.
-        num_envs: envs stepped side by side, with one batched ``predict_batch`` per round.
+        num_envs: envs stepped side by side, with one batched ``predict_batch`` per round;
+            the policy is shared, so with ``num_envs > 1`` it must keep no per-episode state
+            (``policy.reset()`` is called before each episode only when ``num_envs == 1``).
         stop_on_success: end an episode at its first successful step (LeRobot's MetaWorld
             evaluation does the same); success is "any step successful" either way.
         max_episode_steps: the episode limit; default the task's.
@@ -194,8 +196,8 @@ def evaluate(
         slot.obs, _ = slot.env.reset(seed=slot.seed)
         slot.total, slot.length, slot.success, slot.horizons = 0.0, 0, False, []
         slot.started = time.perf_counter()
-        if hasattr(policy, "reset"):
-            policy.reset()
+        if len(slots) == 1 and hasattr(policy, "reset"):
+            policy.reset()  # batched envs share the policy: it must keep no per-episode state
         return True
 
     active = [s for s in slots if start(s)]

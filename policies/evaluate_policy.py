@@ -1,0 +1,157 @@
+"""Success of a policy at fixed horizons, per task, beside the scripted experts: the model card's table.
+
+``python -m geoaac_gym.policies.evaluate_policy CKPT --suite metaworld-mt10 --horizons 1 2 4
+8 16 --episodes 50 --out results.json`` evaluates the policy (a bundled name or a checkpoint
+directory) with ``fixed-h`` for every h on the same seeded episodes (run seed ``--seed``,
+default 1000, apart from the demonstrations' 0), and the task's expert on those episodes too.
+Each (task, method) result is appended to ``results.json.jsonl`` as it finishes, so an
+interrupted run resumes; the JSON summary and a Markdown table are written at the end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["evaluate_expert", "markdown_table", "run"]
+
+
+def evaluate_expert(task: str, episodes: int, seed: int) -> dict[str, Any]:
+    """The task's expert on the evaluation episodes (``episode_seed(seed, i)``), ending at success."""
+    from geoaac_gym.envs.evaluate_experts import evaluate_task
+    from geoaac_gym.envs.registry import episode_seed
+
+    row = evaluate_task(task, episodes, seeds=[episode_seed(seed, i) for i in range(episodes)])
+    return {**row, "successes": row["n_success"]}
+
+
+def run(
+    policy_name: str,
+    tasks: list[str],
+    horizons: list[int],
+    episodes: int,
+    seed: int,
+    out: Path,
+    num_envs: int = 25,
+    experts: bool = True,
+) -> dict[str, Any]:
+    """Evaluate and write ``out`` (JSON) and ``out.jsonl`` (one line per finished cell)."""
+    from geoaac_gym.evaluation import evaluate
+    from geoaac_gym.policies import load
+
+    policy = load(policy_name)
+    log = out.with_name(out.name + ".jsonl")
+    done: dict[tuple[str, str], dict[str, Any]] = {}
+    if log.exists():
+        for line in log.read_text().splitlines():
+            try:
+                row = json.loads(line)
+            except json.JSONDecodeError:  # a line cut by an interruption
+                continue
+            if row.get("episodes") == episodes and row.get("seed") == seed:
+                done[(row["task"], row["method"])] = row
+    methods = [f"fixed-{h}" for h in horizons] + (["expert"] if experts else [])
+    with log.open("a") as handle:
+        for task in tasks:
+            for method in methods:
+                if (task, method) in done:
+                    continue
+                started = time.perf_counter()
+                if method == "expert":
+                    summary = evaluate_expert(task, episodes, seed)
+                else:
+                    summary = evaluate(
+                        policy, task, method, episodes=episodes, seed=seed, num_envs=num_envs
+                    ).summary()
+                row = {
+                    "task": task,
+                    "method": method,
+                    "episodes": episodes,
+                    "seed": seed,
+                    "success_rate": summary["success_rate"],
+                    "successes": summary["successes"],
+                    "mean_length": summary["mean_length"],
+                    "inferences_per_episode": summary.get("inferences_per_episode"),
+                    "seconds": round(time.perf_counter() - started, 1),
+                }
+                done[(task, method)] = row
+                handle.write(json.dumps(row) + "\n")
+                handle.flush()
+                print(
+                    f"{task} {method}: {row['success_rate']:.2f} ({row['seconds']} s)",
+                    file=sys.stderr,
+                )
+    table = {task: {m: done[(task, m)]["success_rate"] for m in methods} for task in tasks}
+    mean = {m: float(np.mean([table[t][m] for t in tasks])) for m in methods}
+    result = {
+        "policy": str(policy_name),
+        "episodes": episodes,
+        "seed": seed,
+        "methods": methods,
+        "success": table,
+        "mean": mean,
+        "cells": list(done.values()),
+    }
+    out.write_text(json.dumps(result, indent=1))
+    return result
+
+
+def markdown_table(result: dict[str, Any]) -> str:
+    """Tasks × methods success table, best fixed horizon per row in bold, mean row last."""
+    methods = result["methods"]
+    lines = ["| task | " + " | ".join(methods) + " |", "|---" * (len(methods) + 1) + "|"]
+    rows = [*result["success"].items(), ("**mean**", result["mean"])]
+    for task, rates in rows:
+        policy_best = max(v for m, v in rates.items() if m != "expert")
+        cells = [
+            f"**{rates[m]:.2f}**"
+            if m != "expert" and rates[m] == policy_best
+            else f"{rates[m]:.2f}"
+            for m in methods
+        ]
+        lines.append(f"| {task.removeprefix('metaworld/')} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    from geoaac_gym.envs.collect import resolve_tasks
+
+    p = argparse.ArgumentParser(
+        prog="python -m geoaac_gym.policies.evaluate_policy", description=__doc__.split("\n\n")[0]
+    )
+    p.add_argument("policy", help="a bundled policy name or a checkpoint directory")
+    p.add_argument("--suite", action="append", default=[])
+    p.add_argument("--task", action="append", default=[])
+    p.add_argument("--horizons", type=int, nargs="+", default=[1, 2, 4, 8, 16])
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--seed", type=int, default=1000)
+    p.add_argument("--num-envs", type=int, default=25)
+    p.add_argument("--no-experts", action="store_true")
+    p.add_argument("--out", type=Path, required=True, help="results JSON (a .jsonl log beside it)")
+    args = p.parse_args(argv)
+    try:
+        tasks = resolve_tasks(args.suite, args.task)
+    except ValueError as exc:
+        p.error(str(exc))
+    result = run(
+        args.policy,
+        tasks,
+        args.horizons,
+        args.episodes,
+        args.seed,
+        args.out,
+        args.num_envs,
+        not args.no_experts,
+    )
+    print(markdown_table(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
