@@ -19,7 +19,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -128,6 +128,7 @@ def evaluate(
     stop_on_success: bool = True,
     max_episode_steps: int | None = None,
     progress: Callable[[EpisodeRecord], None] | None = None,
+    episode_ids: Sequence[int] | None = None,
 ) -> EvaluationResult:
     """Run ``episodes`` seeded episodes of ``task`` with ``policy`` and ``selector``.
 
@@ -147,18 +148,21 @@ def evaluate(
         stop_on_success: end an episode at its first successful step (LeRobot's MetaWorld
             evaluation does the same); success is "any step successful" either way.
         max_episode_steps: the episode limit; default the task's.
-        progress: called with each finished record.
+        progress: called with each finished record, as it finishes.
+        episode_ids: run exactly these episode indices (e.g. the ones a resumed sweep still
+            misses) instead of ``range(episodes)``; ``episodes`` is then ignored.
     """
     from geoaac_gym.envs.registry import episode_seed, task_layout
     from geoaac_gym.make import make
 
-    for value, name, low in (
-        (episodes, "episodes", 1),
-        (num_envs, "num_envs", 1),
-        (seed, "seed", 0),
-    ):
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-            raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+    if episode_ids is None:
+        ids = list(range(_check_int(episodes, "episodes", 1)))
+    else:
+        ids = [_check_int(i, "episode_ids[]", 0) for i in episode_ids]
+        if len(set(ids)) != len(ids) or not ids:
+            raise ValueError(f"episode_ids must be distinct indices, at least one, got {ids!r}")
+    _check_int(num_envs, "num_envs", 1)
+    _check_int(seed, "seed", 0)
     new_selector = _selector_factory(selector, num_envs)
     layout = task_layout(task)
     env_kwargs = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
@@ -172,7 +176,7 @@ def evaluate(
                 **env_kwargs,
             )
         )
-        for _ in range(min(num_envs, episodes))
+        for _ in range(min(num_envs, len(ids)))
     ]
     first = slots[0].env.selector
     num_samples = max(1, int(first.samples_per_decision))
@@ -181,16 +185,13 @@ def evaluate(
     tasks = tuple(getattr(policy, "tasks", ()) or ())
     task_arg = task if tasks else None
 
-    records: list[EpisodeRecord | None] = [None] * episodes
-    next_episode = 0
+    records: dict[int, EpisodeRecord] = {}
+    queue = iter(ids)
 
     def start(slot: _Slot) -> bool:
-        nonlocal next_episode
-        if next_episode >= episodes:
-            slot.episode = -1
+        slot.episode = next(queue, -1)
+        if slot.episode < 0:
             return False
-        slot.episode = next_episode
-        next_episode += 1
         slot.seed = episode_seed(seed, slot.episode)
         slot.rng = policy_rng(slot.seed)
         slot.obs, _ = slot.env.reset(seed=slot.seed)
@@ -241,9 +242,13 @@ def evaluate(
     finally:
         for slot in slots:
             slot.env.close()
-    return EvaluationResult(
-        task=task, selector=first.label, records=[r for r in records if r is not None]
-    )
+    return EvaluationResult(task=task, selector=first.label, records=[records[i] for i in ids])
+
+
+def _check_int(value: Any, name: str, low: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+    return int(value)
 
 
 def _selector_factory(selector: Any, num_envs: int) -> Callable[[], Any]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 from collections.abc import Mapping
 from typing import Any, SupportsFloat
 
@@ -197,9 +198,7 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 f"step() takes a ChunkPrediction or a dict of its fields, got {type(action).__name__}"
             )
         elif self.times is not None and action.times is None and action.velocities is not None:
-            action = ChunkPrediction(
-                action.actions, action.velocities, self.times, action.samples, action.attention
-            )
+            action = dataclasses.replace(action, times=self.times)
         for name in self.selector.required_fields + ("actions",):
             value = getattr(action, name)
             if value is not None and value.shape != self._expected[name]:

@@ -80,3 +80,13 @@ def test_bad_arguments(policy):
 
     with pytest.raises(ValueError, match="one instance per env"):
         evaluate(policy, TASK, Fixed(4), num_envs=2)
+
+
+def test_episode_ids_run_exactly_those_episodes(policy):
+    kwargs = dict(seed=5, max_episode_steps=16, stop_on_success=False)
+    whole = evaluate(policy, TASK, "fixed-4", episodes=4, **kwargs)
+    part = evaluate(policy, TASK, "fixed-4", episode_ids=[3, 1], num_envs=2, **kwargs)
+    assert [r.episode for r in part.records] == [3, 1]
+    assert strip(part.records) == [strip(whole.records)[3], strip(whole.records)[1]]
+    with pytest.raises(ValueError, match="episode_ids must be distinct"):
+        evaluate(policy, TASK, episode_ids=[1, 1])
