@@ -217,7 +217,7 @@ def evaluate(
             for i, slot in enumerate(active):
                 slot.obs, reward, terminated, truncated, info = slot.env.step(batch[i])
                 slot.total += float(reward)
-                slot.length += int(info["executed"])
+                slot.length += int(info["env_steps"])
                 slot.horizons.append(int(info["horizon"]))
                 slot.success = slot.success or bool(info.get("success", False))
                 if terminated or truncated or (stop_on_success and slot.success):

@@ -14,7 +14,10 @@ from gymnasium import spaces
 from geoaac_gym.selectors import HorizonSelector, make_selector
 from geoaac_gym.types import ActionLayout, ChunkPrediction
 
-__all__ = ["ChunkedExecutionWrapper"]
+__all__ = ["DELAY_MODES", "ChunkedExecutionWrapper"]
+
+#: What the robot does while a chunk is being computed (``inference_delay > 0``).
+DELAY_MODES = ("hold", "async")
 
 
 def _positive_int(value: Any, name: str) -> int:
@@ -47,7 +50,36 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     * ``substep_rewards`` — a list of the ``executed`` rewards (the returned reward is their sum);
     * ``success`` — whether any sub-step reported ``success`` or ``is_success``;
     * ``diagnostics`` — the selector's intermediate quantities; ``selector`` — its label;
+    * ``env_steps`` — inner-env steps this call ran (all of them: held, overlap, executed);
     * with ``return_substeps=True``: ``substep_observations`` and ``substep_infos`` (lists).
+
+    **Inference latency** (``inference_delay=d`` control steps; 0, the default, is the
+    behaviour above bit for bit). The observation a step returns is the one the next chunk is
+    computed from; computing it takes d env steps, during which the world goes on:
+
+    * ``delay_mode="hold"`` (stop and think): each step first runs d *hold* actions — zero
+      on every dim except the gripper, which repeats its last command (0 before the first
+      one); zero torque for torque tasks; ``hold_action`` overrides the zero — and then the
+      chunk's first h actions. The hold steps count against the episode limit, their
+      rewards are in the sum (and first in ``substep_rewards``), and they can end the episode.
+      ``info["held"]`` counts them; ``env_steps = held + executed``.
+    * ``delay_mode="async"`` (real-time chunking): while the next chunk is computed the robot
+      keeps executing the current one. A chunk's first d actions belong to time already
+      spent, so execution of chunk j starts at index d; a step runs first the d actions the
+      previous chunk queued (``info["overlap"]``; hold actions before the first chunk of an
+      episode), then actions d..h-1 of the new chunk, and queues actions h..h+d-1 of it for
+      the next step. The horizon is clamped to ``d + 1 <= h <= H - d`` so that at least one
+      new action runs and the chunk has the d actions the next inference needs; the
+      selector's own choice is ``info["requested_horizon"]`` and ``info["clamped"]`` says if it
+      was changed. Here ``executed = env_steps = overlap + (h - d)``: every env step a
+      decision accounts for, and over an episode the horizons sum to the env steps (minus a
+      cut at the end). Needs ``H >= 2d + 1``.
+
+    Timeline with d = 2, H = 8 (``a_j[i]`` is action i of chunk j, ``|`` an observation)::
+
+        hold : |  hold hold a0[0] a0[1] a0[2] | hold hold a1[0] a1[1] ...
+        async:  | hold hold a0[2] a0[3] | a0[4] a0[5] a1[2] a1[3] a1[4] | a1[5] a1[6] ...
+                  (h0 = 4: a0[4:6] run while chunk 1 is computed)      (h1 = 5)
 
     Example:
         >>> import gymnasium as gym, numpy as np
@@ -76,9 +108,14 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         times: (T,) flow times of the trace, ascending or descending; ``None`` = ``t / T``.
         return_substeps: also return every sub-step's observation and info.
         selector_kwargs: passed to :func:`make_selector` when ``selector`` is a name.
+        inference_delay: d, control steps one inference takes (see above); 0: none.
+        delay_mode: ``"hold"`` or ``"async"``, what the robot does during those steps.
+        hold_action: (D,) the hold action's values on the non-gripper dims (default zeros,
+            clipped to the action space).
 
     Change logs:
         * v0.1.0 - Initially added.
+        * v0.2.0 - ``inference_delay``, ``delay_mode``, ``hold_action``; ``info["env_steps"]``.
     """
 
     def __init__(
@@ -92,6 +129,9 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         times: Any = None,
         return_substeps: bool = False,
         selector_kwargs: dict[str, Any] | None = None,
+        inference_delay: int = 0,
+        delay_mode: str = "hold",
+        hold_action: Any = None,
     ) -> None:
         gym.utils.RecordConstructorArgs.__init__(
             self,
@@ -103,6 +143,9 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             times=times,
             return_substeps=return_substeps,
             selector_kwargs=selector_kwargs,
+            inference_delay=inference_delay,
+            delay_mode=delay_mode,
+            hold_action=hold_action,
         )
         gym.Wrapper.__init__(self, env)
         inner = env.action_space
@@ -157,6 +200,32 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             "attention": (horizon, horizon),
         }
         self._low, self._high, self._dtype = inner.low, inner.high, inner.dtype
+        if (
+            isinstance(inference_delay, bool)
+            or not isinstance(inference_delay, (int, np.integer))
+            or inference_delay < 0
+        ):
+            raise ValueError(f"inference_delay must be an integer >= 0, got {inference_delay!r}")
+        if delay_mode not in DELAY_MODES:
+            raise ValueError(f"delay_mode must be one of {list(DELAY_MODES)}, got {delay_mode!r}")
+        self.inference_delay = int(inference_delay)
+        self.delay_mode = delay_mode
+        if delay_mode == "async" and 2 * self.inference_delay + 1 > horizon:
+            raise ValueError(
+                f"delay_mode='async' with inference_delay={inference_delay} needs chunk_size >= "
+                f"2 * inference_delay + 1 = {2 * self.inference_delay + 1}, got {horizon}"
+            )
+        if hold_action is None:
+            hold = np.zeros(dim)
+        else:
+            hold = np.asarray(hold_action, dtype=np.float64)
+            if hold.shape != (dim,) or not np.isfinite(hold).all():
+                raise ValueError(
+                    f"hold_action must be a finite array of shape ({dim},), got {np.shape(hold_action)}"
+                )
+        self._hold = np.minimum(np.maximum(hold, self._low), self._high).astype(self._dtype)
+        self._last_action: np.ndarray | None = None
+        self._pending: np.ndarray | None = None  # async: the actions queued for the next step
         self._episode_over = False
         #: Entry points that build this wrapper themselves (set by ``make_chunked_env``).
         self._root_entry_points: tuple[Any, ...] = ()
@@ -182,7 +251,17 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         """Resets the inner env and the selector's per-episode state."""
         self.selector.reset()
         self._episode_over = False
+        self._last_action = None
+        self._pending = None
         return self.env.reset(seed=seed, options=options)
+
+    def hold_action(self) -> np.ndarray:
+        """The action that holds still: ``hold_action`` (zeros) with the gripper's last command."""
+        hold = self._hold.copy()
+        gripper = self.layout.gripper
+        if gripper is not None and self._last_action is not None:
+            hold[gripper] = self._last_action[gripper]
+        return hold
 
     def _prediction(self, action: ChunkPrediction | Mapping[str, Any]) -> ChunkPrediction:
         if isinstance(action, Mapping):
@@ -220,9 +299,24 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         pred = self._prediction(action)
         decision = self.selector.select(pred, self.layout)
         chunk = pred.actions if decision.actions is None else decision.actions
+        delay = self.inference_delay
+        horizon = decision.horizon
+        lead: np.ndarray | None = None  # what runs before the new chunk's own actions
+        start = 0
+        if delay and self.delay_mode == "hold":
+            lead = np.tile(self.hold_action(), (delay, 1))
+        elif delay:  # async
+            lead = self._pending
+            if lead is None:  # the first chunk of an episode: nothing to execute meanwhile
+                lead = np.tile(self.hold_action(), (delay, 1))
+            horizon = min(max(horizon, delay + 1), self.chunk_size - delay)
+            start = delay
         # Clip with two ufuncs (np.clip's Python layer costs more than both on 16 x D values).
-        chunk = np.minimum(np.maximum(chunk[: decision.horizon], self._low), self._high)
-        chunk = chunk.astype(self._dtype, copy=False)
+        own = np.minimum(np.maximum(chunk[start:horizon], self._low), self._high)
+        own = own.astype(self._dtype, copy=False)
+        if delay and self.delay_mode == "async":
+            queued = np.minimum(np.maximum(chunk[horizon : horizon + delay], self._low), self._high)
+            self._pending = queued.astype(self._dtype, copy=False)
 
         rewards: list[float] = []
         success = False
@@ -232,27 +326,51 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         infos: list[dict[str, Any]] = []
         obs, info = None, {}
         step = self.env.step
-        for sub_action in chunk:
-            obs, reward, terminated, truncated, info = step(sub_action)
-            rewards.append(float(reward))
-            if not success and (info.get("success") or info.get("is_success")):
-                success = True
-            if keep:
-                observations.append(obs)
-                infos.append(info)
+        lead_run = 0
+        for phase in (lead, own):
+            if phase is None:
+                continue
+            for sub_action in phase:
+                obs, reward, terminated, truncated, info = step(sub_action)
+                rewards.append(float(reward))
+                if not success and (info.get("success") or info.get("is_success")):
+                    success = True
+                if keep:
+                    observations.append(obs)
+                    infos.append(info)
+                if terminated or truncated:
+                    break
+            if phase is lead:
+                lead_run = len(rewards)
             if terminated or truncated:
                 break
         self._episode_over = bool(terminated or truncated)
+        if len(rewards) > lead_run:
+            self._last_action = own[len(rewards) - lead_run - 1]
+        elif lead_run and lead is not None:
+            self._last_action = lead[lead_run - 1]
 
         info = dict(info)
         info.update(
-            horizon=decision.horizon,
-            executed=len(rewards),
+            horizon=horizon,
+            executed=len(rewards)
+            if self.delay_mode == "async" and delay
+            else len(rewards) - lead_run,
             substep_rewards=rewards,
             success=success,
             diagnostics=decision.diagnostics,
             selector=self.selector.label,
+            env_steps=len(rewards),
         )
+        if delay:
+            if self.delay_mode == "hold":
+                info["held"] = lead_run
+            else:
+                info.update(
+                    overlap=lead_run,
+                    requested_horizon=decision.horizon,
+                    clamped=horizon != decision.horizon,
+                )
         if self.return_substeps:
             info["substep_observations"] = observations
             info["substep_infos"] = infos
