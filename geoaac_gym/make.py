@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import math
+import re
 from typing import Any
 
 import gymnasium as gym
 
 from geoaac_gym.wrappers import ChunkedExecutionWrapper
 
-__all__ = ["CHUNKED_ENV_ID", "make", "make_chunked_env"]
+__all__ = ["CHUNKED_ENV_ID", "latency_steps", "make", "make_chunked_env", "split_latency"]
 
 #: The Gymnasium id of a chunked env: ``gym.make(CHUNKED_ENV_ID, env_id="Reacher-v5", ...)``.
 CHUNKED_ENV_ID = "geoaac_gym/Chunked-v0"
@@ -21,7 +23,48 @@ _WRAPPER_ARGS = (
     "times",
     "return_substeps",
     "selector_kwargs",
+    "inference_delay",
+    "delay_mode",
+    "hold_action",
 )
+
+#: A latency suffix of a task name: ``@delay-4`` (hold) or ``@async-4`` (real-time chunking).
+_LATENCY = re.compile(r"^(delay|async)-(\d+)$")
+
+
+def latency_steps(latency_ms: float, control_dt: float) -> int:
+    """Control steps an inference of ``latency_ms`` milliseconds spans: ``ceil(latency / dt)``.
+
+    >>> latency_steps(50.0, 0.0125)  # 50 ms at MetaWorld's 80 Hz
+    4
+    >>> latency_steps(0.0, 0.0125), latency_steps(12.6, 0.0125)
+    (0, 2)
+    """
+    if not (latency_ms >= 0 and math.isfinite(latency_ms)):
+        raise ValueError(f"latency_ms must be a finite number >= 0, got {latency_ms!r}")
+    if not (control_dt > 0 and math.isfinite(control_dt)):
+        raise ValueError(f"control_dt must be a positive number of seconds, got {control_dt!r}")
+    # The small tolerance keeps exact multiples (50 ms / 12.5 ms) from rounding up.
+    return max(0, math.ceil(latency_ms / 1000.0 / control_dt - 1e-9))
+
+
+def split_latency(specs: tuple[str, ...]) -> tuple[tuple[str, ...], dict[str, Any]]:
+    """Separate ``delay-<d>`` / ``async-<d>`` from the env perturbations of a task name.
+
+    >>> split_latency(("shift-0.2", "async-4"))
+    (('shift-0.2',), {'inference_delay': 4, 'delay_mode': 'async'})
+    """
+    rest, latency = [], {}
+    for spec in specs:
+        match = _LATENCY.match(spec)
+        if match is None:
+            rest.append(spec)
+            continue
+        if latency:
+            raise ValueError(f"a task name takes one latency suffix, got two: {specs!r}")
+        mode = "hold" if match.group(1) == "delay" else "async"
+        latency = {"inference_delay": int(match.group(2)), "delay_mode": mode}
+    return tuple(rest), latency
 
 
 def make(env_id: str, selector: Any = "geoaac", **kwargs: Any) -> ChunkedExecutionWrapper:
@@ -32,36 +75,69 @@ def make(env_id: str, selector: Any = "geoaac", **kwargs: Any) -> ChunkedExecuti
     ``selector_kwargs``) go to the wrapper; the rest go to ``gym.make(env_id, ...)``.
 
     ``env_id`` is any Gymnasium id or a task of :mod:`geoaac_gym.envs` (``"metaworld/push-v3"``,
-    ``"robotics/FetchPush-v4@shift-0.2"``, ...); a task brings its own action layout.
+    ``"robotics/FetchPush-v4@shift-0.2"``, ...); a task brings its own action layout. A task
+    name may end in a latency suffix: ``@delay-<d>`` (``inference_delay=d``, ``delay_mode=
+    "hold"``) or ``@async-<d>`` (``delay_mode="async"``). ``latency_ms=...`` sets the delay
+    from a measured inference time instead: ``d = ceil(latency_ms / (1000 · env.dt))``.
 
-    >>> import geoaac_gym
-    >>> env = geoaac_gym.make("Reacher-v5", selector="fixed-8", chunk_size=16, max_episode_steps=40)
+    >>> from geoaac_gym import make  # doctest: +SKIP
+    >>> env = make("Reacher-v5", selector="fixed-8", chunk_size=16, max_episode_steps=40)
     >>> env.chunk_size, env.selector.label, env.spec.max_episode_steps
     (16, 'fixed-8', 40)
-    >>> geoaac_gym.make("mujoco/Pusher-v5", selector="geoaac").layout.translation
+    >>> make("mujoco/Pusher-v5", selector="geoaac").layout.translation
     (0, 1, 2, 3, 4, 5, 6)
+    >>> env = make("metaworld/reach-v3@delay-4", selector="fixed-8")
+    >>> env.inference_delay, env.delay_mode
+    (4, 'hold')
+    >>> make("metaworld/reach-v3", latency_ms=50.0).inference_delay
+    4
     """
     wrapper_kwargs = {k: kwargs.pop(k) for k in _WRAPPER_ARGS if k in kwargs}
-    inner, layout = _inner_env(env_id, kwargs)
-    wrapper_kwargs.setdefault("layout", layout)
-    return ChunkedExecutionWrapper(inner, selector, **wrapper_kwargs)
+    latency_ms = kwargs.pop("latency_ms", None)
+    inner, layout, latency = _inner_env(env_id, kwargs)
+    if latency_ms is not None:
+        if "inference_delay" in wrapper_kwargs or latency:
+            raise ValueError(
+                "give latency_ms or inference_delay (or an @delay/@async suffix), not both"
+            )
+        dt = getattr(inner.unwrapped, "dt", None)
+        if dt is None:
+            raise ValueError(
+                f"{env_id} has no control period env.unwrapped.dt; pass inference_delay"
+            )
+        latency = {"inference_delay": latency_steps(float(latency_ms), float(dt))}
+    return ChunkedExecutionWrapper(
+        inner, selector, **_with_latency(wrapper_kwargs, layout, latency)
+    )
 
 
-def _inner_env(env_id: str, env_kwargs: dict[str, Any]) -> tuple[gym.Env, Any]:
-    """``gym.make`` of a Gymnasium id or of a registry task (with its layout, else ``None``)."""
+def _with_latency(
+    wrapper_kwargs: dict[str, Any], layout: Any, latency: dict[str, Any]
+) -> dict[str, Any]:
+    for key, value in latency.items():
+        if key in wrapper_kwargs and wrapper_kwargs[key] != value:
+            raise ValueError(
+                f"{key}={wrapper_kwargs[key]!r} contradicts the task name's latency suffix ({key}={value!r})"
+            )
+    return {"layout": layout, **latency, **wrapper_kwargs}
+
+
+def _inner_env(env_id: str, env_kwargs: dict[str, Any]) -> tuple[gym.Env, Any, dict[str, Any]]:
+    """``gym.make`` of a Gymnasium id or of a registry task: (env, layout or None, latency)."""
     from geoaac_gym.envs import registry
 
-    base, perturbations = registry.split_name(env_id)
+    base, suffixes = registry.split_name(env_id)
+    perturbations, latency = split_latency(suffixes)
     if base not in registry.TASKS:
-        if perturbations:
-            registry.task_spec(env_id)  # raises: '@' perturbations need a registry task
-        return gym.make(env_id, **env_kwargs), None
+        if suffixes:
+            registry.task_spec(env_id)  # raises: '@' suffixes need a registry task
+        return gym.make(env_id, **env_kwargs), None, latency
     if perturbations:  # the name's perturbations first, then any passed explicitly
         env_kwargs = {
             **env_kwargs,
             "perturbations": perturbations + tuple(env_kwargs.get("perturbations", ())),
         }
-    return gym.make(base, **env_kwargs), registry.task_layout(base)
+    return gym.make(base, **env_kwargs), registry.task_layout(base), latency
 
 
 def make_chunked_env(
@@ -77,9 +153,8 @@ def make_chunked_env(
             f"unknown argument(s) {sorted(unknown)} for {CHUNKED_ENV_ID}; wrapper arguments are "
             f"{list(_WRAPPER_ARGS)} and inner-env arguments go in env_kwargs"
         )
-    inner, layout = _inner_env(env_id, dict(env_kwargs or {}))
-    wrapper_kwargs.setdefault("layout", layout)
-    env = ChunkedExecutionWrapper(inner, selector, **wrapper_kwargs)
+    inner, layout, latency = _inner_env(env_id, dict(env_kwargs or {}))
+    env = ChunkedExecutionWrapper(inner, selector, **_with_latency(wrapper_kwargs, layout, latency))
     # gym.make(CHUNKED_ENV_ID) stores its spec on env.unwrapped (the inner env); the wrapper
     # reports that spec as its own, so that gym.make(env.spec) rebuilds this env exactly
     # instead of re-applying the inner env's TimeLimit / checker wrappers around it.

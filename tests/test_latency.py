@@ -165,3 +165,23 @@ def test_step_accounting_and_the_limit_hold(mode, delay, horizons, limit):
             break
         # Without an end, a step runs exactly its horizon (async) or delay + horizon (hold).
         assert steps == (info["horizon"] if mode == "async" and delay else h + delay)
+
+
+def test_latency_suffixes_and_latency_ms_reach_the_wrapper():
+    import geoaac_gym
+    from geoaac_gym.make import latency_steps, split_latency
+
+    env = geoaac_gym.make("metaworld/reach-v3@shift-0.2@async-3", selector="fixed-8")
+    assert (env.inference_delay, env.delay_mode) == (3, "async")
+    assert env.unwrapped.dt == pytest.approx(0.0125)  # MetaWorld: 80 Hz control
+    assert geoaac_gym.make("metaworld/reach-v3", latency_ms=37.5).inference_delay == 3
+    assert geoaac_gym.make("metaworld/reach-v3", latency_ms=37.6).inference_delay == 4
+    assert latency_steps(0.0, 0.01) == 0
+    with pytest.raises(ValueError, match="contradicts the task name's latency suffix"):
+        geoaac_gym.make("metaworld/reach-v3@delay-2", inference_delay=3)
+    with pytest.raises(ValueError, match="not both"):
+        geoaac_gym.make("metaworld/reach-v3@delay-2", latency_ms=10.0)
+    with pytest.raises(ValueError, match="one latency suffix, got two"):
+        split_latency(("delay-1", "async-2"))
+    with pytest.raises(ValueError, match="latency_ms must be a finite number >= 0"):
+        latency_steps(-1.0, 0.01)
