@@ -1,4 +1,4 @@
-"""The ``geoaac-gym`` command line: one subcommand per job (``collect``, ``train``).
+"""The ``geoaac-gym`` command line: one subcommand per job (``collect``, ``train``, ``report``, ...).
 
 Each subcommand lives in its own module, which defines ``add_<name>_parser(subparsers)``:
 that function adds the subcommand's parser to ``subparsers`` (an ``argparse`` sub-parsers
@@ -34,6 +34,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": (
         "geoaac_gym.policies.train",
         "train the reference flow-matching policy on collected demonstrations",
+    ),
+    "report": (
+        "geoaac_gym.report",
+        "tables (paper Table III style), paired McNemar tests and plots of a results directory",
     ),
 }
 

@@ -1,0 +1,876 @@
+"""Tables, paired tests and plots of an evaluation run: ``geoaac-gym report RUN_DIR``.
+
+A run directory holds ``episodes.jsonl`` — one JSON object per finished episode, with
+``task``, ``method`` (the selector label), ``episode``, ``seed``, ``success``,
+``episode_return``, ``length``, ``inferences``, ``horizons`` and ``seconds`` — and optionally
+``run.json`` (free metadata: command, versions, commit). Episodes are *paired*: episode ``i``
+of every method of a task starts from the same reset seed, so methods are compared episode by
+episode with McNemar's exact test rather than as two independent proportions.
+
+``geoaac-gym report RUN_DIR`` writes into ``RUN_DIR/report/``:
+
+* ``report.md`` — the tasks × methods success table (the paper's Table III; best per row in
+  bold), the paired comparisons of the reference (default ``geoaac``) against every other
+  method, the per-method cost table and the plots;
+* ``table.csv`` (success rates), ``comparisons.csv`` (paired counts and p-values);
+* ``success.png``, ``cost_benefit.png``, ``horizon_over_time.png``,
+  ``horizon_distribution.png``.
+
+Matplotlib is imported only when plotting, so ``import geoaac_gym.report`` stays cheap.
+
+>>> mcnemar_exact(1, 9)
+0.021484375
+>>> method_order(["geoaac", "fixed-16", "sa", "fixed-4", "ms"])
+['fixed-4', 'fixed-16', 'ms', 'sa', 'geoaac']
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import re
+import statistics
+import warnings
+from collections.abc import Iterable, Sequence
+from fractions import Fraction
+from pathlib import Path
+from typing import Any
+
+from geoaac_gym.evaluation import wilson_interval
+
+__all__ = [
+    "POOLED",
+    "add_report_parser",
+    "format_table",
+    "horizon_histogram",
+    "load_episodes",
+    "mcnemar_exact",
+    "method_order",
+    "method_summaries",
+    "paired_comparisons",
+    "success_table",
+    "write_report",
+]
+
+#: The ``task`` of the comparison rows pooled over all tasks (task ids contain a ``/``).
+POOLED = "pooled"
+
+EPISODES_FILE = "episodes.jsonl"
+RUN_FILE = "run.json"
+_REQUIRED = ("task", "method", "episode", "success")
+_FIXED = re.compile(r"fixed-(\d+)")
+#: Adaptive selectors in the order the paper lists them; others follow alphabetically.
+_NAMED_ORDER = ("ms", "sa", "geoaac")
+
+
+# ----------------------------------------------------------------------------- loading
+
+
+def load_episodes(run_dir_or_file: str | Path) -> list[dict[str, Any]]:
+    """The episode records of a run: ``RUN_DIR/episodes.jsonl`` or a ``.jsonl`` file itself.
+
+    A resumed run may write an episode twice: records are deduplicated on
+    ``(task, method, episode)``, the last one kept (in the place of the first). A line that
+    is not valid JSON — the truncated last line of a killed process, or the fragment a resumed
+    run appended to — is skipped with a warning. Unknown keys are kept.
+
+    Raises:
+        FileNotFoundError: no such directory or file.
+        ValueError: a record lacks a required key, or the file holds no episode.
+    """
+    path = Path(run_dir_or_file)
+    if path.is_dir():
+        path = path / EPISODES_FILE
+    if not path.is_file():
+        raise FileNotFoundError(f"no episodes file: {path}")
+    records: dict[tuple[str, str, int], dict[str, Any]] = {}
+    skipped: list[int] = []
+    with path.open(encoding="utf-8") as fh:
+        for lineno, line in enumerate(fh, start=1):
+            if not line.strip():
+                continue
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError:
+                skipped.append(lineno)
+                continue
+            if not isinstance(record, dict):
+                skipped.append(lineno)
+                continue
+            record = _normalise(record, path, lineno)
+            records[(record["task"], record["method"], record["episode"])] = record
+    if skipped:
+        warnings.warn(
+            f"{path}: skipped {len(skipped)} unreadable line(s) (truncated or interleaved "
+            f"writes): line(s) {', '.join(map(str, skipped[:10]))}"
+            + (" ..." if len(skipped) > 10 else ""),
+            stacklevel=2,
+        )
+    if not records:
+        raise ValueError(f"{path}: no episode records found")
+    return list(records.values())
+
+
+def _normalise(record: dict[str, Any], path: Path, lineno: int) -> dict[str, Any]:
+    """Check the keys the report needs and coerce their types (JSON ints may be floats)."""
+    missing = [key for key in _REQUIRED if key not in record]
+    if missing:
+        raise ValueError(f"{path}:{lineno}: episode record lacks {', '.join(missing)}")
+    out = dict(record)
+    out["task"] = str(record["task"])
+    out["method"] = str(record["method"])
+    out["episode"] = int(record["episode"])
+    out["success"] = bool(record["success"])
+    out["horizons"] = [int(h) for h in record.get("horizons") or []]
+    out["inferences"] = int(record.get("inferences", len(out["horizons"])))
+    if "length" in record:
+        out["length"] = int(record["length"])
+    return out
+
+
+# ----------------------------------------------------------------------------- ordering
+
+
+def method_order(methods: Iterable[str]) -> list[str]:
+    """Methods in report order: ``fixed-h`` by ``h``, then ms, sa, geoaac, then the rest A–Z.
+
+    >>> method_order(["zeta", "geoaac-uncorrected", "fixed-8", "geoaac", "fixed-2"])
+    ['fixed-2', 'fixed-8', 'geoaac', 'geoaac-uncorrected', 'zeta']
+    """
+
+    def key(method: str) -> tuple[int, int, str]:
+        fixed = _FIXED.fullmatch(method)
+        if fixed:
+            return (0, int(fixed.group(1)), method)
+        if method in _NAMED_ORDER:
+            return (1, _NAMED_ORDER.index(method), method)
+        return (2, 0, method)
+
+    return sorted(set(methods), key=key)
+
+
+def _tasks(episodes: Sequence[dict[str, Any]]) -> list[str]:
+    """Tasks in order of first appearance (the order the run evaluated them)."""
+    return list(dict.fromkeys(e["task"] for e in episodes))
+
+
+def _is_fixed(method: str) -> bool:
+    return _FIXED.fullmatch(method) is not None
+
+
+# ----------------------------------------------------------------------------- success
+
+
+def _cell(successes: int, n: int) -> dict[str, Any]:
+    return {
+        "successes": successes,
+        "n": n,
+        "rate": successes / n if n else float("nan"),
+        "ci95": wilson_interval(successes, n),
+    }
+
+
+def success_table(episodes: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Success of every method on every task, with Wilson 95 % intervals.
+
+    Returns ``{"tasks": [...], "methods": [...], "cells": {task: {method: cell}},
+    "overall": {method: cell}}``; a cell is ``{"successes", "n", "rate", "ci95"}`` (a task a
+    method did not run has no cell). An overall cell pools the successes and episodes of all
+    tasks and adds ``"mean_rate"``, the mean of the per-task rates (the paper's average, which
+    weighs tasks equally) and ``"tasks"``, how many tasks it averages.
+
+    >>> t = success_table([{"task": "a", "method": "m", "success": s} for s in (1, 1, 0, 1)])
+    >>> t["cells"]["a"]["m"]["rate"], t["overall"]["m"]["mean_rate"]
+    (0.75, 0.75)
+    """
+    tasks = _tasks(episodes)
+    methods = method_order(e["method"] for e in episodes)
+    counts: dict[tuple[str, str], list[int]] = {}
+    for e in episodes:
+        c = counts.setdefault((e["task"], e["method"]), [0, 0])
+        c[0] += bool(e["success"])
+        c[1] += 1
+    cells = {
+        task: {m: _cell(*counts[(task, m)]) for m in methods if (task, m) in counts}
+        for task in tasks
+    }
+    overall = {}
+    for m in methods:
+        rates = [row[m]["rate"] for row in cells.values() if m in row]
+        pooled = _cell(
+            sum(row[m]["successes"] for row in cells.values() if m in row),
+            sum(row[m]["n"] for row in cells.values() if m in row),
+        )
+        overall[m] = {**pooled, "mean_rate": sum(rates) / len(rates), "tasks": len(rates)}
+    return {"tasks": tasks, "methods": methods, "cells": cells, "overall": overall}
+
+
+def _best(values: dict[str, float]) -> set[str]:
+    """The keys of the highest value, ties (up to rounding) included."""
+    finite = {k: v for k, v in values.items() if not math.isnan(v)}
+    if not finite:
+        return set()
+    top = max(finite.values())
+    return {k for k, v in finite.items() if math.isclose(v, top, rel_tol=1e-12, abs_tol=1e-15)}
+
+
+def format_table(table: dict[str, Any]) -> str:
+    """A :func:`success_table` as fixed-width text for a terminal (rates in %).
+
+    >>> print(format_table(success_table([{"task": "a", "method": "m", "success": True}])))
+    task     m
+    a        100.0 (1/1)
+    overall  100.0 (1/1)
+    """
+    methods = table["methods"]
+    rows = [["task", *methods]]
+    for task in table["tasks"]:
+        row = table["cells"][task]
+        rows.append([task, *(_pct_count(row[m]) if m in row else "-" for m in methods)])
+    rows.append(["overall", *(_pct_count(table["overall"][m], "mean_rate") for m in methods)])
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    return "\n".join(
+        "  ".join(cell.ljust(w) for cell, w in zip(r, widths, strict=True)).rstrip() for r in rows
+    )
+
+
+def _pct(rate: float) -> str:
+    return f"{100 * rate:.1f}"
+
+
+def _pct_count(cell: dict[str, Any], key: str = "rate") -> str:
+    return f"{_pct(cell[key])} ({cell['successes']}/{cell['n']})"
+
+
+# ----------------------------------------------------------------------------- paired tests
+
+
+def mcnemar_exact(b: int, c: int) -> float:
+    """The exact two-sided McNemar p-value of ``b`` and ``c`` discordant pairs.
+
+    Under the null each discordant pair goes either way with probability 1/2, so
+    ``p = min(1, 2 P[X <= min(b, c)])`` with ``X ~ Bin(b + c, 1/2)``; ``p = 1`` without
+    discordant pairs. Computed with exact integers, so small p-values are not rounded away.
+
+    >>> mcnemar_exact(0, 5), mcnemar_exact(3, 3), mcnemar_exact(0, 0)
+    (0.0625, 1.0, 1.0)
+    """
+    for name, value in (("b", b), ("c", c)):
+        if isinstance(value, bool) or int(value) != value or value < 0:
+            raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
+    b, c = int(b), int(c)
+    n = b + c
+    if n == 0:
+        return 1.0
+    tail = sum(math.comb(n, k) for k in range(min(b, c) + 1))
+    return float(min(Fraction(1), Fraction(2 * tail, 2**n)))
+
+
+def _pair_row(
+    reference: str, method: str, task: str, pairs: list[tuple[bool, bool]]
+) -> dict[str, Any]:
+    wins = sum(r and not o for r, o in pairs)
+    losses = sum(o and not r for r, o in pairs)
+    n = len(pairs)
+    return {
+        "reference": reference,
+        "method": method,
+        "task": task,
+        "pairs": n,
+        "wins": wins,
+        "losses": losses,
+        "both_success": sum(r and o for r, o in pairs),
+        "both_fail": sum(not r and not o for r, o in pairs),
+        "reference_rate": sum(r for r, _ in pairs) / n if n else float("nan"),
+        "method_rate": sum(o for _, o in pairs) / n if n else float("nan"),
+        "p_value": mcnemar_exact(wins, losses),
+    }
+
+
+def paired_comparisons(
+    episodes: Sequence[dict[str, Any]], reference: str = "geoaac"
+) -> list[dict[str, Any]]:
+    """McNemar comparisons of ``reference`` against every other method, per task and pooled.
+
+    Episodes are paired on ``(task, episode)``; only episodes both methods ran count. Each
+    row: ``reference, method, task`` (:data:`POOLED` for the row over all tasks), ``pairs``,
+    ``wins`` (reference succeeded, the other failed), ``losses``, ``both_success``,
+    ``both_fail``, ``reference_rate`` and ``method_rate`` (over the pairs) and ``p_value``
+    (:func:`mcnemar_exact`; the pooled test pools the discordant pairs of all tasks). Rows
+    come method by method (report order), the tasks in run order, then the pooled row; a
+    task without pairs has no row. Paired episodes whose reset seeds differ are not paired
+    at all (different initial states): a warning names how many.
+
+    Raises:
+        ValueError: ``reference`` is not a method of ``episodes``.
+    """
+    methods = method_order(e["method"] for e in episodes)
+    if reference not in methods:
+        raise ValueError(
+            f"reference method {reference!r} is not in the run; methods present: "
+            f"{', '.join(methods)}"
+        )
+    by_key = {(e["task"], e["method"], e["episode"]): e for e in episodes}
+    tasks = _tasks(episodes)
+    rows = []
+    mismatched = 0
+    for method in methods:
+        if method == reference:
+            continue
+        pooled: list[tuple[bool, bool]] = []
+        for task in tasks:
+            pairs = []
+            for (t, m, i), ref in by_key.items():
+                other = by_key.get((task, method, i))
+                if t != task or m != reference or other is None:
+                    continue
+                if _seed_mismatch(ref, other):
+                    mismatched += 1
+                    continue
+                pairs.append((ref["success"], other["success"]))
+            if pairs:
+                rows.append(_pair_row(reference, method, task, pairs))
+                pooled.extend(pairs)
+        rows.append(_pair_row(reference, method, POOLED, pooled))
+    if mismatched:
+        warnings.warn(
+            f"{mismatched} episode pair(s) have different reset seeds for the same (task, "
+            "episode) and were left out: were the methods run with different --seed?",
+            stacklevel=2,
+        )
+    return rows
+
+
+def _seed_mismatch(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    return a.get("seed") is not None and b.get("seed") is not None and a["seed"] != b["seed"]
+
+
+# ----------------------------------------------------------------------------- cost
+
+
+def horizon_histogram(horizons: Iterable[int], max_horizon: int) -> list[int]:
+    """Counts of the horizons ``1..max_horizon`` (index ``h - 1``).
+
+    >>> horizon_histogram([1, 3, 3, 4], 4)
+    [1, 0, 2, 1]
+    """
+    counts = [0] * max_horizon
+    for h in horizons:
+        if not 1 <= h <= max_horizon:
+            raise ValueError(f"horizon {h} outside [1, {max_horizon}]")
+        counts[h - 1] += 1
+    return counts
+
+
+def _max_horizon(episodes: Sequence[dict[str, Any]]) -> int:
+    return max((h for e in episodes for h in e["horizons"]), default=1)
+
+
+def method_summaries(
+    episodes: Sequence[dict[str, Any]], max_horizon: int | None = None
+) -> dict[str, dict[str, Any]]:
+    """Per method, pooled over tasks: success and what it cost.
+
+    Each value: ``episodes``, ``successes``, ``rate``, ``ci95``, ``mean_inferences`` (policy
+    calls per episode), ``mean_length`` (env steps per episode; NaN if not recorded),
+    ``decisions``, ``mean_horizon`` and ``median_horizon`` (over all decisions), ``adaptive``
+    (whether its horizons vary) and ``horizon_histogram`` (counts of ``1..max_horizon``;
+    default the largest horizon in ``episodes``, so all methods share one axis).
+    """
+    max_horizon = _max_horizon(episodes) if max_horizon is None else max_horizon
+    out = {}
+    for method in method_order(e["method"] for e in episodes):
+        mine = [e for e in episodes if e["method"] == method]
+        horizons = [h for e in mine for h in e["horizons"]]
+        lengths = [e["length"] for e in mine if "length" in e]
+        successes = sum(e["success"] for e in mine)
+        out[method] = {
+            **_cell(successes, len(mine)),
+            "episodes": len(mine),
+            "mean_inferences": statistics.fmean(e["inferences"] for e in mine),
+            "mean_length": statistics.fmean(lengths) if lengths else float("nan"),
+            "decisions": len(horizons),
+            "mean_horizon": statistics.fmean(horizons) if horizons else float("nan"),
+            "median_horizon": float(statistics.median(horizons)) if horizons else float("nan"),
+            "adaptive": len(set(horizons)) > 1,
+            "horizon_histogram": horizon_histogram(horizons, max_horizon),
+        }
+    return out
+
+
+# ----------------------------------------------------------------------------- markdown / csv
+
+
+def _markdown_table(header: Sequence[str], rows: Iterable[Sequence[str]]) -> list[str]:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
+    return lines
+
+
+def _md_success_rows(table: dict[str, Any]) -> list[list[str]]:
+    """Table III rows: rate in % (bold where best in the row) and (successes/n)."""
+    methods = table["methods"]
+    rows = []
+    for task in table["tasks"]:
+        row = table["cells"][task]
+        best = _best({m: cell["rate"] for m, cell in row.items()})
+        rows.append([f"`{task}`", *(_md_cell(row.get(m), "rate", m in best) for m in methods)])
+    overall = table["overall"]
+    # a mean over fewer tasks is another average: it is marked and never the best
+    complete = {m: c["mean_rate"] for m, c in overall.items() if c["tasks"] == len(table["tasks"])}
+    best = _best(complete)
+    rows.append(
+        [
+            "**overall**",
+            *(
+                _md_cell(overall[m], "mean_rate", m in best) + ("" if m in complete else " †")
+                for m in methods
+            ),
+        ]
+    )
+    return rows
+
+
+def _md_cell(cell: dict[str, Any] | None, key: str, bold: bool) -> str:
+    if cell is None:
+        return "–"
+    rate = _pct(cell[key])
+    return f"{f'**{rate}**' if bold else rate} ({cell['successes']}/{cell['n']})"
+
+
+def _fmt_p(p: float) -> str:
+    return f"{p:.3g}" if p >= 1e-3 else f"{p:.2e}"
+
+
+def _run_header(run_dir: Path) -> list[str]:
+    """``run.json`` as a bullet list (nested values as inline JSON)."""
+    path = run_dir / RUN_FILE
+    if not path.is_file():
+        return []
+    try:
+        meta = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as exc:
+        return [f"- `{RUN_FILE}`: unreadable ({exc})"]
+    if not isinstance(meta, dict):
+        return [f"- `{RUN_FILE}`: `{json.dumps(meta)}`"]
+    lines = []
+    for key, value in meta.items():
+        if isinstance(value, list) and all(isinstance(v, str) for v in value):
+            value = " ".join(value)  # a command line
+        text = value if isinstance(value, str) else json.dumps(value, sort_keys=True)
+        lines.append(f"- **{key}**: `{text}`")
+    return lines
+
+
+def _markdown(
+    source: Path,
+    run_dir: Path,
+    episodes: Sequence[dict[str, Any]],
+    table: dict[str, Any],
+    comparisons: list[dict[str, Any]] | None,
+    reference: str | None,
+    summaries: dict[str, dict[str, Any]],
+    plots: dict[str, Path],
+    out_dir: Path,
+) -> str:
+    methods = table["methods"]
+    lines = [f"# Evaluation report: `{run_dir.name or run_dir}`", ""]
+    lines += [
+        f"- **episodes**: {len(episodes)} ({len(table['tasks'])} task(s) × "
+        f"{len(methods)} method(s)) from `{source}`"
+    ]
+    lines += _run_header(run_dir)
+    lines += ["", "## Success rate (%)", ""]
+    lines += _markdown_table(["task", *methods], _md_success_rows(table))
+    lines += [
+        "",
+        "Cells: success rate in % (successes/episodes); the best method of each row in bold "
+        "(ties all bold). **overall**: the mean of the per-task rates, with the successes and "
+        "episodes pooled over tasks.",
+    ]
+    partial = [m for m, c in table["overall"].items() if c["tasks"] < len(table["tasks"])]
+    if partial:
+        lines += [
+            "",
+            f"† {', '.join(partial)}: the mean of fewer tasks than the others (not ranked).",
+        ]
+    unequal = [t for t in table["tasks"] if len({c["n"] for c in table["cells"][t].values()}) > 1]
+    missing = [t for t in table["tasks"] if len(table["cells"][t]) < len(methods)]
+    if unequal or missing:
+        lines += [
+            "",
+            "**Note:** not every method ran the same episodes of "
+            f"{', '.join(f'`{t}`' for t in dict.fromkeys(unequal + missing))}; "
+            "compare those cells with care (the paired tests below use common episodes only).",
+        ]
+    if comparisons is not None:
+        lines += ["", f"## Paired comparisons: `{reference}` against each method", ""]
+        lines += [
+            "Episodes paired on (task, episode), i.e. the same initial state. **wins**: "
+            f"`{reference}` succeeded and the other failed; **losses**: the reverse. p: exact "
+            "two-sided McNemar test on the discordant pairs (pooled: all tasks' pairs).",
+            "",
+        ]
+        if not comparisons:
+            lines += ["No other method to compare with."]
+        else:
+            header = ["method", "task", "pairs", "wins", "losses", "both ✓", "both ✗", "p"]
+            ordered = [r for r in comparisons if r["task"] == POOLED] + [
+                r for r in comparisons if r["task"] != POOLED
+            ]
+            lines += _markdown_table(
+                header,
+                (
+                    [
+                        r["method"],
+                        "**pooled**" if r["task"] == POOLED else f"`{r['task']}`",
+                        str(r["pairs"]),
+                        str(r["wins"]),
+                        str(r["losses"]),
+                        str(r["both_success"]),
+                        str(r["both_fail"]),
+                        _fmt_p(r["p_value"]),
+                    ]
+                    for r in ordered
+                ),
+            )
+    lines += ["", "## Cost per method (pooled over tasks)", ""]
+    lines += _markdown_table(
+        [
+            "method",
+            "success % [95% CI]",
+            "inferences / episode",
+            "env steps / episode",
+            "mean horizon",
+            "median horizon",
+        ],
+        (
+            [
+                m,
+                f"{_pct(s['rate'])} [{_pct(s['ci95'][0])}, {_pct(s['ci95'][1])}]",
+                f"{s['mean_inferences']:.2f}",
+                f"{s['mean_length']:.1f}",
+                f"{s['mean_horizon']:.2f}",
+                f"{s['median_horizon']:g}",
+            ]
+            for m, s in summaries.items()
+        ),
+    )
+    lines += [
+        "",
+        "Episodes end at their first success, so a method that succeeds more also runs "
+        "shorter episodes: compare inferences per env step (1 / mean horizon) as well.",
+        "",
+        "## Plots",
+        "",
+    ]
+    for name, path in plots.items():
+        rel = path.relative_to(out_dir).as_posix()
+        lines += [f"### {name.replace('_', ' ')}", "", f"![{name}]({rel})", ""]
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def _write_table_csv(path: Path, table: dict[str, Any]) -> None:
+    methods = table["methods"]
+    with path.open("w", newline="", encoding="utf-8") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(["task", *methods])
+        for task in table["tasks"]:
+            row = table["cells"][task]
+            writer.writerow([task, *(row[m]["rate"] if m in row else "" for m in methods)])
+        writer.writerow(["overall", *(table["overall"][m]["mean_rate"] for m in methods)])
+
+
+_COMPARISON_FIELDS = (
+    "reference",
+    "method",
+    "task",
+    "pairs",
+    "wins",
+    "losses",
+    "both_success",
+    "both_fail",
+    "reference_rate",
+    "method_rate",
+    "p_value",
+)
+
+
+def _write_comparisons_csv(path: Path, comparisons: list[dict[str, Any]]) -> None:
+    with path.open("w", newline="", encoding="utf-8") as fh:
+        writer = csv.DictWriter(fh, fieldnames=_COMPARISON_FIELDS, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(comparisons)
+
+
+# ----------------------------------------------------------------------------- plots
+
+
+def _figure(width: float = 6.4, height: float = 4.0) -> Any:
+    """A figure on its own Agg canvas: no pyplot, no global backend switch."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width, height), dpi=120)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save(fig: Any, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path)
+    return path
+
+
+def _plot_success(path: Path, summaries: dict[str, dict[str, Any]]) -> Path:
+    methods = list(summaries)
+    rates = [summaries[m]["rate"] for m in methods]
+    low = [r - summaries[m]["ci95"][0] for m, r in zip(methods, rates, strict=True)]
+    high = [summaries[m]["ci95"][1] - r for m, r in zip(methods, rates, strict=True)]
+    fig = _figure(max(4.0, 0.9 * len(methods) + 2), 4.0)
+    ax = fig.add_subplot()
+    colors = ["tab:gray" if _is_fixed(m) else "tab:blue" for m in methods]
+    ax.bar(range(len(methods)), rates, yerr=[low, high], capsize=4, color=colors)
+    ax.set_xticks(range(len(methods)), methods, rotation=30, ha="right")
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("success rate (Wilson 95% CI)")
+    ax.set_title("Success per method, pooled over tasks")
+    ax.grid(axis="y", alpha=0.3)
+    return _save(fig, path)
+
+
+def _plot_cost_benefit(path: Path, summaries: dict[str, dict[str, Any]]) -> Path:
+    fig = _figure()
+    ax = fig.add_subplot()
+    fixed = [m for m in summaries if _is_fixed(m)]
+    if len(fixed) > 1:  # the fixed-h trade-off curve, against which adaptive points are read
+        ax.plot(
+            [summaries[m]["mean_inferences"] for m in fixed],
+            [summaries[m]["rate"] for m in fixed],
+            "-",
+            color="tab:gray",
+            alpha=0.7,
+            label="fixed-h",
+        )
+    for m, s in summaries.items():
+        x, y = s["mean_inferences"], s["rate"]
+        ax.errorbar(
+            x,
+            y,
+            yerr=[[y - s["ci95"][0]], [s["ci95"][1] - y]],
+            fmt="s" if _is_fixed(m) else "o",
+            color="tab:gray" if _is_fixed(m) else "tab:blue",
+            capsize=3,
+            alpha=0.9,
+        )
+        ax.annotate(m, (x, y), textcoords="offset points", xytext=(5, 5), fontsize=8)
+    ax.set_xlabel("policy inferences per episode")
+    ax.set_ylabel("success rate")
+    ax.set_ylim(-0.02, 1.05)
+    ax.set_title("Success against inference cost")
+    ax.grid(alpha=0.3)
+    if len(fixed) > 1:
+        ax.legend(loc="best", fontsize=8)
+    return _save(fig, path)
+
+
+def _horizon_episode(
+    episodes: Sequence[dict[str, Any]], methods: Sequence[str]
+) -> tuple[str, int, dict[str, dict[str, Any]]] | None:
+    """The first task (run order) with an episode all ``methods`` ran, its first such episode."""
+    by_key = {(e["task"], e["method"], e["episode"]): e for e in episodes}
+    for task in _tasks(episodes):
+        common = None
+        for m in methods:
+            mine = {i for (t, mm, i) in by_key if t == task and mm == m}
+            common = mine if common is None else common & mine
+        if common:
+            i = min(common)
+            return task, i, {m: by_key[(task, m, i)] for m in methods}
+    return None
+
+
+def _plot_horizon_over_time(
+    path: Path, episodes: Sequence[dict[str, Any]], summaries: dict[str, dict[str, Any]]
+) -> Path:
+    adaptive = [m for m, s in summaries.items() if s["adaptive"]]
+    chosen = _horizon_episode(episodes, adaptive) if adaptive else None
+    fig = _figure(7.0, 4.0)
+    ax = fig.add_subplot()
+    if chosen is None:
+        ax.text(0.5, 0.5, "no adaptive method (all horizons constant)", ha="center")
+        ax.set_axis_off()
+        return _save(fig, path)
+    task, i, records = chosen
+    for m, e in records.items():
+        if not e["horizons"]:
+            continue
+        steps = [0]  # a decision is made at the env step where the previous chunk ended
+        for h in e["horizons"][:-1]:
+            steps.append(steps[-1] + h)
+        # the last chunk runs to the episode's end (it may be cut short there)
+        end = max(e.get("length", 0), steps[-1] + 1)
+        outcome = "success" if e["success"] else "failure"
+        (line,) = ax.step(
+            [*steps, end],
+            [*e["horizons"], e["horizons"][-1]],
+            where="post",
+            label=f"{m} ({outcome})",
+        )
+        ax.plot(steps, e["horizons"], "o", markersize=3, color=line.get_color())
+    ax.set_xlabel("env step of the decision")
+    ax.set_ylabel("chosen horizon")
+    ax.set_title(f"{task}, episode {i}" + (f" (seed {e['seed']})" if "seed" in e else ""))
+    ax.grid(alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    return _save(fig, path)
+
+
+def _plot_horizon_distribution(path: Path, summaries: dict[str, dict[str, Any]]) -> Path:
+    from matplotlib.ticker import MaxNLocator
+
+    methods = list(summaries)
+    cols = min(3, len(methods))
+    rows = math.ceil(len(methods) / cols)
+    fig = _figure(3.2 * cols, 2.4 * rows + 0.4)
+    axes = fig.subplots(rows, cols, squeeze=False, sharex=True)
+    for k, ax in enumerate(axes.flat):
+        if k >= len(methods):
+            ax.set_axis_off()
+            continue
+        s = summaries[methods[k]]
+        counts = s["horizon_histogram"]
+        total = sum(counts) or 1
+        ax.bar(range(1, len(counts) + 1), [c / total for c in counts], width=0.8)
+        ax.set_xlim(0.4, len(counts) + 0.6)
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.tick_params(labelbottom=True)  # sharex hides the upper rows' labels otherwise
+        ax.set_title(f"{methods[k]} (mean {s['mean_horizon']:.2f})", fontsize=9)
+        ax.set_xlabel("horizon")
+        ax.set_ylabel("fraction of decisions")
+    fig.suptitle("Chosen horizons, pooled over tasks")
+    return _save(fig, path)
+
+
+# ----------------------------------------------------------------------------- report
+
+
+def write_report(
+    run_dir: str | Path, out_dir: str | Path | None = None, reference: str | None = "geoaac"
+) -> dict[str, Path]:
+    """Write the report of a run (see the module docstring); returns the written paths.
+
+    Args:
+        run_dir: the run directory (or its ``episodes.jsonl``).
+        out_dir: where to write; default ``RUN_DIR/report/``.
+        reference: the method the paired comparisons test the others against; ``None``
+            leaves the comparisons out (``comparisons.csv`` is not written).
+
+    Returns:
+        ``{"report", "table", "comparisons", "success", "cost_benefit", "horizon_over_time",
+        "horizon_distribution"}`` -> path (``"comparisons"`` only with a reference).
+
+    Raises:
+        FileNotFoundError, ValueError: as :func:`load_episodes`; ValueError also when
+        ``reference`` is not a method of the run.
+    """
+    source = Path(run_dir)
+    episodes = load_episodes(source)
+    return _write_report(episodes, source, out_dir, reference)
+
+
+def _write_report(
+    episodes: list[dict[str, Any]],
+    source: Path,
+    out_dir: str | Path | None,
+    reference: str | None,
+) -> dict[str, Path]:
+    run_dir = source if source.is_dir() else source.parent
+    comparisons = None if reference is None else paired_comparisons(episodes, reference)
+    out = Path(out_dir) if out_dir is not None else run_dir / "report"
+    out.mkdir(parents=True, exist_ok=True)
+    table = success_table(episodes)
+    summaries = method_summaries(episodes)
+    paths: dict[str, Path] = {"table": out / "table.csv"}
+    _write_table_csv(paths["table"], table)
+    if comparisons is not None:
+        paths["comparisons"] = out / "comparisons.csv"
+        _write_comparisons_csv(paths["comparisons"], comparisons)
+    plots = {
+        "success": _plot_success(out / "success.png", summaries),
+        "cost_benefit": _plot_cost_benefit(out / "cost_benefit.png", summaries),
+        "horizon_over_time": _plot_horizon_over_time(
+            out / "horizon_over_time.png", episodes, summaries
+        ),
+        "horizon_distribution": _plot_horizon_distribution(
+            out / "horizon_distribution.png", summaries
+        ),
+    }
+    paths.update(plots)
+    paths["report"] = out / "report.md"
+    text = _markdown(
+        source if source.is_file() else source / EPISODES_FILE,
+        run_dir,
+        episodes,
+        table,
+        comparisons,
+        reference,
+        summaries,
+        plots,
+        out,
+    )
+    paths["report"].write_text(text, encoding="utf-8")
+    return paths
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def add_report_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Add ``report`` to the ``geoaac-gym`` sub-parsers (see :mod:`geoaac_gym.cli`)."""
+    parser = subparsers.add_parser(
+        "report",
+        help="tables, paired tests and plots of an evaluation run",
+        description="\n\n".join(__doc__.split("\n\n")[1:4]),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument("run_dir", metavar="RUN_DIR", help="a run directory (or its .jsonl)")
+    parser.add_argument(
+        "--out", metavar="DIR", default=None, help="output directory (default RUN_DIR/report)"
+    )
+    parser.add_argument(
+        "--reference",
+        default="geoaac",
+        metavar="METHOD",
+        help="the method compared against every other (default geoaac)",
+    )
+    parser.set_defaults(func=lambda args: _main(args, parser))
+    return parser
+
+
+def _main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    source = Path(args.run_dir)
+    if not source.exists():
+        parser.error(f"RUN_DIR {source}: no such directory or file")
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            episodes = load_episodes(source)
+    except (FileNotFoundError, ValueError) as exc:
+        parser.error(f"RUN_DIR {source}: {exc}")
+    methods = method_order(e["method"] for e in episodes)
+    if args.reference not in methods:
+        parser.error(
+            f"--reference {args.reference}: not a method of the run; methods present: "
+            f"{', '.join(methods)}"
+        )
+    for w in caught:
+        print(f"warning: {w.message}")
+    paths = _write_report(episodes, source, args.out, args.reference)
+    print(format_table(success_table(episodes)))
+    print()
+    for path in paths.values():
+        print(f"wrote {path}")
+    return 0

@@ -1,0 +1,490 @@
+"""The run report: table numbers, paired McNemar tests, CSVs, plots and the CLI.
+
+The synthetic run: 2 tasks × 3 methods × 10 paired episodes, successes chosen so every
+number below is worked out by hand.
+
+* ``metaworld/push-v3``: geoaac 0–7 succeed (8/10), ms 0–7 (8/10, a tie), fixed-8 0–4 (5/10).
+* ``metaworld/reach-v3@shift-0.3``: geoaac 0–5 (6/10), ms 0 (1/10), fixed-8 2–9 (8/10).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import pytest
+
+from geoaac_gym import report
+from geoaac_gym.report import (
+    POOLED,
+    format_table,
+    load_episodes,
+    mcnemar_exact,
+    method_order,
+    method_summaries,
+    paired_comparisons,
+    success_table,
+    write_report,
+)
+
+PUSH = "metaworld/push-v3"
+REACH = "metaworld/reach-v3@shift-0.3"
+SUCCEEDED = {
+    (PUSH, "geoaac"): set(range(8)),
+    (PUSH, "ms"): set(range(8)),
+    (PUSH, "fixed-8"): set(range(5)),
+    (REACH, "geoaac"): set(range(6)),
+    (REACH, "ms"): {0},
+    (REACH, "fixed-8"): set(range(2, 10)),
+}
+HORIZONS = {"geoaac": [4, 8, 2], "ms": [2, 2, 6, 6], "fixed-8": [8, 8, 8, 8, 8]}
+
+
+def _record(task: str, method: str, i: int, success: bool | None = None) -> dict:
+    horizons = HORIZONS[method]
+    return {
+        "task": task,
+        "method": method,
+        "episode": i,
+        "seed": 1000 + i,
+        "success": i in SUCCEEDED[(task, method)] if success is None else success,
+        "episode_return": 1.5 * i,
+        "length": sum(horizons),
+        "inferences": len(horizons),
+        "horizons": horizons,
+        "seconds": 0.25,
+        "selector_config": {"unknown": "keys are kept"},
+    }
+
+
+def _episodes() -> list[dict]:
+    # methods interleaved in an order that is not the report's, to test the ordering
+    return [
+        _record(task, method, i)
+        for task in (PUSH, REACH)
+        for method in ("geoaac", "fixed-8", "ms")
+        for i in range(10)
+    ]
+
+
+def _write(path: Path, records: list[dict], tail: str = "") -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("".join(json.dumps(r) + "\n" for r in records) + tail, encoding="utf-8")
+    return path
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("run")
+    _write(root / "episodes.jsonl", _episodes())
+    (root / "run.json").write_text(
+        json.dumps({"command": ["geoaac-gym", "evaluate", "--seed", "1000"], "commit": "abc123"})
+    )
+    return root
+
+
+@pytest.fixture(scope="module")
+def written(run_dir: Path) -> dict[str, Path]:
+    return write_report(run_dir)
+
+
+# ----------------------------------------------------------------------------- McNemar
+
+
+@pytest.mark.parametrize(
+    ("b", "c", "p"),
+    [
+        (0, 5, 0.0625),  # 2 * (1/2)^5
+        (5, 0, 0.0625),
+        (1, 9, 0.021484375),  # 2 * (1 + 10) / 1024
+        (3, 3, 1.0),  # 2 * 42/64 > 1
+        (0, 0, 1.0),
+        (2, 4, 0.6875),  # 2 * (1 + 6 + 15) / 64
+        (3, 0, 0.25),
+        (5, 4, 1.0),  # 2 * 256/512
+        (0, 60, 2.0**-59),  # exact even where 1 - cdf would round
+        (2, 10, 0.0385742187500),  # 2 * (1 + 12 + 66) / 4096
+    ],
+)
+def test_mcnemar_exact_known_values(b: int, c: int, p: float) -> None:
+    assert mcnemar_exact(b, c) == p
+
+
+def test_mcnemar_matches_scipy_binomtest() -> None:
+    from scipy.stats import binomtest
+
+    for b, c in [(7, 19), (40, 52), (0, 13), (11, 11)]:
+        expected = binomtest(min(b, c), b + c, 0.5).pvalue
+        assert mcnemar_exact(b, c) == pytest.approx(expected, rel=1e-12)
+
+
+@pytest.mark.parametrize(("b", "c"), [(-1, 3), (1.5, 2), (True, 2)])
+def test_mcnemar_rejects_non_counts(b, c) -> None:
+    with pytest.raises(ValueError, match="non-negative integer"):
+        mcnemar_exact(b, c)
+
+
+# ----------------------------------------------------------------------------- loading
+
+
+def test_load_dedups_keeping_last_and_skips_truncated_last_line(tmp_path: Path) -> None:
+    records = _episodes()
+    stale = _record(PUSH, "ms", 9, success=True)  # ms fails episode 9; the rerun says so
+    path = _write(
+        tmp_path / "episodes.jsonl",
+        [stale, *records[:5], records[0]],
+        tail='{"task": "metaworld/push-v3", "meth',
+    )
+    with pytest.warns(UserWarning, match=r"skipped 1 unreadable line.*line\(s\) 8"):
+        episodes = load_episodes(path)
+    assert len(episodes) == 6
+    # records after the stale one do not re-add it; the appended copy replaces it in place
+    assert [(e["method"], e["episode"]) for e in episodes][:2] == [("ms", 9), ("geoaac", 0)]
+    _write(tmp_path / "episodes.jsonl", [stale, *records], tail='{"task": "metaworld/pu')
+    with pytest.warns(UserWarning):
+        episodes = load_episodes(tmp_path)  # the directory works as well as the file
+    assert len(episodes) == 60
+    ms9 = [e for e in episodes if (e["task"], e["method"], e["episode"]) == (PUSH, "ms", 9)]
+    assert len(ms9) == 1 and ms9[0]["success"] is False
+    assert episodes[0]["selector_config"] == {"unknown": "keys are kept"}
+
+
+def test_load_skips_an_interleaved_fragment_mid_file(tmp_path: Path) -> None:
+    # a resumed run appends to a file whose last line the killed run left unfinished
+    lines = [json.dumps(_record(PUSH, "ms", 0)), '{"task": "x", "met' + json.dumps({"a": 1})]
+    lines.append(json.dumps(_record(PUSH, "ms", 1)))
+    (tmp_path / "episodes.jsonl").write_text("\n".join(lines) + "\n\n")
+    with pytest.warns(UserWarning, match="line\\(s\\) 2"):
+        assert [e["episode"] for e in load_episodes(tmp_path)] == [0, 1]
+
+
+def test_load_errors(tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError, match="no episodes file"):
+        load_episodes(tmp_path)
+    (tmp_path / "episodes.jsonl").write_text("\n")
+    with pytest.raises(ValueError, match="no episode records"):
+        load_episodes(tmp_path)
+    (tmp_path / "episodes.jsonl").write_text('{"task": "a", "method": "m", "episode": 0}\n')
+    with pytest.raises(ValueError, match=r":1: episode record lacks success"):
+        load_episodes(tmp_path)
+
+
+# ----------------------------------------------------------------------------- tables
+
+
+def test_method_order() -> None:
+    assert method_order(["x", "geoaac", "sa", "fixed-16", "b", "ms", "fixed-2", "fixed-8"]) == [
+        "fixed-2",
+        "fixed-8",
+        "fixed-16",
+        "ms",
+        "sa",
+        "geoaac",
+        "b",
+        "x",
+    ]
+
+
+def test_success_table_numbers() -> None:
+    table = success_table(_episodes())
+    assert table["tasks"] == [PUSH, REACH]
+    assert table["methods"] == ["fixed-8", "ms", "geoaac"]
+    got = {
+        (t, m): (c["successes"], c["n"], c["rate"])
+        for t, row in table["cells"].items()
+        for m, c in row.items()
+    }
+    assert got == {
+        (PUSH, "fixed-8"): (5, 10, 0.5),
+        (PUSH, "ms"): (8, 10, 0.8),
+        (PUSH, "geoaac"): (8, 10, 0.8),
+        (REACH, "fixed-8"): (8, 10, 0.8),
+        (REACH, "ms"): (1, 10, 0.1),
+        (REACH, "geoaac"): (6, 10, 0.6),
+    }
+    lo, hi = table["cells"][PUSH]["ms"]["ci95"]
+    assert (lo, hi) == pytest.approx((0.4901625, 0.9433178), abs=1e-6)  # Wilson 8/10
+    overall = table["overall"]
+    assert {m: (c["successes"], c["n"]) for m, c in overall.items()} == {
+        "fixed-8": (13, 20),
+        "ms": (9, 20),
+        "geoaac": (14, 20),
+    }
+    assert overall["fixed-8"]["mean_rate"] == pytest.approx(0.65)
+    assert overall["ms"]["mean_rate"] == pytest.approx(0.45)
+    assert overall["geoaac"]["mean_rate"] == pytest.approx(0.70)
+    assert overall["geoaac"]["rate"] == pytest.approx(0.70)
+
+
+def test_overall_mean_weighs_tasks_equally() -> None:
+    # 1/1 on one task and 0/9 on another: mean of rates 0.5, pooled 1/10
+    eps = [{"task": "a", "method": "m", "episode": 0, "success": True}] + [
+        {"task": "b", "method": "m", "episode": i, "success": False} for i in range(9)
+    ]
+    overall = success_table(eps)["overall"]["m"]
+    assert (overall["mean_rate"], overall["rate"], overall["tasks"]) == (0.5, 0.1, 2)
+
+
+def test_format_table() -> None:
+    lines = format_table(success_table(_episodes())).splitlines()
+    assert lines[0].split() == ["task", "fixed-8", "ms", "geoaac"]
+    assert lines[1].split() == [PUSH, "50.0", "(5/10)", "80.0", "(8/10)", "80.0", "(8/10)"]
+    assert lines[3].split() == ["overall", "65.0", "(13/20)", "45.0", "(9/20)", "70.0", "(14/20)"]
+
+
+def test_method_summaries() -> None:
+    s = method_summaries(_episodes())
+    assert list(s) == ["fixed-8", "ms", "geoaac"]
+    assert s["geoaac"]["mean_inferences"] == 3.0
+    assert s["geoaac"]["mean_horizon"] == pytest.approx(14 / 3)
+    assert s["geoaac"]["median_horizon"] == 4.0
+    assert s["geoaac"]["mean_length"] == 14.0
+    assert s["geoaac"]["horizon_histogram"] == [0, 20, 0, 20, 0, 0, 0, 20]
+    assert s["ms"]["horizon_histogram"] == [0, 40, 0, 0, 0, 40, 0, 0]
+    assert s["ms"]["median_horizon"] == 4.0  # between 2 and 6
+    assert s["fixed-8"]["horizon_histogram"] == [0] * 7 + [100]
+    assert [s[m]["adaptive"] for m in s] == [False, True, True]
+    assert (s["ms"]["successes"], s["ms"]["episodes"]) == (9, 20)
+
+
+# ----------------------------------------------------------------------------- paired tests
+
+
+def _rows_by_key(rows: list[dict]) -> dict[tuple[str, str], tuple]:
+    fields = ("pairs", "wins", "losses", "both_success", "both_fail", "p_value")
+    return {(r["method"], r["task"]): tuple(r[f] for f in fields) for r in rows}
+
+
+def test_paired_comparisons_hand_counts() -> None:
+    rows = paired_comparisons(_episodes())
+    assert [(r["method"], r["task"]) for r in rows] == [
+        ("fixed-8", PUSH),
+        ("fixed-8", REACH),
+        ("fixed-8", POOLED),
+        ("ms", PUSH),
+        ("ms", REACH),
+        ("ms", POOLED),
+    ]
+    assert all(r["reference"] == "geoaac" for r in rows)
+    assert _rows_by_key(rows) == {
+        # pairs, wins, losses, both success, both fail, p
+        ("fixed-8", PUSH): (10, 3, 0, 5, 2, 0.25),
+        ("fixed-8", REACH): (10, 2, 4, 4, 0, 0.6875),
+        ("fixed-8", POOLED): (20, 5, 4, 9, 2, 1.0),
+        ("ms", PUSH): (10, 0, 0, 8, 2, 1.0),
+        ("ms", REACH): (10, 5, 0, 1, 4, 0.0625),
+        ("ms", POOLED): (20, 5, 0, 9, 6, 0.0625),
+    }
+    pooled = rows[2]
+    assert (pooled["reference_rate"], pooled["method_rate"]) == (0.7, 0.65)
+
+
+def test_paired_comparisons_other_reference_and_unpaired_episodes() -> None:
+    # only episodes both ran are paired: drop ms episodes 0-4 of reach
+    eps = [
+        e
+        for e in _episodes()
+        if not (e["method"] == "ms" and e["task"] == REACH and e["episode"] < 5)
+    ]
+    rows = _rows_by_key(paired_comparisons(eps, reference="ms"))
+    # ms (nothing left succeeds on reach 5-9) vs geoaac (episode 5 succeeds): one loss
+    assert rows[("geoaac", REACH)] == (5, 0, 1, 0, 4, 1.0)
+    assert rows[("fixed-8", REACH)] == (5, 0, 5, 0, 0, 0.0625)
+    assert rows[("fixed-8", POOLED)][:3] == (15, 3, 5)
+
+
+def test_paired_comparisons_skip_pairs_with_different_seeds() -> None:
+    eps = _episodes()
+    for e in eps:
+        if e["method"] == "fixed-8" and e["task"] == PUSH and e["episode"] == 7:
+            e["seed"] = 5  # not the same initial state as geoaac's episode 7
+    with pytest.warns(UserWarning, match="1 episode pair"):
+        rows = _rows_by_key(paired_comparisons(eps))
+    assert rows[("fixed-8", PUSH)] == (9, 2, 0, 5, 2, 0.5)
+
+
+def test_missing_reference_names_the_methods() -> None:
+    with pytest.raises(
+        ValueError, match=r"'sa' is not in the run; methods present: fixed-8, ms, geoaac"
+    ):
+        paired_comparisons(_episodes(), reference="sa")
+    eps = [e for e in _episodes() if e["method"] == "geoaac"]
+    assert _rows_by_key(paired_comparisons(eps)) == {}
+
+
+# ----------------------------------------------------------------------------- files
+
+
+def test_report_paths(written: dict[str, Path], run_dir: Path) -> None:
+    out = run_dir / "report"
+    assert written == {
+        "table": out / "table.csv",
+        "comparisons": out / "comparisons.csv",
+        "success": out / "success.png",
+        "cost_benefit": out / "cost_benefit.png",
+        "horizon_over_time": out / "horizon_over_time.png",
+        "horizon_distribution": out / "horizon_distribution.png",
+        "report": out / "report.md",
+    }
+    for path in written.values():
+        assert path.is_file()
+
+
+@pytest.mark.parametrize(
+    "name", ["success", "cost_benefit", "horizon_over_time", "horizon_distribution"]
+)
+def test_plots_are_real_pngs(written: dict[str, Path], name: str) -> None:
+    data = written[name].read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    assert len(data) > 1024
+
+
+def test_table_csv(written: dict[str, Path]) -> None:
+    with written["table"].open(newline="") as fh:
+        rows = list(csv.reader(fh))
+    assert rows[0] == ["task", "fixed-8", "ms", "geoaac"]
+    assert [r[0] for r in rows[1:]] == [PUSH, REACH, "overall"]
+    values = [[float(v) for v in r[1:]] for r in rows[1:]]
+    assert values == [
+        [0.5, 0.8, 0.8],
+        [0.8, 0.1, 0.6],
+        [pytest.approx(0.65), pytest.approx(0.45), pytest.approx(0.7)],
+    ]
+
+
+def test_comparisons_csv(written: dict[str, Path]) -> None:
+    with written["comparisons"].open(newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 6
+    by_key = {(r["method"], r["task"]): r for r in rows}
+    row = by_key[("ms", REACH)]
+    assert (row["reference"], row["pairs"], row["wins"], row["losses"]) == (
+        "geoaac",
+        "10",
+        "5",
+        "0",
+    )
+    assert (row["both_success"], row["both_fail"], float(row["p_value"])) == ("1", "4", 0.0625)
+    assert float(by_key[("fixed-8", REACH)]["p_value"]) == 0.6875
+    assert float(by_key[("fixed-8", POOLED)]["p_value"]) == 1.0
+
+
+def test_report_markdown(written: dict[str, Path]) -> None:
+    text = written["report"].read_text()
+    lines = text.splitlines()
+    # the run.json header, a command line joined
+    assert "- **command**: `geoaac-gym evaluate --seed 1000`" in lines
+    assert "- **commit**: `abc123`" in lines
+    # Table III: best per row in bold, ties all bold
+    assert "| task | fixed-8 | ms | geoaac |" in lines
+    assert f"| `{PUSH}` | 50.0 (5/10) | **80.0** (8/10) | **80.0** (8/10) |" in lines
+    assert f"| `{REACH}` | **80.0** (8/10) | 10.0 (1/10) | 60.0 (6/10) |" in lines
+    assert "| **overall** | 65.0 (13/20) | 45.0 (9/20) | **70.0** (14/20) |" in lines
+    assert text.count("**80.0**") == 3 and text.count("**70.0**") == 1
+    # paired comparisons: pooled rows first, then per task
+    assert "| fixed-8 | **pooled** | 20 | 5 | 4 | 9 | 2 | 1 |" in lines
+    assert "| ms | **pooled** | 20 | 5 | 0 | 9 | 6 | 0.0625 |" in lines
+    assert f"| fixed-8 | `{REACH}` | 10 | 2 | 4 | 4 | 0 | 0.688 |" in lines
+    assert f"| ms | `{PUSH}` | 10 | 0 | 0 | 8 | 2 | 1 |" in lines
+    # cost table
+    assert "| geoaac | 70.0 [48.1, 85.5] | 3.00 | 14.0 | 4.67 | 4 |" in lines
+    assert "| fixed-8 | 65.0 [43.3, 81.9] | 5.00 | 40.0 | 8.00 | 8 |" in lines
+    for name in ("success", "cost_benefit", "horizon_over_time", "horizon_distribution"):
+        assert f"![{name}]({name}.png)" in lines
+    assert "**Note:**" not in text  # every method ran every episode
+
+
+def test_report_notes_unequal_episodes_and_custom_out(tmp_path: Path) -> None:
+    eps = [e for e in _episodes() if not (e["method"] == "ms" and e["episode"] == 9)]
+    eps += [dict(_record(REACH, "geoaac", i), method="sa") for i in range(10)]  # reach only
+    _write(tmp_path / "run" / "episodes.jsonl", eps)
+    paths = write_report(tmp_path / "run" / "episodes.jsonl", tmp_path / "out", reference=None)
+    assert "comparisons" not in paths and paths["report"].parent == tmp_path / "out"
+    text = paths["report"].read_text()
+    assert "**Note:** not every method ran the same episodes" in text
+    assert "Paired comparisons" not in text
+    assert f"| `{PUSH}` | 50.0 (5/10) | **88.9** (8/9) | – | 80.0 (8/10) |" in text
+    # ms: (8/9 + 1/9) / 2; sa: the mean of one task, marked and not ranked
+    assert "| **overall** | 65.0 (13/20) | 50.0 (9/18) | 60.0 (6/10) † | **70.0** (14/20) |" in text
+    assert "† sa: the mean of fewer tasks than the others (not ranked)." in text
+
+
+def test_horizon_episode_is_first_common_episode_of_first_task() -> None:
+    eps = [e for e in _episodes() if not (e["method"] == "ms" and e["episode"] < 3)]
+    task, i, records = report._horizon_episode(eps, ["ms", "geoaac"])
+    assert (task, i, sorted(records)) == (PUSH, 3, ["geoaac", "ms"])
+
+
+def test_import_is_cheap() -> None:
+    code = "import sys, geoaac_gym.report; print(sorted({'matplotlib', 'scipy', 'torch'} & set(sys.modules)))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def _cli(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="geoaac-gym")
+    report.add_report_parser(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+def test_cli_writes_report(run_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    assert _cli(["report", str(run_dir), "--out", str(tmp_path / "r"), "--reference", "ms"]) == 0
+    out = capsys.readouterr().out
+    assert "overall" in out and f"wrote {tmp_path / 'r' / 'report.md'}" in out
+    with (tmp_path / "r" / "comparisons.csv").open(newline="") as fh:
+        assert {r["reference"] for r in csv.DictReader(fh)} == {"ms"}
+
+
+@pytest.mark.parametrize(
+    ("setup", "extra", "message"),
+    [
+        ("missing", [], "no such directory or file"),
+        ("empty-dir", [], "no episodes file"),
+        ("blank-file", [], "no episode records found"),
+        (
+            "ok",
+            ["--reference", "sa"],
+            "--reference sa: not a method of the run; methods present: fixed-8, ms, geoaac",
+        ),
+    ],
+)
+def test_cli_errors(
+    tmp_path: Path, capsys: pytest.CaptureFixture, setup: str, extra: list[str], message: str
+) -> None:
+    target = tmp_path / "run"
+    if setup != "missing":
+        target.mkdir()
+    if setup == "blank-file":
+        (target / "episodes.jsonl").write_text("\n")
+    if setup == "ok":
+        _write(target / "episodes.jsonl", _episodes())
+    with pytest.raises(SystemExit) as exc:
+        _cli(["report", str(target), *extra])
+    assert exc.value.code == 2
+    assert message in capsys.readouterr().err
+    assert not (target / "report").exists()
+
+
+def test_cli_main_integration(
+    run_dir: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:
+    from geoaac_gym import cli
+
+    monkeypatch.setitem(cli.COMMANDS, "report", ("geoaac_gym.report", "report of a run"))
+    assert cli.main(["report", str(run_dir), "--out", str(tmp_path / "r")]) == 0
+    assert cli.main(["report", str(tmp_path / "nope")]) == 2
+    assert "no such directory" in capsys.readouterr().err
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the CLI prints load warnings instead of raising them
+        _write(tmp_path / "t" / "episodes.jsonl", _episodes(), tail='{"ta')
+        assert cli.main(["report", str(tmp_path / "t")]) == 0
+    assert "warning: " in capsys.readouterr().out
