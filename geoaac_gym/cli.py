@@ -35,6 +35,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "geoaac_gym.policies.train",
         "train the reference flow-matching policy on collected demonstrations",
     ),
+    "sweep": (
+        "geoaac_gym.sweep",
+        "paired tasks x selectors x seeds sweeps that resume (in-process, process pool or Ray)",
+    ),
     "report": (
         "geoaac_gym.report",
         "tables (paper Table III style), paired McNemar tests and plots of a results directory",
