@@ -39,6 +39,14 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "geoaac_gym.sweep",
         "paired tasks x selectors x seeds sweeps that resume (in-process, process pool or Ray)",
     ),
+    "eval": (
+        "geoaac_gym.compare",
+        "evaluate a policy with one or a few horizon selectors on seeded episodes",
+    ),
+    "compare": (
+        "geoaac_gym.compare",
+        "the main job: fixed horizons, MS, SA and GeoAAC on paired episodes, with a report",
+    ),
     "report": (
         "geoaac_gym.report",
         "tables (paper Table III style), paired McNemar tests and plots of a results directory",
