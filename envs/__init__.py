@@ -4,7 +4,10 @@
   Gymnasium MuJoCo tasks (``metaworld/push-v3``, ``robotics/FetchPush-v4``,
   ``mujoco/Pusher-v5``), suites, layouts, uniform success and exact seeding;
 * :mod:`~geoaac_gym.envs.perturbations` — position shifts, object disturbances, noise;
-* :mod:`~geoaac_gym.envs.experts` — scripted and SAC experts.
+* :mod:`~geoaac_gym.envs.experts` — scripted and SAC experts;
+* :mod:`~geoaac_gym.envs.multimodal` — multimodal MetaWorld demonstrators (detours, high
+  approaches, pauses), for ``geoaac-gym collect --demo-style multimodal``;
+* :mod:`~geoaac_gym.envs.collect` — ``geoaac-gym collect``: Minari datasets of demonstrations.
 
 Importing this package sets ``MUJOCO_GL=egl`` when it is unset (headless rendering); set it
 yourself before importing MuJoCo to choose another backend.

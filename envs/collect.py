@@ -15,7 +15,10 @@ short:
   rerun of the same command reuses the staged episodes and runs the missing ones;
 * optional diversity, off by default: DART-style noise (the executed action is the expert's
   plus Gaussian noise, the recorded label is the expert's clean action) and a random
-  per-episode speed (scale of the translation part of the action).
+  per-episode speed (scale of the translation part of the action);
+* optional multimodal demonstrations, off by default (``demo_style="multimodal"``, MetaWorld
+  only): each episode takes one of several distinct paths and may pause
+  (:mod:`geoaac_gym.envs.multimodal`); the strategy is stored per episode.
 
 >>> from geoaac_gym.envs.collect import dataset_id
 >>> dataset_id("metaworld/reach-v3")
@@ -73,6 +76,8 @@ DATASET_NAME = "expert-v0"
 MANIFEST = "manifest.json"
 STAGING = "staging"
 DATASETS = "datasets"
+#: The demonstration styles: the expert as is, or :mod:`geoaac_gym.envs.multimodal`.
+DEMO_STYLES = ("expert", "multimodal")
 
 
 # --- options ---------------------------------------------------------------------------------
@@ -98,6 +103,9 @@ class CollectConfig:
         flat_obs: for dict-observation tasks (Fetch), record ``[observation, desired_goal]``.
         max_episode_steps: the episode limit; ``None``: the task's (MetaWorld 500, Fetch 50).
         stop_on_success: end an episode at its first successful step (``terminated=True``).
+        demo_style: ``"expert"`` (the expert as is) or ``"multimodal"`` (MetaWorld only: a
+            path strategy and pauses drawn per episode from the episode seed, see
+            :mod:`geoaac_gym.envs.multimodal`).
     """
 
     episodes: int = 50
@@ -109,6 +117,7 @@ class CollectConfig:
     flat_obs: bool = False
     max_episode_steps: int | None = None
     stop_on_success: bool = False
+    demo_style: str = "expert"
 
     def __post_init__(self) -> None:
         def integer(value: Any, name: str, low: int) -> None:
@@ -131,6 +140,10 @@ class CollectConfig:
                 )
             object.__setattr__(self, "speed_range", (lo, hi))
         object.__setattr__(self, "dart_noise", float(self.dart_noise))
+        if self.demo_style not in DEMO_STYLES:
+            raise ValueError(
+                f"demo_style must be one of {', '.join(DEMO_STYLES)}, got {self.demo_style!r}"
+            )
 
     @property
     def attempts(self) -> int:
@@ -168,15 +181,29 @@ def resolve_tasks(suites: Sequence[str] = (), tasks: Sequence[str] = ()) -> list
 # --- experts ---------------------------------------------------------------------------------
 
 
-def expert_for_task(task: str) -> Any:
+def expert_for_task(task: str, demo_style: str = "expert") -> Any:
     """The expert of ``task`` (a perturbation suffix is allowed): ``expert(obs) -> action``.
 
     :func:`geoaac_gym.envs.experts.expert_for` of the unperturbed task (the expert sees the
-    perturbed env and corrects). Raises ``ValueError`` for a task without an expert.
+    perturbed env and corrects); with ``demo_style="multimodal"`` a
+    :class:`~geoaac_gym.envs.multimodal.MultimodalExpert` of it. Raises ``ValueError`` for a
+    task without an expert, or a multimodal request for a task outside MetaWorld.
     """
     from geoaac_gym.envs.experts import expert_for
 
-    return expert_for(split_name(task)[0])
+    base = split_name(task)[0]
+    if demo_style == "multimodal":
+        if task_spec(base).family != "metaworld":
+            raise ValueError(
+                "--demo-style multimodal is for MetaWorld tasks (metaworld/<name>): its "
+                "strategies re-route the scripted MetaWorld experts"
+            )
+        from geoaac_gym.envs.multimodal import MultimodalExpert
+
+        return MultimodalExpert(base)
+    if demo_style != "expert":
+        raise ValueError(f"demo_style must be one of {', '.join(DEMO_STYLES)}, got {demo_style!r}")
+    return expert_for(base)
 
 
 def _expert_name(expert: Any) -> str:
@@ -207,7 +234,10 @@ def run_episode(
     arrays for dict observations), ``actions`` (T, A) — the labels, ``executed_actions``
     (T, A), ``rewards``, ``terminations``, ``truncations`` (T,), ``step_success`` (T+1,)
     (``info["success"]`` after reset and after every step), ``success`` (any step
-    successful), ``seed`` and ``speed``.
+    successful), ``seed`` and ``speed``. With ``config.demo_style == "multimodal"`` the
+    expert is a :class:`~geoaac_gym.envs.multimodal.MultimodalExpert` whose plan is drawn
+    from the episode seed (``expert.reset(rng=seed)``, a stream of its own), and the episode
+    also holds ``strategy`` and ``strategy_info`` (its ``info()`` as JSON).
     """
     space = env.action_space
     low, high = space.low, space.high
@@ -216,7 +246,10 @@ def run_episode(
     scale = np.ones(space.shape, dtype=np.float64)
     scale[list(translation)] = speed
 
-    if hasattr(expert, "reset"):
+    multimodal = config.demo_style == "multimodal"
+    if multimodal:
+        expert.reset(rng=int(seed))  # the plan depends on the episode seed alone
+    elif hasattr(expert, "reset"):
         expert.reset()
     obs, info = env.reset(seed=int(seed))
     observations, actions, executed = [obs], [], []
@@ -247,7 +280,7 @@ def run_episode(
         obs_arrays: Any = {k: np.stack([o[k] for o in observations]) for k in observations[0]}
     else:
         obs_arrays = np.stack(observations)
-    return {
+    episode = {
         "observations": obs_arrays,
         "actions": np.stack(actions),
         "executed_actions": np.stack(executed),
@@ -259,6 +292,10 @@ def run_episode(
         "seed": int(seed),
         "speed": speed,
     }
+    if multimodal:  # only then: expert-style episodes keep exactly their old keys
+        episode["strategy"] = str(expert.strategy)
+        episode["strategy_info"] = json.dumps(expert.info())
+    return episode
 
 
 # --- staging (resume) ------------------------------------------------------------------------
@@ -339,6 +376,9 @@ def _load_episode(path: Path) -> dict[str, Any] | None:
         data["observations"] = {k.split(".", 1)[1]: data.pop(k) for k in obs_keys}
     for key, kind in (("success", bool), ("seed", int), ("index", int), ("speed", float)):
         data[key] = kind(data[key])
+    for key in ("strategy", "strategy_info"):  # multimodal episodes only
+        if key in data:
+            data[key] = str(data[key])
     return data
 
 
@@ -437,6 +477,7 @@ def _task_config(task: str, config: CollectConfig, expert: str, flat: bool) -> d
         "flat_obs": flat,
         "max_episode_steps": config.max_episode_steps or spec.max_episode_steps,
         "stop_on_success": config.stop_on_success,
+        "demo_style": config.demo_style,
     }
 
 
@@ -519,14 +560,19 @@ def _build_dataset(
             requirements=_requirements(task),
         )
         dataset.storage.update_episode_metadata(
-            [
-                {"index": int(ep["index"]), "success": bool(ep["success"]), "speed": ep["speed"]}
-                for ep in episodes
-            ],
-            range(len(episodes)),
+            [_episode_metadata(ep) for ep in episodes], range(len(episodes))
         )
         dataset.storage.update_metadata({"geoaac_gym_collect": json.dumps(task_cfg)})
     return target
+
+
+def _episode_metadata(ep: dict[str, Any]) -> dict[str, Any]:
+    """The Minari attributes of an episode (the strategy only for multimodal ones)."""
+    meta = {"index": int(ep["index"]), "success": bool(ep["success"]), "speed": ep["speed"]}
+    for key in ("strategy", "strategy_info"):
+        if key in ep:
+            meta[key] = str(ep[key])
+    return meta
 
 
 def _flattener(env: gym.Env) -> Callable[[Any], np.ndarray]:
@@ -562,6 +608,8 @@ def _check_staging(out: Path, task: str, task_cfg: dict[str, Any]) -> None:
         saved = json.loads(config_file.read_text())
     except ValueError:
         saved = {}
+    if isinstance(saved, dict) and "format" in saved:
+        saved.setdefault("demo_style", "expert")  # staged before the option existed
     if saved != task_cfg:
         diff = {k: (saved.get(k), v) for k, v in task_cfg.items() if saved.get(k) != v}
         raise CollectError(
@@ -575,7 +623,7 @@ def _collect_task(
     out: Path, task: str, config: CollectConfig, progress: bool, overwrite: bool
 ) -> dict[str, Any]:
     spec = task_spec(task)
-    expert = expert_for_task(task)
+    expert = expert_for_task(task, config.demo_style)
     flat = config.flat_obs and spec.dict_obs
     task_cfg = _task_config(task, config, _expert_name(expert), flat)
     staging = _staging_dir(out, task)
@@ -678,7 +726,7 @@ def collect(
     experts_missing = []
     for task in tasks:
         try:
-            expert_for_task(task)
+            expert_for_task(task, config.demo_style)
         except (ValueError, FileNotFoundError) as exc:
             experts_missing.append(f"{task}: {exc}")
         if config.speed_range is not None and task_spec(task).family == "mujoco":
@@ -690,7 +738,7 @@ def collect(
     out = Path(out)
     if not overwrite:  # before any episode runs: refuse staged episodes of other settings
         for task in tasks:
-            expert = _expert_name(expert_for_task(task))
+            expert = _expert_name(expert_for_task(task, config.demo_style))
             flat = config.flat_obs and task_spec(task).dict_obs
             _check_staging(out, task, _task_config(task, config, expert, flat))
     out.mkdir(parents=True, exist_ok=True)
@@ -749,6 +797,10 @@ def _episodes_of(path: Path, task: str) -> list[dict[str, Any]]:
                 "seed": int(meta["seed"]),
                 "index": int(meta["index"]),
                 "speed": float(meta["speed"]),
+                "strategy": None if "strategy" not in meta else str(meta["strategy"]),
+                "strategy_info": (
+                    None if "strategy_info" not in meta else json.loads(meta["strategy_info"])
+                ),
                 "step_success": np.asarray(infos.get("success"), dtype=bool),
                 "executed_actions": None if executed is None else np.asarray(executed)[1:],
             }
@@ -764,7 +816,10 @@ def load_demonstrations(out: str | os.PathLike, task: str | None = None) -> list
     (T, A) — what was executed (differs from ``actions`` with DART noise); ``rewards``,
     ``terminations``, ``truncations`` (T,); ``step_success`` (T+1,); ``success`` (bool);
     ``seed`` (the reset seed), ``index`` (the attempt index: ``seed ==
-    episode_seed(run_seed, index)``) and ``speed`` (1.0 unless ``--speed-range``).
+    episode_seed(run_seed, index)``), ``speed`` (1.0 unless ``--speed-range``),
+    ``strategy`` (the multimodal path strategy, ``None`` for expert-style demonstrations)
+    and ``strategy_info`` (that episode's plan as a dict: magnitudes, via-point, pauses;
+    ``None`` for expert style).
     Tasks come in the manifest's order, episodes in collection order. A task whose run was
     interrupted before its dataset was built (manifest status ``collecting``) is skipped
     with a warning, or raises ``ValueError`` when asked for by name.
@@ -867,6 +922,12 @@ def add_collect_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="scale the translation part of the expert's action by s ~ U(LO, HI) drawn per "
         "episode (end-effector delta tasks: MetaWorld, Fetch); the label is the scaled action",
     )  # fmt: skip
+    div.add_argument(
+        "--demo-style", choices=DEMO_STYLES, default="expert",
+        help="expert: the expert as is (default); multimodal (MetaWorld only): per episode, "
+        "one of several distinct paths (direct, detour-left, detour-right, high) and random "
+        "pauses, drawn from the episode seed; the strategy is stored per episode",
+    )  # fmt: skip
     run = p.add_argument_group("run")
     run.add_argument(
         "--overwrite", action="store_true",
@@ -892,6 +953,7 @@ def _main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
             flat_obs=args.flat_obs,
             max_episode_steps=args.max_episode_steps,
             stop_on_success=args.stop_on_success,
+            demo_style=args.demo_style,
         )
     except ValueError as exc:  # an unknown suite or task, a bad option value
         parser.error(str(exc))  # exits with status 2
