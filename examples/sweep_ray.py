@@ -1,0 +1,21 @@
+"""A paired sweep on Ray: the bundled MT10 policy, two tasks, three selectors, then the report.
+
+Needs the extra: pip install 'geoaac-gym[ray]'. On a cluster, start Ray first (``ray start``
+/ ``ray.init(address="auto")``) and run_sweep uses it; here it starts a local instance with
+two workers. Interrupt it and run it again: it resumes from runs/example-ray/episodes.jsonl.
+Run: MUJOCO_GL=egl .venv/bin/python examples/sweep_ray.py
+"""
+
+from geoaac_gym.report import format_table, success_table, write_report
+from geoaac_gym.sweep import SweepSpec, run_sweep
+
+spec = SweepSpec(
+    policy="metaworld-mt10",
+    tasks=["metaworld/reach-v3", "metaworld/drawer-close-v3"],
+    selectors=["fixed-4", "fixed-16", "geoaac"],
+    episodes=6,
+    seed=1000,
+)
+episodes = run_sweep(spec, "runs/example-ray", backend="ray", workers=2)
+print(format_table(success_table(episodes)))
+print("report:", write_report("runs/example-ray")["report"])
