@@ -5,7 +5,7 @@ A checkpoint is a directory with ``config.json`` and ``model.safetensors``
 Bundled checkpoints live in the package under ``policies/checkpoints/<name>/`` with a model
 card (``README.md``); :func:`load` takes a bundled name or a directory.
 
->>> "metaworld-mt10" in available()  # doctest: +SKIP
+>>> "metaworld-mt10" in available()
 True
 """
 

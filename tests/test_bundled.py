@@ -1,0 +1,49 @@
+"""The bundled checkpoints: they ship with the package, load, and solve an easy task."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from geoaac_gym.envs.registry import make_env, suite_tasks
+from geoaac_gym.evaluation import evaluate
+from geoaac_gym.policies import available, load
+from geoaac_gym.policies.pretrained import BUNDLED_DIR
+
+
+def test_the_mt10_policy_is_bundled_and_small():
+    assert "metaworld-mt10" in available()
+    total = sum(p.stat().st_size for p in Path(BUNDLED_DIR).rglob("*") if p.is_file())
+    assert total <= 20 * 2**20, f"bundled checkpoints take {total / 2**20:.1f} MB > 20 MB"
+    card = (BUNDLED_DIR / "metaworld-mt10" / "README.md").read_text()
+    assert "geoaac-gym train" in card and "geoaac-gym collect" in card
+
+
+def test_the_mt10_policy_loads_and_predicts():
+    policy = load("metaworld-mt10")
+    assert policy.tasks == suite_tasks("metaworld-mt10")
+    assert (policy.chunk_size, policy.config.denoising_steps, policy.action_dim) == (16, 8, 4)
+    env = make_env("metaworld/push-v3")
+    obs, _ = env.reset(seed=0)
+    env.close()
+    pred = policy.predict(
+        obs, task="metaworld/push-v3", num_samples=3, record_attention=True, rng=0
+    )
+    assert pred.actions.shape == (16, 4) and pred.velocities.shape == (8, 16, 4)
+    assert np.abs(pred.actions).max() < 3.0  # in (about) the [-1, 1] action box
+
+
+def test_the_mt10_policy_solves_reach_in_a_short_seeded_rollout():
+    policy = load("metaworld-mt10")
+    result = evaluate(policy, "metaworld/reach-v3", "fixed-8", episodes=4, seed=1000, num_envs=4)
+    assert sum(r.success for r in result.records) >= 3, result.summary()
+    assert all(r.length < 500 for r in result.records if r.success)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", ["metaworld/drawer-close-v3", "metaworld/button-press-topdown-v3"])
+def test_the_mt10_policy_solves_more_tasks(task):
+    result = evaluate(load("metaworld-mt10"), task, "fixed-8", episodes=10, seed=1000, num_envs=10)
+    assert result.success_rate >= 0.7, result.summary()
