@@ -40,6 +40,7 @@ positions).
 from __future__ import annotations
 
 import dataclasses
+import re
 from collections.abc import Callable
 from typing import Any
 
@@ -402,6 +403,12 @@ def make_env(
     if isinstance(perturbations, str):
         raise ValueError(f"perturbations must be a list of specs, got the string {perturbations!r}")
     perturbations = split_name(task)[1] + tuple(perturbations)
+    latency = [p for p in perturbations if LATENCY_SPEC.match(p)]
+    if latency:
+        raise ValueError(
+            f"@{latency[0]} is inference latency, a property of chunked execution: build the env "
+            f"with geoaac_gym.make({task!r}) (ChunkedExecutionWrapper(inference_delay=...))"
+        )
     limit = spec.max_episode_steps if max_episode_steps is None else max_episode_steps
     if isinstance(limit, bool) or not isinstance(limit, (int, np.integer)) or limit < 1:
         raise ValueError(f"max_episode_steps must be an integer >= 1, got {max_episode_steps!r}")
@@ -442,9 +449,15 @@ def _perturbation(spec: str) -> Callable[[gym.Env], gym.Env]:
     return parse_perturbation(spec)
 
 
+#: A latency suffix (``@delay-4``, ``@async-4``): execution semantics of the chunked wrapper,
+#: not an env perturbation; :func:`geoaac_gym.make` applies it, :func:`make_env` refuses it.
+LATENCY_SPEC = re.compile(r"^(delay|async)-(\d+)$")
+
+
 def _check_perturbations(perturbations: tuple[str, ...]) -> None:
     for perturbation in perturbations:
-        _perturbation(perturbation)
+        if not LATENCY_SPEC.match(perturbation):
+            _perturbation(perturbation)
 
 
 def register_tasks() -> None:

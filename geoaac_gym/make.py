@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import re
 from typing import Any
 
 import gymnasium as gym
@@ -28,8 +27,6 @@ _WRAPPER_ARGS = (
     "hold_action",
 )
 
-#: A latency suffix of a task name: ``@delay-4`` (hold) or ``@async-4`` (real-time chunking).
-_LATENCY = re.compile(r"^(delay|async)-(\d+)$")
 
 
 def latency_steps(latency_ms: float, control_dt: float) -> int:
@@ -54,9 +51,11 @@ def split_latency(specs: tuple[str, ...]) -> tuple[tuple[str, ...], dict[str, An
     >>> split_latency(("shift-0.2", "async-4"))
     (('shift-0.2',), {'inference_delay': 4, 'delay_mode': 'async'})
     """
+    from geoaac_gym.envs.registry import LATENCY_SPEC
+
     rest, latency = [], {}
     for spec in specs:
-        match = _LATENCY.match(spec)
+        match = LATENCY_SPEC.match(spec)
         if match is None:
             rest.append(spec)
             continue

@@ -92,15 +92,16 @@ def _integer(value: Any, name: str, low: int) -> int:
 
 
 def _check_task(task: Any) -> str:
-    """``task`` if it names a known task with valid ``@perturbation`` suffixes."""
+    """``task`` if it names a known task with valid ``@perturbation`` / latency suffixes."""
     from geoaac_gym.envs.perturbations import parse_perturbation
     from geoaac_gym.envs.registry import split_name, task_spec
+    from geoaac_gym.make import split_latency
 
     if not isinstance(task, str):
         raise ValueError(f"tasks must hold task names, got {task!r}")
     try:
         task_spec(task)
-        for perturbation in split_name(task)[1]:
+        for perturbation in split_latency(split_name(task)[1])[0]:
             parse_perturbation(perturbation)
     except ValueError as exc:
         raise ValueError(f"tasks: {exc}") from None
