@@ -1,5 +1,6 @@
 # Set-up and everyday commands. Each target creates the virtual environment on first use.
-#   make demo   - run a chunked MuJoCo env with every horizon selector (the main job, for now)
+#   make compare - the main job: geoaac-gym compare (bundled MT10 policy, fixed/MS/SA/GeoAAC, report)
+#   make demo   - every horizon selector on a chunked Reacher-v5 env with an analytic flow
 #   make test   - the fast test suite (what CI runs);  make test-all  - slow tests too
 #   make lint   - ruff;  make bench  - the core benchmarks
 PYTHON ?= python3
@@ -9,7 +10,7 @@ STAMP := $(VENV)/.installed
 
 export MUJOCO_GL ?= egl
 
-.PHONY: install demo test test-all lint bench clean
+.PHONY: install compare demo test test-all lint bench clean
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -20,6 +21,9 @@ $(STAMP): pyproject.toml constraints.txt
 	touch $(STAMP)
 
 install: $(STAMP)
+
+compare: $(STAMP)
+	$(BIN)/geoaac-gym compare
 
 demo: $(STAMP)
 	$(BIN)/python examples/chunked_selectors.py
@@ -35,6 +39,7 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_core.py
+	$(BIN)/python benchmarks/bench_policy.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis .ruff_cache *.egg-info
