@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml constraints.txt
 	$(BIN)/python -m pip install -q --upgrade pip
 	# torch first, pinned: a bare torch requirement would resolve to a multi-GB CUDA build.
 	$(BIN)/python -m pip install -q torch==2.13.0
-	$(BIN)/python -m pip install -q -c constraints.txt -e ".[test,ray]"
+	$(BIN)/python -m pip install -q -c constraints.txt -e ".[test,ray,video]"
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -8,7 +8,8 @@ writes the report (:mod:`geoaac_gym.report`) into ``runs/compare/report/``.
 :mod:`geoaac_gym.sweep` underneath, so an interrupted run resumes when rerun.
 
 ``geoaac-gym eval --policy NAME --task T --selector S`` is the everyday single evaluation:
-the same machinery for one or a few selectors (default GeoAAC), 10 episodes.
+the same machinery for one or a few selectors (default GeoAAC), 10 episodes; ``--video DIR``
+also records the first episodes of each selector as MP4 files (needs moviepy).
 """
 
 from __future__ import annotations
@@ -110,6 +111,15 @@ def add_eval_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="horizon selector(s) (repeatable; default geoaac)",
     )  # fmt: skip
     p.add_argument("--report", action="store_true", help="also write the report")
+    p.add_argument(
+        "--video", default=None, metavar="DIR",
+        help="also record episodes as MP4 files in DIR (<task>-<selector>-episode-<i>.mp4; "
+        "needs moviepy: pip install 'geoaac-gym[video]')",
+    )  # fmt: skip
+    p.add_argument(
+        "--video-episodes", type=int, default=3, metavar="N",
+        help="with --video: record the first N episodes of each task and selector (default 3)",
+    )  # fmt: skip
     p.set_defaults(func=lambda args: _run(args, p, ("geoaac",), (), report=args.report))
     return p
 
@@ -125,10 +135,20 @@ def _run(
     import torch
 
     from geoaac_gym.envs.collect import resolve_tasks
-    from geoaac_gym.sweep import SweepSpec, _ProgressBar, run_sweep, success_table
+    from geoaac_gym.sweep import SweepSpec, _check_writable, _ProgressBar, run_sweep, success_table
 
     if args.threads < 1:
         parser.error(f"--threads must be >= 1, got {args.threads}")
+    video = getattr(args, "video", None)
+    if video is not None:
+        from geoaac_gym.evaluation import _require_moviepy
+
+        if args.video_episodes < 1:
+            parser.error(f"--video-episodes must be >= 1, got {args.video_episodes}")
+        try:
+            _require_moviepy()  # before the sweep, not after it
+        except ImportError as exc:
+            parser.error(f"--video: {exc}")
     torch.set_num_threads(args.threads)
     argv = getattr(args, "_argv", None)
     command = ["geoaac-gym", *(sys.argv[1:] if argv is None else argv)]
@@ -150,6 +170,9 @@ def _run(
         )
     except ValueError as exc:
         parser.error(str(exc))
+    problem = _check_writable(Path(args.out))
+    if problem:
+        parser.error(problem)
     started = time.perf_counter()
     bar = None if args.quiet else _ProgressBar(spec)
     try:
@@ -169,6 +192,11 @@ def _run(
         if bar is not None:
             bar.close()
     print(success_table(spec, episodes))
+    if video is not None:
+        try:
+            _record_videos(spec, episodes, Path(video), args.video_episodes)
+        except (ValueError, OSError) as exc:
+            parser.error(f"--video: {exc}")
     if report:
         from geoaac_gym.report import write_report
 
@@ -177,3 +205,43 @@ def _run(
         print(f"report: {paths['report']}")
     print(f"{len(episodes)} episodes in {time.perf_counter() - started:.0f} s -> {Path(args.out)}")
     return 0
+
+
+def _record_videos(spec: Any, episodes: list[dict[str, Any]], folder: Path, count: int) -> None:
+    """Rerun the first ``count`` episodes of each (task, selector) of ``spec`` in this process
+    with ``evaluate(..., video_dir=folder)``, and check they gave the sweep's records.
+
+    The sweep itself runs without rendering (any backend); the seeded episodes replay
+    exactly, so the videos show the very episodes of ``episodes.jsonl``.
+    """
+    from geoaac_gym.evaluation import evaluate
+    from geoaac_gym.sweep import _load_policy
+
+    policy = _load_policy(spec.policy)
+    ids = list(range(min(count, spec.episodes)))
+    done = {(e["task"], e["method"], e["episode"]): e for e in episodes}
+    keys = ("success", "episode_return", "length", "horizons")
+    for task in spec.tasks:
+        for selector, method in zip(spec.selectors, spec.methods, strict=True):
+            result = evaluate(
+                policy,
+                task,
+                selector,
+                seed=spec.seed,
+                num_envs=min(spec.num_envs, len(ids)),
+                stop_on_success=spec.stop_on_success,
+                max_episode_steps=spec.max_episode_steps,
+                episode_ids=ids,
+                video_dir=folder,
+                video_episodes=len(ids),
+            )
+            for record in result.records:
+                swept = done.get((task, method, record.episode))
+                mine = record.to_dict()
+                if swept is not None and any(swept[k] != mine[k] for k in keys):
+                    print(
+                        f"warning: the video of {task} {method} episode {record.episode} "
+                        "differs from its record in episodes.jsonl",
+                        file=sys.stderr,
+                    )
+    print(f"videos: {len(spec.tasks) * len(spec.selectors) * len(ids)} episodes -> {folder}")

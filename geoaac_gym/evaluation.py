@@ -9,6 +9,15 @@ episode's record does not depend on which other episodes ran beside it: ``num_en
 gives the records of ``num_envs=1`` exactly (tested; the reference policy's batched
 inference is bit-identical to one-by-one).
 
+The envs are stepped in this process (``vector="none"``, the default) or by a Gymnasium
+vector env: ``vector="sync"`` (:class:`gymnasium.vector.SyncVectorEnv`, the same work in
+the same process) or ``vector="async"`` (:class:`gymnasium.vector.AsyncVectorEnv`: one
+worker process per env, started with ``forkserver`` (``spawn`` where there is none), so
+that the envs step in parallel while this process runs inference). All three give the same
+records. A script that uses ``vector="async"`` needs the ``if __name__ == "__main__":``
+guard, as for any spawned process, and the selector (or its factory) must pickle.
+``video_dir`` records episodes as MP4 files (in-process only; needs moviepy).
+
 >>> import numpy as np
 >>> wilson_interval(8, 10)  # doctest: +ELLIPSIS
 (0.49..., 0.94...)
@@ -17,9 +26,14 @@ inference is bit-identical to one-by-one).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
+import multiprocessing
+import re
 import time
+import warnings
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -27,7 +41,20 @@ import numpy as np
 from geoaac_gym.selectors import make_selector
 from geoaac_gym.selectors.base import HorizonSelector
 
-__all__ = ["EpisodeRecord", "EvaluationResult", "evaluate", "policy_rng", "wilson_interval"]
+__all__ = [
+    "VECTOR_MODES",
+    "EpisodeRecord",
+    "EvaluationResult",
+    "evaluate",
+    "policy_rng",
+    "wilson_interval",
+]
+
+#: How :func:`evaluate` steps its envs: in-process list, ``SyncVectorEnv``, ``AsyncVectorEnv``.
+VECTOR_MODES = ("none", "sync", "async")
+
+#: What a missing moviepy tells the user to install.
+VIDEO_EXTRA = "pip install 'geoaac-gym[video]'"
 
 
 def wilson_interval(
@@ -105,7 +132,10 @@ class EvaluationResult:
 
 @dataclasses.dataclass
 class _Slot:
-    env: Any
+    """One env's current episode (the env itself lives in the list or the vector env)."""
+
+    env: Any = None
+    recorder: Any = None  # the slot's RecordVideo (video_dir only)
     episode: int = -1
     seed: int = 0
     rng: np.random.Generator | None = None
@@ -115,6 +145,86 @@ class _Slot:
     success: bool = False
     horizons: list[int] = dataclasses.field(default_factory=list)
     started: float = 0.0
+
+
+class _Episodes:
+    """What both stepping paths share: the episode queue, inference and the records."""
+
+    def __init__(
+        self,
+        policy: Any,
+        task: str,
+        ids: list[int],
+        seed: int,
+        probe: HorizonSelector,
+        stop_on_success: bool,
+        progress: Callable[[EpisodeRecord], None] | None,
+    ) -> None:
+        self.policy = policy
+        self.seed = seed
+        self.stop_on_success = stop_on_success
+        self.progress = progress
+        self.queue = iter(ids)
+        self.records: dict[int, EpisodeRecord] = {}
+        self.num_samples = max(1, int(probe.samples_per_decision))
+        self.record_attention = "attention" in probe.required_fields
+        self.attention_step = getattr(probe, "attention_step", 3)
+        #: The fields the wrapper's Dict action space holds (what a vector env batches).
+        self.fields = ("actions", *(f for f in probe.required_fields if f != "actions"))
+        tasks = tuple(getattr(policy, "tasks", ()) or ())
+        self.task_arg = task if tasks else None
+
+    def next_episode(self, slot: _Slot) -> bool:
+        """Give ``slot`` the next episode of the queue (``False`` when there is none).
+
+        The caller resets the slot's env with ``slot.seed``."""
+        from geoaac_gym.envs.registry import episode_seed
+
+        slot.episode = next(self.queue, -1)
+        if slot.episode < 0:
+            return False
+        slot.seed = episode_seed(self.seed, slot.episode)
+        slot.rng = policy_rng(slot.seed)
+        slot.total, slot.length, slot.success, slot.horizons = 0.0, 0, False, []
+        slot.started = time.perf_counter()
+        return True
+
+    def predict(self, obs: np.ndarray, slots: Sequence[_Slot]) -> Any:
+        """One batched inference for ``slots`` (their observations are the rows of ``obs``)."""
+        return self.policy.predict_batch(
+            obs,
+            tasks=self.task_arg,
+            num_samples=self.num_samples,
+            record_attention=self.record_attention,
+            attention_step=self.attention_step,
+            rngs=[s.rng for s in slots],
+        )
+
+    def add_step(
+        self, slot: _Slot, reward: Any, terminated: bool, truncated: bool, horizon: int,
+        env_steps: int, success: bool,
+    ) -> bool:  # fmt: skip
+        """Account one decision of ``slot``; ``True`` (and the record kept) if its episode ended."""
+        slot.total += float(reward)
+        slot.length += int(env_steps)
+        slot.horizons.append(int(horizon))
+        slot.success = slot.success or bool(success)
+        if not (terminated or truncated or (self.stop_on_success and slot.success)):
+            return False
+        record = EpisodeRecord(
+            episode=slot.episode,
+            seed=slot.seed,
+            success=slot.success,
+            episode_return=slot.total,
+            length=slot.length,
+            inferences=len(slot.horizons),
+            horizons=slot.horizons,
+            seconds=time.perf_counter() - slot.started,
+        )
+        self.records[slot.episode] = record
+        if self.progress is not None:
+            self.progress(record)
+        return True
 
 
 def evaluate(
@@ -129,6 +239,9 @@ def evaluate(
     max_episode_steps: int | None = None,
     progress: Callable[[EpisodeRecord], None] | None = None,
     episode_ids: Sequence[int] | None = None,
+    vector: str = "none",
+    video_dir: str | Path | None = None,
+    video_episodes: int = 3,
 ) -> EvaluationResult:
     """Run ``episodes`` seeded episodes of ``task`` with ``policy`` and ``selector``.
 
@@ -138,7 +251,8 @@ def evaluate(
         task: a task of :mod:`geoaac_gym.envs` (``"metaworld/push-v3@shift-0.2"``).
         selector: a name for :func:`~geoaac_gym.selectors.make_selector`, or a factory (a
             stateful selector needs one instance per env); an instance is used as is when
-            ``num_envs == 1``.
+            ``num_envs == 1``. With ``vector="async"`` the selector (or factory) is pickled
+            into the worker processes (with cloudpickle).
         episodes: how many episodes; episode ``i`` is reset with ``episode_seed(seed, i)``.
         seed: the run seed. Keep evaluation seeds apart from the demonstration seed (0)
             and from any seeds used to tune.
@@ -151,9 +265,18 @@ def evaluate(
         progress: called with each finished record, as it finishes.
         episode_ids: run exactly these episode indices (e.g. the ones a resumed sweep still
             misses) instead of ``range(episodes)``; ``episodes`` is then ignored.
+        vector: ``"none"`` (a list of envs stepped in this process), ``"sync"``
+            (``SyncVectorEnv``) or ``"async"`` (``AsyncVectorEnv``, one worker process per
+            env); the records are the same (see the module docstring).
+        video_dir: record episodes here as ``<task>-<selector>-episode-<i>.mp4`` (``i`` the
+            run's episode index), every control step a frame (MetaWorld's ``corner`` camera,
+            ``MUJOCO_GL=egl``). In-process only (``vector="none"``); rendering costs far more
+            than stepping, so keep ``num_envs`` small. Needs moviepy (``geoaac-gym[video]``).
+            The records are those of a run without video.
+        video_episodes: how many episodes to record: the first ``video_episodes`` of the run
+            (of ``episode_ids`` if given); 0 records none.
     """
-    from geoaac_gym.envs.registry import episode_seed, task_layout
-    from geoaac_gym.make import make
+    from geoaac_gym.envs.registry import task_layout
 
     if episode_ids is None:
         ids = list(range(_check_int(episodes, "episodes", 1)))
@@ -163,39 +286,67 @@ def evaluate(
             raise ValueError(f"episode_ids must be distinct indices, at least one, got {ids!r}")
     _check_int(num_envs, "num_envs", 1)
     _check_int(seed, "seed", 0)
-    new_selector = _selector_factory(selector, num_envs)
-    layout = task_layout(task)
-    env_kwargs = {} if max_episode_steps is None else {"max_episode_steps": max_episode_steps}
-    slots = [
-        _Slot(
-            make(
-                task,
-                selector=new_selector(),
-                chunk_size=policy.chunk_size,
-                layout=layout,
-                **env_kwargs,
+    if vector not in VECTOR_MODES:
+        raise ValueError(f"vector must be one of {list(VECTOR_MODES)}, got {vector!r}")
+    if video_dir is not None:
+        if vector != "none":
+            raise ValueError(
+                f"video_dir records in-process envs only: use vector='none', not {vector!r}"
             )
-        )
-        for _ in range(min(num_envs, len(ids)))
-    ]
-    first = slots[0].env.selector
-    num_samples = max(1, int(first.samples_per_decision))
-    record_attention = "attention" in first.required_fields
-    attention_step = getattr(first, "attention_step", 3)
-    tasks = tuple(getattr(policy, "tasks", ()) or ())
-    task_arg = task if tasks else None
+        _check_int(video_episodes, "video_episodes", 0)
+        _require_moviepy()
+    new_selector = _selector_factory(selector, num_envs)
+    make_kwargs: dict[str, Any] = {"chunk_size": policy.chunk_size, "layout": task_layout(task)}
+    steps = _denoising_steps(policy)
+    if steps is not None:  # the velocity trace's T: the wrapper checks (and batches) that shape
+        make_kwargs["denoising_steps"] = steps
+    if max_episode_steps is not None:
+        make_kwargs["max_episode_steps"] = max_episode_steps
+    num_slots = min(num_envs, len(ids))
 
-    records: dict[int, EpisodeRecord] = {}
-    queue = iter(ids)
+    if vector == "none":
+        env_kwargs = {**make_kwargs, **(_render_kwargs(task) if video_dir is not None else {})}
+        envs = [_inprocess_env(task, new_selector(), env_kwargs) for _ in range(num_slots)]
+        probe = envs[0].selector
+        run = _Episodes(policy, task, ids, seed, probe, stop_on_success, progress)
+        recorders = [None] * num_slots
+        if video_dir is not None:
+            try:
+                envs, recorders = _with_video(envs, task, probe.label, Path(video_dir))
+            except BaseException:
+                for env in envs:
+                    env.close()
+                raise
+        _run_inprocess(run, envs, recorders, set(ids[:video_episodes] if video_dir else ()))
+    else:
+        # One local instance for the label and the fields; the envs build their own.
+        probe = make_selector(selector) if isinstance(selector, str) else new_selector()
+        run = _Episodes(policy, task, ids, seed, probe, stop_on_success, progress)
+        sub_selector = selector if isinstance(selector, str) else new_selector
+        _run_vector(run, vector, task, sub_selector, make_kwargs, num_slots)
+    return EvaluationResult(task=task, selector=probe.label, records=[run.records[i] for i in ids])
+
+
+# --- in-process ------------------------------------------------------------------------------
+
+
+def _inprocess_env(task: str, selector: Any, make_kwargs: dict[str, Any]) -> Any:
+    from geoaac_gym.make import make
+
+    return make(task, selector=selector, **make_kwargs)
+
+
+def _run_inprocess(run: _Episodes, envs: list[Any], recorders: list[Any], record: set[int]) -> None:
+    """Step ``envs`` (ChunkedExecutionWrappers) in this process until the queue is empty."""
+    policy = run.policy
+    slots = [_Slot(env=env, recorder=rec) for env, rec in zip(envs, recorders, strict=True)]
 
     def start(slot: _Slot) -> bool:
-        slot.episode = next(queue, -1)
-        if slot.episode < 0:
+        if not run.next_episode(slot):
             return False
-        slot.seed = episode_seed(seed, slot.episode)
-        slot.rng = policy_rng(slot.seed)
+        if slot.recorder is not None:
+            slot.recorder.next_episode(slot.episode, slot.episode in record)
         slot.obs, _ = slot.env.reset(seed=slot.seed)
-        slot.total, slot.length, slot.success, slot.horizons = 0.0, 0, False, []
         slot.started = time.perf_counter()
         if len(slots) == 1 and hasattr(policy, "reset"):
             policy.reset()  # batched envs share the policy: it must keep no per-episode state
@@ -205,44 +356,218 @@ def evaluate(
     try:
         while active:
             obs = np.stack([np.asarray(s.obs, dtype=np.float64) for s in active])
-            batch = policy.predict_batch(
-                obs,
-                tasks=task_arg,
-                num_samples=num_samples,
-                record_attention=record_attention,
-                attention_step=attention_step,
-                rngs=[s.rng for s in active],
-            )
+            batch = run.predict(obs, active)
             still = []
             for i, slot in enumerate(active):
                 slot.obs, reward, terminated, truncated, info = slot.env.step(batch[i])
-                slot.total += float(reward)
-                slot.length += int(info["env_steps"])
-                slot.horizons.append(int(info["horizon"]))
-                slot.success = slot.success or bool(info.get("success", False))
-                if terminated or truncated or (stop_on_success and slot.success):
-                    record = EpisodeRecord(
-                        episode=slot.episode,
-                        seed=slot.seed,
-                        success=slot.success,
-                        episode_return=slot.total,
-                        length=slot.length,
-                        inferences=len(slot.horizons),
-                        horizons=slot.horizons,
-                        seconds=time.perf_counter() - slot.started,
-                    )
-                    records[slot.episode] = record
-                    if progress is not None:
-                        progress(record)
-                    if start(slot):
-                        still.append(slot)
-                else:
+                ended = run.add_step(
+                    slot, reward, terminated, truncated,
+                    info["horizon"], info["env_steps"], info.get("success", False),
+                )  # fmt: skip
+                if not ended or start(slot):
                     still.append(slot)
             active = still
     finally:
         for slot in slots:
-            slot.env.close()
-    return EvaluationResult(task=task, selector=first.label, records=[records[i] for i in ids])
+            slot.env.close()  # also writes a video still being recorded
+
+
+# --- gymnasium.vector ------------------------------------------------------------------------
+
+
+def _sub_env(task: str, selector: Any, make_kwargs: dict[str, Any]) -> Any:
+    """A vector env's sub-env (runs in the worker with ``vector="async"``)."""
+    if callable(selector) and not isinstance(selector, (str, HorizonSelector)):
+        selector = selector()  # a factory: one instance per sub-env
+    return _inprocess_env(task, selector, make_kwargs)
+
+
+def _start_method() -> str:
+    # MuJoCo's EGL context and fork do not mix; forkserver forks from a clean server process.
+    return "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
+
+
+def _run_vector(
+    run: _Episodes,
+    mode: str,
+    task: str,
+    selector: Any,
+    make_kwargs: dict[str, Any],
+    num_slots: int,
+) -> None:
+    """Step a Sync/AsyncVectorEnv of ``num_slots`` sub-envs until the queue is empty.
+
+    Autoreset is off: each sub-env is reset by hand (a masked ``reset``) with its next
+    episode's seed, exactly as the in-process path resets it. A sub-env left without an
+    episode (fewer remaining than sub-envs) is still stepped, as a vector env steps them
+    all, with a copy of an active row's chunk, and reset whenever its episode ends (a
+    finished wrapper refuses to step); its results are dropped and, each sub-env being its
+    own env with its own selector, it affects no other.
+    """
+    import gymnasium as gym
+
+    fns = [functools.partial(_sub_env, task, selector, make_kwargs) for _ in range(num_slots)]
+    disabled = gym.vector.AutoresetMode.DISABLED
+    if mode == "sync":
+        vec = gym.vector.SyncVectorEnv(fns, autoreset_mode=disabled)
+    else:
+        vec = gym.vector.AsyncVectorEnv(fns, context=_start_method(), autoreset_mode=disabled)
+    policy = run.policy
+    slots = [_Slot() for _ in range(num_slots)]
+    try:
+        for slot in slots:  # num_slots <= episodes: every sub-env starts with one
+            run.next_episode(slot)
+        obs, _ = vec.reset(seed=[s.seed for s in slots])
+        for slot in slots:  # the reset itself is part of the episode's time, as in-process
+            slot.started = time.perf_counter()
+        if num_slots == 1 and hasattr(policy, "reset"):
+            policy.reset()
+        active = list(range(num_slots))
+        while active:
+            batch = run.predict(
+                np.asarray(obs[active], dtype=np.float64), [slots[i] for i in active]
+            )
+            obs, rewards, terms, truncs, infos = vec.step(
+                _batched_action(batch, active, num_slots, run.fields)
+            )
+            reset_mask = np.zeros(num_slots, dtype=np.bool_)
+            seeds: list[int | None] = [
+                None
+            ] * num_slots  # None: whatever an idle env draws is unused
+            still = []
+            for i in range(num_slots):
+                if i not in active:  # idle: only keep it steppable
+                    reset_mask[i] = bool(terms[i] or truncs[i])
+                    continue
+                ended = run.add_step(
+                    slots[i], rewards[i], bool(terms[i]), bool(truncs[i]),
+                    infos["horizon"][i], infos["env_steps"][i], infos["success"][i],
+                )  # fmt: skip
+                if not ended:
+                    still.append(i)
+                elif run.next_episode(slots[i]):
+                    reset_mask[i], seeds[i] = True, slots[i].seed
+                    still.append(i)
+                else:  # no episode left for it: idle from now on
+                    reset_mask[i] = bool(terms[i] or truncs[i])
+            if reset_mask.any():
+                fresh, _ = vec.reset(seed=seeds, options={"reset_mask": reset_mask})
+                obs[reset_mask] = fresh[reset_mask]
+                now = time.perf_counter()
+                for i in np.flatnonzero(reset_mask):
+                    slots[i].started = now
+                if num_slots == 1 and still and hasattr(policy, "reset"):
+                    policy.reset()
+            active = still
+    finally:
+        vec.close()
+
+
+def _batched_action(
+    batch: Any, active: list[int], num_slots: int, fields: tuple[str, ...]
+) -> dict[str, np.ndarray]:
+    """The vector env's Dict action: ``fields`` of ``batch`` (rows of the ``active`` sub-envs)
+    stacked to ``num_slots`` rows, an idle sub-env getting a copy of the first active row.
+
+    The arrays stay float64, the ChunkBatch's own values: the wrapper reads them as a
+    ChunkPrediction (float64) just as in-process; casting to the spaces' float32 would round
+    the velocity trace and could move a GeoAAC boundary, so the records would differ.
+    """
+    out = {}
+    for name in fields:
+        values = np.asarray(getattr(batch, name))
+        if len(active) == num_slots:
+            out[name] = values
+            continue
+        full = np.empty((num_slots, *values.shape[1:]), dtype=values.dtype)
+        full[:] = values[0]
+        full[active] = values
+        out[name] = full
+    return out
+
+
+# --- video -----------------------------------------------------------------------------------
+
+
+def _require_moviepy() -> None:
+    try:
+        import moviepy  # noqa: F401
+    except ImportError as exc:
+        raise ImportError(
+            f"video recording needs moviepy: {VIDEO_EXTRA} (or pip install moviepy)"
+        ) from exc
+
+
+def _slug(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]+", "-", text).strip("-")
+
+
+def _episode_video_class() -> type:
+    from gymnasium.wrappers import RecordVideo
+
+    class EpisodeVideo(RecordVideo):
+        """``RecordVideo`` told from outside which episode comes next and whether to record it,
+        so that a file is named by the run's episode index, not by this env's reset count."""
+
+        def __init__(self, env: Any, folder: Path, prefix: str) -> None:
+            self._record_next = False
+            super().__init__(
+                env,
+                str(folder),
+                episode_trigger=lambda _: self._record_next,
+                name_prefix=prefix,
+                disable_logger=True,
+            )
+
+        def next_episode(self, episode: int, record: bool) -> None:
+            self.episode_id = episode - 1  # reset() increments it, then names the file
+            self._record_next = bool(record)
+
+    return EpisodeVideo
+
+
+def _with_video(
+    envs: list[Any], task: str, label: str, folder: Path
+) -> tuple[list[Any], list[Any]]:
+    """Rebuild each ChunkedExecutionWrapper around a ``RecordVideo`` of its inner env.
+
+    The recorder sits *below* the chunk wrapper so that every control step (held, overlap
+    and executed ones) is a frame, not just the last step of each decision."""
+    from geoaac_gym.wrappers import ChunkedExecutionWrapper
+
+    video_class = _episode_video_class()
+    folder.mkdir(parents=True, exist_ok=True)
+    prefix = f"{_slug(task)}-{_slug(label)}"
+    wrapped, recorders = [], []
+    for env in envs:
+        with warnings.catch_warnings():  # names are per task, selector and episode
+            warnings.filterwarnings("ignore", message=".*Overwriting existing videos.*")
+            recorder = video_class(env.env, folder, prefix)
+        # The wrapper's recorded constructor arguments (selector, layout, latency, ...).
+        wrapped.append(ChunkedExecutionWrapper(recorder, **env._saved_kwargs))
+        recorders.append(recorder)
+    return wrapped, recorders
+
+
+def _render_kwargs(task: str) -> dict[str, Any]:
+    """``gym.make`` arguments of a task's recordable env."""
+    from geoaac_gym.envs.registry import task_spec
+
+    kwargs: dict[str, Any] = {"render_mode": "rgb_array"}
+    if task_spec(task).family == "metaworld":
+        kwargs["camera"] = "corner"  # the view of MetaWorld's own videos (flipped upright)
+    return kwargs
+
+
+# --- argument checks -------------------------------------------------------------------------
+
+
+def _denoising_steps(policy: Any) -> int | None:
+    """T of the policy's velocity trace, where it says (``policy.config.denoising_steps``)."""
+    steps = getattr(policy, "denoising_steps", None)
+    if steps is None:
+        steps = getattr(getattr(policy, "config", None), "denoising_steps", None)
+    return steps if isinstance(steps, (int, np.integer)) and not isinstance(steps, bool) else None
 
 
 def _check_int(value: Any, name: str, low: int) -> int:

@@ -90,3 +90,78 @@ def test_episode_ids_run_exactly_those_episodes(policy):
     assert strip(part.records) == [strip(whole.records)[3], strip(whole.records)[1]]
     with pytest.raises(ValueError, match="episode_ids must be distinct"):
         evaluate(policy, TASK, episode_ids=[1, 1])
+
+
+# --- gymnasium.vector ------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("vector", ["sync", "async"])
+@pytest.mark.parametrize("selector", ["fixed-4", "geoaac", "ms", "sa"])
+def test_vector_envs_give_the_serial_records(policy, selector, vector):
+    # 3 episodes on 2 sub-envs: the last round leaves one sub-env idle (truncated, reset and
+    # stepped with a discarded chunk), which must change nothing.
+    kwargs = dict(episodes=3, seed=7, max_episode_steps=24, stop_on_success=False)
+    serial = evaluate(policy, TASK, selector, num_envs=1, **kwargs)
+    vec = evaluate(policy, TASK, selector, num_envs=2, vector=vector, **kwargs)
+    assert vec.selector == serial.selector
+    assert strip(vec.records) == strip(serial.records)
+    if selector == "ms":  # N samples really reached the selector through the Dict action
+        assert len(set(h for r in serial.records for h in r.horizons)) > 1
+
+
+@pytest.fixture(scope="module")
+def bundled():
+    from geoaac_gym.policies import load
+
+    return load("metaworld-mt10")
+
+
+@pytest.mark.parametrize("vector", ["sync", "async"])
+def test_vector_envs_with_episodes_of_different_lengths(bundled, vector):
+    # The trained policy succeeds after different numbers of steps, so sub-envs finish in
+    # different rounds: masked resets while others run, and an idle sub-env that is not done.
+    kwargs = dict(episodes=4, seed=11, max_episode_steps=60)
+    serial = evaluate(bundled, TASK, "geoaac", num_envs=1, **kwargs)
+    assert len({r.length for r in serial.records}) > 1
+    vec = evaluate(bundled, TASK, "geoaac", num_envs=3, vector=vector, **kwargs)
+    assert strip(vec.records) == strip(serial.records)
+    part = evaluate(
+        bundled, TASK, "geoaac", episode_ids=[3, 0], num_envs=2, vector=vector, **kwargs
+    )
+    assert strip(part.records) == [strip(serial.records)[3], strip(serial.records)[0]]
+
+
+def test_vector_argument_errors(policy, tmp_path):
+    with pytest.raises(ValueError, match=r"vector must be one of \['none', 'sync', 'async'\]"):
+        evaluate(policy, TASK, vector="subproc")
+    with pytest.raises(ValueError, match="in-process envs only"):
+        evaluate(policy, TASK, vector="sync", video_dir=tmp_path)
+
+
+# --- video -----------------------------------------------------------------------------------
+
+
+def test_video_records_every_control_step(policy, tmp_path):
+    pytest.importorskip("moviepy")
+    imageio_ffmpeg = pytest.importorskip("imageio_ffmpeg")
+    kwargs = dict(episodes=2, seed=3, max_episode_steps=10, stop_on_success=False)
+    plain = evaluate(policy, TASK, "fixed-4", **kwargs)
+    filmed = evaluate(policy, TASK, "fixed-4", video_dir=tmp_path, video_episodes=1, **kwargs)
+    assert strip(filmed.records) == strip(plain.records)  # rendering changes nothing
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "metaworld-reach-v3-fixed-4-episode-0.mp4"
+    ]
+    frames, _ = imageio_ffmpeg.count_frames_and_secs(
+        str(tmp_path / "metaworld-reach-v3-fixed-4-episode-0.mp4")
+    )
+    # reset + 10 control steps (not 3 decisions); the encoder may add a frame at the end.
+    assert 11 <= frames <= 12
+
+
+def test_video_without_moviepy_names_the_extra(policy, tmp_path, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "moviepy", None)  # import moviepy -> ImportError
+    with pytest.raises(ImportError, match=r"pip install 'geoaac-gym\[video\]'"):
+        evaluate(policy, TASK, video_dir=tmp_path)
+    assert not any(tmp_path.iterdir())
