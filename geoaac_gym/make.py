@@ -28,7 +28,6 @@ _WRAPPER_ARGS = (
 )
 
 
-
 def latency_steps(latency_ms: float, control_dt: float) -> int:
     """Control steps an inference of ``latency_ms`` milliseconds spans: ``ceil(latency / dt)``.
 
