@@ -87,6 +87,9 @@ class EpisodeRecord:
     inferences: int
     horizons: list[int]
     seconds: float
+    #: The selector's scalar diagnostics at every decision, e.g. GeoAAC's ``k50``,
+    #: ``k_motion``, ``k_hat``; MS's ``k_ent``, ``k_move``; SA's ``N_f``, ``N_b`` (4 decimals).
+    diagnostics: dict[str, list[float | int]] = dataclasses.field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -144,6 +147,7 @@ class _Slot:
     length: int = 0
     success: bool = False
     horizons: list[int] = dataclasses.field(default_factory=list)
+    diagnostics: dict[str, list[float | int]] = dataclasses.field(default_factory=dict)
     started: float = 0.0
 
 
@@ -186,6 +190,7 @@ class _Episodes:
         slot.seed = episode_seed(self.seed, slot.episode)
         slot.rng = policy_rng(slot.seed)
         slot.total, slot.length, slot.success, slot.horizons = 0.0, 0, False, []
+        slot.diagnostics = {}
         slot.started = time.perf_counter()
         return True
 
@@ -202,12 +207,14 @@ class _Episodes:
 
     def add_step(
         self, slot: _Slot, reward: Any, terminated: bool, truncated: bool, horizon: int,
-        env_steps: int, success: bool,
+        env_steps: int, success: bool, diagnostics: Any = None,
     ) -> bool:  # fmt: skip
         """Account one decision of ``slot``; ``True`` (and the record kept) if its episode ended."""
         slot.total += float(reward)
         slot.length += int(env_steps)
         slot.horizons.append(int(horizon))
+        for key, value in _scalar_diagnostics(diagnostics).items():
+            slot.diagnostics.setdefault(key, []).append(value)
         slot.success = slot.success or bool(success)
         if not (terminated or truncated or (self.stop_on_success and slot.success)):
             return False
@@ -220,6 +227,7 @@ class _Episodes:
             inferences=len(slot.horizons),
             horizons=slot.horizons,
             seconds=time.perf_counter() - slot.started,
+            diagnostics=slot.diagnostics,
         )
         self.records[slot.episode] = record
         if self.progress is not None:
@@ -363,6 +371,7 @@ def _run_inprocess(run: _Episodes, envs: list[Any], recorders: list[Any], record
                 ended = run.add_step(
                     slot, reward, terminated, truncated,
                     info["horizon"], info["env_steps"], info.get("success", False),
+                    info.get("diagnostics"),
                 )  # fmt: skip
                 if not ended or start(slot):
                     still.append(slot)
@@ -442,6 +451,7 @@ def _run_vector(
                 ended = run.add_step(
                     slots[i], rewards[i], bool(terms[i]), bool(truncs[i]),
                     infos["horizon"][i], infos["env_steps"][i], infos["success"][i],
+                    {k: v[i] for k, v in infos.get("diagnostics", {}).items() if not k.startswith("_")},
                 )  # fmt: skip
                 if not ended:
                     still.append(i)
@@ -568,6 +578,19 @@ def _denoising_steps(policy: Any) -> int | None:
     if steps is None:
         steps = getattr(getattr(policy, "config", None), "denoising_steps", None)
     return steps if isinstance(steps, (int, np.integer)) and not isinstance(steps, bool) else None
+
+
+def _scalar_diagnostics(diagnostics: Any) -> dict[str, float | int]:
+    """The scalar numbers of a decision's diagnostics (arrays such as the profile are left out)."""
+    out: dict[str, float | int] = {}
+    for key, value in (diagnostics or {}).items():
+        if isinstance(value, (bool, np.bool_)) or np.ndim(value) != 0:
+            continue
+        if isinstance(value, (int, np.integer)):
+            out[key] = int(value)
+        elif isinstance(value, (float, np.floating)) and np.isfinite(value):
+            out[key] = round(float(value), 4)
+    return out
 
 
 def _check_int(value: Any, name: str, low: int) -> int:
