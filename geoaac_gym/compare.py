@@ -30,12 +30,16 @@ __all__ = [
 
 #: The methods of ``compare``: the paper's fixed horizons, the two baselines and GeoAAC.
 DEFAULT_SELECTORS = ("fixed-2", "fixed-4", "fixed-8", "fixed-12", "fixed-16", "ms", "sa", "geoaac")
-#: The default subset of MT10 (the full suite: ``--suite metaworld-mt10``).
+#: The default subset of MT10 (the full suite: ``--suite metaworld-mt10``): the easiest task,
+#: the three where the bundled policy's long horizons fail (push, pick-place, peg-insert-side)
+#: and two articulated-object tasks.
 DEFAULT_TASKS = (
     "metaworld/reach-v3",
     "metaworld/push-v3",
-    "metaworld/drawer-close-v3",
-    "metaworld/button-press-topdown-v3",
+    "metaworld/pick-place-v3",
+    "metaworld/door-open-v3",
+    "metaworld/window-close-v3",
+    "metaworld/peg-insert-side-v3",
 )
 DEFAULT_EPISODES = 10
 DEFAULT_RUN_DIR = "runs/compare"

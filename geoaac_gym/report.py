@@ -627,8 +627,9 @@ def _save(fig: Any, path: Path) -> Path:
 def _plot_success(path: Path, summaries: dict[str, dict[str, Any]]) -> Path:
     methods = list(summaries)
     rates = [summaries[m]["rate"] for m in methods]
-    low = [r - summaries[m]["ci95"][0] for m, r in zip(methods, rates, strict=True)]
-    high = [summaries[m]["ci95"][1] - r for m, r in zip(methods, rates, strict=True)]
+    # max(0, ...): at a rate of exactly 0 or 1 the interval's end can round to just inside it.
+    low = [max(0.0, r - summaries[m]["ci95"][0]) for m, r in zip(methods, rates, strict=True)]
+    high = [max(0.0, summaries[m]["ci95"][1] - r) for m, r in zip(methods, rates, strict=True)]
     fig = _figure(max(4.0, 0.9 * len(methods) + 2), 4.0)
     ax = fig.add_subplot()
     colors = ["tab:gray" if _is_fixed(m) else "tab:blue" for m in methods]

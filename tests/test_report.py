@@ -488,3 +488,22 @@ def test_cli_main_integration(
         _write(tmp_path / "t" / "episodes.jsonl", _episodes(), tail='{"ta')
         assert cli.main(["report", str(tmp_path / "t")]) == 0
     assert "warning: " in capsys.readouterr().out
+
+
+def test_the_success_plot_survives_rates_of_exactly_one(tmp_path):
+    """Rates of exactly 1 (and 0): the interval's end must not fall inside the rate."""
+    from geoaac_gym.evaluation import wilson_interval
+
+    assert wilson_interval(320, 320)[1] == 1.0 and wilson_interval(0, 3)[0] == 0.0
+    lines = [
+        json.dumps(
+            {"task": "t", "method": m, "episode": i, "seed": i, "success": True,
+             "episode_return": 0.0, "length": 10, "inferences": 2, "horizons": [5, 5],
+             "seconds": 0.1}
+        )
+        for m in ("fixed-4", "geoaac")
+        for i in range(320)
+    ]  # fmt: skip
+    (tmp_path / "episodes.jsonl").write_text("\n".join(lines) + "\n")
+    paths = write_report(tmp_path)
+    assert paths["success"].stat().st_size > 1000
