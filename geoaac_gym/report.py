@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import gzip
 import json
 import math
 import re
@@ -69,7 +70,8 @@ _NAMED_ORDER = ("ms", "sa", "geoaac")
 
 
 def load_episodes(run_dir_or_file: str | Path) -> list[dict[str, Any]]:
-    """The episode records of a run: ``RUN_DIR/episodes.jsonl`` or a ``.jsonl`` file itself.
+    """The episode records of a run: ``RUN_DIR/episodes.jsonl`` or a ``.jsonl`` file itself
+    (gzipped ``episodes.jsonl.gz`` too, the form committed results take).
 
     A resumed run may write an episode twice: records are deduplicated on
     ``(task, method, episode)``, the last one kept (in the place of the first). A line that
@@ -82,12 +84,15 @@ def load_episodes(run_dir_or_file: str | Path) -> list[dict[str, Any]]:
     """
     path = Path(run_dir_or_file)
     if path.is_dir():
-        path = path / EPISODES_FILE
+        plain = path / EPISODES_FILE
+        packed = path / (EPISODES_FILE + ".gz")  # as committed results are stored
+        path = plain if plain.is_file() or not packed.is_file() else packed
     if not path.is_file():
         raise FileNotFoundError(f"no episodes file: {path}")
     records: dict[tuple[str, str, int], dict[str, Any]] = {}
     skipped: list[int] = []
-    with path.open(encoding="utf-8") as fh:
+    opener = gzip.open if path.suffix == ".gz" else open
+    with opener(path, "rt", encoding="utf-8") as fh:
         for lineno, line in enumerate(fh, start=1):
             if not line.strip():
                 continue

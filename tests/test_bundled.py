@@ -13,16 +13,21 @@ from geoaac_gym.policies import available, load
 from geoaac_gym.policies.pretrained import BUNDLED_DIR
 
 
-def test_the_mt10_policy_is_bundled_and_small():
-    assert "metaworld-mt10" in available()
+BUNDLED = ["metaworld-mt10", "metaworld-mt10-multimodal"]
+
+
+def test_the_bundled_policies_are_there_and_small():
+    assert set(BUNDLED) <= set(available())
     total = sum(p.stat().st_size for p in Path(BUNDLED_DIR).rglob("*") if p.is_file())
     assert total <= 20 * 2**20, f"bundled checkpoints take {total / 2**20:.1f} MB > 20 MB"
-    card = (BUNDLED_DIR / "metaworld-mt10" / "README.md").read_text()
-    assert "geoaac-gym train" in card and "geoaac-gym collect" in card
+    for name in BUNDLED:
+        card = (BUNDLED_DIR / name / "README.md").read_text()
+        assert "geoaac-gym train" in card and "geoaac-gym collect" in card, name
 
 
-def test_the_mt10_policy_loads_and_predicts():
-    policy = load("metaworld-mt10")
+@pytest.mark.parametrize("name", BUNDLED)
+def test_the_mt10_policies_load_and_predict(name):
+    policy = load(name)
     assert policy.tasks == suite_tasks("metaworld-mt10")
     assert (policy.chunk_size, policy.config.denoising_steps, policy.action_dim) == (16, 8, 4)
     env = make_env("metaworld/push-v3")

@@ -507,3 +507,16 @@ def test_the_success_plot_survives_rates_of_exactly_one(tmp_path):
     (tmp_path / "episodes.jsonl").write_text("\n".join(lines) + "\n")
     paths = write_report(tmp_path)
     assert paths["success"].stat().st_size > 1000
+
+
+def test_gzipped_episodes_load_like_plain_ones(tmp_path):
+    import gzip
+
+    line = json.dumps(
+        {"task": "t", "method": "fixed-4", "episode": 0, "seed": 1, "success": True,
+         "episode_return": 0.0, "length": 8, "inferences": 2, "horizons": [4, 4], "seconds": 0.1}
+    )  # fmt: skip
+    with gzip.open(tmp_path / "episodes.jsonl.gz", "wt") as fh:
+        fh.write(line + "\n")
+    assert load_episodes(tmp_path) == load_episodes(tmp_path / "episodes.jsonl.gz")
+    assert load_episodes(tmp_path)[0]["horizons"] == [4, 4]
