@@ -12,7 +12,6 @@ from geoaac_gym.evaluation import evaluate
 from geoaac_gym.policies import available, load
 from geoaac_gym.policies.pretrained import BUNDLED_DIR
 
-
 BUNDLED = ["metaworld-mt10", "metaworld-mt10-multimodal"]
 
 
