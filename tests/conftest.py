@@ -1,7 +1,8 @@
-"""Test-suite set-up: the naive reference implementation is importable as ``reference``.
+"""Test-suite set-up: the helper modules ``reference`` (the naive reference implementation)
+and ``tiny_policies`` (small untrained flow policies) are importable.
 
 pytest runs with ``--import-mode=importlib`` and ``tests`` is no package, so the folder is put
-on ``sys.path`` for that one helper module (``tests/reference.py``).
+on ``sys.path`` for those helper modules (``tests/reference.py``, ``tests/tiny_policies.py``).
 """
 
 import sys

@@ -6,11 +6,10 @@ import dataclasses
 
 import numpy as np
 import pytest
-import torch
+from tiny_policies import random_policy
 
 from geoaac_gym.evaluation import evaluate, wilson_interval
-from geoaac_gym.policies import FlowMatchingPolicy, FlowPolicyConfig
-from geoaac_gym.policies.modeling_flow import FlowActionHead
+from geoaac_gym.policies import FlowMatchingPolicy
 
 TASK = "metaworld/reach-v3"
 
@@ -18,22 +17,7 @@ TASK = "metaworld/reach-v3"
 @pytest.fixture(scope="module")
 def policy() -> FlowMatchingPolicy:
     """An untrained policy with random weights: it moves, so episodes differ by seed."""
-    torch.manual_seed(0)
-    model = FlowActionHead(
-        FlowPolicyConfig(
-            obs_dim=39,
-            action_dim=4,
-            tasks=(TASK,),
-            d_model=16,
-            num_layers=1,
-            num_heads=2,
-            obs_hidden=16,
-        )
-    )
-    with torch.no_grad():
-        for p in model.parameters():
-            p.normal_(0.0, 0.3)
-    return FlowMatchingPolicy(model)
+    return random_policy(TASK)
 
 
 def strip(records):

@@ -12,12 +12,12 @@ from pathlib import Path
 
 import pytest
 import torch
+from tiny_policies import random_policy
 
 from geoaac_gym import sweep
 from geoaac_gym.envs.registry import episode_seed
 from geoaac_gym.evaluation import evaluate
-from geoaac_gym.policies import FlowPolicyConfig, load, save_policy
-from geoaac_gym.policies.modeling_flow import FlowActionHead, FlowMatchingPolicy
+from geoaac_gym.policies import load, save_policy
 from geoaac_gym.sweep import SweepSpec, read_episodes, run_sweep, work_units
 
 TASK = "metaworld/reach-v3"
@@ -39,23 +39,8 @@ def one_torch_thread():
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A tiny policy with random weights, saved: it moves, so episodes differ by seed."""
-    torch.manual_seed(0)
-    model = FlowActionHead(
-        FlowPolicyConfig(
-            obs_dim=39,
-            action_dim=4,
-            tasks=(TASK,),
-            d_model=16,
-            num_layers=1,
-            num_heads=2,
-            obs_hidden=16,
-        )
-    )
-    with torch.no_grad():
-        for p in model.parameters():
-            p.normal_(0.0, 0.3)
     directory = tmp_path_factory.mktemp("policy") / "ckpt"
-    save_policy(FlowMatchingPolicy(model), directory)
+    save_policy(random_policy(TASK), directory)
     return directory
 
 
