@@ -806,6 +806,11 @@ def add_sweep_parser(subparsers: Any) -> argparse.ArgumentParser:
         "--block-size", type=int, default=DEFAULT_BLOCK_SIZE, metavar="N",
         help=f"episodes per work unit (default {DEFAULT_BLOCK_SIZE}, at least --num-envs)",
     )  # fmt: skip
+    how.add_argument(
+        "--threads", type=int, default=1, metavar="N",
+        help="torch threads of this process with --backend inprocess (default 1: torch's own "
+        "default of one per core is 10-20x slower for these small models on a busy machine)",
+    )  # fmt: skip
     how.add_argument("--out", required=True, metavar="RUN_DIR", help="the run directory")
     how.add_argument(
         "--overwrite", action="store_true",
@@ -844,6 +849,7 @@ def _main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
             max_episode_steps=args.max_episode_steps,
         )
         _integer(args.workers, "--workers", 1)
+        _integer(args.threads, "--threads", 1)
         _integer(args.block_size, "--block-size", 1)
         _checkpoint_dir(spec.policy)
     except ValueError as exc:  # an unknown task/selector, a bad number, no checkpoint
@@ -859,6 +865,10 @@ def _main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     if problem:
         parser.error(problem)
 
+    if args.backend == "inprocess":
+        import torch
+
+        torch.set_num_threads(args.threads)
     bar = None if args.quiet else _ProgressBar(spec)
     try:
         episodes = run_sweep(

@@ -282,6 +282,7 @@ def test_cli_errors_exit_nonzero_with_clear_messages(tmp_path, checkpoint, capsy
         (["--out", str(blocker / "run")], "cannot write there"),
         (["--episodes", "0"], "episodes must be an integer >= 1"),
         (["--workers", "2"], "--workers > 1 needs --backend process or ray"),
+        (["--threads", "0"], "--threads must be an integer >= 1, got 0"),
     ]
     for extra, message in cases:
         status = sweep.main([*base, *extra])
