@@ -939,8 +939,9 @@ def add_collect_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def _main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    argv = getattr(args, "_argv", None)
-    command = ["geoaac-gym", *(sys.argv[1:] if argv is None else argv)]
+    from geoaac_gym.cli import command_line
+
+    command = command_line(args)
     try:
         tasks = resolve_tasks(args.suite, args.task)
         config = CollectConfig(

@@ -23,7 +23,7 @@ import importlib
 import sys
 from collections.abc import Sequence
 
-__all__ = ["COMMANDS", "build_parser", "main"]
+__all__ = ["COMMANDS", "build_parser", "command_line", "main"]
 
 #: Subcommands: name -> (module defining ``add_<name>_parser``, one-line help).
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -83,6 +83,12 @@ def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
         else:  # a placeholder: listed in --help, replaced when the command is requested
             subparsers.add_parser(name, help=help_text, add_help=False)
     return parser
+
+
+def command_line(args: argparse.Namespace) -> list[str]:
+    """The command that produced ``args``, as run records store it (``["geoaac-gym", ...]``)."""
+    argv = getattr(args, "_argv", None)  # set by main(); absent when a parser is used directly
+    return ["geoaac-gym", *(sys.argv[1:] if argv is None else argv)]
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -139,7 +139,7 @@ def _run(
     import torch
 
     from geoaac_gym.envs.collect import resolve_tasks
-    from geoaac_gym.sweep import SweepSpec, _check_writable, _ProgressBar, run_sweep, success_table
+    from geoaac_gym.sweep import SweepSpec, _check_writable, run_sweep_with_bar, success_table
 
     if args.threads < 1:
         parser.error(f"--threads must be >= 1, got {args.threads}")
@@ -154,8 +154,9 @@ def _run(
         except ImportError as exc:
             parser.error(f"--video: {exc}")
     torch.set_num_threads(args.threads)
-    argv = getattr(args, "_argv", None)
-    command = ["geoaac-gym", *(sys.argv[1:] if argv is None else argv)]
+    from geoaac_gym.cli import command_line
+
+    command = command_line(args)
     try:
         tasks = (
             resolve_tasks(args.suite, args.task)
@@ -178,23 +179,18 @@ def _run(
     if problem:
         parser.error(problem)
     started = time.perf_counter()
-    bar = None if args.quiet else _ProgressBar(spec)
     try:
-        episodes = run_sweep(
+        episodes = run_sweep_with_bar(
             spec,
             args.out,
+            quiet=args.quiet,
             backend=args.backend,
             workers=args.workers,
             overwrite=args.overwrite,
-            progress=bar,
             command=command,
-            on_start=None if bar is None else bar.start,
         )
     except (ValueError, OSError) as exc:
         parser.error(str(exc))
-    finally:
-        if bar is not None:
-            bar.close()
     print(success_table(spec, episodes))
     if video is not None:
         try:

@@ -65,6 +65,7 @@ __all__ = [
     "main",
     "read_episodes",
     "run_sweep",
+    "run_sweep_with_bar",
     "success_table",
     "work_units",
 ]
@@ -748,6 +749,20 @@ resume an interrupted sweep: only the missing episodes run.
 """
 
 
+def run_sweep_with_bar(
+    spec: SweepSpec, run_dir: str | os.PathLike, *, quiet: bool, **kwargs: Any
+) -> list[dict[str, Any]]:
+    """:func:`run_sweep` behind the CLIs' tqdm bar (running success per method) unless ``quiet``."""
+    bar = None if quiet else _ProgressBar(spec)
+    try:
+        return run_sweep(
+            spec, run_dir, progress=bar, on_start=None if bar is None else bar.start, **kwargs
+        )
+    finally:
+        if bar is not None:
+            bar.close()
+
+
 def add_sweep_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Add ``sweep`` to the ``geoaac-gym`` sub-parsers (see :mod:`geoaac_gym.cli`)."""
     from geoaac_gym.envs.registry import SUITES
@@ -834,8 +849,9 @@ def _check_writable(path: Path) -> str | None:
 
 
 def _main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    argv = getattr(args, "_argv", None)
-    command = ["geoaac-gym", *(sys.argv[1:] if argv is None else argv)]
+    from geoaac_gym.cli import command_line
+
+    command = command_line(args)
     try:
         tasks = resolve_tasks(args.suite, args.task)
         spec = SweepSpec(
@@ -869,25 +885,19 @@ def _main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         import torch
 
         torch.set_num_threads(args.threads)
-    bar = None if args.quiet else _ProgressBar(spec)
     try:
-        episodes = run_sweep(
+        episodes = run_sweep_with_bar(
             spec,
             args.out,
+            quiet=args.quiet,
             backend=args.backend,
             workers=args.workers,
             overwrite=args.overwrite,
-            progress=bar,
             block_size=args.block_size,
             command=command,
-            on_start=None if bar is None else bar.start,
         )
     except ValueError as exc:  # another spec in RUN_DIR, a bad checkpoint, a task mismatch
-        if bar is not None:
-            bar.close()
         parser.error(str(exc))
-    if bar is not None:
-        bar.close()
     print(success_table(spec, episodes))
     print(f"{len(episodes)} episodes -> {Path(args.out) / EPISODES_FILE}")
     return 0

@@ -506,8 +506,9 @@ def _main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         parser.error(
             f"--data {args.data}: no manifest.json there; is it a `geoaac-gym collect` output?"
         )
-    argv = getattr(args, "_argv", None)
-    command = ["geoaac-gym", *(sys.argv[1:] if argv is None else argv)]
+    from geoaac_gym.cli import command_line
+
+    command = command_line(args)
     try:
         metadata = train(
             args.data,
