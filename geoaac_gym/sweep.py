@@ -33,8 +33,10 @@ episode ends, with the pool backends by the parent when a unit finishes. A rerun
 spec reads ``episodes.jsonl``, drops a torn last line (a write cut by a kill; it is also cut
 out of the file, which stays valid JSONL), and runs only the missing ``(task, method,
 episode)`` keys, via ``evaluate(..., episode_ids=missing)``; no key is ever written twice. A
-rerun with another spec (or another checkpoint) is refused with a ``ValueError``: use the
-same options, or ``overwrite=True`` (``--overwrite``), which deletes ``episodes.jsonl``.
+rerun that only adds selectors extends the run in place (the episodes of the earlier
+selectors are kept; ``run.json`` lists every command that wrote to the directory). A rerun
+with another spec (or another checkpoint) is refused with a ``ValueError``: use the same
+options, or ``overwrite=True`` (``--overwrite``), which deletes ``episodes.jsonl``.
 """
 
 from __future__ import annotations
@@ -529,6 +531,16 @@ def _read_run(run_dir: Path) -> dict[str, Any] | None:
     return run if isinstance(run, dict) else {}
 
 
+def _extends(saved: Any, wanted: dict[str, Any]) -> bool:
+    """Whether ``wanted`` is ``saved`` with more selectors: the run can be extended in place."""
+    if not isinstance(saved, dict) or not isinstance(saved.get("selectors"), list):
+        return False
+    same_rest = {k: v for k, v in saved.items() if k != "selectors"} == {
+        k: v for k, v in wanted.items() if k != "selectors"
+    }
+    return same_rest and set(saved["selectors"]) <= set(wanted["selectors"])
+
+
 def _check_resume(run_dir: Path, run: dict[str, Any] | None, spec: SweepSpec, sha: str) -> None:
     """Refuse to add episodes of ``spec`` to a run dir that holds another spec's."""
     hint = "rerun with the same options to resume, or pass --overwrite, or choose another --out"
@@ -538,6 +550,8 @@ def _check_resume(run_dir: Path, run: dict[str, Any] | None, spec: SweepSpec, sh
         return
     saved = run.get("spec")
     wanted = spec.to_dict()
+    if _extends(saved, wanted):
+        saved = wanted
     if saved != wanted:
         saved = saved if isinstance(saved, dict) else {}
         diff = {k: (saved.get(k), v) for k, v in wanted.items() if saved.get(k) != v}
@@ -629,10 +643,14 @@ def run_sweep(
         for dist in ("torch", "ray"):
             with contextlib.suppress(metadata.PackageNotFoundError):
                 versions[dist] = metadata.version(dist)
+        command = list(sys.argv if command is None else command)
+        earlier = (run or {}).get("commands") or [(run or {}).get("command")]
+        commands = [c for c in earlier if c and c != command] + [command]
         run = {
             "format": FORMAT_VERSION,
             "spec": spec.to_dict(),
-            "command": list(sys.argv if command is None else command),
+            "command": command,
+            "commands": commands,
             "backend": backend,
             "workers": workers,
             "policy_sha256": sha,

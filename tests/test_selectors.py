@@ -662,6 +662,32 @@ def test_make_selector_kwargs_instances_and_errors():
     assert set(SELECTOR_NAMES) >= {"geoaac", "geoaac-uncorrected", "geoaac-nomotion", "ms", "sa"}
 
 
+def test_selector_names_carry_options():
+    tuned = make_selector("geoaac-nomotion[ alpha = 1.5 , k_min=2 ]")
+    assert (tuned.k_min, tuned.alpha, tuned.motion_bound) == (2, 1.5, False)
+    assert tuned.label == "geoaac-nomotion[alpha=1.5,k_min=2]"
+    assert make_selector("ms[move_threshold=2,executed_sample=mean]").executed_sample == "mean"
+    assert make_selector("sa[attention_step=5]").label == "sa[attention_step=5]"
+    assert make_selector("geoaac[temporal_correction=false]").label == (
+        "geoaac-uncorrected[temporal_correction=False]"
+    )
+    assert make_selector("fixed-8[]").label == "fixed-8"
+    bad = {
+        "geoaac[kmin=2]": r"unknown option\(s\) \['kmin'\]; geoaac takes \['k_min', 'alpha'",
+        "fixed-8[h=3]": r"unknown option\(s\) \['h'\]",  # the h is in the name already
+        "geoaac[k_min]": r"option 'k_min' is not 'key=value'",
+        "geoaac[k_min=2,]": r"option '' is not 'key=value'",
+        "geoaac[k_min=2,k_min=3]": r"option 'k_min' given twice",
+        "geoaac[k_min=0]": r"k_min must be an integer >= 1, got 0",
+        "geoaac[k_min=2": r"is not '<name>' or '<name>\[key=value,...\]'",
+    }
+    for name, message in bad.items():
+        with pytest.raises(ValueError, match=message):
+            make_selector(name)
+    with pytest.raises(ValueError, match=r"\['k_min'\] given both in the name"):
+        make_selector("geoaac[k_min=2]", k_min=3)
+
+
 def test_select_takes_dicts_and_batches_take_lists_and_dicts():
     rng = np.random.default_rng(4)
     fields = {

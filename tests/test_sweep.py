@@ -260,6 +260,38 @@ def test_other_spec_is_refused_and_overwrite_starts_afresh(tmp_path, checkpoint,
     assert run["spec"] == other.to_dict()
 
 
+def test_adding_selectors_extends_a_run_in_place(tmp_path, checkpoint, reference, monkeypatch):
+    run_dir = tmp_path / "run"
+    run_sweep(make_spec(checkpoint, selectors=["fixed-4"]), run_dir, command=["first"])
+    ran = []
+    run_unit = sweep._run_unit
+    monkeypatch.setattr(
+        sweep,
+        "_run_unit",
+        lambda policy, spec, unit, **kw: (
+            ran.append(unit.method) or run_unit(policy, spec, unit, **kw)
+        ),
+    )
+    episodes = run_sweep(make_spec(checkpoint), run_dir, command=["second"])
+    assert set(ran) == {"geoaac"}  # the fixed-4 episodes were kept, not rerun
+    assert strip(episodes) == reference
+    run = json.loads((run_dir / sweep.RUN_FILE).read_text())
+    assert run["spec"] == make_spec(checkpoint).to_dict()
+    assert run["commands"] == [["first"], ["second"]] and run["command"] == ["second"]
+    # Dropping a selector is another spec, not an extension.
+    with pytest.raises(ValueError, match="other settings"):
+        run_sweep(make_spec(checkpoint, selectors=["geoaac"]), run_dir)
+
+
+def test_selector_options_in_the_name_label_the_records(tmp_path, checkpoint):
+    spec = make_spec(checkpoint, episodes=2, selectors=["geoaac", "geoaac[k_min=1,alpha=0.5]"])
+    assert spec.methods == ("geoaac", "geoaac[alpha=0.5,k_min=1]")
+    episodes = run_sweep(spec, tmp_path / "run")
+    assert [e["method"] for e in episodes] == ["geoaac"] * 2 + ["geoaac[alpha=0.5,k_min=1]"] * 2
+    with pytest.raises(ValueError, match=r"unknown option\(s\) \['kmin'\]"):
+        make_spec(checkpoint, selectors=["geoaac[kmin=1]"])
+
+
 def test_a_running_sweep_locks_its_directory(tmp_path, checkpoint):
     (tmp_path / "run").mkdir()
     with sweep._locked(tmp_path / "run"), pytest.raises(ValueError, match="another sweep"):

@@ -37,9 +37,15 @@ class HorizonSelector(abc.ABC):
     #: Stochastic chunks per decision the policy must draw (MS: N; others: none).
     samples_per_decision: int = 0
 
+    #: Options given in the name, e.g. ``"[alpha=1.5,k_min=2]"`` (set by ``make_selector``).
+    options_suffix: str = ""
+
     @property
     def label(self) -> str:
-        """A name that identifies this configuration, e.g. ``"fixed-8"``."""
+        """A name that identifies this configuration, e.g. ``"fixed-8"``, ``"ms[move_threshold=2]"``."""
+        return self._base_label() + self.options_suffix
+
+    def _base_label(self) -> str:
         return self.name
 
     def reset(self) -> None:  # noqa: B027 - optional hook, a no-op for stateless selectors

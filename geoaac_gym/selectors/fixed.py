@@ -26,8 +26,7 @@ class Fixed(HorizonSelector):
             raise ValueError(f"h must be an integer >= 1, got {h!r}")
         self.h = int(h)
 
-    @property
-    def label(self) -> str:
+    def _base_label(self) -> str:
         return f"fixed-{self.h}"
 
     def _select(self, pred: ChunkPrediction, layout: ActionLayout) -> Decision:

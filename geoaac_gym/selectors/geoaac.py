@@ -78,8 +78,7 @@ class GeoAAC(HorizonSelector):
         self.motion_bound = bool(motion_bound)
         self.eps = float(eps)
 
-    @property
-    def label(self) -> str:
+    def _base_label(self) -> str:
         suffix = ("" if self.temporal_correction else "-uncorrected") + (
             "" if self.motion_bound else "-nomotion"
         )
