@@ -38,8 +38,10 @@ from typing import Any
 
 import numpy as np
 
+from geoaac_gym import phases
 from geoaac_gym.selectors import make_selector
 from geoaac_gym.selectors.base import HorizonSelector
+from geoaac_gym.types import ActionLayout
 
 __all__ = [
     "VECTOR_MODES",
@@ -93,6 +95,9 @@ class EpisodeRecord:
     #: The selector's scalar diagnostics at every decision, e.g. GeoAAC's ``k50``,
     #: ``k_motion``, ``k_hat``; MS's ``k_ent``, ``k_move``; SA's ``N_f``, ``N_b`` (4 decimals).
     diagnostics: dict[str, list[float | int]] = dataclasses.field(default_factory=dict)
+    #: The motion primitive at every decision (:mod:`geoaac_gym.phases`); empty for tasks
+    #: whose actions have no gripper or no translation (torque control).
+    phases: list[str] = dataclasses.field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -151,6 +156,8 @@ class _Slot:
     success: bool = False
     horizons: list[int] = dataclasses.field(default_factory=list)
     diagnostics: dict[str, list[float | int]] = dataclasses.field(default_factory=dict)
+    phases: list[str] = dataclasses.field(default_factory=list)
+    start_gripper: float = 0.0  # the mean gripper command of the episode's first chunk
     started: float = 0.0
 
 
@@ -166,8 +173,10 @@ class _Episodes:
         probe: HorizonSelector,
         stop_on_success: bool,
         progress: Callable[[EpisodeRecord], None] | None,
+        layout: ActionLayout | None = None,
     ) -> None:
         self.policy = policy
+        self.layout = layout if phases.has_primitives(layout) else None
         self.seed = seed
         self.stop_on_success = stop_on_success
         self.progress = progress
@@ -193,7 +202,7 @@ class _Episodes:
         slot.seed = episode_seed(self.seed, slot.episode)
         slot.rng = policy_rng(slot.seed)
         slot.total, slot.length, slot.success, slot.horizons = 0.0, 0, False, []
-        slot.diagnostics = {}
+        slot.diagnostics, slot.phases, slot.start_gripper = {}, [], 0.0
         slot.started = time.perf_counter()
         return True
 
@@ -210,9 +219,14 @@ class _Episodes:
 
     def add_step(
         self, slot: _Slot, reward: Any, terminated: bool, truncated: bool, horizon: int,
-        env_steps: int, success: bool, diagnostics: Any = None,
+        env_steps: int, success: bool, diagnostics: Any = None, actions: Any = None,
     ) -> bool:  # fmt: skip
-        """Account one decision of ``slot``; ``True`` (and the record kept) if its episode ended."""
+        """Account one decision of ``slot`` (``actions``: its chunk); ``True`` (and the record
+        kept) if its episode ended."""
+        if self.layout is not None and actions is not None:
+            if not slot.horizons:
+                slot.start_gripper = phases.mean_gripper(actions, self.layout)
+            slot.phases.append(phases.motion_primitive(actions, self.layout, slot.start_gripper))
         slot.total += float(reward)
         slot.length += int(env_steps)
         slot.horizons.append(int(horizon))
@@ -231,6 +245,7 @@ class _Episodes:
             horizons=slot.horizons,
             seconds=time.perf_counter() - slot.started,
             diagnostics=slot.diagnostics,
+            phases=slot.phases,
         )
         self.records[slot.episode] = record
         if self.progress is not None:
@@ -307,7 +322,8 @@ def evaluate(
         _check_int(video_episodes, "video_episodes", 0)
         _require_moviepy()
     new_selector = _selector_factory(selector, num_envs)
-    make_kwargs: dict[str, Any] = {"chunk_size": policy.chunk_size, "layout": task_layout(task)}
+    layout = task_layout(task)
+    make_kwargs: dict[str, Any] = {"chunk_size": policy.chunk_size, "layout": layout}
     steps = _denoising_steps(policy)
     if steps is not None:  # the velocity trace's T: the wrapper checks (and batches) that shape
         make_kwargs["denoising_steps"] = steps
@@ -319,7 +335,7 @@ def evaluate(
         env_kwargs = {**make_kwargs, **(_render_kwargs(task) if video_dir is not None else {})}
         envs = [_inprocess_env(task, new_selector(), env_kwargs) for _ in range(num_slots)]
         probe = envs[0].selector
-        run = _Episodes(policy, task, ids, seed, probe, stop_on_success, progress)
+        run = _Episodes(policy, task, ids, seed, probe, stop_on_success, progress, layout)
         recorders = [None] * num_slots
         if video_dir is not None:
             try:
@@ -332,7 +348,7 @@ def evaluate(
     else:
         # One local instance for the label and the fields; the envs build their own.
         probe = make_selector(selector) if isinstance(selector, str) else new_selector()
-        run = _Episodes(policy, task, ids, seed, probe, stop_on_success, progress)
+        run = _Episodes(policy, task, ids, seed, probe, stop_on_success, progress, layout)
         sub_selector = selector if isinstance(selector, str) else new_selector
         _run_vector(run, vector, task, sub_selector, make_kwargs, num_slots)
     return EvaluationResult(task=task, selector=probe.label, records=[run.records[i] for i in ids])
@@ -374,7 +390,7 @@ def _run_inprocess(run: _Episodes, envs: list[Any], recorders: list[Any], record
                 ended = run.add_step(
                     slot, reward, terminated, truncated,
                     info["horizon"], info["env_steps"], info.get("success", False),
-                    info.get("diagnostics"),
+                    info.get("diagnostics"), batch.actions[i],
                 )  # fmt: skip
                 if not ended or start(slot):
                     still.append(slot)
@@ -455,6 +471,7 @@ def _run_vector(
                     slots[i], rewards[i], bool(terms[i]), bool(truncs[i]),
                     infos["horizon"][i], infos["env_steps"][i], infos["success"][i],
                     {k: v[i] for k, v in infos.get("diagnostics", {}).items() if not k.startswith("_")},
+                    batch.actions[active.index(i)],
                 )  # fmt: skip
                 if not ended:
                     still.append(i)
