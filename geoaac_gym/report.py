@@ -14,7 +14,8 @@ episode with McNemar's exact test rather than as two independent proportions.
   method, the per-method cost table and the plots;
 * ``table.csv`` (success rates), ``comparisons.csv`` (paired counts and p-values);
 * ``success.png``, ``cost_benefit.png``, ``horizon_over_time.png``,
-  ``horizon_distribution.png``.
+  ``horizon_distribution.png`` and, when the records carry motion primitives
+  (:mod:`geoaac_gym.phases`), ``horizon_by_primitive.png`` (the paper's Fig. 4 analogue).
 
 Matplotlib is imported only when plotting, so ``import geoaac_gym.report`` stays cheap.
 
@@ -51,6 +52,8 @@ __all__ = [
     "method_order",
     "method_summaries",
     "paired_comparisons",
+    "pareto_positions",
+    "primitive_horizons",
     "success_table",
     "write_report",
 ]
@@ -405,6 +408,93 @@ def method_summaries(
     return out
 
 
+def pareto_positions(summaries: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Where each adaptive method lies against the fixed-horizon trade-off (cost-benefit plot).
+
+    Cost is policy inferences per episode. For an adaptive method M, the fixed horizon that
+    matters is the most successful one that costs no more than M (``rival``): M is *above*
+    the fixed-h front if it beats that rival (or no fixed horizon is as cheap), *on* it if it
+    ties, *below* it if the rival is both cheaper and more successful. Point estimates: read
+    them with the paired tests. Methods that are neither fixed nor adaptive are left out.
+
+    >>> s = {"fixed-4": {"mean_inferences": 20.0, "rate": 0.9, "adaptive": False},
+    ...      "fixed-8": {"mean_inferences": 10.0, "rate": 0.8, "adaptive": False},
+    ...      "geoaac": {"mean_inferences": 12.0, "rate": 0.85, "adaptive": True}}
+    >>> pareto_positions(s)["geoaac"]["position"], pareto_positions(s)["geoaac"]["rival"]
+    ('above', 'fixed-8')
+    """
+    fixed = {m: v for m, v in summaries.items() if _is_fixed(m)}
+    out = {}
+    for method, summary in summaries.items():
+        if _is_fixed(method) or not summary.get("adaptive"):
+            continue
+        cheaper = {
+            m: v for m, v in fixed.items() if v["mean_inferences"] <= summary["mean_inferences"]
+        }
+        rival = max(
+            cheaper,
+            key=lambda m: (cheaper[m]["rate"], -cheaper[m]["mean_inferences"]),
+            default=None,
+        )
+        if rival is None or summary["rate"] > cheaper[rival]["rate"]:
+            position = "above"
+        elif summary["rate"] == cheaper[rival]["rate"]:
+            position = "on"
+        else:
+            position = "below"
+        out[method] = {
+            "position": position,
+            "rival": rival,
+            "rival_rate": None if rival is None else cheaper[rival]["rate"],
+            "rival_inferences": None if rival is None else cheaper[rival]["mean_inferences"],
+        }
+    return out
+
+
+def primitive_horizons(episodes: Sequence[dict[str, Any]]) -> dict[str, dict[str, dict[str, Any]]]:
+    """Mean horizon per motion primitive and adaptive method: ``{method: {primitive: stats}}``.
+
+    Uses the episodes' ``phases`` (one primitive per decision, :mod:`geoaac_gym.phases`);
+    episodes without them and fixed horizons are left out. Stats: ``decisions``, ``share``
+    (of the method's labelled decisions), ``mean_horizon`` and ``sem`` (its standard error).
+
+    >>> eps = [{"method": "geoaac", "horizons": [4, 12, 8], "phases": ["align", "reach", "reach"]}]
+    >>> primitive_horizons(eps)["geoaac"]["reach"]["mean_horizon"]
+    10.0
+    """
+    from geoaac_gym.phases import PRIMITIVES
+
+    out: dict[str, dict[str, dict[str, Any]]] = {}
+    for method in method_order(e["method"] for e in episodes):
+        if _is_fixed(method):
+            continue
+        by_phase: dict[str, list[int]] = {}
+        for e in episodes:
+            phases = e.get("phases") or []
+            if e["method"] != method or len(phases) != len(e["horizons"]):
+                continue
+            for phase, h in zip(phases, e["horizons"], strict=True):
+                by_phase.setdefault(phase, []).append(h)
+        total = sum(len(v) for v in by_phase.values())
+        if not total:
+            continue
+        order = [p for p in PRIMITIVES if p in by_phase] + sorted(set(by_phase) - set(PRIMITIVES))
+        out[method] = {
+            phase: {
+                "decisions": len(by_phase[phase]),
+                "share": len(by_phase[phase]) / total,
+                "mean_horizon": statistics.fmean(by_phase[phase]),
+                "sem": (
+                    statistics.stdev(by_phase[phase]) / math.sqrt(len(by_phase[phase]))
+                    if len(by_phase[phase]) > 1
+                    else float("nan")
+                ),
+            }
+            for phase in order
+        }
+    return out
+
+
 # ----------------------------------------------------------------------------- markdown / csv
 
 
@@ -567,10 +657,59 @@ def _markdown(
         "",
         "Episodes end at their first success, so a method that succeeds more also runs "
         "shorter episodes: compare inferences per env step (1 / mean horizon) as well.",
-        "",
-        "## Plots",
-        "",
     ]
+    positions = pareto_positions(summaries)
+    if positions:
+        lines += ["", "## Against the fixed-horizon trade-off", ""]
+        lines += _markdown_table(
+            ["method", "success %", "inferences / episode", "position", "rival fixed-h"],
+            (
+                [
+                    m,
+                    _pct(summaries[m]["rate"]),
+                    f"{summaries[m]['mean_inferences']:.2f}",
+                    p["position"],
+                    "—"
+                    if p["rival"] is None
+                    else f"{p['rival']} ({_pct(p['rival_rate'])} at {p['rival_inferences']:.2f})",
+                ]
+                for m, p in positions.items()
+            ),
+        )
+        lines += [
+            "",
+            "**rival**: the most successful fixed horizon that costs no more inferences per "
+            "episode. **above**: more successful than it (or no fixed horizon is as cheap); "
+            "**on**: as successful; **below**: less successful, i.e. dominated. Point "
+            "estimates: the paired tests above say which differences are more than noise.",
+        ]
+    by_primitive = primitive_horizons(episodes)
+    if by_primitive:
+        from geoaac_gym.phases import PRIMITIVES
+
+        names = [p for p in PRIMITIVES if any(p in v for v in by_primitive.values())]
+        lines += ["", "## Mean horizon per motion primitive", ""]
+        lines += _markdown_table(
+            ["method", *names],
+            (
+                [
+                    m,
+                    *(
+                        f"{v[p]['mean_horizon']:.2f} ({v[p]['share']:.0%})" if p in v else "—"
+                        for p in names
+                    ),
+                ]
+                for m, v in by_primitive.items()
+            ),
+        )
+        lines += [
+            "",
+            "Each decision is labelled by the first actions of its chunk "
+            "(`geoaac_gym.phases`: gripper change → grasp/release; gripper as at the start → "
+            "reach (fast) or align (slow); gripper changed → transport (fast) or place "
+            "(slow)). Cells: mean horizon (share of the method's decisions).",
+        ]
+    lines += ["", "## Plots", ""]
     for name, path in plots.items():
         rel = path.relative_to(out_dir).as_posix()
         lines += [f"### {name.replace('_', ' ')}", "", f"![{name}]({rel})", ""]
@@ -734,6 +873,29 @@ def _plot_horizon_over_time(
     return _save(fig, path)
 
 
+def _plot_primitive_horizons(
+    path: Path, by_primitive: dict[str, dict[str, dict[str, Any]]]
+) -> Path:
+    from geoaac_gym.phases import PRIMITIVES
+
+    names = [p for p in PRIMITIVES if any(p in v for v in by_primitive.values())]
+    fig = _figure(7.0, 4.0)
+    ax = fig.add_subplot()
+    width = 0.8 / max(len(by_primitive), 1)
+    for j, (method, stats) in enumerate(by_primitive.items()):
+        xs = [i + (j - (len(by_primitive) - 1) / 2) * width for i in range(len(names))]
+        means = [stats[p]["mean_horizon"] if p in stats else float("nan") for p in names]
+        errors = [stats[p]["sem"] if p in stats else float("nan") for p in names]
+        ax.bar(xs, means, width, yerr=errors, capsize=2, label=method)
+    ax.axhline(8, color="tab:gray", linestyle="--", linewidth=1, label="fixed-8")
+    ax.set_xticks(range(len(names)), names)
+    ax.set_ylabel("mean chosen horizon")
+    ax.set_title("Horizon per motion primitive (± s.e.)")
+    ax.grid(alpha=0.3, axis="y")
+    ax.legend(loc="best", fontsize=8)
+    return _save(fig, path)
+
+
 def _plot_horizon_distribution(path: Path, summaries: dict[str, dict[str, Any]]) -> Path:
     from matplotlib.ticker import MaxNLocator
 
@@ -814,6 +976,11 @@ def _write_report(
             out / "horizon_distribution.png", summaries
         ),
     }
+    by_primitive = primitive_horizons(episodes)
+    if by_primitive:
+        plots["horizon_by_primitive"] = _plot_primitive_horizons(
+            out / "horizon_by_primitive.png", by_primitive
+        )
     paths.update(plots)
     paths["report"] = out / "report.md"
     text = _markdown(

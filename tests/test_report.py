@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import math
 import subprocess
 import sys
 import warnings
@@ -28,6 +29,8 @@ from geoaac_gym.report import (
     method_order,
     method_summaries,
     paired_comparisons,
+    pareto_positions,
+    primitive_horizons,
     success_table,
     write_report,
 )
@@ -520,3 +523,54 @@ def test_gzipped_episodes_load_like_plain_ones(tmp_path):
         fh.write(line + "\n")
     assert load_episodes(tmp_path) == load_episodes(tmp_path / "episodes.jsonl.gz")
     assert load_episodes(tmp_path)[0]["horizons"] == [4, 4]
+
+
+# ----------------------------------------------------------------------------- trade-off, primitives
+
+
+def _summary(inferences: float, rate: float, adaptive: bool) -> dict:
+    return {"mean_inferences": inferences, "rate": rate, "adaptive": adaptive}
+
+
+def test_pareto_positions_by_hand() -> None:
+    fixed = {
+        "fixed-2": _summary(40.0, 0.95, False),
+        "fixed-8": _summary(10.0, 0.90, False),
+        "fixed-16": _summary(5.0, 0.70, False),
+    }
+    adaptive = {
+        "above": _summary(9.0, 0.80, True),  # rival fixed-16 (cheaper than fixed-8): 0.7 < 0.8
+        "on": _summary(12.0, 0.90, True),  # rival fixed-8, same rate
+        "below": _summary(45.0, 0.92, True),  # fixed-2 is cheaper and better
+        "cheapest": _summary(3.0, 0.10, True),  # no fixed horizon is as cheap
+        "constant": _summary(10.0, 0.5, False),  # neither fixed nor adaptive: left out
+    }
+    got = pareto_positions({**fixed, **adaptive})
+    assert {m: (p["position"], p["rival"]) for m, p in got.items()} == {
+        "above": ("above", "fixed-16"),
+        "on": ("on", "fixed-8"),
+        "below": ("below", "fixed-2"),
+        "cheapest": ("above", None),
+    }
+    assert got["below"]["rival_rate"] == 0.95 and got["below"]["rival_inferences"] == 40.0
+
+
+def test_primitive_horizons_and_their_plot(tmp_path: Path) -> None:
+    records = [
+        {**_record(PUSH, "geoaac", 0), "horizons": [4, 12, 8, 6], "phases": ["align", "reach", "reach", "place"]},
+        {**_record(PUSH, "geoaac", 1), "horizons": [10], "phases": ["reach"]},
+        {**_record(PUSH, "geoaac", 2), "horizons": [3, 3], "phases": ["reach"]},  # mismatched: skipped
+        {**_record(PUSH, "fixed-8", 0), "horizons": [8, 8], "phases": ["reach", "align"]},
+        {**_record(PUSH, "ms", 0), "horizons": [5, 7]},  # no phases recorded
+    ]  # fmt: skip
+    stats = primitive_horizons(records)
+    assert list(stats) == ["geoaac"] and list(stats["geoaac"]) == ["reach", "align", "place"]
+    reach = stats["geoaac"]["reach"]
+    assert reach["decisions"] == 3 and reach["share"] == 0.6
+    assert reach["mean_horizon"] == 10.0 and reach["sem"] == pytest.approx(2 / 3**0.5)
+    assert math.isnan(stats["geoaac"]["align"]["sem"])
+    written = write_report(_write(tmp_path / "episodes.jsonl", records))
+    assert written["horizon_by_primitive"].read_bytes()[:4] == b"\x89PNG"
+    text = written["report"].read_text()
+    assert "## Mean horizon per motion primitive" in text and "| geoaac | 10.00 (60%) |" in text
+    assert "## Against the fixed-horizon trade-off" in text
