@@ -47,9 +47,17 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "geoaac_gym.compare",
         "the main job: fixed horizons, MS, SA and GeoAAC on paired episodes, with a report",
     ),
+    "study": (
+        "geoaac_gym.study",
+        "the study: every selector in every regime (results/study), resumable, with a summary",
+    ),
     "report": (
         "geoaac_gym.report",
         "tables (paper Table III style), paired McNemar tests and plots of a results directory",
+    ),
+    "analyze": (
+        "geoaac_gym.calibration",
+        "analyses of the denoising geometry: calibration against sampling uncertainty (paper Figs. 3, 5)",
     ),
 }
 

@@ -1,0 +1,502 @@
+"""The study: every horizon selector in every execution regime, ``geoaac-gym study``.
+
+A *regime* is one sweep (:mod:`geoaac_gym.sweep`): a policy, a suite with its perturbation
+(``@shift-0.3``, ``@delay-4``, ...), the selectors and a seed range. The evaluation regimes
+run the same eleven methods (:data:`STUDY_METHODS`) on 50 paired episodes per task from run
+seed 1000; the tuning regime (``tuning-hold-4``) gives GeoAAC's ``k_min``/``alpha``, MS's
+``move_threshold`` and SA's attention step the same budget of 8 configurations each, on
+seeds kept apart (run seed 5000).
+
+``geoaac-gym study hold-4`` runs (or resumes, or extends) one regime into
+``results/study/hold-4/`` and writes its report; ``geoaac-gym study --all`` runs them all;
+``geoaac-gym study --summary`` only rebuilds ``results/study/summary.md`` from what is there.
+Each regime directory holds::
+
+    run.json             the sweep's spec, every command that wrote to it, versions, commit
+    episodes.jsonl.gz    one JSON line per episode, in canonical order (task, method, episode),
+                         gzip without a timestamp: the same episodes give the same bytes
+    report/              report.md (Table III-style table, paired McNemar tests of geoaac
+                         against every other method, cost, trade-off position, horizon per
+                         motion primitive) and its plots
+
+While a regime runs, its episodes go to ``episodes.jsonl`` (appended and fsync-ed per
+episode, see :mod:`geoaac_gym.sweep`); the file is packed into ``episodes.jsonl.gz`` when
+the run ends or is interrupted, and unpacked again to resume. ``timings.jsonl`` in the
+results directory logs every invocation (regime, episodes run, wall seconds, machine).
+
+>>> sorted(REGIMES)[:3]
+['async-4', 'clean', 'fetch']
+>>> REGIMES["hold-4"].suite, REGIMES["hold-4"].seed
+('metaworld-mt10@delay-4', 1000)
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import gzip
+import json
+import os
+import platform
+import shlex
+import shutil
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+__all__ = [
+    "REGIMES",
+    "STUDY_METHODS",
+    "TUNING_METHODS",
+    "Regime",
+    "add_study_parser",
+    "pack_episodes",
+    "run_regime",
+    "unpack_episodes",
+    "write_summary",
+]
+
+#: The methods of every evaluation regime, in report order.
+STUDY_METHODS = (
+    "fixed-1", "fixed-2", "fixed-4", "fixed-8", "fixed-12", "fixed-16",
+    "ms", "sa", "geoaac", "geoaac-uncorrected", "geoaac-nomotion",
+)  # fmt: skip
+
+#: The tuning budget: 8 configurations per adaptive method, each grid holding the default
+#: (GeoAAC k_min=4, alpha=3; MS move_threshold=3; SA attention step 3). SA's attention step
+#: has T = 8 possible values: all of them. fixed-8 runs on the same seeds as a yardstick.
+TUNING_METHODS = (
+    "fixed-8",
+    *(f"geoaac[k_min={k},alpha={a}]" for k in (2, 4, 6, 8) for a in (1.5, 3.0)),
+    *(f"ms[move_threshold={m}]" for m in (0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0)),
+    *(f"sa[attention_step={s}]" for s in range(1, 9)),
+)
+
+RESULTS_DIR = Path("results/study")
+EPISODES_FILE = "episodes.jsonl"
+PACKED_FILE = "episodes.jsonl.gz"
+TIMINGS_FILE = "timings.jsonl"
+SUMMARY_FILE = "summary.md"
+SUMMARY_JSON = "summary.json"
+
+
+@dataclasses.dataclass(frozen=True)
+class Regime:
+    """One sweep of the study."""
+
+    name: str
+    policy: str
+    #: Suites (with their ``@`` perturbation) and tasks, joined by ``,``.
+    suite: str
+    description: str
+    selectors: tuple[str, ...] = STUDY_METHODS
+    episodes: int = 50
+    seed: int = 1000
+    num_envs: int = 25
+    #: The method the report's paired tests compare against every other.
+    reference: str = "geoaac"
+
+    def spec(self) -> Any:
+        """The :class:`~geoaac_gym.sweep.SweepSpec` of this regime."""
+        from geoaac_gym.envs.collect import resolve_tasks
+        from geoaac_gym.sweep import SweepSpec
+
+        return SweepSpec(
+            policy=self.policy,
+            tasks=resolve_tasks(*self._suites_and_tasks()),
+            selectors=list(self.selectors),
+            episodes=self.episodes,
+            seed=self.seed,
+            num_envs=self.num_envs,
+        )
+
+    def _suites_and_tasks(self) -> tuple[list[str], list[str]]:
+        names = self.suite.split(",")  # task ids hold a "/", suite names do not
+        return [n for n in names if "/" not in n], [n for n in names if "/" in n]
+
+    def sweep_command(self, out: str | Path) -> list[str]:
+        """The ``geoaac-gym sweep`` command that runs the same spec into ``out``."""
+        suites, tasks = self._suites_and_tasks()
+        command = ["geoaac-gym", "sweep", "--policy", self.policy]
+        command += [a for suite in suites for a in ("--suite", suite)]
+        command += [a for task in tasks for a in ("--task", task)]
+        for selector in self.selectors:
+            command += ["--selector", selector]
+        command += ["--episodes", str(self.episodes), "--seed", str(self.seed)]
+        return [*command, "--num-envs", str(self.num_envs), "--block-size", str(self.num_envs), "--out", str(out)]  # fmt: skip
+
+
+def _regimes(*regimes: Regime) -> dict[str, Regime]:
+    return {r.name: r for r in regimes}
+
+
+MT10, MULTIMODAL = "metaworld-mt10", "metaworld-mt10-multimodal"
+REGIMES: dict[str, Regime] = _regimes(
+    Regime("clean", MT10, "metaworld-mt10", "MT10, no perturbation"),
+    *(
+        Regime(
+            f"shift-{s}",
+            MT10,
+            f"metaworld-mt10@shift-{s}",
+            f"MT10, object and goal shifted by up to {s} of the task's range (LIBERO-Pro analogue)",
+        )  # fmt: skip
+        for s in ("0.2", "0.3", "0.4")
+    ),
+    Regime(
+        "hold-4",
+        MT10,
+        "metaworld-mt10@delay-4",
+        "MT10, 50 ms inference latency (4 control steps), the robot holding still meanwhile",
+    ),  # fmt: skip
+    Regime(
+        "async-4",
+        MT10,
+        "metaworld-mt10@async-4",
+        "MT10, 50 ms inference latency, the previous chunk running on meanwhile",
+    ),  # fmt: skip
+    Regime("multimodal", MULTIMODAL, "metaworld-mt10", "multimodal demonstrations, MT10"),
+    Regime(
+        "multimodal-hold-4",
+        MULTIMODAL,
+        "metaworld-mt10@delay-4",
+        "multimodal demonstrations, MT10, 50 ms latency (hold)",
+    ),  # fmt: skip
+    Regime(
+        "fetch",
+        "fetch",
+        ",".join(f"robotics/{t}-v4" for t in ("FetchReach", "FetchPush", "FetchPickAndPlace")),
+        "Fetch Reach, Push and PickAndPlace (the tasks with a scripted expert)",
+    ),  # fmt: skip
+    Regime(
+        "tuning-hold-4",
+        MT10,
+        "metaworld-mt10@delay-4",
+        "sensitivity of each adaptive method's parameters, on seeds apart from the evaluation",
+        selectors=TUNING_METHODS,
+        episodes=10,
+        seed=5000,
+        reference="geoaac[alpha=3.0,k_min=4]",
+    ),  # fmt: skip
+)
+
+
+# --- packing ---------------------------------------------------------------------------------
+
+
+def pack_episodes(run_dir: str | Path) -> Path | None:
+    """``episodes.jsonl`` -> ``episodes.jsonl.gz`` (canonical order, no timestamp); the plain
+    file is removed. Returns the packed path, or ``None`` when there is nothing to pack."""
+    from geoaac_gym.sweep import read_episodes
+
+    run_dir = Path(run_dir)
+    plain, packed = run_dir / EPISODES_FILE, run_dir / PACKED_FILE
+    if not plain.exists():
+        return packed if packed.exists() else None
+    episodes = read_episodes(plain, repair=True)
+    order = _canonical_order(run_dir)
+    episodes.sort(key=lambda e: order(e))
+    text = "".join(json.dumps(e, sort_keys=False) + "\n" for e in episodes).encode()
+    tmp = packed.with_suffix(".gz.tmp")
+    with open(tmp, "wb") as raw, gzip.GzipFile(fileobj=raw, mode="wb", mtime=0, filename="") as gz:
+        gz.write(text)
+    os.replace(tmp, packed)
+    plain.unlink()
+    return packed
+
+
+def unpack_episodes(run_dir: str | Path) -> None:
+    """``episodes.jsonl.gz`` -> ``episodes.jsonl`` unless the plain file (the newer) exists."""
+    run_dir = Path(run_dir)
+    plain, packed = run_dir / EPISODES_FILE, run_dir / PACKED_FILE
+    if plain.exists() or not packed.exists():
+        return
+    tmp = plain.with_suffix(".tmp")
+    with gzip.open(packed, "rb") as src, open(tmp, "wb") as dst:
+        shutil.copyfileobj(src, dst)
+    os.replace(tmp, plain)
+
+
+def _canonical_order(run_dir: Path) -> Any:
+    """A sort key: task, then method in the spec's order (run.json), then episode."""
+    try:
+        spec = json.loads((run_dir / "run.json").read_text())["spec"]
+        tasks, methods = spec["tasks"], _labels(spec["selectors"])
+    except (OSError, ValueError, KeyError):
+        tasks, methods = [], []
+
+    def key(e: dict[str, Any]) -> tuple[int, str, int, str, int]:
+        t, m = e["task"], e["method"]
+        return (
+            tasks.index(t) if t in tasks else len(tasks), t,
+            methods.index(m) if m in methods else len(methods), m, int(e["episode"]),
+        )  # fmt: skip
+
+    return key
+
+
+def _labels(selectors: Sequence[str]) -> list[str]:
+    from geoaac_gym.selectors import make_selector
+
+    return [make_selector(s).label for s in selectors]
+
+
+# --- running ---------------------------------------------------------------------------------
+
+
+def run_regime(
+    regime: Regime | str,
+    results: str | Path = RESULTS_DIR,
+    *,
+    quiet: bool = True,
+    backend: str = "inprocess",
+    workers: int = 1,
+    command: Sequence[str] | None = None,
+) -> dict[str, Any]:
+    """Run (resume, extend) ``regime`` into ``results/<name>/``, pack it and write its report.
+
+    Returns ``{"regime", "episodes", "ran", "seconds", "report"}``. An interrupted run keeps
+    every finished episode (packed on the way out); rerunning continues it.
+    """
+    from geoaac_gym.report import write_report
+    from geoaac_gym.sweep import run_sweep_with_bar
+
+    regime = _regime(regime)
+    run_dir = Path(results) / regime.name
+    run_dir.mkdir(parents=True, exist_ok=True)
+    spec = regime.spec()
+    unpack_episodes(run_dir)
+    before = _count_lines(run_dir / EPISODES_FILE)
+    started = time.time()
+    episodes: list[dict[str, Any]] = []
+    try:
+        episodes = run_sweep_with_bar(
+            spec, run_dir, quiet=quiet, backend=backend, workers=workers,
+            block_size=regime.num_envs, command=command,
+        )  # fmt: skip
+    finally:
+        seconds = time.time() - started
+        ran = _count_lines(run_dir / EPISODES_FILE) - before
+        pack_episodes(run_dir)
+        _log_timing(Path(results), regime.name, ran, seconds, backend, workers)
+    present = {e["method"] for e in episodes}
+    reference = regime.reference if regime.reference in present else None  # not run yet
+    paths = write_report(run_dir, run_dir / "report", reference=reference)
+    return {
+        "regime": regime.name,
+        "episodes": len(episodes),
+        "ran": ran,
+        "seconds": seconds,
+        "report": paths["report"],
+    }
+
+
+def _regime(regime: Regime | str) -> Regime:
+    if isinstance(regime, Regime):
+        return regime
+    if regime not in REGIMES:
+        raise ValueError(f"unknown regime {regime!r}; expected one of {', '.join(REGIMES)}")
+    return REGIMES[regime]
+
+
+def _count_lines(path: Path) -> int:
+    if not path.exists():
+        return 0
+    with open(path, "rb") as f:
+        return sum(1 for line in f if line.strip())
+
+
+def _log_timing(
+    results: Path, name: str, ran: int, seconds: float, backend: str, workers: int
+) -> None:
+    entry = {
+        "regime": name,
+        "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "episodes_run": ran,
+        "wall_seconds": round(seconds, 1),
+        "backend": backend,
+        "workers": workers,
+        "machine": f"{platform.machine()} {os.cpu_count()} cores, {platform.processor() or platform.system()}",
+    }
+    with open(results / TIMINGS_FILE, "a", encoding="utf-8") as f:
+        f.write(json.dumps(entry) + "\n")
+
+
+# --- summary ---------------------------------------------------------------------------------
+
+
+def regime_summary(run_dir: Path, regime: Regime) -> dict[str, Any] | None:
+    """Per method: mean success over tasks, pooled paired test against the reference, cost."""
+    from geoaac_gym.report import (
+        POOLED,
+        load_episodes,
+        method_summaries,
+        paired_comparisons,
+        pareto_positions,
+        success_table,
+    )
+
+    try:
+        episodes = load_episodes(run_dir)
+    except (FileNotFoundError, ValueError):
+        return None
+    table = success_table(episodes)
+    summaries = method_summaries(episodes)
+    positions = pareto_positions(summaries)
+    tests = {}
+    if regime.reference in summaries:
+        for row in paired_comparisons(episodes, regime.reference):
+            if row["task"] == POOLED:
+                tests[row["method"]] = row
+    expected = len(table["tasks"]) * regime.episodes
+    methods = {}
+    for method, s in summaries.items():
+        overall = table["overall"][method]
+        methods[method] = {
+            "mean_success": overall["rate"],
+            "episodes": s["episodes"],
+            "complete": s["episodes"] >= expected,
+            "inferences_per_episode": s["mean_inferences"],
+            "mean_horizon": s["mean_horizon"],
+            "position": positions.get(method, {}).get("position"),
+            "wins": tests.get(method, {}).get("wins"),
+            "losses": tests.get(method, {}).get("losses"),
+            "p_value": tests.get(method, {}).get("p_value"),
+        }
+    return {"regime": regime.name, "description": regime.description, "methods": methods}
+
+
+def write_summary(results: str | Path = RESULTS_DIR) -> Path:
+    """``results/summary.md`` and ``summary.json``: mean success per regime and method."""
+    results = Path(results)
+    rows = []
+    for name, regime in REGIMES.items():
+        run_dir = results / name
+        if run_dir.is_dir():
+            summary = regime_summary(run_dir, regime)
+            if summary is not None:
+                rows.append(summary)
+    (results / SUMMARY_JSON).write_text(json.dumps(rows, indent=1) + "\n", encoding="utf-8")
+    lines = ["# Study summary", "", _summary_intro(), ""]
+    evaluation = [r for r in rows if REGIMES[r["regime"]].selectors == STUDY_METHODS]
+    if evaluation:
+        lines += ["## Mean success over tasks (%), 50 paired episodes per task and method", ""]
+        lines += _table(evaluation, STUDY_METHODS, _success_cell)
+        lines += ["", "## GeoAAC against each method: wins / losses (pooled), exact McNemar p", ""]
+        others = [m for m in STUDY_METHODS if m != "geoaac"]
+        lines += _table(evaluation, others, _test_cell)
+        lines += ["", "## Policy inferences per episode", ""]
+        lines += _table(evaluation, STUDY_METHODS, _cost_cell)
+    for row in rows:
+        if REGIMES[row["regime"]].selectors != STUDY_METHODS:
+            lines += ["", f"## `{row['regime']}`: {row['description']}", ""]
+            lines += ["| method | success % | inferences / episode | mean horizon |", "|---|---|---|---|"]  # fmt: skip
+            for method, m in row["methods"].items():
+                lines.append(
+                    f"| `{method}` | {_success_cell(m)} | {m['inferences_per_episode']:.1f} "
+                    f"| {m['mean_horizon']:.2f} |"
+                )
+    lines += ["", f"Timings: `{TIMINGS_FILE}`. Per-regime detail: `<regime>/report/report.md`."]
+    path = results / SUMMARY_FILE
+    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return path
+
+
+def _summary_intro() -> str:
+    return (
+        "Written by `geoaac-gym study --summary` from the regimes' `episodes.jsonl.gz`. "
+        "Cells marked * hold fewer episodes than the regime asks for (a run still in progress)."
+    )
+
+
+def _table(rows: list[dict[str, Any]], methods: Sequence[str], cell: Any) -> list[str]:
+    lines = ["| regime | " + " | ".join(methods) + " |", "|---" * (len(methods) + 1) + "|"]
+    for row in rows:
+        cells = [cell(row["methods"][m]) if m in row["methods"] else "—" for m in methods]
+        lines.append(f"| `{row['regime']}` | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _success_cell(m: dict[str, Any]) -> str:
+    return f"{100 * m['mean_success']:.1f}" + ("" if m["complete"] else "*")
+
+
+def _test_cell(m: dict[str, Any]) -> str:
+    if m["wins"] is None:
+        return "—"
+    return f"{m['wins']}/{m['losses']} (p={m['p_value']:.2g})"
+
+
+def _cost_cell(m: dict[str, Any]) -> str:
+    return f"{m['inferences_per_episode']:.1f}"
+
+
+# --- CLI -------------------------------------------------------------------------------------
+
+
+def add_study_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Add ``study`` to the ``geoaac-gym`` sub-parsers (see :mod:`geoaac_gym.cli`)."""
+    p = subparsers.add_parser(
+        "study",
+        help="the study: every selector in every regime, resumable, with reports and a summary",
+        description="Run (resume, extend) regimes of the study and write their reports.",
+        epilog="Regimes:\n" + "\n".join(f"  {n:<18} {r.description}" for n, r in REGIMES.items()),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("regimes", nargs="*", metavar="REGIME", help="regimes to run (see below)")
+    p.add_argument("--all", action="store_true", help="run every regime, in the order listed")
+    p.add_argument("--summary", action="store_true", help="only rewrite the summary")
+    p.add_argument("--list", action="store_true", help="list the regimes and their sweeps")
+    p.add_argument(
+        "--results", default=str(RESULTS_DIR), metavar="DIR",
+        help=f"the results directory (default {RESULTS_DIR})",
+    )  # fmt: skip
+    p.add_argument(
+        "--backend", default="inprocess", choices=("inprocess", "process", "ray"),
+        help="how to run each sweep (default inprocess; same records)",
+    )  # fmt: skip
+    p.add_argument("--workers", type=int, default=1, metavar="N", help="workers for process/ray")
+    p.add_argument("--threads", type=int, default=1, metavar="N", help="torch threads in-process")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=lambda args: _main(args, p))
+    return p
+
+
+def _main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    from geoaac_gym.cli import command_line
+
+    if args.list:
+        for name, regime in REGIMES.items():
+            command = shlex.join(regime.sweep_command(Path(args.results) / name))
+            print(f"{name}: {regime.description}\n  {command}")
+        return 0
+    names = list(REGIMES) if args.all else list(args.regimes)
+    unknown = [n for n in names if n not in REGIMES]
+    if unknown:
+        parser.error(f"unknown regime(s) {unknown}; expected some of {', '.join(REGIMES)}")
+    if not names and not args.summary:
+        parser.error("name a REGIME (or --all, --summary, --list)")
+    if args.workers < 1 or args.threads < 1:
+        parser.error(f"--workers and --threads must be >= 1, got {args.workers}, {args.threads}")
+    if args.backend == "inprocess":
+        import torch
+
+        torch.set_num_threads(args.threads)
+    for name in names:
+        try:
+            result = run_regime(
+                name, args.results, quiet=args.quiet, backend=args.backend,
+                workers=args.workers, command=command_line(args),
+            )  # fmt: skip
+        except ValueError as exc:
+            parser.error(f"regime {name}: {exc}")
+        print(
+            f"{name}: {result['episodes']} episodes ({result['ran']} run now, "
+            f"{result['seconds']:.0f} s) -> {result['report']}"
+        )
+    path = write_summary(args.results)
+    print(f"summary -> {path}")
+    with contextlib.suppress(Exception):
+        print(path.read_text().split("## GeoAAC against")[0])
+    return 0

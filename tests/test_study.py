@@ -1,0 +1,169 @@
+"""``geoaac_gym.study``: regimes, packing, resume/extend, the summary and the CLI."""
+
+from __future__ import annotations
+
+import gzip
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from tiny_policies import random_policy
+
+from geoaac_gym import study
+from geoaac_gym.cli import main
+from geoaac_gym.policies import save_policy
+from geoaac_gym.study import (
+    REGIMES,
+    STUDY_METHODS,
+    Regime,
+    pack_episodes,
+    run_regime,
+    unpack_episodes,
+)
+from geoaac_gym.sweep import _extends
+
+TASK = "metaworld/reach-v3"
+RESULTS = Path(__file__).resolve().parents[1] / "results" / "study"
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    directory = tmp_path_factory.mktemp("policy") / "ckpt"
+    save_policy(random_policy(TASK), directory)
+    return directory
+
+
+def tiny(checkpoint: Path, selectors=("fixed-4", "geoaac"), name="tiny") -> Regime:
+    return Regime(
+        name, str(checkpoint), TASK, "a test regime",
+        selectors=tuple(selectors), episodes=3, seed=21, num_envs=2,
+    )  # fmt: skip
+
+
+def test_every_committed_regime_matches_its_definition():
+    """A committed run.json must be the regime's spec (or a subset of it, to be extended)."""
+    found = 0
+    for name, regime in REGIMES.items():
+        path = RESULTS / name / "run.json"
+        if path.exists():
+            saved = json.loads(path.read_text())["spec"]
+            wanted = regime.spec().to_dict()
+            assert saved == wanted or _extends(saved, wanted), name
+            found += 1
+    assert found >= 4  # hold-4, async-4, multimodal, multimodal-hold-4 at least
+
+
+def test_regimes_share_methods_seeds_and_tuning_budget():
+    evaluation = [r for r in REGIMES.values() if not r.name.startswith("tuning")]
+    assert all(
+        r.selectors == STUDY_METHODS and r.seed == 1000 and r.episodes == 50 for r in evaluation
+    )
+    tuning = REGIMES["tuning-hold-4"]
+    assert tuning.seed not in (0, 1000)  # apart from the demonstrations and the evaluation
+    budget = {
+        m: sum(s.startswith(m + "[") for s in tuning.selectors) for m in ("geoaac", "ms", "sa")
+    }
+    assert budget == {"geoaac": 8, "ms": 8, "sa": 8}
+    labels = study._labels(tuning.selectors)
+    assert tuning.reference in labels and len(set(labels)) == len(labels)
+    assert REGIMES["fetch"].spec().tasks[0] == "robotics/FetchReach-v4"
+
+
+def test_pack_is_canonical_and_byte_stable_and_unpack_keeps_a_newer_file(tmp_path):
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "run.json").write_text(
+        json.dumps({"spec": {"tasks": ["b", "a"], "selectors": ["geoaac", "fixed-4"]}})
+    )
+    records = [
+        {"task": t, "method": m, "episode": i, "success": True}
+        for t in ("a", "b") for m in ("fixed-4", "geoaac") for i in (1, 0)
+    ]  # fmt: skip
+    plain = run_dir / study.EPISODES_FILE
+    plain.write_text("".join(json.dumps(r) + "\n" for r in records) + '{"torn')
+    packed = pack_episodes(run_dir)
+    assert not plain.exists()
+    lines = [json.loads(x) for x in gzip.decompress(packed.read_bytes()).splitlines()]
+    assert [(e["task"], e["method"], e["episode"]) for e in lines][:4] == [
+        ("b", "geoaac", 0), ("b", "geoaac", 1), ("b", "fixed-4", 0), ("b", "fixed-4", 1),
+    ]  # fmt: skip
+    first = packed.read_bytes()
+    unpack_episodes(run_dir)
+    assert plain.exists()
+    pack_episodes(run_dir)
+    assert packed.read_bytes() == first  # no timestamp, same order: same bytes
+    unpack_episodes(run_dir)
+    plain.write_text(plain.read_text() + json.dumps({**records[0], "episode": 7}) + "\n")
+    unpack_episodes(run_dir)  # the plain file is the newer: kept
+    assert len(plain.read_text().splitlines()) == len(records) + 1
+    assert pack_episodes(tmp_path / "nothing-here") is None
+
+
+def test_run_regime_resumes_extends_and_reports(tmp_path, checkpoint, monkeypatch):
+    results = tmp_path / "results"
+    one = run_regime(tiny(checkpoint, selectors=("fixed-4",)), results, command=["one"])
+    assert (one["episodes"], one["ran"]) == (3, 3)
+    run_dir = results / "tiny"
+    assert (run_dir / "episodes.jsonl.gz").exists() and not (run_dir / "episodes.jsonl").exists()
+    # An interruption after the first new episode: it is kept, packed, and the rerun finishes.
+    from geoaac_gym import sweep
+
+    real = sweep._run_unit
+    calls = []
+
+    def interrupted(policy, spec, unit, **kwargs):
+        calls.append(unit)
+        if len(calls) > 1:
+            raise KeyboardInterrupt
+        return real(policy, spec, unit, **kwargs)
+
+    monkeypatch.setattr(sweep, "_run_unit", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        run_regime(tiny(checkpoint), results, command=["two"])
+    monkeypatch.setattr(sweep, "_run_unit", real)
+    packed = gzip.decompress((run_dir / "episodes.jsonl.gz").read_bytes()).splitlines()
+    assert 3 < len(packed) < 6  # the fixed-4 episodes and the first geoaac unit
+    done = run_regime(tiny(checkpoint), results, command=["three"])
+    assert done["episodes"] == 6 and done["ran"] == 6 - len(packed)
+    assert done["report"].read_text().count("geoaac") > 2
+    run = json.loads((run_dir / "run.json").read_text())
+    assert run["commands"] == [["one"], ["two"], ["three"]]
+    timings = [json.loads(x) for x in (results / "timings.jsonl").read_text().splitlines()]
+    assert [t["episodes_run"] for t in timings] == [3, len(packed) - 3, 6 - len(packed)]
+    again = run_regime(tiny(checkpoint), results)
+    assert again["ran"] == 0
+
+
+def test_summary_and_cli(tmp_path, checkpoint, monkeypatch, capsys):
+    results = tmp_path / "results"
+    regime = tiny(checkpoint, selectors=STUDY_METHODS[:2] + ("geoaac",), name="clean")
+    monkeypatch.setitem(REGIMES, "clean", regime)
+    monkeypatch.setattr(study, "STUDY_METHODS", regime.selectors)
+    assert main(["study", "clean", "--results", str(results), "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "clean: 9 episodes (9 run now" in out and "summary ->" in out
+    summary = json.loads((results / "summary.json").read_text())
+    assert [r["regime"] for r in summary] == ["clean"]
+    assert set(summary[0]["methods"]) == {"fixed-1", "fixed-2", "geoaac"}
+    text = (results / "summary.md").read_text()
+    assert "| `clean` |" in text and "GeoAAC against each method" in text
+    assert main(["study", "--summary", "--results", str(results)]) == 0
+
+
+def test_cli_errors_and_list(capsys):
+    assert main(["study"]) == 2
+    assert "name a REGIME" in capsys.readouterr().err
+    assert main(["study", "clean", "nope"]) == 2
+    assert "unknown regime(s) ['nope']" in capsys.readouterr().err
+    assert main(["study", "--list"]) == 0
+    out = capsys.readouterr().out
+    assert "'geoaac[k_min=2,alpha=1.5]'" in out and "--suite metaworld-mt10@shift-0.3" in out
