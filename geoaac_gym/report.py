@@ -824,17 +824,28 @@ def _plot_cost_benefit(path: Path, summaries: dict[str, dict[str, Any]]) -> Path
 def _horizon_episode(
     episodes: Sequence[dict[str, Any]], methods: Sequence[str]
 ) -> tuple[str, int, dict[str, dict[str, Any]]] | None:
-    """The first task (run order) with an episode all ``methods`` ran, its first such episode."""
+    """A typical episode that all ``methods`` ran: of median length.
+
+    Among the (task, episode) pairs every method ran, the one whose mean length over the
+    methods is nearest the median of those means (the first in run order on ties); records
+    without a length count as length 0, so the first common episode is then chosen.
+    """
     by_key = {(e["task"], e["method"], e["episode"]): e for e in episodes}
+    common = []
     for task in _tasks(episodes):
-        common = None
+        ids = None
         for m in methods:
             mine = {i for (t, mm, i) in by_key if t == task and mm == m}
-            common = mine if common is None else common & mine
-        if common:
-            i = min(common)
-            return task, i, {m: by_key[(task, m, i)] for m in methods}
-    return None
+            ids = mine if ids is None else ids & mine
+        common += [(task, i) for i in sorted(ids or ())]
+    if not common:
+        return None
+    means = [
+        statistics.fmean(by_key[(t, m, i)].get("length", 0) for m in methods) for t, i in common
+    ]
+    median = statistics.median(means)
+    task, i = common[min(range(len(common)), key=lambda j: abs(means[j] - median))]
+    return task, i, {m: by_key[(task, m, i)] for m in methods}
 
 
 def _plot_horizon_over_time(
@@ -867,7 +878,9 @@ def _plot_horizon_over_time(
         ax.plot(steps, e["horizons"], "o", markersize=3, color=line.get_color())
     ax.set_xlabel("env step of the decision")
     ax.set_ylabel("chosen horizon")
-    ax.set_title(f"{task}, episode {i}" + (f" (seed {e['seed']})" if "seed" in e else ""))
+    ax.set_title(
+        f"{task}, episode {i}" + (f" (seed {e['seed']})" if "seed" in e else "") + ", median length"
+    )
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize=8)
     return _save(fig, path)

@@ -417,10 +417,13 @@ def test_report_notes_unequal_episodes_and_custom_out(tmp_path: Path) -> None:
     assert "† sa: the mean of fewer tasks than the others (not ranked)." in text
 
 
-def test_horizon_episode_is_first_common_episode_of_first_task() -> None:
+def test_horizon_episode_is_a_common_episode_of_median_length() -> None:
     eps = [e for e in _episodes() if not (e["method"] == "ms" and e["episode"] < 3)]
+    for e in eps:  # lengths 10 * episode: common episodes 3..9 of both tasks, median 60
+        e["length"] = 10 * e["episode"]
     task, i, records = report._horizon_episode(eps, ["ms", "geoaac"])
-    assert (task, i, sorted(records)) == (PUSH, 3, ["geoaac", "ms"])
+    assert (task, i, sorted(records)) == (PUSH, 6, ["geoaac", "ms"])
+    assert report._horizon_episode(eps, ["ms", "nope"]) is None
 
 
 def test_import_is_cheap() -> None:
