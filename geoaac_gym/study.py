@@ -334,6 +334,7 @@ def regime_summary(run_dir: Path, regime: Regime) -> dict[str, Any] | None:
         method_summaries,
         paired_comparisons,
         pareto_positions,
+        primitive_horizons,
         success_table,
     )
 
@@ -360,11 +361,21 @@ def regime_summary(run_dir: Path, regime: Regime) -> dict[str, Any] | None:
             "inferences_per_episode": s["mean_inferences"],
             "mean_horizon": s["mean_horizon"],
             "position": positions.get(method, {}).get("position"),
+            "rival": positions.get(method, {}).get("rival"),
             "wins": tests.get(method, {}).get("wins"),
             "losses": tests.get(method, {}).get("losses"),
             "p_value": tests.get(method, {}).get("p_value"),
         }
-    return {"regime": regime.name, "description": regime.description, "methods": methods}
+    by_primitive = {
+        method: {phase: v["mean_horizon"] for phase, v in stats.items()}
+        for method, stats in primitive_horizons(episodes).items()
+    }
+    return {
+        "regime": regime.name,
+        "description": regime.description,
+        "methods": methods,
+        "horizon_by_primitive": by_primitive,
+    }
 
 
 def write_summary(results: str | Path = RESULTS_DIR) -> Path:
@@ -388,6 +399,24 @@ def write_summary(results: str | Path = RESULTS_DIR) -> Path:
         lines += _table(evaluation, others, _test_cell)
         lines += ["", "## Policy inferences per episode", ""]
         lines += _table(evaluation, STUDY_METHODS, _cost_cell)
+        adaptive = [m for m in STUDY_METHODS if not m.startswith("fixed-")]
+        lines += [
+            "",
+            "## Against the fixed-horizon front (rival: best fixed-h at most as costly)",
+            "",
+        ]
+        lines += _table(evaluation, adaptive, _position_cell)
+        lines += ["", "## GeoAAC's mean horizon per motion primitive (`geoaac_gym.phases`)", ""]
+        from geoaac_gym.phases import PRIMITIVES
+
+        lines += [
+            "| regime | " + " | ".join(PRIMITIVES) + " |",
+            "|---" * (len(PRIMITIVES) + 1) + "|",
+        ]
+        for row in evaluation:
+            mine = row.get("horizon_by_primitive", {}).get("geoaac", {})
+            cells = [f"{mine[p]:.2f}" if p in mine else "—" for p in PRIMITIVES]
+            lines.append(f"| `{row['regime']}` | " + " | ".join(cells) + " |")
     for row in rows:
         if REGIMES[row["regime"]].selectors != STUDY_METHODS:
             lines += ["", f"## `{row['regime']}`: {row['description']}", ""]
@@ -426,6 +455,12 @@ def _test_cell(m: dict[str, Any]) -> str:
     if m["wins"] is None:
         return "—"
     return f"{m['wins']}/{m['losses']} (p={m['p_value']:.2g})"
+
+
+def _position_cell(m: dict[str, Any]) -> str:
+    if m["position"] is None:
+        return "—"
+    return m["position"] + (f" ({m['rival']})" if m["rival"] else "")
 
 
 def _cost_cell(m: dict[str, Any]) -> str:
