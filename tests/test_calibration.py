@@ -7,9 +7,9 @@ import json
 
 import numpy as np
 import pytest
-import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from scipy import stats as scipy_stats
 
 from geoaac_gym import calibration, cli
 from geoaac_gym.calibration import (
@@ -28,15 +28,7 @@ from geoaac_gym.calibration import (
 from geoaac_gym.geometry import prefix_geometry, temporal_weights
 from geoaac_gym.types import ChunkBatch
 
-scipy_stats = pytest.importorskip("scipy.stats")
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def brute_force_loo(actions: np.ndarray, scale: np.ndarray) -> np.ndarray:

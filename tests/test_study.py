@@ -7,7 +7,6 @@ import json
 from pathlib import Path
 
 import pytest
-import torch
 from tiny_policies import random_policy
 
 from geoaac_gym import study
@@ -27,12 +26,7 @@ TASK = "metaworld/reach-v3"
 RESULTS = Path(__file__).resolve().parents[1] / "results" / "study"
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
