@@ -161,3 +161,31 @@ def test_cli_errors_and_list(capsys):
     assert main(["study", "--list"]) == 0
     out = capsys.readouterr().out
     assert "'geoaac[k_min=2,alpha=1.5]'" in out and "--suite metaworld-mt10@shift-0.3" in out
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["hold-4", "clean", "multimodal-hold-4", "tuning-hold-4"])
+def test_committed_episodes_reproduce(name):
+    """Rerun a few committed episodes of a regime: the records must come out the same."""
+    from geoaac_gym.evaluation import evaluate
+    from geoaac_gym.policies import load
+    from geoaac_gym.report import load_episodes
+
+    run_dir = RESULTS / name
+    if not (run_dir / study.PACKED_FILE).exists():
+        pytest.skip(f"{name} is not committed yet")
+    regime = REGIMES[name]
+    episodes = load_episodes(run_dir)
+    policy = load(regime.policy)
+    methods = study._labels(regime.selectors)
+    chosen = {}
+    for e in episodes:  # per adaptive method, its first episode in the file
+        if not e["method"].startswith("fixed-") and e["method"] in methods:
+            chosen.setdefault(e["method"], e)
+    for method, saved in list(chosen.items())[:4]:
+        selector = regime.selectors[methods.index(method)]
+        again = evaluate(
+            policy, saved["task"], selector, episode_ids=[saved["episode"]], seed=regime.seed
+        ).records[0]
+        fresh = {k: v for k, v in again.to_dict().items() if k != "seconds"}
+        assert fresh == {k: saved[k] for k in fresh}, (name, method)
