@@ -85,11 +85,7 @@ def load_episodes(run_dir_or_file: str | Path) -> list[dict[str, Any]]:
         FileNotFoundError: no such directory or file.
         ValueError: a record lacks a required key, or the file holds no episode.
     """
-    path = Path(run_dir_or_file)
-    if path.is_dir():
-        plain = path / EPISODES_FILE
-        packed = path / (EPISODES_FILE + ".gz")  # as committed results are stored
-        path = plain if plain.is_file() or not packed.is_file() else packed
+    path = _episodes_path(Path(run_dir_or_file))
     if not path.is_file():
         raise FileNotFoundError(f"no episodes file: {path}")
     records: dict[tuple[str, str, int], dict[str, Any]] = {}
@@ -119,6 +115,15 @@ def load_episodes(run_dir_or_file: str | Path) -> list[dict[str, Any]]:
     if not records:
         raise ValueError(f"{path}: no episode records found")
     return list(records.values())
+
+
+def _episodes_path(path: Path) -> Path:
+    """The episodes file of a run directory (plain, else gzipped) or the file itself."""
+    if not path.is_dir():
+        return path
+    plain = path / EPISODES_FILE
+    packed = path / (EPISODES_FILE + ".gz")  # as committed results are stored
+    return plain if plain.is_file() or not packed.is_file() else packed
 
 
 def _normalise(record: dict[str, Any], path: Path, lineno: int) -> dict[str, Any]:
@@ -997,7 +1002,7 @@ def _write_report(
     paths.update(plots)
     paths["report"] = out / "report.md"
     text = _markdown(
-        source if source.is_file() else source / EPISODES_FILE,
+        _episodes_path(source),
         run_dir,
         episodes,
         table,
