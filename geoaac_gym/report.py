@@ -792,8 +792,34 @@ def _plot_success(path: Path, summaries: dict[str, dict[str, Any]]) -> Path:
 
 
 def _plot_cost_benefit(path: Path, summaries: dict[str, dict[str, Any]]) -> Path:
-    fig = _figure()
-    ax = fig.add_subplot()
+    fig = _figure(11.0, 4.2)
+    full, zoom = fig.subplots(1, 2)
+    for ax in (full, zoom):
+        _draw_cost_benefit(ax, summaries)
+    full.set_title("Success against inference cost")
+    adaptive = [s for m, s in summaries.items() if not _is_fixed(m)]
+    if adaptive:  # the right panel: around the adaptive methods, where the labels crowd
+        xs = [s["mean_inferences"] for s in adaptive]
+        ys = [s["rate"] for s in adaptive]
+        low, high = min(xs), max(xs)
+        pad = max(0.25 * (high - low), 0.15 * high, 0.5)
+        zoom.set_xlim(low - pad, high + pad)
+        bottom = min(
+            ys
+            + [
+                s["rate"]
+                for m, s in summaries.items()
+                if _is_fixed(m) and low - pad <= s["mean_inferences"] <= high + pad
+            ]
+        )
+        zoom.set_ylim(max(bottom - 0.05, -0.02), min(max(ys) + 0.03, 1.05))
+        zoom.set_title("zoom on the adaptive methods")
+    else:
+        zoom.set_axis_off()
+    return _save(fig, path)
+
+
+def _draw_cost_benefit(ax: Any, summaries: dict[str, dict[str, Any]]) -> None:
     fixed = [m for m in summaries if _is_fixed(m)]
     if len(fixed) > 1:  # the fixed-h trade-off curve, against which adaptive points are read
         ax.plot(
@@ -815,15 +841,13 @@ def _plot_cost_benefit(path: Path, summaries: dict[str, dict[str, Any]]) -> Path
             capsize=3,
             alpha=0.9,
         )
-        ax.annotate(m, (x, y), textcoords="offset points", xytext=(5, 5), fontsize=8)
+        ax.annotate(m, (x, y), textcoords="offset points", xytext=(5, 5), fontsize=8, clip_on=True)
     ax.set_xlabel("policy inferences per episode")
     ax.set_ylabel("success rate")
     ax.set_ylim(-0.02, 1.05)
-    ax.set_title("Success against inference cost")
     ax.grid(alpha=0.3)
     if len(fixed) > 1:
         ax.legend(loc="best", fontsize=8)
-    return _save(fig, path)
 
 
 def _horizon_episode(
@@ -868,11 +892,10 @@ def _plot_horizon_over_time(
     for m, e in records.items():
         if not e["horizons"]:
             continue
-        steps = [0]  # a decision is made at the env step where the previous chunk ended
+        steps = [0]  # a decision comes after the actions of the chunks before it
         for h in e["horizons"][:-1]:
             steps.append(steps[-1] + h)
-        # the last chunk runs to the episode's end (it may be cut short there)
-        end = max(e.get("length", 0), steps[-1] + 1)
+        end = steps[-1] + e["horizons"][-1]  # (the episode may cut the last chunk short)
         outcome = "success" if e["success"] else "failure"
         (line,) = ax.step(
             [*steps, end],
@@ -881,7 +904,7 @@ def _plot_horizon_over_time(
             label=f"{m} ({outcome})",
         )
         ax.plot(steps, e["horizons"], "o", markersize=3, color=line.get_color())
-    ax.set_xlabel("env step of the decision")
+    ax.set_xlabel("chunk actions executed before the decision (held steps not counted)")
     ax.set_ylabel("chosen horizon")
     ax.set_title(
         f"{task}, episode {i}" + (f" (seed {e['seed']})" if "seed" in e else "") + ", median length"
