@@ -279,7 +279,8 @@ def run_regime(
         seconds = time.time() - started
         ran = _count_lines(run_dir / EPISODES_FILE) - before
         pack_episodes(run_dir)
-        _log_timing(Path(results), regime.name, ran, seconds, backend, workers)
+        if ran:  # a rerun that only rewrites the report is no timing
+            _log_timing(Path(results), regime.name, ran, seconds, backend, workers)
     present = {e["method"] for e in episodes}
     reference = regime.reference if regime.reference in present else None  # not run yet
     paths = write_report(run_dir, run_dir / "report", reference=reference)

@@ -135,6 +135,7 @@ def test_run_regime_resumes_extends_and_reports(tmp_path, checkpoint, monkeypatc
     assert [t["episodes_run"] for t in timings] == [3, len(packed) - 3, 6 - len(packed)]
     again = run_regime(tiny(checkpoint), results)
     assert again["ran"] == 0
+    assert len((results / "timings.jsonl").read_text().splitlines()) == 3  # nothing ran: no line
 
 
 def test_summary_and_cli(tmp_path, checkpoint, monkeypatch, capsys):
