@@ -14,7 +14,9 @@ Episode ``i`` is reset with seed ``i`` (``--seed0`` shifts them), on the registr
   on the *last* step (the object is still on the goal, the fingertip still on the target).
 
 Every row also gives ``success_any_step``: the criterion met at some step of the episode
-(for MetaWorld the same as ``success``).
+(for MetaWorld the same as ``success``). ``evaluate_task(..., stop_on_success=True)`` ends
+every family's episodes at the first success, as :func:`geoaac_gym.evaluation.evaluate` does
+by default, so that ``success`` and ``length`` compare with a policy's.
 
 The default task list is the MT10 tasks, the three Fetch tasks with experts, Reacher and
 Pusher.
@@ -45,12 +47,18 @@ DEFAULT_TASKS = (
 
 
 def evaluate_task(
-    task: str, episodes: int, seed0: int = 0, seeds: Sequence[int] | None = None
+    task: str,
+    episodes: int,
+    seed0: int = 0,
+    seeds: Sequence[int] | None = None,
+    stop_on_success: bool = False,
 ) -> dict[str, Any]:
     """Success rate, mean return and mean length of ``expert_for(task)`` over seeded episodes.
 
     Episode ``i`` is reset with ``seed0 + i``, or with ``seeds[i]`` when given (e.g. the
     ``episode_seed(run_seed, i)`` seeds of :func:`geoaac_gym.evaluation.evaluate`).
+    ``stop_on_success``: every episode ends at its first successful step, which counts as
+    success (MetaWorld's always do); otherwise the module's criteria.
     """
     family = task_spec(task).family
     expert = expert_for(task)
@@ -70,7 +78,7 @@ def evaluate_task(
             ret += float(reward)
             steps += 1
             ever = ever or info["success"]
-            if family == "metaworld" and info["success"]:
+            if (family == "metaworld" or stop_on_success) and info["success"]:
                 success = True
                 break
             if terminated or truncated:

@@ -799,7 +799,7 @@ def _rollout_observations(
     episodes are those of ``evaluate(policy, task, f"fixed-{h}", seed=config.seed)``).
     Returns (obs (count, obs_dim), one dict per chosen decision, one dict per episode).
     """
-    from geoaac_gym.envs.registry import episode_seed, task_layout
+    from geoaac_gym.envs.registry import episode_seed, task_layout, task_spec
     from geoaac_gym.evaluation import _denoising_steps, policy_rng
     from geoaac_gym.make import make
 
@@ -809,6 +809,8 @@ def _rollout_observations(
         kwargs["denoising_steps"] = steps
     if config.max_episode_steps is not None:
         kwargs["max_episode_steps"] = config.max_episode_steps
+    if task_spec(task).dict_obs:  # the flat observations evaluate() gives too
+        kwargs["flat_obs"] = True
     task_arg = task if tuple(getattr(policy, "tasks", ()) or ()) else None
     env = make(task, selector=f"fixed-{config.rollout_horizon}", **kwargs)
     observations: list[list[np.ndarray]] = []
@@ -1431,15 +1433,9 @@ def _main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``geoaac-gym analyze ARGS`` (for ``python -m geoaac_gym.calibration calibration ...``)."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    parser = argparse.ArgumentParser(prog="geoaac-gym")
-    add_analyze_parser(parser.add_subparsers(dest="command"))
-    try:
-        args = parser.parse_args(["analyze", *argv])
-        args._argv = ["analyze", *argv]
-        return int(args.func(args) or 0)
-    except SystemExit as exc:  # --help, usage errors, parser.error()
-        return exc.code if isinstance(exc.code, int) else 1
+    from geoaac_gym.cli import main as cli_main
+
+    return cli_main(["analyze", *(sys.argv[1:] if argv is None else argv)])
 
 
 if __name__ == "__main__":

@@ -274,7 +274,9 @@ def evaluate(
     Args:
         policy: a chunk policy (:class:`geoaac_gym.policies.ChunkPolicy`); a multi-task
             policy is told the task.
-        task: a task of :mod:`geoaac_gym.envs` (``"metaworld/push-v3@shift-0.2"``).
+        task: a task of :mod:`geoaac_gym.envs` (``"metaworld/push-v3@shift-0.2"``). A task
+            with dict observations (Fetch) is built with ``flat_obs=True``: the policy sees
+            ``[observation, desired_goal]``, what ``geoaac-gym collect --flat-obs`` records.
         selector: a name for :func:`~geoaac_gym.selectors.make_selector`, or a factory (a
             stateful selector needs one instance per env); an instance is used as is when
             ``num_envs == 1``. With ``vector="async"`` the selector (or factory) is pickled
@@ -302,7 +304,7 @@ def evaluate(
         video_episodes: how many episodes to record: the first ``video_episodes`` of the run
             (of ``episode_ids`` if given); 0 records none.
     """
-    from geoaac_gym.envs.registry import task_layout
+    from geoaac_gym.envs.registry import task_layout, task_spec
 
     if episode_ids is None:
         ids = list(range(_check_int(episodes, "episodes", 1)))
@@ -329,6 +331,8 @@ def evaluate(
         make_kwargs["denoising_steps"] = steps
     if max_episode_steps is not None:
         make_kwargs["max_episode_steps"] = max_episode_steps
+    if task_spec(task).dict_obs:  # Fetch: policies see [observation, desired_goal], as trained
+        make_kwargs["flat_obs"] = True
     num_slots = min(num_envs, len(ids))
 
     if vector == "none":

@@ -45,6 +45,9 @@ class FlowPolicyConfig:
         ff_mult: width of the feed-forward layer, in multiples of ``d_model``.
         obs_hidden: width of the observation encoder's hidden layer.
         time_sampling: how training draws τ: one of :data:`TIME_SAMPLING`.
+        pad_obs: observations shorter than ``obs_dim`` are zero-padded at the end
+            (:func:`~geoaac_gym.policies.processing_flow.pad_observations`), for a policy over
+            tasks of different observation sizes; ``False``: they must be ``obs_dim`` long.
     """
 
     obs_dim: int
@@ -58,6 +61,7 @@ class FlowPolicyConfig:
     ff_mult: int = 2
     obs_hidden: int = 256
     time_sampling: str = "beta"
+    pad_obs: bool = False
 
     def __post_init__(self) -> None:
         for name in (
@@ -92,6 +96,8 @@ class FlowPolicyConfig:
             raise ValueError(
                 f"time_sampling must be one of {list(TIME_SAMPLING)}, got {self.time_sampling!r}"
             )
+        if not isinstance(self.pad_obs, bool):
+            raise ValueError(f"pad_obs must be a bool, got {self.pad_obs!r}")
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-able dict (``tasks`` as a list)."""

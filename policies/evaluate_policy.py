@@ -27,7 +27,8 @@ def evaluate_expert(task: str, episodes: int, seed: int) -> dict[str, Any]:
     from geoaac_gym.envs.evaluate_experts import evaluate_task
     from geoaac_gym.envs.registry import episode_seed
 
-    row = evaluate_task(task, episodes, seeds=[episode_seed(seed, i) for i in range(episodes)])
+    seeds = [episode_seed(seed, i) for i in range(episodes)]
+    row = evaluate_task(task, episodes, seeds=seeds, stop_on_success=True)  # as evaluate()
     return {**row, "successes": row["n_success"]}
 
 

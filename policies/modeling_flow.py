@@ -29,6 +29,7 @@ import torch
 from torch import nn
 
 from geoaac_gym.policies.configuration_flow import FlowPolicyConfig
+from geoaac_gym.policies.processing_flow import pad_observations
 from geoaac_gym.types import ChunkBatch, ChunkPrediction
 
 __all__ = ["DEFAULT_ATTENTION_STEP", "FlowActionHead", "FlowMatchingPolicy"]
@@ -276,7 +277,7 @@ class FlowMatchingPolicy:
         attention_step: int = DEFAULT_ATTENTION_STEP,
         rng: np.random.Generator | int | None = None,
     ) -> ChunkPrediction:
-        """One generation for one observation (obs_dim,).
+        """One generation for one observation (obs_dim,) (or shorter, with ``config.pad_obs``).
 
         Args:
             obs: the observation (NumPy or torch, any float dtype).
@@ -391,6 +392,8 @@ class FlowMatchingPolicy:
         except (TypeError, ValueError) as exc:
             raise ValueError(f"obs must be a numeric array, got {type(obs).__name__}") from exc
         expected = ("B", self.config.obs_dim) if batched else (self.config.obs_dim,)
+        if self.config.pad_obs and array.ndim == len(expected):
+            array = pad_observations(array, self.config.obs_dim)  # as in training
         if (
             array.ndim != len(expected)
             or array.shape[-1] != self.config.obs_dim

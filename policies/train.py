@@ -2,8 +2,10 @@
 
 ``geoaac-gym train --data DIR --out CKPT`` reads the Minari datasets that ``geoaac-gym
 collect`` wrote into ``DIR`` (one or many tasks; several tasks make a multi-task policy with a
-task embedding), fits the normalisation, and trains the velocity network with the
-rectified-flow loss. Everything is seeded and a pure function of the options:
+task embedding, and observations of tasks that differ in size are zero-padded to the largest:
+the config's ``pad_obs``, which the policy applies the same way at inference), fits the
+normalisation, and trains the velocity network with the rectified-flow loss. Everything is
+seeded and a pure function of the options:
 
 * step ``s`` draws its minibatch indices, noise and flow times from generators seeded by
   ``(seed, s)`` alone, so a run resumed after an interruption takes exactly the steps an
@@ -116,15 +118,23 @@ class TrainConfig:
 
 
 def build_chunks(
-    episodes: Sequence[dict[str, Any]], chunk_size: int, tasks: Sequence[str]
+    episodes: Sequence[dict[str, Any]],
+    chunk_size: int,
+    tasks: Sequence[str],
+    obs_dim: int | None = None,
 ) -> dict[str, np.ndarray]:
     """Training samples: for every step t of every episode, obs_t and actions t..t+H-1.
 
     A chunk that runs past the episode's end is padded with its last action and the padded
     entries are marked invalid (LeRobot's ``action_is_pad``), so they add nothing to the loss.
+    With ``obs_dim``, every observation is zero-padded to that size
+    (:func:`~geoaac_gym.policies.processing_flow.pad_observations`, as the policy does at
+    inference with ``pad_obs``); without it, all episodes must have one observation size.
     Returns ``obs`` (M, obs_dim) float32, ``actions`` (M, H, D) float32, ``valid`` (M, H)
     float32 and ``task`` (M,) int64 (the index into ``tasks``).
     """
+    from geoaac_gym.policies.processing_flow import pad_observations
+
     obs_parts, act_parts, valid_parts, task_parts = [], [], [], []
     offsets = np.arange(chunk_size)
     for ep in episodes:
@@ -139,12 +149,18 @@ def build_chunks(
             continue
         index = np.arange(steps)[:, None] + offsets[None, :]
         valid = index < steps
-        obs_parts.append(np.asarray(obs[:steps], dtype=np.float32))
+        obs = np.asarray(obs[:steps], dtype=np.float32)
+        obs_parts.append(obs if obs_dim is None else pad_observations(obs, obs_dim))
         act_parts.append(actions[np.minimum(index, steps - 1)])
         valid_parts.append(valid.astype(np.float32))
         task_parts.append(np.full(steps, tasks.index(ep["task"]), dtype=np.int64))
     if not obs_parts:
         raise ValueError("the demonstrations hold no steps to train on")
+    widths = sorted({part.shape[1] for part in obs_parts})
+    if len(widths) > 1:
+        raise ValueError(
+            f"the observations have different sizes {widths}: pass obs_dim to zero-pad them"
+        )
     return {
         "obs": np.concatenate(obs_parts),
         "actions": np.concatenate(act_parts),
@@ -253,11 +269,22 @@ def train(
         episodes = [ep for ep in episodes if ep["task"] in set(tasks)]
     if not episodes:
         raise ValueError(f"{data} holds no finished demonstrations")
-    samples = build_chunks(episodes, config.chunk_size, names)
+    # Tasks of different observation sizes (FetchReach 13, FetchPush 28): zero-pad to the
+    # largest, here and (pad_obs in the config) at inference.
+    obs_dims = {
+        ep["task"]: int(np.shape(ep["observations"])[-1])
+        for ep in episodes
+        if not isinstance(ep["observations"], dict)  # build_chunks refuses those
+    }
+    pad_obs = len(set(obs_dims.values())) > 1
+    samples = build_chunks(
+        episodes, config.chunk_size, names, max(obs_dims.values()) if pad_obs else None
+    )
     model_config = FlowPolicyConfig(
         obs_dim=samples["obs"].shape[1],
         action_dim=samples["actions"].shape[2],
         tasks=tuple(names),
+        pad_obs=pad_obs,
         **config.model_fields(),
     )
     run = {
@@ -392,7 +419,13 @@ def train(
             "options": dataclasses.asdict(config),
             "torch_threads": torch.get_num_threads(),
         },
-        "data": {"path": run["data"], "tasks": names, "episodes": len(episodes), "samples": count},
+        "data": {
+            "path": run["data"],
+            "tasks": names,
+            "episodes": len(episodes),
+            "samples": count,
+            "obs_dims": obs_dims,
+        },
         "parameters": int(sum(p.numel() for p in model.parameters())),
     }
     policy = FlowMatchingPolicy(ema)

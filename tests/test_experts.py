@@ -72,6 +72,13 @@ def test_metaworld_evaluation_is_reproducible():
     assert a == b
 
 
+def test_fetch_evaluation_can_end_at_the_first_success_as_policy_evaluation_does():
+    full = evaluate_task("robotics/FetchReach-v4", episodes=3, seed0=5)
+    stopped = evaluate_task("robotics/FetchReach-v4", episodes=3, seed0=5, stop_on_success=True)
+    assert full["mean_length"] == 50 and stopped["mean_length"] < 50
+    assert stopped["success_rate"] == stopped["success_any_step"] == full["success_any_step"]
+
+
 def test_all_metaworld_tasks_have_experts():
     from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 

@@ -9,7 +9,7 @@ import torch
 from geoaac_gym import ChunkBatch, ChunkPrediction
 from geoaac_gym.policies import ChunkPolicy, FlowMatchingPolicy, FlowPolicyConfig
 from geoaac_gym.policies.modeling_flow import FlowActionHead
-from geoaac_gym.policies.processing_flow import fit_normalization
+from geoaac_gym.policies.processing_flow import fit_normalization, pad_observations
 
 OBS, D, H, T = 7, 3, 16, 8
 TASKS = ("metaworld/reach-v3", "metaworld/push-v3")
@@ -165,6 +165,32 @@ def test_bad_arguments_name_the_argument_and_shape(policy):
         policy.predict(np.zeros(OBS), rng="seven")
 
 
+def test_pad_obs_zero_pads_shorter_observations_exactly_as_training_does():
+    padded = random_policy(pad_obs=True)
+    short = obs_batch(3)[:, :4]  # e.g. FetchReach's 13 entries in a policy of FetchPush's 28
+    full = pad_observations(short, OBS)
+    assert full.shape == (3, OBS) and not full[:, 4:].any()
+    np.testing.assert_array_equal(full[:, :4], short)
+    a = padded.predict_batch(short, rngs=[0, 1, 2])
+    b = padded.predict_batch(full, rngs=[0, 1, 2])
+    np.testing.assert_array_equal(a.actions, b.actions)
+    np.testing.assert_array_equal(a.velocities, b.velocities)
+    np.testing.assert_array_equal(
+        padded.predict(short[0], rng=0).actions, padded.predict(full[0], rng=0).actions
+    )
+    assert pad_observations(full, OBS) is full  # the full size is left as is
+    # Longer observations are never cut: the error names both sizes.
+    with pytest.raises(ValueError, match=r"observation of 8 entries does not fit .* obs_dim 7"):
+        padded.predict(np.zeros(OBS + 1))
+    with pytest.raises(ValueError, match=r"observation of 9 entries does not fit .* obs_dim 7"):
+        padded.predict_batch(np.zeros((2, OBS + 2)))
+    with pytest.raises(ValueError, match=r"obs must have shape \(B, 7\), got \(4,\)"):
+        padded.predict_batch(np.zeros(4))  # padding does not make a row a batch
+    # Without pad_obs (the default) the size must match exactly.
+    with pytest.raises(ValueError, match=r"obs must have shape \(7,\), got \(4,\)"):
+        random_policy().predict(np.zeros(4))
+
+
 def test_attention_step_is_clipped_to_T_and_selects_the_step(policy):
     obs = obs_batch(1)[0]
     last = policy.predict(obs, record_attention=True, attention_step=T, rng=0).attention
@@ -191,6 +217,12 @@ def test_config_validation_and_round_trip():
         FlowPolicyConfig(obs_dim=3, action_dim=2, time_sampling="logit")
     with pytest.raises(ValueError, match="repeated names"):
         FlowPolicyConfig(obs_dim=3, action_dim=2, tasks=("a", "a"))
+    assert not cfg.pad_obs  # configs saved before pad_obs existed load as unpadded
+    assert FlowPolicyConfig.from_dict({"obs_dim": 3, "action_dim": 2}).pad_obs is False
+    padded = FlowPolicyConfig(obs_dim=28, action_dim=4, pad_obs=True)
+    assert FlowPolicyConfig.from_dict(padded.to_dict()) == padded
+    with pytest.raises(ValueError, match="pad_obs must be a bool, got 1"):
+        FlowPolicyConfig(obs_dim=3, action_dim=2, pad_obs=1)
 
 
 def test_normalisation_statistics_live_in_the_state_dict():

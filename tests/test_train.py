@@ -10,6 +10,7 @@ import torch
 
 from geoaac_gym.cli import main
 from geoaac_gym.envs.collect import CollectConfig, collect
+from geoaac_gym.evaluation import evaluate
 from geoaac_gym.policies import load, load_policy
 from geoaac_gym.policies.checkpoint import CheckpointError
 from geoaac_gym.policies.train import TrainConfig, build_chunks, train
@@ -57,6 +58,50 @@ def test_build_chunks_pads_with_the_last_action_and_masks_it():
         build_chunks(
             [{**episode, "observations": {"observation": episode["observations"]}}], 4, ["t"]
         )
+
+
+def test_build_chunks_zero_pads_observations_of_different_sizes_to_obs_dim():
+    def episode(task, width):
+        obs = np.ones((3, width))
+        return {"task": task, "observations": obs, "actions": np.zeros((2, 1))}
+
+    episodes = [episode("reach", 2), episode("push", 4)]
+    with pytest.raises(ValueError, match=r"different sizes \[2, 4\]: pass obs_dim"):
+        build_chunks(episodes, 4, ["reach", "push"])
+    out = build_chunks(episodes, 4, ["reach", "push"], obs_dim=4)
+    np.testing.assert_array_equal(out["obs"], [[1, 1, 0, 0]] * 2 + [[1, 1, 1, 1]] * 2)
+    with pytest.raises(ValueError, match="observation of 4 entries does not fit .* obs_dim 3"):
+        build_chunks(episodes, 4, ["reach", "push"], obs_dim=3)
+
+
+def test_fetch_tasks_of_different_observation_sizes_train_and_evaluate(tmp_path):
+    # FetchReach's flat observation has 10 + 3 entries, FetchPush's 25 + 3: one policy pads.
+    fetch = ["robotics/FetchReach-v4", "robotics/FetchPush-v4"]
+    data = tmp_path / "fetch"
+    config = CollectConfig(episodes=2, seed=0, stop_on_success=True, flat_obs=True)
+    collect(data, fetch, config, progress=False)
+    out = tmp_path / "ckpt"
+    metadata = train(
+        data, out, TrainConfig(steps=10, save_every=10, **TINY), progress=False, eval_episodes=1
+    )
+    assert set(metadata["evaluation"]["success"]) == set(fetch)  # train's own evaluation ran
+    assert metadata["data"]["obs_dims"] == {fetch[0]: 13, fetch[1]: 28}
+    policy = load(out)
+    assert policy.config.obs_dim == 28 and policy.config.pad_obs
+    assert json.loads((out / "config.json").read_text())["config"]["pad_obs"] is True
+    for task in fetch:
+        result = evaluate(policy, task, "geoaac", episodes=2, seed=1000, num_envs=2)
+        assert len(result.records) == 2 and all(r.length >= 1 for r in result.records)
+    sync = evaluate(policy, fetch[0], "fixed-4", episodes=2, num_envs=2, vector="sync")
+    serial = evaluate(policy, fetch[0], "fixed-4", episodes=2)
+    assert [r.horizons for r in sync.records] == [r.horizons for r in serial.records]
+    # One observation size: no padding, the config says so.
+    single = train(
+        data, tmp_path / "push", TrainConfig(steps=2, save_every=2, **TINY),
+        tasks=[fetch[1]], progress=False, eval_episodes=0,
+    )  # fmt: skip
+    assert single["training"]["step"] == 2
+    assert not load(tmp_path / "push").config.pad_obs
 
 
 def test_training_lowers_the_loss_and_saves_a_loadable_checkpoint(demos, tmp_path):
