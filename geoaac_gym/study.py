@@ -140,7 +140,7 @@ REGIMES: dict[str, Regime] = _regimes(
             f"shift-{s}",
             MT10,
             f"metaworld-mt10@shift-{s}",
-            f"MT10, object and goal shifted by up to {s} of the task's range (LIBERO-Pro analogue)",
+            f"MT10, objects and goals start outside the training range, in a band {s} of its width (LIBERO-Pro Shift-{s})",
         )  # fmt: skip
         for s in ("0.2", "0.3", "0.4")
     ),
