@@ -33,7 +33,6 @@ results directory logs every invocation (regime, episodes run, wall seconds, mac
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import gzip
 import json
@@ -533,6 +532,5 @@ def _main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         )
     path = write_summary(args.results)
     print(f"summary -> {path}")
-    with contextlib.suppress(Exception):
-        print(path.read_text().split("## GeoAAC against")[0])
+    print(path.read_text().split("## GeoAAC against")[0])
     return 0

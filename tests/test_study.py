@@ -7,11 +7,10 @@ import json
 from pathlib import Path
 
 import pytest
-from tiny_policies import random_policy
+from tiny_policies import saved_random_policy
 
 from geoaac_gym import study
 from geoaac_gym.cli import main
-from geoaac_gym.policies import save_policy
 from geoaac_gym.study import (
     REGIMES,
     STUDY_METHODS,
@@ -31,9 +30,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    directory = tmp_path_factory.mktemp("policy") / "ckpt"
-    save_policy(random_policy(TASK), directory)
-    return directory
+    return saved_random_policy(tmp_path_factory.mktemp("policy") / "ckpt", TASK)
 
 
 def tiny(checkpoint: Path, selectors=("fixed-4", "geoaac"), name="tiny") -> Regime:

@@ -12,12 +12,12 @@ from pathlib import Path
 
 import pytest
 import torch
-from tiny_policies import random_policy
+from tiny_policies import saved_random_policy
 
 from geoaac_gym import sweep
 from geoaac_gym.envs.registry import episode_seed
 from geoaac_gym.evaluation import evaluate
-from geoaac_gym.policies import load, save_policy
+from geoaac_gym.policies import load
 from geoaac_gym.sweep import SweepSpec, read_episodes, run_sweep, work_units
 
 TASK = "metaworld/reach-v3"
@@ -33,9 +33,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A tiny policy with random weights, saved: it moves, so episodes differ by seed."""
-    directory = tmp_path_factory.mktemp("policy") / "ckpt"
-    save_policy(random_policy(TASK), directory)
-    return directory
+    return saved_random_policy(tmp_path_factory.mktemp("policy") / "ckpt", TASK)
 
 
 def make_spec(checkpoint: Path, **kwargs) -> SweepSpec:

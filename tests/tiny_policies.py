@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import torch
 
 from geoaac_gym.policies import FlowMatchingPolicy, FlowPolicyConfig
@@ -29,3 +31,11 @@ def random_policy(task: str = "metaworld/reach-v3", seed: int = 0) -> FlowMatchi
         for p in model.parameters():
             p.normal_(0.0, 0.3)
     return FlowMatchingPolicy(model)
+
+
+def saved_random_policy(directory: Path, task: str = "metaworld/reach-v3") -> Path:
+    """:func:`random_policy` saved as a checkpoint in ``directory`` (returned), for sweeps."""
+    from geoaac_gym.policies import save_policy
+
+    save_policy(random_policy(task), directory)
+    return directory
