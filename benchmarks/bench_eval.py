@@ -102,7 +102,7 @@ def bench_throughput(
     policy: Any, task: str, episodes: int, steps: int, repeats: int
 ) -> dict[str, Any]:
     from geoaac_gym.envs.registry import episode_seed
-    from geoaac_gym.evaluation import evaluate
+    from geoaac_gym.harness.evaluation import evaluate
 
     seed = 1000
     seeds = [episode_seed(seed, i) for i in range(episodes)]
@@ -142,7 +142,7 @@ def bench_throughput(
 
 
 def bench_vector(policy: Any, task: str, episodes: int, steps: int, repeats: int) -> dict:
-    from geoaac_gym.evaluation import evaluate
+    from geoaac_gym.harness.evaluation import evaluate
 
     def run(mode: str, num_envs: int) -> tuple[float, float, int]:
         """(wall, stepping window, env steps) of one evaluate call.

@@ -9,17 +9,14 @@
   approaches, pauses), for ``geoaac-gym collect --demo-style multimodal``;
 * :mod:`~geoaac_gym.envs.collect` — ``geoaac-gym collect``: Minari datasets of demonstrations.
 
-Importing this package sets ``MUJOCO_GL=egl`` when it is unset (headless rendering); set it
-yourself before importing MuJoCo to choose another backend.
+Building a task's env sets ``MUJOCO_GL=egl`` when it is unset (headless rendering); set it
+yourself before MuJoCo is imported to choose another backend. The task ids are registered
+with Gymnasium by ``import geoaac_gym`` (:mod:`geoaac_gym.tasks`).
 """
 
 from __future__ import annotations
 
-import os
-
-os.environ.setdefault("MUJOCO_GL", "egl")
-
-from geoaac_gym.envs.registry import (  # noqa: E402 - after MUJOCO_GL
+from geoaac_gym.envs.registry import (
     SUITES,
     TASKS,
     TaskSpec,
@@ -42,5 +39,3 @@ __all__ = [
     "task_layout",
     "task_spec",
 ]
-
-register_tasks()

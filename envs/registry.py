@@ -14,8 +14,8 @@ Every task built by :func:`make_env` has, whatever its family:
   ignores ``reset(seed=...)``: :class:`MetaWorldSeeding` re-seeds the Sawyer env's generator
   and samples object/goal positions from it (``seeded_rand_vec``), as LeRobot had to;
 * an episode limit (MetaWorld 500, Fetch 50, Reacher 50, Pusher 100 steps by default);
-* an :class:`~geoaac_gym.types.ActionLayout` (:func:`task_layout`) used by
-  ``geoaac_gym.make(task, selector=...)``;
+* an :class:`~geoaac_gym.types.ActionLayout` (:func:`task_layout`), carried by the env as
+  ``env.get_wrapper_attr("action_layout")``, which ``ChunkedExecutionWrapper`` uses;
 * optional flat observations for dict-observation envs (Fetch): ``flat_obs=True`` gives
   ``concatenate([obs["observation"], obs["desired_goal"]])``.
 
@@ -39,15 +39,27 @@ positions).
 
 from __future__ import annotations
 
-import dataclasses
-import re
 from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
-from geoaac_gym.types import ActionLayout
+from geoaac_gym.seeding import episode_seed
+from geoaac_gym.tasks import (
+    FAMILIES,
+    LATENCY_SPEC,
+    METAWORLD_MT10,
+    METAWORLD_MT50,
+    SUITES,
+    TASKS,
+    TaskSpec,
+    register_tasks,
+    split_name,
+    task_layout,
+    task_spec,
+)
+from geoaac_gym.utils.mujoco_gl import default_mujoco_gl
 
 __all__ = [
     "FAMILIES",
@@ -70,104 +82,8 @@ __all__ = [
     "task_spec",
 ]
 
-#: The ten MT10 tasks, in MetaWorld's order.
-METAWORLD_MT10 = (
-    "reach-v3", "push-v3", "pick-place-v3", "door-open-v3", "drawer-open-v3", "drawer-close-v3",
-    "button-press-topdown-v3", "peg-insert-side-v3", "window-open-v3", "window-close-v3",
-)  # fmt: skip
-
-#: All fifty MetaWorld v3 tasks (MT50), as in ``metaworld.MT50().train_classes``.
-METAWORLD_MT50 = (
-    "assembly-v3", "basketball-v3", "bin-picking-v3", "box-close-v3", "button-press-topdown-v3",
-    "button-press-topdown-wall-v3", "button-press-v3", "button-press-wall-v3", "coffee-button-v3",
-    "coffee-pull-v3", "coffee-push-v3", "dial-turn-v3", "disassemble-v3", "door-close-v3",
-    "door-lock-v3", "door-open-v3", "door-unlock-v3", "hand-insert-v3", "drawer-close-v3",
-    "drawer-open-v3", "faucet-open-v3", "faucet-close-v3", "hammer-v3", "handle-press-side-v3",
-    "handle-press-v3", "handle-pull-side-v3", "handle-pull-v3", "lever-pull-v3",
-    "pick-place-wall-v3", "pick-out-of-hole-v3", "pick-place-v3", "plate-slide-v3",
-    "plate-slide-side-v3", "plate-slide-back-v3", "plate-slide-back-side-v3", "peg-insert-side-v3",
-    "peg-unplug-side-v3", "soccer-v3", "stick-push-v3", "stick-pull-v3", "push-v3",
-    "push-wall-v3", "push-back-v3", "reach-v3", "reach-wall-v3", "shelf-place-v3",
-    "sweep-into-v3", "sweep-v3", "window-open-v3", "window-close-v3",
-)  # fmt: skip
-
-FETCH_TASKS = ("FetchReach-v4", "FetchPush-v4", "FetchPickAndPlace-v4", "FetchSlide-v4")
-MUJOCO_TASKS = ("Reacher-v5", "Pusher-v5")
-FAMILIES = ("metaworld", "robotics", "mujoco")
-
-# MetaWorld's corner cameras render upside down (stack.md): their frames are flipped.
+# MetaWorld's corner cameras render upside down: their frames are flipped.
 _FLIPPED_CAMERAS = frozenset({"corner", "corner2", "corner3", "corner4"})
-
-
-@dataclasses.dataclass(frozen=True)
-class TaskSpec:
-    """What the registry knows about one task."""
-
-    name: str  #: "metaworld/push-v3"
-    family: str  #: "metaworld" | "robotics" | "mujoco"
-    env_name: str  #: the family's own name: "push-v3", "FetchPush-v4", "Pusher-v5"
-    max_episode_steps: int  #: the default episode limit
-    layout: ActionLayout  #: action layout, without bounds (the env's space gives them)
-    dict_obs: bool = False  #: observations are dicts (Fetch)
-
-
-def _spec(family: str, env_name: str) -> TaskSpec:
-    if family == "metaworld":
-        return TaskSpec(f"metaworld/{env_name}", family, env_name, 500, ActionLayout(gripper=3))
-    if family == "robotics":
-        return TaskSpec(
-            f"robotics/{env_name}", family, env_name, 50, ActionLayout(gripper=3), dict_obs=True
-        )
-    torques = 2 if env_name.startswith("Reacher") else 7
-    steps = 50 if env_name.startswith("Reacher") else 100
-    return TaskSpec(
-        f"mujoco/{env_name}",
-        family,
-        env_name,
-        steps,
-        ActionLayout(translation=tuple(range(torques))),
-    )
-
-
-#: Every task by name.
-TASKS: dict[str, TaskSpec] = {
-    spec.name: spec
-    for spec in (
-        *(_spec("metaworld", n) for n in METAWORLD_MT50),
-        *(_spec("robotics", n) for n in FETCH_TASKS),
-        *(_spec("mujoco", n) for n in MUJOCO_TASKS),
-    )
-}
-
-#: Named suites: lists of task names.
-SUITES: dict[str, tuple[str, ...]] = {
-    "metaworld-mt10": tuple(f"metaworld/{n}" for n in METAWORLD_MT10),
-    "metaworld-mt50": tuple(f"metaworld/{n}" for n in METAWORLD_MT50),
-    "fetch": tuple(f"robotics/{n}" for n in FETCH_TASKS),
-    "mujoco": tuple(f"mujoco/{n}" for n in MUJOCO_TASKS),
-}
-
-
-def split_name(name: str) -> tuple[str, tuple[str, ...]]:
-    """``"metaworld/push-v3@shift-0.3@obsnoise-0.01"`` -> ``("metaworld/push-v3", ("shift-0.3", ...))``."""
-    if not isinstance(name, str) or not name:
-        raise ValueError(f"a task or suite name must be a non-empty string, got {name!r}")
-    base, *perturbations = name.split("@")
-    if any(not p for p in perturbations):
-        raise ValueError(f"empty perturbation in {name!r}: write 'task@shift-0.3'")
-    return base, tuple(perturbations)
-
-
-def task_spec(name: str) -> TaskSpec:
-    """The :class:`TaskSpec` of a task (a perturbation suffix is allowed and ignored)."""
-    base, _ = split_name(name)
-    if base not in TASKS:
-        families = ", ".join(f"{f}/..." for f in FAMILIES)
-        raise ValueError(
-            f"unknown task {base!r}; tasks are {families} — e.g. metaworld/push-v3, "
-            f"robotics/FetchPush-v4, mujoco/Pusher-v5. All: {', '.join(TASKS)}"
-        )
-    return TASKS[base]
 
 
 def suite_tasks(suite: str) -> tuple[str, ...]:
@@ -182,26 +98,6 @@ def suite_tasks(suite: str) -> tuple[str, ...]:
     _check_perturbations(perturbations)
     suffix = "".join("@" + p for p in perturbations)
     return tuple(task + suffix for task in SUITES[base])
-
-
-def task_layout(name: str) -> ActionLayout:
-    """The task's :class:`~geoaac_gym.types.ActionLayout` (bounds are the action space's)."""
-    return task_spec(name).layout
-
-
-def episode_seed(run_seed: int, episode: int) -> int:
-    """The reset seed of episode ``episode`` of a run seeded ``run_seed``.
-
-    Derived with NumPy's ``SeedSequence`` so that seeds of different runs do not overlap and
-    any worker computes the same seed for the same episode, whatever ran before it.
-
-    >>> episode_seed(0, 3) == episode_seed(0, 3) != episode_seed(1, 3)
-    True
-    """
-    for value, label in ((run_seed, "run_seed"), (episode, "episode")):
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
-            raise ValueError(f"{label} must be an integer >= 0, got {value!r}")
-    return int(np.random.SeedSequence([int(run_seed), int(episode)]).generate_state(1)[0])
 
 
 # --- wrappers that make the families uniform -------------------------------------------------
@@ -425,7 +321,11 @@ def make_env(
             f"flat_obs=True is for dict-observation tasks; {spec.name} has Box observations"
         )
 
+    default_mujoco_gl()  # before MetaWorld / Gymnasium import MuJoCo
     env = _make_family_env(spec, render_mode, camera, **kwargs)
+    # The task's layout travels with the env: ChunkedExecutionWrapper(env) finds it with
+    # env.get_wrapper_attr("action_layout"), so the raw wrapper and geoaac_gym.make agree.
+    env.unwrapped.action_layout = spec.layout
     if time_limit:
         env = gym.wrappers.TimeLimit(env, int(limit))
     criterion = {"metaworld": "success", "robotics": "is_success"}.get(
@@ -449,26 +349,7 @@ def _perturbation(spec: str) -> Callable[[gym.Env], gym.Env]:
     return parse_perturbation(spec)
 
 
-#: A latency suffix (``@delay-4``, ``@async-4``): execution semantics of the chunked wrapper,
-#: not an env perturbation; :func:`geoaac_gym.make` applies it, :func:`make_env` refuses it.
-LATENCY_SPEC = re.compile(r"^(delay|async)-(\d+)$")
-
-
 def _check_perturbations(perturbations: tuple[str, ...]) -> None:
     for perturbation in perturbations:
         if not LATENCY_SPEC.match(perturbation):
             _perturbation(perturbation)
-
-
-def register_tasks() -> None:
-    """Register every task name with Gymnasium: ``gym.make("metaworld/push-v3")`` (idempotent)."""
-    for name in TASKS:
-        if name not in gym.registry:
-            gym.register(
-                id=name,
-                entry_point="geoaac_gym.envs.registry:make_env",
-                kwargs={"task": name, "time_limit": False},
-                max_episode_steps=TASKS[name].max_episode_steps,
-                disable_env_checker=True,
-                order_enforce=False,
-            )

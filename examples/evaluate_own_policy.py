@@ -9,7 +9,7 @@ Run: MUJOCO_GL=egl .venv/bin/python examples/evaluate_own_policy.py
 import numpy as np
 
 from geoaac_gym import ChunkBatch
-from geoaac_gym.evaluation import evaluate
+from geoaac_gym.harness.evaluation import evaluate
 from geoaac_gym.policies import trace_euler
 
 

@@ -6,8 +6,8 @@ two workers. Interrupt it and run it again: it resumes from runs/example-ray/epi
 Run: MUJOCO_GL=egl .venv/bin/python examples/sweep_ray.py
 """
 
-from geoaac_gym.report import format_table, success_table, write_report
-from geoaac_gym.sweep import SweepSpec, run_sweep
+from geoaac_gym.harness.report import format_table, success_table, write_report
+from geoaac_gym.harness.sweep import SweepSpec, run_sweep
 
 spec = SweepSpec(
     policy="metaworld-mt10",

@@ -6,18 +6,24 @@
 16
 
 Importing the package registers ``geoaac_gym/Chunked-v0`` and the task ids of
-:mod:`geoaac_gym.envs` with Gymnasium. It imports NumPy
-and Gymnasium only: torch and MuJoCo are imported by the code that needs them.
+:mod:`geoaac_gym.tasks` (``metaworld/push-v3``, ...) with Gymnasium, by string entry points.
+It imports NumPy and Gymnasium only: MuJoCo, MetaWorld and torch are imported by the code
+that needs them, when it runs.
+
+Layers (imports flow one way): the core (this package's top-level modules, ``selectors``,
+``utils``) <- :mod:`geoaac_gym.envs`, :mod:`geoaac_gym.policies` <- :mod:`geoaac_gym.harness`
+<- :mod:`geoaac_gym.cli`.
 """
 
 from __future__ import annotations
 
 from geoaac_gym.make import CHUNKED_ENV_ID, make, register
 from geoaac_gym.selectors import make_selector
+from geoaac_gym.tasks import register_tasks
 from geoaac_gym.types import ActionLayout, ChunkBatch, ChunkPrediction, Decision
 from geoaac_gym.wrappers import ChunkedExecutionWrapper
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 __all__ = [
     "CHUNKED_ENV_ID",
@@ -32,7 +38,4 @@ __all__ = [
 ]
 
 register()
-
-# Registers the task ids (metaworld/..., robotics/..., mujoco/...): cheap, imports neither
-# MetaWorld nor MuJoCo, which load when a task is made.
-import geoaac_gym.envs  # noqa: E402, F401
+register_tasks()

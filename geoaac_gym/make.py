@@ -7,9 +7,11 @@ from typing import Any
 
 import gymnasium as gym
 
+from geoaac_gym.tasks import TASKS, split_latency, split_name, task_spec
+from geoaac_gym.utils.mujoco_gl import default_mujoco_gl
 from geoaac_gym.wrappers import ChunkedExecutionWrapper
 
-__all__ = ["CHUNKED_ENV_ID", "latency_steps", "make", "make_chunked_env", "split_latency"]
+__all__ = ["CHUNKED_ENV_ID", "latency_steps", "make", "make_chunked_env"]
 
 #: The Gymnasium id of a chunked env: ``gym.make(CHUNKED_ENV_ID, env_id="Reacher-v5", ...)``.
 CHUNKED_ENV_ID = "geoaac_gym/Chunked-v0"
@@ -44,27 +46,6 @@ def latency_steps(latency_ms: float, control_dt: float) -> int:
     return max(0, math.ceil(latency_ms / 1000.0 / control_dt - 1e-9))
 
 
-def split_latency(specs: tuple[str, ...]) -> tuple[tuple[str, ...], dict[str, Any]]:
-    """Separate ``delay-<d>`` / ``async-<d>`` from the env perturbations of a task name.
-
-    >>> split_latency(("shift-0.2", "async-4"))
-    (('shift-0.2',), {'inference_delay': 4, 'delay_mode': 'async'})
-    """
-    from geoaac_gym.envs.registry import LATENCY_SPEC
-
-    rest, latency = [], {}
-    for spec in specs:
-        match = LATENCY_SPEC.match(spec)
-        if match is None:
-            rest.append(spec)
-            continue
-        if latency:
-            raise ValueError(f"a task name takes one latency suffix, got two: {specs!r}")
-        mode = "hold" if match.group(1) == "delay" else "async"
-        latency = {"inference_delay": int(match.group(2)), "delay_mode": mode}
-    return tuple(rest), latency
-
-
 def make(env_id: str, selector: Any = "geoaac", **kwargs: Any) -> ChunkedExecutionWrapper:
     """A Gymnasium env wrapped for chunked execution.
 
@@ -92,7 +73,7 @@ def make(env_id: str, selector: Any = "geoaac", **kwargs: Any) -> ChunkedExecuti
     """
     wrapper_kwargs = {k: kwargs.pop(k) for k in _WRAPPER_ARGS if k in kwargs}
     latency_ms = kwargs.pop("latency_ms", None)
-    inner, layout, latency = _inner_env(env_id, kwargs)
+    inner, latency = _inner_env(env_id, kwargs)
     if latency_ms is not None:
         if "inference_delay" in wrapper_kwargs or latency:
             raise ValueError(
@@ -104,38 +85,37 @@ def make(env_id: str, selector: Any = "geoaac", **kwargs: Any) -> ChunkedExecuti
                 f"{env_id} has no control period env.unwrapped.dt; pass inference_delay"
             )
         latency = {"inference_delay": latency_steps(float(latency_ms), float(dt))}
-    return ChunkedExecutionWrapper(
-        inner, selector, **_with_latency(wrapper_kwargs, layout, latency)
-    )
+    return ChunkedExecutionWrapper(inner, selector, **_with_latency(wrapper_kwargs, latency))
 
 
-def _with_latency(
-    wrapper_kwargs: dict[str, Any], layout: Any, latency: dict[str, Any]
-) -> dict[str, Any]:
+def _with_latency(wrapper_kwargs: dict[str, Any], latency: dict[str, Any]) -> dict[str, Any]:
     for key, value in latency.items():
         if key in wrapper_kwargs and wrapper_kwargs[key] != value:
             raise ValueError(
                 f"{key}={wrapper_kwargs[key]!r} contradicts the task name's latency suffix ({key}={value!r})"
             )
-    return {"layout": layout, **latency, **wrapper_kwargs}
+    return {**latency, **wrapper_kwargs}
 
 
-def _inner_env(env_id: str, env_kwargs: dict[str, Any]) -> tuple[gym.Env, Any, dict[str, Any]]:
-    """``gym.make`` of a Gymnasium id or of a registry task: (env, layout or None, latency)."""
-    from geoaac_gym.envs import registry
+def _inner_env(env_id: str, env_kwargs: dict[str, Any]) -> tuple[gym.Env, dict[str, Any]]:
+    """``gym.make`` of a Gymnasium id or of a catalogue task: (env, latency).
 
-    base, suffixes = registry.split_name(env_id)
+    A task's env carries its own action layout (``env.get_wrapper_attr("action_layout")``),
+    which the wrapper picks up.
+    """
+    base, suffixes = split_name(env_id)
     perturbations, latency = split_latency(suffixes)
-    if base not in registry.TASKS:
+    if base not in TASKS:
         if suffixes:
-            registry.task_spec(env_id)  # raises: '@' suffixes need a registry task
-        return gym.make(env_id, **env_kwargs), None, latency
+            task_spec(env_id)  # raises: '@' suffixes need a catalogue task
+        default_mujoco_gl()  # Gymnasium's MuJoCo envs import MuJoCo when made
+        return gym.make(env_id, **env_kwargs), latency
     if perturbations:  # the name's perturbations first, then any passed explicitly
         env_kwargs = {
             **env_kwargs,
             "perturbations": perturbations + tuple(env_kwargs.get("perturbations", ())),
         }
-    return gym.make(base, **env_kwargs), registry.task_layout(base), latency
+    return gym.make(base, **env_kwargs), latency
 
 
 def make_chunked_env(
@@ -151,8 +131,8 @@ def make_chunked_env(
             f"unknown argument(s) {sorted(unknown)} for {CHUNKED_ENV_ID}; wrapper arguments are "
             f"{list(_WRAPPER_ARGS)} and inner-env arguments go in env_kwargs"
         )
-    inner, layout, latency = _inner_env(env_id, dict(env_kwargs or {}))
-    env = ChunkedExecutionWrapper(inner, selector, **_with_latency(wrapper_kwargs, layout, latency))
+    inner, latency = _inner_env(env_id, dict(env_kwargs or {}))
+    env = ChunkedExecutionWrapper(inner, selector, **_with_latency(wrapper_kwargs, latency))
     # gym.make(CHUNKED_ENV_ID) stores its spec on env.unwrapped (the inner env); the wrapper
     # reports that spec as its own, so that gym.make(env.spec) rebuilds this env exactly
     # instead of re-applying the inner env's TimeLimit / checker wrappers around it.

@@ -11,19 +11,14 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from geoaac_gym.planner import DELAY_MODES, plan_step
 from geoaac_gym.selectors import HorizonSelector, make_selector
 from geoaac_gym.types import ActionLayout, ChunkPrediction
+from geoaac_gym.utils.validation import check_int
 
 __all__ = ["DELAY_MODES", "ChunkedExecutionWrapper"]
 
 #: What the robot does while a chunk is being computed (``inference_delay > 0``).
-DELAY_MODES = ("hold", "async")
-
-
-def _positive_int(value: Any, name: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-    return int(value)
 
 
 class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
@@ -51,6 +46,8 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     * ``success`` — whether any sub-step reported ``success`` or ``is_success``;
     * ``diagnostics`` — the selector's intermediate quantities; ``selector`` — its label;
     * ``env_steps`` — inner-env steps this call ran (all of them: held, overlap, executed);
+    * ``executed_chunk`` — the (H, D) chunk the executed actions come from: the prediction's
+      ``actions``, or the sample the selector chose to execute (``ms[executed_sample=mean]``);
     * with ``return_substeps=True``: ``substep_observations`` and ``substep_infos`` (lists).
 
     **Inference latency** (``inference_delay=d`` control steps; 0, the default, is the
@@ -102,9 +99,11 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         chunk_size: H, the actions per predicted chunk.
         denoising_steps: T, the integration steps of the velocity trace.
         num_samples: N, stochastic chunks per decision (MS); default the selector's.
-        layout: the :class:`~geoaac_gym.types.ActionLayout`; ``None`` uses
-            :meth:`ActionLayout.for_box` (first three dims translational). Bounds missing
-            from the layout are taken from the action space.
+        layout: the :class:`~geoaac_gym.types.ActionLayout`; ``None`` uses the env's own
+            (``env.get_wrapper_attr("action_layout")``, which every task of
+            :mod:`geoaac_gym.envs` carries) or else :meth:`ActionLayout.for_box` (first three
+            dims translational). Bounds missing from the layout are taken from the action
+            space.
         times: (T,) flow times of the trace, ascending or descending; ``None`` = ``t / T``.
         return_substeps: also return every sub-step's observation and info.
         selector_kwargs: passed to :func:`make_selector` when ``selector`` is a name.
@@ -115,7 +114,8 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     Change logs:
         * v0.1.0 - Initially added.
-        * v0.2.0 - ``inference_delay``, ``delay_mode``, ``hold_action``; ``info["env_steps"]``.
+        * v0.2.0 - ``inference_delay``, ``delay_mode``, ``hold_action``; ``info["env_steps"]``
+          and ``info["executed_chunk"]``; ``layout=None`` uses the env's ``action_layout``.
     """
 
     def __init__(
@@ -152,13 +152,18 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if not isinstance(inner, spaces.Box) or len(inner.shape) != 1:
             raise ValueError(f"env.action_space must be a Box of shape (D,), got {inner}")
         self.selector = make_selector(selector, **(selector_kwargs or {}))
-        self.chunk_size = _positive_int(chunk_size, "chunk_size")
-        self.denoising_steps = _positive_int(denoising_steps, "denoising_steps")
-        self.num_samples = _positive_int(
+        self.chunk_size = check_int(chunk_size, "chunk_size", low=1)
+        self.denoising_steps = check_int(denoising_steps, "denoising_steps", low=1)
+        self.num_samples = check_int(
             num_samples if num_samples is not None else max(self.selector.samples_per_decision, 2),
             "num_samples",
+            low=1,
         )
-        layout = ActionLayout.for_box(inner) if layout is None else layout
+        if layout is None:  # the task's own layout when the env carries one (geoaac_gym.envs)
+            try:
+                layout = env.get_wrapper_attr("action_layout")
+            except AttributeError:
+                layout = ActionLayout.for_box(inner)
         if not isinstance(layout, ActionLayout):
             raise ValueError(f"layout must be an ActionLayout or None, got {type(layout).__name__}")
         if layout.low is None:
@@ -200,12 +205,7 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             "attention": (horizon, horizon),
         }
         self._low, self._high, self._dtype = inner.low, inner.high, inner.dtype
-        if (
-            isinstance(inference_delay, bool)
-            or not isinstance(inference_delay, (int, np.integer))
-            or inference_delay < 0
-        ):
-            raise ValueError(f"inference_delay must be an integer >= 0, got {inference_delay!r}")
+        check_int(inference_delay, "inference_delay")
         if delay_mode not in DELAY_MODES:
             raise ValueError(f"delay_mode must be one of {list(DELAY_MODES)}, got {delay_mode!r}")
         self.inference_delay = int(inference_delay)
@@ -300,23 +300,19 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         decision = self.selector.select(pred, self.layout)
         chunk = pred.actions if decision.actions is None else decision.actions
         delay = self.inference_delay
-        horizon = decision.horizon
-        lead: np.ndarray | None = None  # what runs before the new chunk's own actions
-        start = 0
-        if delay and self.delay_mode == "hold":
-            lead = np.tile(self.hold_action(), (delay, 1))
-        elif delay:  # async
-            lead = self._pending
-            if lead is None:  # the first chunk of an episode: nothing to execute meanwhile
-                lead = np.tile(self.hold_action(), (delay, 1))
-            horizon = min(max(horizon, delay + 1), self.chunk_size - delay)
-            start = delay
-        # Clip with two ufuncs (np.clip's Python layer costs more than both on 16 x D values).
-        own = np.minimum(np.maximum(chunk[start:horizon], self._low), self._high)
-        own = own.astype(self._dtype, copy=False)
-        if delay and self.delay_mode == "async":
-            queued = np.minimum(np.maximum(chunk[horizon : horizon + delay], self._low), self._high)
-            self._pending = queued.astype(self._dtype, copy=False)
+        plan = plan_step(
+            chunk,
+            decision.horizon,
+            delay=delay,
+            mode=self.delay_mode,
+            pending=self._pending,
+            hold=np.tile(self.hold_action(), (delay, 1)) if delay else None,
+            low=self._low,
+            high=self._high,
+            dtype=self._dtype,
+        )
+        lead, own, horizon = plan.lead, plan.own, plan.horizon
+        self._pending = plan.queued
 
         rewards: list[float] = []
         success = False
@@ -361,15 +357,14 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             diagnostics=decision.diagnostics,
             selector=self.selector.label,
             env_steps=len(rewards),
+            executed_chunk=chunk,
         )
         if delay:
             if self.delay_mode == "hold":
                 info["held"] = lead_run
             else:
                 info.update(
-                    overlap=lead_run,
-                    requested_horizon=decision.horizon,
-                    clamped=horizon != decision.horizon,
+                    overlap=lead_run, requested_horizon=plan.requested, clamped=plan.clamped
                 )
         if self.return_substeps:
             info["substep_observations"] = observations

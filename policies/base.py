@@ -35,7 +35,7 @@ __all__ = ["ChunkPolicy"]
 
 @runtime_checkable
 class ChunkPolicy(Protocol):
-    """What :func:`geoaac_gym.evaluation.evaluate` needs of a policy (see the module doc)."""
+    """What :func:`geoaac_gym.harness.evaluation.evaluate` needs of a policy (see the module doc)."""
 
     @property
     def chunk_size(self) -> int: ...

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from geoaac_gym.envs.registry import make_env, suite_tasks
-from geoaac_gym.evaluation import evaluate
+from geoaac_gym.harness.evaluation import evaluate
 from geoaac_gym.policies import available, load
 from geoaac_gym.policies.pretrained import BUNDLED_DIR
 
@@ -30,7 +30,7 @@ def test_the_bundled_policies_are_there_and_small():
 
 
 def test_every_study_regime_has_its_policy_bundled():
-    from geoaac_gym.study import REGIMES
+    from geoaac_gym.harness.study import REGIMES
 
     assert {r.policy for r in REGIMES.values()} <= set(available())
 

@@ -1,4 +1,4 @@
-"""``geoaac_gym.calibration``: the statistics against brute force and SciPy, the fidelity gate,
+"""``geoaac_gym.harness.calibration``: the statistics against brute force and SciPy, the fidelity gate,
 the stage-wise decomposition, and one small ``geoaac-gym analyze calibration`` run."""
 
 from __future__ import annotations
@@ -11,8 +11,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import stats as scipy_stats
 
-from geoaac_gym import calibration, cli
-from geoaac_gym.calibration import (
+from geoaac_gym import cli
+from geoaac_gym.geometry import prefix_geometry, temporal_weights
+from geoaac_gym.harness import calibration
+from geoaac_gym.harness.calibration import (
     CalibrationConfig,
     average_ranks,
     bootstrap_counts,
@@ -25,7 +27,6 @@ from geoaac_gym.calibration import (
     select_decisions,
     spearman_by_column,
 )
-from geoaac_gym.geometry import prefix_geometry, temporal_weights
 from geoaac_gym.types import ChunkBatch
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -326,7 +327,7 @@ def test_cli_end_to_end_small_run(tmp_path, capsys):
     for name in calibration.FIGURES.values():
         assert (out / name).stat().st_size > 1000, name
     # The rollouts are evaluate's episodes for the same seed and fixed horizon.
-    from geoaac_gym.evaluation import evaluate
+    from geoaac_gym.harness.evaluation import evaluate
     from geoaac_gym.policies import load
 
     records = evaluate(

@@ -1,4 +1,4 @@
-"""``geoaac_gym.evaluation.evaluate``: seeded, batched == serial, records add up."""
+"""``geoaac_gym.harness.evaluation.evaluate``: seeded, batched == serial, records add up."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from tiny_policies import random_policy
 
-from geoaac_gym.evaluation import evaluate, wilson_interval
+from geoaac_gym.harness.evaluation import evaluate, wilson_interval
 from geoaac_gym.policies import FlowMatchingPolicy
 
 TASK = "metaworld/reach-v3"

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from geoaac_gym.envs import experts, make_env
-from geoaac_gym.envs.evaluate_experts import evaluate_task
 from geoaac_gym.envs.experts import Expert, MLPActor, expert_for, expert_tasks
+from geoaac_gym.harness.experts import evaluate_task
 
 gym.register_envs(gymnasium_robotics)
 
@@ -135,7 +135,7 @@ def test_missing_checkpoint_says_how_to_train(tmp_path):
 
 @pytest.mark.slow
 def test_train_script_exports_a_verified_actor(tmp_path):
-    from geoaac_gym.envs import train_sac_expert
+    from geoaac_gym.cli import sac_expert as train_sac_expert
 
     out, ckpt = tmp_path / "out", tmp_path / "ckpt"
     common = ["--env", "Reacher-v5", "--seed", "1", "--out", str(out), "--ckpt-dir", str(ckpt)]

@@ -169,7 +169,8 @@ def test_step_accounting_and_the_limit_hold(mode, delay, horizons, limit):
 
 def test_latency_suffixes_and_latency_ms_reach_the_wrapper():
     import geoaac_gym
-    from geoaac_gym.make import latency_steps, split_latency
+    from geoaac_gym.make import latency_steps
+    from geoaac_gym.tasks import split_latency
 
     env = geoaac_gym.make("metaworld/reach-v3@shift-0.2@async-3", selector="fixed-8")
     assert (env.inference_delay, env.delay_mode) == (3, "async")

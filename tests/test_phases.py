@@ -1,4 +1,4 @@
-"""``geoaac_gym.phases``: the motion primitive of a decision, and its place in the records."""
+"""``geoaac_gym.harness.phases``: the motion primitive of a decision, and its place in the records."""
 
 from __future__ import annotations
 
@@ -9,8 +9,14 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from tiny_policies import random_policy
 
-from geoaac_gym.evaluation import evaluate
-from geoaac_gym.phases import PRIMITIVES, WINDOW, has_primitives, mean_gripper, motion_primitive
+from geoaac_gym.harness.evaluation import evaluate
+from geoaac_gym.harness.phases import (
+    PRIMITIVES,
+    WINDOW,
+    has_primitives,
+    mean_gripper,
+    motion_primitive,
+)
 from geoaac_gym.types import ActionLayout
 
 LAYOUT = ActionLayout(translation=(0, 1, 2), gripper=3)

@@ -20,8 +20,9 @@ from pathlib import Path
 
 import pytest
 
-from geoaac_gym import report
-from geoaac_gym.report import (
+from geoaac_gym.cli import report as report_cli
+from geoaac_gym.harness import report
+from geoaac_gym.harness.report import (
     POOLED,
     format_table,
     load_episodes,
@@ -427,7 +428,7 @@ def test_horizon_episode_is_a_common_episode_of_median_length() -> None:
 
 
 def test_import_is_cheap() -> None:
-    code = "import sys, geoaac_gym.report; print(sorted({'matplotlib', 'scipy', 'torch'} & set(sys.modules)))"
+    code = "import sys, geoaac_gym.harness.report; print(sorted({'matplotlib', 'scipy', 'torch'} & set(sys.modules)))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
 
@@ -437,7 +438,7 @@ def test_import_is_cheap() -> None:
 
 def _cli(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="geoaac-gym")
-    report.add_report_parser(parser.add_subparsers(dest="command"))
+    report_cli.add_report_parser(parser.add_subparsers(dest="command"))
     args = parser.parse_args(argv)
     return args.func(args)
 
@@ -485,7 +486,7 @@ def test_cli_main_integration(
 ) -> None:
     from geoaac_gym import cli
 
-    monkeypatch.setitem(cli.COMMANDS, "report", ("geoaac_gym.report", "report of a run"))
+    monkeypatch.setitem(cli.COMMANDS, "report", ("geoaac_gym.cli.report", "report of a run"))
     assert cli.main(["report", str(run_dir), "--out", str(tmp_path / "r")]) == 0
     assert cli.main(["report", str(tmp_path / "nope")]) == 2
     assert "no such directory" in capsys.readouterr().err
@@ -498,7 +499,7 @@ def test_cli_main_integration(
 
 def test_the_success_plot_survives_rates_of_exactly_one(tmp_path):
     """Rates of exactly 1 (and 0): the interval's end must not fall inside the rate."""
-    from geoaac_gym.evaluation import wilson_interval
+    from geoaac_gym.harness.evaluation import wilson_interval
 
     assert wilson_interval(320, 320)[1] == 1.0 and wilson_interval(0, 3)[0] == 0.0
     lines = [

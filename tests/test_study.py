@@ -1,4 +1,4 @@
-"""``geoaac_gym.study``: regimes, packing, resume/extend, the summary and the CLI."""
+"""``geoaac_gym.harness.study``: regimes, packing, resume/extend, the summary and the CLI."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ from pathlib import Path
 import pytest
 from tiny_policies import saved_random_policy
 
-from geoaac_gym import study
 from geoaac_gym.cli import main
-from geoaac_gym.study import (
+from geoaac_gym.harness import study
+from geoaac_gym.harness.study import (
     REGIMES,
     STUDY_METHODS,
     Regime,
@@ -19,7 +19,7 @@ from geoaac_gym.study import (
     run_regime,
     unpack_episodes,
 )
-from geoaac_gym.sweep import _extends
+from geoaac_gym.harness.sweep import _extends
 
 TASK = "metaworld/reach-v3"
 RESULTS = Path(__file__).resolve().parents[1] / "results" / "study"
@@ -106,7 +106,7 @@ def test_run_regime_resumes_extends_and_reports(tmp_path, checkpoint, monkeypatc
     run_dir = results / "tiny"
     assert (run_dir / "episodes.jsonl.gz").exists() and not (run_dir / "episodes.jsonl").exists()
     # An interruption after the first new episode: it is kept, packed, and the rerun finishes.
-    from geoaac_gym import sweep
+    from geoaac_gym.harness import sweep
 
     real = sweep._run_unit
     calls = []
@@ -165,9 +165,9 @@ def test_cli_errors_and_list(capsys):
 @pytest.mark.parametrize("name", ["hold-4", "clean", "multimodal-hold-4", "tuning-hold-4"])
 def test_committed_episodes_reproduce(name):
     """Rerun a few committed episodes of a regime: the records must come out the same."""
-    from geoaac_gym.evaluation import evaluate
+    from geoaac_gym.harness.evaluation import evaluate
+    from geoaac_gym.harness.report import load_episodes
     from geoaac_gym.policies import load
-    from geoaac_gym.report import load_episodes
 
     run_dir = RESULTS / name
     if not (run_dir / study.PACKED_FILE).exists():

@@ -1,4 +1,4 @@
-"""``geoaac_gym.sweep``: backends agree with ``evaluate``, pairing, resume after a kill, errors."""
+"""``geoaac_gym.harness.sweep``: backends agree with ``evaluate``, pairing, resume after a kill, errors."""
 
 from __future__ import annotations
 
@@ -14,11 +14,12 @@ import pytest
 import torch
 from tiny_policies import saved_random_policy
 
-from geoaac_gym import sweep
+from geoaac_gym import cli
 from geoaac_gym.envs.registry import episode_seed
-from geoaac_gym.evaluation import evaluate
+from geoaac_gym.harness import sweep
+from geoaac_gym.harness.evaluation import evaluate
+from geoaac_gym.harness.sweep import SweepSpec, read_episodes, run_sweep, work_units
 from geoaac_gym.policies import load
-from geoaac_gym.sweep import SweepSpec, read_episodes, run_sweep, work_units
 
 TASK = "metaworld/reach-v3"
 SELECTORS = ["fixed-4", "geoaac"]
@@ -186,7 +187,7 @@ def test_ray_backend_gives_the_same_records(tmp_path, checkpoint, reference):
 def test_resume_after_a_kill(tmp_path, checkpoint, reference):
     run_dir = tmp_path / "run"
     command = [
-        sys.executable, "-m", "geoaac_gym.sweep", "--policy", str(checkpoint), "--task", TASK,
+        sys.executable, "-m", "geoaac_gym.cli", "sweep", "--policy", str(checkpoint), "--task", TASK,
         "--selector", SELECTORS[0], "--selector", SELECTORS[1], "--episodes", str(EPISODES),
         "--seed", str(SEED), "--max-episode-steps", str(STEPS), "--block-size", "2",
         "--out", str(run_dir), "--quiet",
@@ -309,19 +310,19 @@ def test_cli_errors_exit_nonzero_with_clear_messages(tmp_path, checkpoint, capsy
         (["--threads", "0"], "--threads must be an integer >= 1, got 0"),
     ]
     for extra, message in cases:
-        status = sweep.main([*base, *extra])
+        status = cli.main(["sweep", *base, *extra])
         err = capsys.readouterr().err
         assert status == 2 and message in err, (extra, err)
     assert not (tmp_path / "run" / sweep.EPISODES_FILE).exists()
 
     empty = tmp_path / "empty-ckpt"
     empty.mkdir()  # a directory that is no checkpoint
-    assert sweep.main([*base, "--policy", str(empty)]) == 2
+    assert cli.main(["sweep", *base, "--policy", str(empty)]) == 2
     assert "config.json" in capsys.readouterr().err
 
-    assert sweep.main([*base, "--quiet"]) == 0
-    assert sweep.main([*base, "--episodes", "2", "--quiet"]) == 2  # another spec in the dir
+    assert cli.main(["sweep", *base, "--quiet"]) == 0
+    assert cli.main(["sweep", *base, "--episodes", "2", "--quiet"]) == 2  # another spec in the dir
     assert "--overwrite" in capsys.readouterr().err
-    assert sweep.main([*base, "--episodes", "2", "--overwrite"]) == 0
+    assert cli.main(["sweep", *base, "--episodes", "2", "--overwrite"]) == 0
     out = capsys.readouterr().out
     assert "task" in out and "fixed-4" in out and "/2 (" in out  # the success table

@@ -10,7 +10,7 @@ import torch
 
 from geoaac_gym.cli import main
 from geoaac_gym.envs.collect import CollectConfig, collect
-from geoaac_gym.evaluation import evaluate
+from geoaac_gym.harness.evaluation import evaluate
 from geoaac_gym.policies import load, load_policy
 from geoaac_gym.policies.checkpoint import CheckpointError
 from geoaac_gym.policies.train import TrainConfig, build_chunks, train

@@ -2,7 +2,7 @@
 
 ``geoaac-gym sweep --policy NAME --task metaworld/reach-v3 --selector fixed-8 --selector geoaac
 --episodes 50 --out RUN_DIR`` (or :func:`run_sweep` with a :class:`SweepSpec`) runs every
-``(task, selector, episode)`` of the grid with :func:`geoaac_gym.evaluation.evaluate`, in this
+``(task, selector, episode)`` of the grid with :func:`geoaac_gym.harness.evaluation.evaluate`, in this
 process or in a pool of worker processes (``--backend process``) or Ray workers
 (``--backend ray``, needs ``pip install geoaac-gym[ray]``).
 
@@ -18,7 +18,7 @@ Layout of ``RUN_DIR``::
       .lock           held (``flock``) while a sweep runs, so two runs cannot share the dir
 
 **Pairing.** Episode ``i`` of a task is reset with ``episode_seed(spec.seed, i)`` and its
-policy noise is seeded by that reset seed alone (see :mod:`geoaac_gym.evaluation`), so every
+policy noise is seeded by that reset seed alone (see :mod:`geoaac_gym.harness.evaluation`), so every
 selector sees the same initial states and the same noise draws for episode ``i``: the
 per-episode results of two methods are paired samples. Neither the worker that ran an
 episode, nor the block it ran in, nor ``num_envs`` change its record.
@@ -41,7 +41,6 @@ options, or ``overwrite=True`` (``--overwrite``), which deletes ``episodes.jsonl
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
 import functools
@@ -55,7 +54,7 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
-from geoaac_gym.envs.collect import _git_commit, _versions, _write_json, resolve_tasks
+from geoaac_gym.envs.collect import _git_commit, _versions, _write_json
 
 __all__ = [
     "BACKENDS",
@@ -63,8 +62,6 @@ __all__ = [
     "RUN_FILE",
     "SweepSpec",
     "WorkUnit",
-    "add_sweep_parser",
-    "main",
     "read_episodes",
     "run_sweep",
     "run_sweep_with_bar",
@@ -98,7 +95,7 @@ def _check_task(task: Any) -> str:
     """``task`` if it names a known task with valid ``@perturbation`` / latency suffixes."""
     from geoaac_gym.envs.perturbations import parse_perturbation
     from geoaac_gym.envs.registry import split_name, task_spec
-    from geoaac_gym.make import split_latency
+    from geoaac_gym.tasks import split_latency
 
     if not isinstance(task, str):
         raise ValueError(f"tasks must hold task names, got {task!r}")
@@ -268,7 +265,7 @@ def _run_unit(
     on_episode: Callable[[dict[str, Any]], None] | None = None,
 ) -> list[dict[str, Any]]:
     """Run ``unit``; ``on_episode`` gets each episode's dict as the episode ends."""
-    from geoaac_gym.evaluation import evaluate
+    from geoaac_gym.harness.evaluation import evaluate
 
     episodes: list[dict[str, Any]] = []
 
@@ -758,14 +755,6 @@ class _ProgressBar:
 
 # --- command line ----------------------------------------------------------------------------
 
-_EPILOG = """\
-layout: RUN_DIR/run.json (spec, command, versions, git commit, times);
-RUN_DIR/episodes.jsonl (one JSON object per episode: task, method, episode, seed, success,
-episode_return, length, inferences, horizons, seconds).
-Episode i of every selector is reset with the same seed (paired). Rerun the same command to
-resume an interrupted sweep: only the missing episodes run.
-"""
-
 
 def run_sweep_with_bar(
     spec: SweepSpec, run_dir: str | os.PathLike, *, quiet: bool, **kwargs: Any
@@ -781,79 +770,6 @@ def run_sweep_with_bar(
             bar.close()
 
 
-def add_sweep_parser(subparsers: Any) -> argparse.ArgumentParser:
-    """Add ``sweep`` to the ``geoaac-gym`` sub-parsers (see :mod:`geoaac_gym.cli`)."""
-    from geoaac_gym.envs.registry import SUITES
-    from geoaac_gym.selectors import SELECTOR_NAMES
-
-    p = subparsers.add_parser(
-        "sweep",
-        help="evaluate a policy on tasks x selectors x seeded episodes (resumable)",
-        description=(
-            "Evaluate a policy with several horizon selectors on tasks, on paired seeded "
-            "episodes; results go to RUN_DIR/episodes.jsonl, one line per episode."
-        ),
-        epilog=_EPILOG,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    what = p.add_argument_group("what to evaluate")
-    what.add_argument(
-        "--policy", required=True, metavar="NAME",
-        help="a bundled policy name or a checkpoint directory",
-    )  # fmt: skip
-    what.add_argument(
-        "--suite", action="append", default=[], metavar="SUITE",
-        help=f"a suite of tasks (repeatable): {', '.join(SUITES)}; '@perturbation' suffixes allowed",
-    )  # fmt: skip
-    what.add_argument(
-        "--task", action="append", default=[], metavar="TASK",
-        help="a task (repeatable), e.g. metaworld/push-v3, metaworld/push-v3@shift-0.2",
-    )  # fmt: skip
-    what.add_argument(
-        "--selector", action="append", default=[], required=True, metavar="NAME",
-        help=f"a horizon selector (repeatable): {', '.join(SELECTOR_NAMES)}",
-    )  # fmt: skip
-    what.add_argument(
-        "--episodes", type=int, default=50, help="episodes per task and selector (default 50)"
-    )
-    what.add_argument("--seed", type=int, default=1000, help="the run seed (default 1000)")
-    what.add_argument(
-        "--max-episode-steps", type=int, default=None, metavar="N",
-        help="episode limit (default: the task's)",
-    )  # fmt: skip
-    what.add_argument(
-        "--no-stop-on-success", dest="stop_on_success", action="store_false",
-        help="run episodes to the time limit instead of ending them at the first success",
-    )  # fmt: skip
-    how = p.add_argument_group("how to run")
-    how.add_argument(
-        "--num-envs", type=int, default=1, metavar="N",
-        help="envs per evaluate call, with batched inference (default 1; same results)",
-    )  # fmt: skip
-    how.add_argument("--backend", choices=BACKENDS, default="inprocess", help="default inprocess")
-    how.add_argument(
-        "--workers", type=int, default=1, metavar="N",
-        help="worker processes for --backend process/ray (default 1)",
-    )  # fmt: skip
-    how.add_argument(
-        "--block-size", type=int, default=DEFAULT_BLOCK_SIZE, metavar="N",
-        help=f"episodes per work unit (default {DEFAULT_BLOCK_SIZE}, at least --num-envs)",
-    )  # fmt: skip
-    how.add_argument(
-        "--threads", type=int, default=1, metavar="N",
-        help="torch threads of this process with --backend inprocess (default 1: torch's own "
-        "default of one per core is 10-20x slower for these small models on a busy machine)",
-    )  # fmt: skip
-    how.add_argument("--out", required=True, metavar="RUN_DIR", help="the run directory")
-    how.add_argument(
-        "--overwrite", action="store_true",
-        help="delete the episodes of an earlier sweep in RUN_DIR instead of resuming",
-    )  # fmt: skip
-    how.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=lambda args: _main(args, p))
-    return p
-
-
 def _check_writable(path: Path) -> str | None:
     """Why ``path`` cannot be a run directory, or ``None``."""
     try:
@@ -864,78 +780,3 @@ def _check_writable(path: Path) -> str | None:
     except OSError as exc:
         return f"--out {path}: cannot write there ({exc.strerror or exc})"
     return None
-
-
-def _main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    from geoaac_gym.cli import command_line
-
-    command = command_line(args)
-    try:
-        tasks = resolve_tasks(args.suite, args.task)
-        spec = SweepSpec(
-            policy=args.policy,
-            tasks=tasks,
-            selectors=args.selector,
-            episodes=args.episodes,
-            seed=args.seed,
-            num_envs=args.num_envs,
-            stop_on_success=args.stop_on_success,
-            max_episode_steps=args.max_episode_steps,
-        )
-        _integer(args.workers, "--workers", 1)
-        _integer(args.threads, "--threads", 1)
-        _integer(args.block_size, "--block-size", 1)
-        _checkpoint_dir(spec.policy)
-    except ValueError as exc:  # an unknown task/selector, a bad number, no checkpoint
-        parser.error(str(exc))  # exits with status 2
-    if args.backend == "ray":
-        try:
-            import ray  # noqa: F401
-        except ImportError:
-            parser.error("--backend ray needs Ray: pip install 'geoaac-gym[ray]'")
-    if args.backend == "inprocess" and args.workers != 1:
-        parser.error("--workers > 1 needs --backend process or ray")
-    problem = _check_writable(Path(args.out))
-    if problem:
-        parser.error(problem)
-
-    if args.backend == "inprocess":
-        import torch
-
-        torch.set_num_threads(args.threads)
-    try:
-        episodes = run_sweep_with_bar(
-            spec,
-            args.out,
-            quiet=args.quiet,
-            backend=args.backend,
-            workers=args.workers,
-            overwrite=args.overwrite,
-            block_size=args.block_size,
-            command=command,
-        )
-    except ValueError as exc:  # another spec in RUN_DIR, a bad checkpoint, a task mismatch
-        parser.error(str(exc))
-    print(success_table(spec, episodes))
-    print(f"{len(episodes)} episodes -> {Path(args.out) / EPISODES_FILE}")
-    return 0
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``geoaac-gym sweep ARGS`` (for ``python -m geoaac_gym.sweep ARGS``); the exit status."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    parser = argparse.ArgumentParser(prog="geoaac-gym")
-    add_sweep_parser(parser.add_subparsers(dest="command"))
-    try:
-        args = parser.parse_args(["sweep", *argv])
-        args._argv = ["sweep", *argv]
-        return int(args.func(args) or 0)
-    except SystemExit as exc:  # --help, usage errors, parser.error()
-        return exc.code if isinstance(exc.code, int) else 1
-
-
-if __name__ == "__main__":
-    # Through the package module, so that pickled worker functions name geoaac_gym.sweep.
-    from geoaac_gym.sweep import main as _sweep_main
-
-    sys.exit(_sweep_main())

@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from geoaac_gym import phases
+from geoaac_gym.harness import phases
 from geoaac_gym.selectors import make_selector
 from geoaac_gym.selectors.base import HorizonSelector
 from geoaac_gym.types import ActionLayout
@@ -95,7 +95,7 @@ class EpisodeRecord:
     #: The selector's scalar diagnostics at every decision, e.g. GeoAAC's ``k50``,
     #: ``k_motion``, ``k_hat``; MS's ``k_ent``, ``k_move``; SA's ``N_f``, ``N_b`` (4 decimals).
     diagnostics: dict[str, list[float | int]] = dataclasses.field(default_factory=dict)
-    #: The motion primitive at every decision (:mod:`geoaac_gym.phases`); empty for tasks
+    #: The motion primitive at every decision (:mod:`geoaac_gym.harness.phases`); empty for tasks
     #: whose actions have no gripper or no translation (torque control).
     phases: list[str] = dataclasses.field(default_factory=list)
 

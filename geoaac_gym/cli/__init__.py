@@ -28,35 +28,35 @@ __all__ = ["COMMANDS", "build_parser", "command_line", "main"]
 #: Subcommands: name -> (module defining ``add_<name>_parser``, one-line help).
 COMMANDS: dict[str, tuple[str, str]] = {
     "collect": (
-        "geoaac_gym.envs.collect",
+        "geoaac_gym.cli.collect",
         "collect expert demonstrations of tasks or suites as Minari datasets",
     ),
     "train": (
-        "geoaac_gym.policies.train",
+        "geoaac_gym.cli.train",
         "train the reference flow-matching policy on collected demonstrations",
     ),
     "sweep": (
-        "geoaac_gym.sweep",
+        "geoaac_gym.cli.sweep",
         "paired tasks x selectors x seeds sweeps that resume (in-process, process pool or Ray)",
     ),
     "eval": (
-        "geoaac_gym.compare",
+        "geoaac_gym.cli.compare",
         "evaluate a policy with one or a few horizon selectors on seeded episodes",
     ),
     "compare": (
-        "geoaac_gym.compare",
+        "geoaac_gym.cli.compare",
         "the main job: fixed horizons, MS, SA and GeoAAC on paired episodes, with a report",
     ),
     "study": (
-        "geoaac_gym.study",
+        "geoaac_gym.cli.study",
         "the study: every selector in every regime (results/study), resumable, with a summary",
     ),
     "report": (
-        "geoaac_gym.report",
+        "geoaac_gym.cli.report",
         "tables (paper Table III style), paired McNemar tests and plots of a results directory",
     ),
     "analyze": (
-        "geoaac_gym.calibration",
+        "geoaac_gym.cli.analyze",
         "analyses of the denoising geometry: calibration against sampling uncertainty (paper Figs. 3, 5)",
     ),
 }
@@ -115,7 +115,3 @@ def main(argv: Sequence[str] | None = None) -> int:
         return int(args.func(args) or 0)
     except SystemExit as exc:  # a command's parser.error()
         return exc.code if isinstance(exc.code, int) else 1
-
-
-if __name__ == "__main__":
-    sys.exit(main())

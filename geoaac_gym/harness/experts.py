@@ -2,7 +2,7 @@
 
 ::
 
-    python -m geoaac_gym.envs.evaluate_experts --episodes 50 [--json PATH] [--tasks T ...]
+    python -m geoaac_gym.harness.experts --episodes 50 [--json PATH] [--tasks T ...]
 
 Episode ``i`` is reset with seed ``i`` (``--seed0`` shifts them), on the registry's envs
 (:func:`geoaac_gym.envs.make_env`: exact seeding, MetaWorld included, and a bool
@@ -15,7 +15,7 @@ Episode ``i`` is reset with seed ``i`` (``--seed0`` shifts them), on the registr
 
 Every row also gives ``success_any_step``: the criterion met at some step of the episode
 (for MetaWorld the same as ``success``). ``evaluate_task(..., stop_on_success=True)`` ends
-every family's episodes at the first success, as :func:`geoaac_gym.evaluation.evaluate` does
+every family's episodes at the first success, as :func:`geoaac_gym.harness.evaluation.evaluate` does
 by default, so that ``success`` and ``length`` compare with a policy's.
 
 The default task list is the MT10 tasks, the three Fetch tasks with experts, Reacher and
@@ -24,9 +24,6 @@ Pusher.
 
 from __future__ import annotations
 
-import argparse
-import json
-import platform
 import time
 from collections.abc import Sequence
 from typing import Any
@@ -56,7 +53,7 @@ def evaluate_task(
     """Success rate, mean return and mean length of ``expert_for(task)`` over seeded episodes.
 
     Episode ``i`` is reset with ``seed0 + i``, or with ``seeds[i]`` when given (e.g. the
-    ``episode_seed(run_seed, i)`` seeds of :func:`geoaac_gym.evaluation.evaluate`).
+    ``episode_seed(run_seed, i)`` seeds of :func:`geoaac_gym.harness.evaluation.evaluate`).
     ``stop_on_success``: every episode ends at its first successful step, which counts as
     success (MetaWorld's always do); otherwise the module's criteria.
     """
@@ -117,39 +114,3 @@ def format_table(rows: list[dict[str, Any]]) -> str:
             f"{r['mean_length']:.1f} |"
         )
     return "\n".join(lines)
-
-
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description="Evaluate the experts on seeded episodes.")
-    p.add_argument("--episodes", type=int, default=50)
-    p.add_argument("--seed0", type=int, default=0, help="episode i is reset with seed0 + i")
-    p.add_argument("--tasks", nargs="+", default=list(DEFAULT_TASKS))
-    p.add_argument("--json", type=str, default=None, help="write the results here")
-    args = p.parse_args(argv)
-    rows = []
-    for task in args.tasks:
-        r = evaluate_task(task, args.episodes, args.seed0)
-        print(
-            f"{task:40s} success {r['n_success']:3d}/{r['episodes']}  return "
-            f"{r['mean_return']:9.2f}  length {r['mean_length']:6.1f}  ({r['wall_s']} s)",
-            flush=True,
-        )
-        rows.append(r)
-    print()
-    print(format_table(rows))
-    if args.json:
-        meta = {
-            "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
-            "machine": f"{platform.node()} {platform.machine()} {platform.processor()}".strip(),
-            "python": platform.python_version(),
-            "episodes": args.episodes,
-            "seed0": args.seed0,
-        }
-        with open(args.json, "w") as f:
-            json.dump({"meta": meta, "results": rows}, f, indent=2)
-            f.write("\n")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -1,53 +1,24 @@
-"""The main job, ``geoaac-gym compare``, and ``geoaac-gym eval``.
-
-``geoaac-gym compare`` with no arguments evaluates the bundled MT10 policy with fixed-{2, 4,
-8, 12, 16}, MS, SA and GeoAAC on :data:`DEFAULT_TASKS` × :data:`DEFAULT_EPISODES` paired
-episodes (sized to finish in under 10 minutes on 2 CPU cores), prints the success table and
-writes the report (:mod:`geoaac_gym.report`) into ``runs/compare/report/``.
-``--suite metaworld-mt10 --episodes 50`` gives the full paper-style comparison. It is a
-:mod:`geoaac_gym.sweep` underneath, so an interrupted run resumes when rerun.
-
-``geoaac-gym eval --policy NAME --task T --selector S`` is the everyday single evaluation:
-the same machinery for one or a few selectors (default GeoAAC), 10 episodes; ``--video DIR``
-also records the first episodes of each selector as MP4 files (needs moviepy).
-"""
+"""``geoaac-gym compare``: the command line of :mod:`geoaac_gym.harness.compare`."""
 
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 from typing import Any
 
-__all__ = [
-    "DEFAULT_EPISODES",
-    "DEFAULT_SELECTORS",
-    "DEFAULT_TASKS",
-    "add_compare_parser",
-    "add_eval_parser",
-]
-
-#: The methods of ``compare``: the paper's fixed horizons, the two baselines and GeoAAC.
-DEFAULT_SELECTORS = ("fixed-2", "fixed-4", "fixed-8", "fixed-12", "fixed-16", "ms", "sa", "geoaac")
-#: The default subset of MT10 (the full suite: ``--suite metaworld-mt10``): the easiest task,
-#: the three where the bundled policy's long horizons fail (push, pick-place, peg-insert-side)
-#: and two articulated-object tasks.
-DEFAULT_TASKS = (
-    "metaworld/reach-v3",
-    "metaworld/push-v3",
-    "metaworld/pick-place-v3",
-    "metaworld/door-open-v3",
-    "metaworld/window-close-v3",
-    "metaworld/peg-insert-side-v3",
+from geoaac_gym.harness.compare import (
+    DEFAULT_EPISODES,
+    DEFAULT_RUN_DIR,
+    DEFAULT_SELECTORS,
+    DEFAULT_TASKS,
+    _record_videos,
 )
-DEFAULT_EPISODES = 10
-DEFAULT_RUN_DIR = "runs/compare"
 
 
 def _add_common(p: argparse.ArgumentParser, *, episodes: int, run_dir: str | None) -> None:
     from geoaac_gym.envs.registry import SUITES
-    from geoaac_gym.sweep import BACKENDS
+    from geoaac_gym.harness.sweep import BACKENDS
 
     p.add_argument(
         "--policy", default="metaworld-mt10", metavar="NAME",
@@ -139,13 +110,18 @@ def _run(
     import torch
 
     from geoaac_gym.envs.collect import resolve_tasks
-    from geoaac_gym.sweep import SweepSpec, _check_writable, run_sweep_with_bar, success_table
+    from geoaac_gym.harness.sweep import (
+        SweepSpec,
+        _check_writable,
+        run_sweep_with_bar,
+        success_table,
+    )
 
     if args.threads < 1:
         parser.error(f"--threads must be >= 1, got {args.threads}")
     video = getattr(args, "video", None)
     if video is not None:
-        from geoaac_gym.evaluation import _require_moviepy
+        from geoaac_gym.harness.evaluation import _require_moviepy
 
         if args.video_episodes < 1:
             parser.error(f"--video-episodes must be >= 1, got {args.video_episodes}")
@@ -198,50 +174,10 @@ def _run(
         except (ValueError, OSError) as exc:
             parser.error(f"--video: {exc}")
     if report:
-        from geoaac_gym.report import write_report
+        from geoaac_gym.harness.report import write_report
 
         reference = "geoaac" if "geoaac" in spec.methods else None
         paths = write_report(args.out, reference=reference)
         print(f"report: {paths['report']}")
     print(f"{len(episodes)} episodes in {time.perf_counter() - started:.0f} s -> {Path(args.out)}")
     return 0
-
-
-def _record_videos(spec: Any, episodes: list[dict[str, Any]], folder: Path, count: int) -> None:
-    """Rerun the first ``count`` episodes of each (task, selector) of ``spec`` in this process
-    with ``evaluate(..., video_dir=folder)``, and check they gave the sweep's records.
-
-    The sweep itself runs without rendering (any backend); the seeded episodes replay
-    exactly, so the videos show the very episodes of ``episodes.jsonl``.
-    """
-    from geoaac_gym.evaluation import evaluate
-    from geoaac_gym.sweep import _load_policy
-
-    policy = _load_policy(spec.policy)
-    ids = list(range(min(count, spec.episodes)))
-    done = {(e["task"], e["method"], e["episode"]): e for e in episodes}
-    keys = ("success", "episode_return", "length", "horizons")
-    for task in spec.tasks:
-        for selector, method in zip(spec.selectors, spec.methods, strict=True):
-            result = evaluate(
-                policy,
-                task,
-                selector,
-                seed=spec.seed,
-                num_envs=min(spec.num_envs, len(ids)),
-                stop_on_success=spec.stop_on_success,
-                max_episode_steps=spec.max_episode_steps,
-                episode_ids=ids,
-                video_dir=folder,
-                video_episodes=len(ids),
-            )
-            for record in result.records:
-                swept = done.get((task, method, record.episode))
-                mine = record.to_dict()
-                if swept is not None and any(swept[k] != mine[k] for k in keys):
-                    print(
-                        f"warning: the video of {task} {method} episode {record.episode} "
-                        "differs from its record in episodes.jsonl",
-                        file=sys.stderr,
-                    )
-    print(f"videos: {len(spec.tasks) * len(spec.selectors) * len(ids)} episodes -> {folder}")

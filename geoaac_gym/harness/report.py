@@ -15,9 +15,9 @@ episode with McNemar's exact test rather than as two independent proportions.
 * ``table.csv`` (success rates), ``comparisons.csv`` (paired counts and p-values);
 * ``success.png``, ``cost_benefit.png``, ``horizon_over_time.png``,
   ``horizon_distribution.png`` and, when the records carry motion primitives
-  (:mod:`geoaac_gym.phases`), ``horizon_by_primitive.png`` (the paper's Fig. 4 analogue).
+  (:mod:`geoaac_gym.harness.phases`), ``horizon_by_primitive.png`` (the paper's Fig. 4 analogue).
 
-Matplotlib is imported only when plotting, so ``import geoaac_gym.report`` stays cheap.
+Matplotlib is imported only when plotting, so ``import geoaac_gym.harness.report`` stays cheap.
 
 >>> mcnemar_exact(1, 9)
 0.021484375
@@ -27,7 +27,6 @@ Matplotlib is imported only when plotting, so ``import geoaac_gym.report`` stays
 
 from __future__ import annotations
 
-import argparse
 import csv
 import gzip
 import json
@@ -40,11 +39,10 @@ from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
-from geoaac_gym.evaluation import wilson_interval
+from geoaac_gym.harness.evaluation import wilson_interval
 
 __all__ = [
     "POOLED",
-    "add_report_parser",
     "format_table",
     "horizon_histogram",
     "load_episodes",
@@ -459,7 +457,7 @@ def pareto_positions(summaries: dict[str, dict[str, Any]]) -> dict[str, dict[str
 def primitive_horizons(episodes: Sequence[dict[str, Any]]) -> dict[str, dict[str, dict[str, Any]]]:
     """Mean horizon per motion primitive and adaptive method: ``{method: {primitive: stats}}``.
 
-    Uses the episodes' ``phases`` (one primitive per decision, :mod:`geoaac_gym.phases`);
+    Uses the episodes' ``phases`` (one primitive per decision, :mod:`geoaac_gym.harness.phases`);
     episodes without them and fixed horizons are left out. Stats: ``decisions``, ``share``
     (of the method's labelled decisions), ``mean_horizon`` and ``sem`` (its standard error).
 
@@ -467,7 +465,7 @@ def primitive_horizons(episodes: Sequence[dict[str, Any]]) -> dict[str, dict[str
     >>> primitive_horizons(eps)["geoaac"]["reach"]["mean_horizon"]
     10.0
     """
-    from geoaac_gym.phases import PRIMITIVES
+    from geoaac_gym.harness.phases import PRIMITIVES
 
     out: dict[str, dict[str, dict[str, Any]]] = {}
     for method in method_order(e["method"] for e in episodes):
@@ -690,7 +688,7 @@ def _markdown(
         ]
     by_primitive = primitive_horizons(episodes)
     if by_primitive:
-        from geoaac_gym.phases import PRIMITIVES
+        from geoaac_gym.harness.phases import PRIMITIVES
 
         names = [p for p in PRIMITIVES if any(p in v for v in by_primitive.values())]
         lines += ["", "## Mean horizon per motion primitive", ""]
@@ -710,7 +708,7 @@ def _markdown(
         lines += [
             "",
             "Each decision is labelled by the first actions of its chunk "
-            "(`geoaac_gym.phases`: gripper change → grasp/release; gripper as at the start → "
+            "(`geoaac_gym.harness.phases`: gripper change → grasp/release; gripper as at the start → "
             "reach (fast) or align (slow); gripper changed → transport (fast) or place "
             "(slow)). Cells: mean horizon (share of the method's decisions).",
         ]
@@ -917,7 +915,7 @@ def _plot_horizon_over_time(
 def _plot_primitive_horizons(
     path: Path, by_primitive: dict[str, dict[str, dict[str, Any]]]
 ) -> Path:
-    from geoaac_gym.phases import PRIMITIVES
+    from geoaac_gym.harness.phases import PRIMITIVES
 
     names = [p for p in PRIMITIVES if any(p in v for v in by_primitive.values())]
     fig = _figure(7.0, 4.0)
@@ -1040,51 +1038,3 @@ def _write_report(
 
 
 # ----------------------------------------------------------------------------- CLI
-
-
-def add_report_parser(subparsers: Any) -> argparse.ArgumentParser:
-    """Add ``report`` to the ``geoaac-gym`` sub-parsers (see :mod:`geoaac_gym.cli`)."""
-    parser = subparsers.add_parser(
-        "report",
-        help="tables, paired tests and plots of an evaluation run",
-        description="\n\n".join(__doc__.split("\n\n")[1:4]),
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    parser.add_argument("run_dir", metavar="RUN_DIR", help="a run directory (or its .jsonl)")
-    parser.add_argument(
-        "--out", metavar="DIR", default=None, help="output directory (default RUN_DIR/report)"
-    )
-    parser.add_argument(
-        "--reference",
-        default="geoaac",
-        metavar="METHOD",
-        help="the method compared against every other (default geoaac)",
-    )
-    parser.set_defaults(func=lambda args: _main(args, parser))
-    return parser
-
-
-def _main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    source = Path(args.run_dir)
-    if not source.exists():
-        parser.error(f"RUN_DIR {source}: no such directory or file")
-    try:
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            episodes = load_episodes(source)
-    except (FileNotFoundError, ValueError) as exc:
-        parser.error(f"RUN_DIR {source}: {exc}")
-    methods = method_order(e["method"] for e in episodes)
-    if args.reference not in methods:
-        parser.error(
-            f"--reference {args.reference}: not a method of the run; methods present: "
-            f"{', '.join(methods)}"
-        )
-    for w in caught:
-        print(f"warning: {w.message}")
-    paths = _write_report(episodes, source, args.out, args.reference)
-    print(format_table(success_table(episodes)))
-    print()
-    for path in paths.values():
-        print(f"wrote {path}")
-    return 0

@@ -1,6 +1,6 @@
 """The study: every horizon selector in every execution regime, ``geoaac-gym study``.
 
-A *regime* is one sweep (:mod:`geoaac_gym.sweep`): a policy, a suite with its perturbation
+A *regime* is one sweep (:mod:`geoaac_gym.harness.sweep`): a policy, a suite with its perturbation
 (``@shift-0.3``, ``@delay-4``, ...), the selectors and a seed range. The evaluation regimes
 run the same eleven methods (:data:`STUDY_METHODS`) on 50 paired episodes per task from run
 seed 1000; the tuning regime (``tuning-hold-4``) gives GeoAAC's ``k_min``/``alpha``, MS's
@@ -20,7 +20,7 @@ Each regime directory holds::
                          motion primitive) and its plots
 
 While a regime runs, its episodes go to ``episodes.jsonl`` (appended and fsync-ed per
-episode, see :mod:`geoaac_gym.sweep`); the file is packed into ``episodes.jsonl.gz`` when
+episode, see :mod:`geoaac_gym.harness.sweep`); the file is packed into ``episodes.jsonl.gz`` when
 the run ends or is interrupted, and unpacked again to resume. ``timings.jsonl`` in the
 results directory logs every invocation (regime, episodes run, wall seconds, machine).
 
@@ -32,13 +32,11 @@ results directory logs every invocation (regime, episodes run, wall seconds, mac
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import gzip
 import json
 import os
 import platform
-import shlex
 import shutil
 import time
 from collections.abc import Sequence
@@ -50,7 +48,6 @@ __all__ = [
     "STUDY_METHODS",
     "TUNING_METHODS",
     "Regime",
-    "add_study_parser",
     "pack_episodes",
     "run_regime",
     "unpack_episodes",
@@ -98,9 +95,9 @@ class Regime:
     reference: str = "geoaac"
 
     def spec(self) -> Any:
-        """The :class:`~geoaac_gym.sweep.SweepSpec` of this regime."""
+        """The :class:`~geoaac_gym.harness.sweep.SweepSpec` of this regime."""
         from geoaac_gym.envs.collect import resolve_tasks
-        from geoaac_gym.sweep import SweepSpec
+        from geoaac_gym.harness.sweep import SweepSpec
 
         return SweepSpec(
             policy=self.policy,
@@ -187,7 +184,7 @@ REGIMES: dict[str, Regime] = _regimes(
 def pack_episodes(run_dir: str | Path) -> Path | None:
     """``episodes.jsonl`` -> ``episodes.jsonl.gz`` (canonical order, no timestamp); the plain
     file is removed. Returns the packed path, or ``None`` when there is nothing to pack."""
-    from geoaac_gym.sweep import read_episodes
+    from geoaac_gym.harness.sweep import read_episodes
 
     run_dir = Path(run_dir)
     plain, packed = run_dir / EPISODES_FILE, run_dir / PACKED_FILE
@@ -258,8 +255,8 @@ def run_regime(
     Returns ``{"regime", "episodes", "ran", "seconds", "report"}``. An interrupted run keeps
     every finished episode (packed on the way out); rerunning continues it.
     """
-    from geoaac_gym.report import write_report
-    from geoaac_gym.sweep import run_sweep_with_bar
+    from geoaac_gym.harness.report import write_report
+    from geoaac_gym.harness.sweep import run_sweep_with_bar
 
     regime = _regime(regime)
     run_dir = Path(results) / regime.name
@@ -328,7 +325,7 @@ def _log_timing(
 
 def regime_summary(run_dir: Path, regime: Regime) -> dict[str, Any] | None:
     """Per method: mean success over tasks, pooled paired test against the reference, cost."""
-    from geoaac_gym.report import (
+    from geoaac_gym.harness.report import (
         POOLED,
         load_episodes,
         method_summaries,
@@ -406,8 +403,12 @@ def write_summary(results: str | Path = RESULTS_DIR) -> Path:
             "",
         ]
         lines += _table(evaluation, adaptive, _position_cell)
-        lines += ["", "## GeoAAC's mean horizon per motion primitive (`geoaac_gym.phases`)", ""]
-        from geoaac_gym.phases import PRIMITIVES
+        lines += [
+            "",
+            "## GeoAAC's mean horizon per motion primitive (`geoaac_gym.harness.phases`)",
+            "",
+        ]
+        from geoaac_gym.harness.phases import PRIMITIVES
 
         lines += [
             "| regime | " + " | ".join(PRIMITIVES) + " |",
@@ -468,69 +469,3 @@ def _cost_cell(m: dict[str, Any]) -> str:
 
 
 # --- CLI -------------------------------------------------------------------------------------
-
-
-def add_study_parser(subparsers: Any) -> argparse.ArgumentParser:
-    """Add ``study`` to the ``geoaac-gym`` sub-parsers (see :mod:`geoaac_gym.cli`)."""
-    p = subparsers.add_parser(
-        "study",
-        help="the study: every selector in every regime, resumable, with reports and a summary",
-        description="Run (resume, extend) regimes of the study and write their reports.",
-        epilog="Regimes:\n" + "\n".join(f"  {n:<18} {r.description}" for n, r in REGIMES.items()),
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    p.add_argument("regimes", nargs="*", metavar="REGIME", help="regimes to run (see below)")
-    p.add_argument("--all", action="store_true", help="run every regime, in the order listed")
-    p.add_argument("--summary", action="store_true", help="only rewrite the summary")
-    p.add_argument("--list", action="store_true", help="list the regimes and their sweeps")
-    p.add_argument(
-        "--results", default=str(RESULTS_DIR), metavar="DIR",
-        help=f"the results directory (default {RESULTS_DIR})",
-    )  # fmt: skip
-    p.add_argument(
-        "--backend", default="inprocess", choices=("inprocess", "process", "ray"),
-        help="how to run each sweep (default inprocess; same records)",
-    )  # fmt: skip
-    p.add_argument("--workers", type=int, default=1, metavar="N", help="workers for process/ray")
-    p.add_argument("--threads", type=int, default=1, metavar="N", help="torch threads in-process")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=lambda args: _main(args, p))
-    return p
-
-
-def _main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    from geoaac_gym.cli import command_line
-
-    if args.list:
-        for name, regime in REGIMES.items():
-            command = shlex.join(regime.sweep_command(Path(args.results) / name))
-            print(f"{name}: {regime.description}\n  {command}")
-        return 0
-    names = list(REGIMES) if args.all else list(args.regimes)
-    unknown = [n for n in names if n not in REGIMES]
-    if unknown:
-        parser.error(f"unknown regime(s) {unknown}; expected some of {', '.join(REGIMES)}")
-    if not names and not args.summary:
-        parser.error("name a REGIME (or --all, --summary, --list)")
-    if args.workers < 1 or args.threads < 1:
-        parser.error(f"--workers and --threads must be >= 1, got {args.workers}, {args.threads}")
-    if args.backend == "inprocess":
-        import torch
-
-        torch.set_num_threads(args.threads)
-    for name in names:
-        try:
-            result = run_regime(
-                name, args.results, quiet=args.quiet, backend=args.backend,
-                workers=args.workers, command=command_line(args),
-            )  # fmt: skip
-        except ValueError as exc:
-            parser.error(f"regime {name}: {exc}")
-        print(
-            f"{name}: {result['episodes']} episodes ({result['ran']} run now, "
-            f"{result['seconds']:.0f} s) -> {result['report']}"
-        )
-    path = write_summary(args.results)
-    print(f"summary -> {path}")
-    print(path.read_text().split("## GeoAAC against")[0])
-    return 0

@@ -1,6 +1,6 @@
 """Success of a policy at fixed horizons, per task, beside the scripted experts: the model card's table.
 
-``python -m geoaac_gym.policies.evaluate_policy CKPT --suite metaworld-mt10 --horizons 1 2 4
+``python -m geoaac_gym.harness.model_card CKPT --suite metaworld-mt10 --horizons 1 2 4
 8 16 --episodes 50 --out results.json`` evaluates the policy (a bundled name or a checkpoint
 directory) with ``fixed-h`` for every h on the same seeded episodes (run seed ``--seed``,
 default 1000, apart from the demonstrations' 0), and the task's expert on those episodes too.
@@ -10,7 +10,6 @@ interrupted run resumes; the JSON summary and a Markdown table are written at th
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -24,8 +23,8 @@ __all__ = ["evaluate_expert", "markdown_table", "run"]
 
 def evaluate_expert(task: str, episodes: int, seed: int) -> dict[str, Any]:
     """The task's expert on the evaluation episodes (``episode_seed(seed, i)``), ending at success."""
-    from geoaac_gym.envs.evaluate_experts import evaluate_task
     from geoaac_gym.envs.registry import episode_seed
+    from geoaac_gym.harness.experts import evaluate_task
 
     seeds = [episode_seed(seed, i) for i in range(episodes)]
     row = evaluate_task(task, episodes, seeds=seeds, stop_on_success=True)  # as evaluate()
@@ -43,7 +42,7 @@ def run(
     experts: bool = True,
 ) -> dict[str, Any]:
     """Evaluate and write ``out`` (JSON) and ``out.jsonl`` (one line per finished cell)."""
-    from geoaac_gym.evaluation import evaluate
+    from geoaac_gym.harness.evaluation import evaluate
     from geoaac_gym.policies import load
 
     policy = load(policy_name)
@@ -118,41 +117,3 @@ def markdown_table(result: dict[str, Any]) -> str:
         ]
         lines.append(f"| {task.removeprefix('metaworld/')} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
-
-
-def main(argv: list[str] | None = None) -> int:
-    from geoaac_gym.envs.collect import resolve_tasks
-
-    p = argparse.ArgumentParser(
-        prog="python -m geoaac_gym.policies.evaluate_policy", description=__doc__.split("\n\n")[0]
-    )
-    p.add_argument("policy", help="a bundled policy name or a checkpoint directory")
-    p.add_argument("--suite", action="append", default=[])
-    p.add_argument("--task", action="append", default=[])
-    p.add_argument("--horizons", type=int, nargs="+", default=[1, 2, 4, 8, 16])
-    p.add_argument("--episodes", type=int, default=50)
-    p.add_argument("--seed", type=int, default=1000)
-    p.add_argument("--num-envs", type=int, default=25)
-    p.add_argument("--no-experts", action="store_true")
-    p.add_argument("--out", type=Path, required=True, help="results JSON (a .jsonl log beside it)")
-    args = p.parse_args(argv)
-    try:
-        tasks = resolve_tasks(args.suite, args.task)
-    except ValueError as exc:
-        p.error(str(exc))
-    result = run(
-        args.policy,
-        tasks,
-        args.horizons,
-        args.episodes,
-        args.seed,
-        args.out,
-        args.num_envs,
-        not args.no_experts,
-    )
-    print(markdown_table(result))
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -1,0 +1,194 @@
+"""The task catalogue and the one parser of task names (core: no MuJoCo is imported here).
+
+A task is ``<family>/<env>``: ``metaworld/push-v3``, ``robotics/FetchPush-v4``,
+``mujoco/Pusher-v5``. A name may append ``@`` specs: env perturbations
+(``@shift-0.3``, built by :mod:`geoaac_gym.envs.perturbations`) and at most one latency
+suffix (``@delay-4`` / ``@async-4``), which is execution semantics of the chunked wrapper,
+not of the env. Suites name lists of tasks (``metaworld-mt10``) and take the same suffixes.
+
+This module owns the *names*: what tasks and suites exist, their episode limits and action
+layouts, and how a name splits. :mod:`geoaac_gym.envs.registry` builds the envs. The task ids
+are registered with Gymnasium by string entry point, so ``import geoaac_gym`` followed by
+``gym.make("metaworld/push-v3")`` imports MetaWorld only when the env is made.
+
+>>> split_name("metaworld/push-v3@shift-0.3@async-4")
+('metaworld/push-v3', ('shift-0.3', 'async-4'))
+>>> split_latency(("shift-0.3", "async-4"))
+(('shift-0.3',), {'inference_delay': 4, 'delay_mode': 'async'})
+>>> task_spec("robotics/FetchPush-v4@shift-0.2").max_episode_steps
+50
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import re
+from typing import Any
+
+import gymnasium as gym
+
+from geoaac_gym.types import ActionLayout
+
+__all__ = [
+    "FAMILIES",
+    "FETCH_TASKS",
+    "LATENCY_SPEC",
+    "METAWORLD_MT10",
+    "METAWORLD_MT50",
+    "MUJOCO_TASKS",
+    "SUITES",
+    "TASKS",
+    "TaskSpec",
+    "register_tasks",
+    "split_latency",
+    "split_name",
+    "task_layout",
+    "task_spec",
+]
+
+#: The ten MT10 tasks, in MetaWorld's order.
+METAWORLD_MT10 = (
+    "reach-v3", "push-v3", "pick-place-v3", "door-open-v3", "drawer-open-v3", "drawer-close-v3",
+    "button-press-topdown-v3", "peg-insert-side-v3", "window-open-v3", "window-close-v3",
+)  # fmt: skip
+
+#: All fifty MetaWorld v3 tasks (MT50), as in ``metaworld.MT50().train_classes``.
+METAWORLD_MT50 = (
+    "assembly-v3", "basketball-v3", "bin-picking-v3", "box-close-v3", "button-press-topdown-v3",
+    "button-press-topdown-wall-v3", "button-press-v3", "button-press-wall-v3", "coffee-button-v3",
+    "coffee-pull-v3", "coffee-push-v3", "dial-turn-v3", "disassemble-v3", "door-close-v3",
+    "door-lock-v3", "door-open-v3", "door-unlock-v3", "hand-insert-v3", "drawer-close-v3",
+    "drawer-open-v3", "faucet-open-v3", "faucet-close-v3", "hammer-v3", "handle-press-side-v3",
+    "handle-press-v3", "handle-pull-side-v3", "handle-pull-v3", "lever-pull-v3",
+    "pick-place-wall-v3", "pick-out-of-hole-v3", "pick-place-v3", "plate-slide-v3",
+    "plate-slide-side-v3", "plate-slide-back-v3", "plate-slide-back-side-v3", "peg-insert-side-v3",
+    "peg-unplug-side-v3", "soccer-v3", "stick-push-v3", "stick-pull-v3", "push-v3",
+    "push-wall-v3", "push-back-v3", "reach-v3", "reach-wall-v3", "shelf-place-v3",
+    "sweep-into-v3", "sweep-v3", "window-open-v3", "window-close-v3",
+)  # fmt: skip
+
+FETCH_TASKS = ("FetchReach-v4", "FetchPush-v4", "FetchPickAndPlace-v4", "FetchSlide-v4")
+MUJOCO_TASKS = ("Reacher-v5", "Pusher-v5")
+FAMILIES = ("metaworld", "robotics", "mujoco")
+
+#: A latency suffix (``@delay-4``, ``@async-4``): execution semantics of the chunked wrapper,
+#: not an env perturbation; :func:`geoaac_gym.make` applies it, ``make_env`` refuses it.
+LATENCY_SPEC = re.compile(r"^(delay|async)-(\d+)$")
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskSpec:
+    """What the catalogue knows about one task."""
+
+    name: str  #: "metaworld/push-v3"
+    family: str  #: "metaworld" | "robotics" | "mujoco"
+    env_name: str  #: the family's own name: "push-v3", "FetchPush-v4", "Pusher-v5"
+    max_episode_steps: int  #: the default episode limit
+    layout: ActionLayout  #: action layout, without bounds (the env's space gives them)
+    dict_obs: bool = False  #: observations are dicts (Fetch)
+
+
+def _spec(family: str, env_name: str) -> TaskSpec:
+    if family == "metaworld":
+        return TaskSpec(f"metaworld/{env_name}", family, env_name, 500, ActionLayout(gripper=3))
+    if family == "robotics":
+        return TaskSpec(
+            f"robotics/{env_name}", family, env_name, 50, ActionLayout(gripper=3), dict_obs=True
+        )
+    # Joint-torque tasks have no Cartesian delta: every torque dim counts as "translation".
+    torques = 2 if env_name.startswith("Reacher") else 7
+    steps = 50 if env_name.startswith("Reacher") else 100
+    return TaskSpec(
+        f"mujoco/{env_name}",
+        family,
+        env_name,
+        steps,
+        ActionLayout(translation=tuple(range(torques))),
+    )
+
+
+#: Every task by name.
+TASKS: dict[str, TaskSpec] = {
+    spec.name: spec
+    for spec in (
+        *(_spec("metaworld", n) for n in METAWORLD_MT50),
+        *(_spec("robotics", n) for n in FETCH_TASKS),
+        *(_spec("mujoco", n) for n in MUJOCO_TASKS),
+    )
+}
+
+#: Named suites: lists of task names.
+SUITES: dict[str, tuple[str, ...]] = {
+    "metaworld-mt10": tuple(f"metaworld/{n}" for n in METAWORLD_MT10),
+    "metaworld-mt50": tuple(f"metaworld/{n}" for n in METAWORLD_MT50),
+    "fetch": tuple(f"robotics/{n}" for n in FETCH_TASKS),
+    "mujoco": tuple(f"mujoco/{n}" for n in MUJOCO_TASKS),
+}
+
+
+def split_name(name: str) -> tuple[str, tuple[str, ...]]:
+    """``"metaworld/push-v3@shift-0.3@obsnoise-0.01"`` -> ``("metaworld/push-v3", ("shift-0.3", ...))``."""
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"a task or suite name must be a non-empty string, got {name!r}")
+    base, *specs = name.split("@")
+    if any(not p for p in specs):
+        raise ValueError(f"empty perturbation in {name!r}: write 'task@shift-0.3'")
+    return base, tuple(specs)
+
+
+def split_latency(specs: tuple[str, ...]) -> tuple[tuple[str, ...], dict[str, Any]]:
+    """Separate ``delay-<d>`` / ``async-<d>`` from the env perturbations of a task name."""
+    rest, latency = [], {}
+    for spec in specs:
+        match = LATENCY_SPEC.match(spec)
+        if match is None:
+            rest.append(spec)
+            continue
+        if latency:
+            raise ValueError(f"a task name takes one latency suffix, got two: {specs!r}")
+        mode = "hold" if match.group(1) == "delay" else "async"
+        latency = {"inference_delay": int(match.group(2)), "delay_mode": mode}
+    return tuple(rest), latency
+
+
+def unknown_task_message(base: str) -> str:
+    """The error for an unknown task name, with the closest known names."""
+    close = difflib.get_close_matches(base, TASKS, n=3)
+    hint = f" Did you mean {' or '.join(close)}?" if close else ""
+    families = ", ".join(f"{f}/..." for f in FAMILIES)
+    return (
+        f"unknown task {base!r}; tasks are {families} — e.g. metaworld/push-v3, "
+        f"robotics/FetchPush-v4, mujoco/Pusher-v5.{hint} All: {', '.join(TASKS)}"
+    )
+
+
+def task_spec(name: str) -> TaskSpec:
+    """The :class:`TaskSpec` of a task (``@`` suffixes are allowed and ignored)."""
+    base, _ = split_name(name)
+    if base not in TASKS:
+        raise ValueError(unknown_task_message(base))
+    return TASKS[base]
+
+
+def task_layout(name: str) -> ActionLayout:
+    """The task's :class:`~geoaac_gym.types.ActionLayout` (bounds are the action space's)."""
+    return task_spec(name).layout
+
+
+def register_tasks() -> None:
+    """Register every task name with Gymnasium: ``gym.make("metaworld/push-v3")`` (idempotent).
+
+    The entry point is a string: nothing of :mod:`geoaac_gym.envs` is imported until an env
+    is made.
+    """
+    for name, spec in TASKS.items():
+        if name not in gym.registry:
+            gym.register(
+                id=name,
+                entry_point="geoaac_gym.envs.registry:make_env",
+                kwargs={"task": name, "time_limit": False},
+                max_episode_steps=spec.max_episode_steps,
+                disable_env_checker=True,
+                order_enforce=False,
+            )
