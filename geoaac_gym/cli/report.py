@@ -7,6 +7,7 @@ import warnings
 from pathlib import Path
 from typing import Any
 
+from geoaac_gym.harness import report as report_module
 from geoaac_gym.harness.report import (
     _write_report,
     format_table,
@@ -21,7 +22,7 @@ def add_report_parser(subparsers: Any) -> argparse.ArgumentParser:
     parser = subparsers.add_parser(
         "report",
         help="tables, paired tests and plots of an evaluation run",
-        description="\n\n".join(__doc__.split("\n\n")[1:4]),
+        description="\n\n".join(report_module.__doc__.split("\n\n")[1:4]),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("run_dir", metavar="RUN_DIR", help="a run directory (or its .jsonl)")

@@ -7,6 +7,7 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
+from geoaac_gym.policies import train as train_module
 from geoaac_gym.policies.train import (
     TrainConfig,
     train,
@@ -19,7 +20,7 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
     p = subparsers.add_parser(
         "train",
         help="train the reference flow-matching policy on collected demonstrations",
-        description=__doc__.split("\n\n")[1],
+        description=train_module.__doc__.split("\n\n")[1],
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument(

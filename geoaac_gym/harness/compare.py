@@ -1,15 +1,6 @@
-"""The main job, ``geoaac-gym compare``, and ``geoaac-gym eval``.
+"""The main job's definition (default methods, tasks, episodes) and its videos.
 
-``geoaac-gym compare`` with no arguments evaluates the bundled MT10 policy with fixed-{2, 4,
-8, 12, 16}, MS, SA and GeoAAC on :data:`DEFAULT_TASKS` × :data:`DEFAULT_EPISODES` paired
-episodes (sized to finish in under 10 minutes on 2 CPU cores), prints the success table and
-writes the report (:mod:`geoaac_gym.harness.report`) into ``runs/compare/report/``.
-``--suite metaworld-mt10 --episodes 50`` gives the full paper-style comparison. It is a
-:mod:`geoaac_gym.harness.sweep` underneath, so an interrupted run resumes when rerun.
-
-``geoaac-gym eval --policy NAME --task T --selector S`` is the everyday single evaluation:
-the same machinery for one or a few selectors (default GeoAAC), 10 episodes; ``--video DIR``
-also records the first episodes of each selector as MP4 files (needs moviepy).
+The commands are :mod:`geoaac_gym.cli.compare` (``geoaac-gym compare`` and ``eval``).
 """
 
 from __future__ import annotations
