@@ -11,6 +11,7 @@ True
 
 from __future__ import annotations
 
+import hashlib
 import os
 from pathlib import Path
 from typing import Any
@@ -23,7 +24,16 @@ from geoaac_gym.policies.checkpoint import (
 )
 from geoaac_gym.policies.configuration_flow import FlowPolicyConfig
 
-__all__ = ["BUNDLED_DIR", "POLICY_TYPE", "available", "load", "load_policy", "save_policy"]
+__all__ = [
+    "BUNDLED_DIR",
+    "POLICY_TYPE",
+    "available",
+    "fingerprint",
+    "load",
+    "load_policy",
+    "resolve_checkpoint",
+    "save_policy",
+]
 
 #: The ``policy_type`` of the reference policy's checkpoints.
 POLICY_TYPE = "flow-matching-dit"
@@ -76,20 +86,34 @@ def load_policy(directory: str | os.PathLike, *, task: str | None = None, seed: 
     return policy
 
 
+def resolve_checkpoint(name: str | os.PathLike) -> Path:
+    """The checkpoint directory of a bundled policy name or of a directory path.
+
+    The one place a policy argument (``--policy``, ``load(name)``) is resolved: a bundled
+    name wins over a directory of the same name.
+    """
+    name_str = os.fspath(name)
+    bundled = BUNDLED_DIR / name_str
+    if (bundled / "config.json").is_file():
+        return bundled
+    path = Path(name_str)
+    if path.is_dir():
+        return path
+    raise ValueError(
+        f"policy: no bundled policy or checkpoint directory {name_str!r}; bundled: "
+        f"{', '.join(available()) or 'none'}"
+    )
+
+
+def fingerprint(name: str | os.PathLike) -> str:
+    """sha256 of the checkpoint's ``config.json``, which pins its weights' sha256."""
+    return hashlib.sha256((resolve_checkpoint(name) / "config.json").read_bytes()).hexdigest()
+
+
 def load(name: str | os.PathLike = "metaworld-mt10", **kwargs: Any) -> Any:
     """A bundled policy by name (see :func:`available`), or a checkpoint directory.
 
     >>> policy = load("metaworld-mt10")  # doctest: +SKIP
     >>> policy.predict(obs, task="metaworld/push-v3")  # doctest: +SKIP
     """
-    name_str = os.fspath(name)
-    bundled = BUNDLED_DIR / name_str
-    if (bundled / "config.json").is_file():
-        return load_policy(bundled, **kwargs)
-    path = Path(name_str)
-    if path.is_dir():
-        return load_policy(path, **kwargs)
-    raise ValueError(
-        f"no bundled policy or checkpoint directory {name_str!r}; bundled: "
-        f"{', '.join(available()) or 'none'}"
-    )
+    return load_policy(resolve_checkpoint(name), **kwargs)

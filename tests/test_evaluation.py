@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from tiny_policies import random_policy
 
-from geoaac_gym.harness.evaluation import evaluate, wilson_interval
+from geoaac_gym.harness.evaluation import evaluate
+from geoaac_gym.harness.stats import wilson_interval
 from geoaac_gym.policies import FlowMatchingPolicy
 
 TASK = "metaworld/reach-v3"

@@ -499,7 +499,7 @@ def test_cli_main_integration(
 
 def test_the_success_plot_survives_rates_of_exactly_one(tmp_path):
     """Rates of exactly 1 (and 0): the interval's end must not fall inside the rate."""
-    from geoaac_gym.harness.evaluation import wilson_interval
+    from geoaac_gym.harness.stats import wilson_interval
 
     assert wilson_interval(320, 320)[1] == 1.0 and wilson_interval(0, 3)[0] == 0.0
     lines = [

@@ -15,10 +15,10 @@ from geoaac_gym.harness.calibration import (
     FIGURES,
     RESULT_FILE,
     CalibrationConfig,
-    _integer,
     run_calibration,
     summary_table,
 )
+from geoaac_gym.utils.validation import check_int
 
 _EPILOG = f"""\
 outputs: OUT/{RESULT_FILE} (every number, with 95% bootstrap intervals), OUT/{FIGURES["fig3"]},
@@ -124,7 +124,8 @@ def _add_calibration_parser(analyses: Any) -> argparse.ArgumentParser:
 def _main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     from geoaac_gym.cli import command_line
     from geoaac_gym.envs.collect import resolve_tasks
-    from geoaac_gym.harness.sweep import _check_writable, _checkpoint_dir
+    from geoaac_gym.harness.rundir import check_writable
+    from geoaac_gym.policies.pretrained import resolve_checkpoint
 
     command = command_line(args)
     try:
@@ -132,9 +133,9 @@ def _main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
             ("observations", 3), ("samples", 3), ("episodes", 1), ("rollout_horizon", 1),
             ("seed", 0), ("bootstrap", 1), ("threads", 1),
         ):  # fmt: skip
-            _integer(getattr(args, name), "--" + name.replace("_", "-"), low)
+            check_int(getattr(args, name), "--" + name.replace("_", "-"), low)
         if args.max_episode_steps is not None:
-            _integer(args.max_episode_steps, "--max-episode-steps", 1)
+            check_int(args.max_episode_steps, "--max-episode-steps", 1)
         if not (0.0 <= args.fidelity_tol < math.inf):
             raise ValueError(
                 f"--fidelity-tol must be a finite number >= 0, got {args.fidelity_tol!r}"
@@ -146,7 +147,7 @@ def _main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
                 f"--observations must be at least the number of tasks ({len(tasks)}), one per "
                 f"task, got {args.observations}"
             )
-        _checkpoint_dir(args.policy)
+        resolve_checkpoint(args.policy)
         config = CalibrationConfig(
             policy=args.policy,
             tasks=tasks,
@@ -161,7 +162,7 @@ def _main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
         )
     except ValueError as exc:
         parser.error(str(exc))
-    problem = _check_writable(Path(args.out))
+    problem = check_writable(Path(args.out))
     if problem:
         parser.error(problem)
 

@@ -24,8 +24,9 @@ from geoaac_gym.harness.compare import (
     DEFAULT_RUN_DIR,
     DEFAULT_SELECTORS,
     DEFAULT_TASKS,
-    _record_videos,
+    record_videos,
 )
+from geoaac_gym.harness.rundir import check_writable
 
 
 def _add_common(p: argparse.ArgumentParser, *, episodes: int, run_dir: str | None) -> None:
@@ -124,7 +125,6 @@ def _run(
     from geoaac_gym.envs.collect import resolve_tasks
     from geoaac_gym.harness.sweep import (
         SweepSpec,
-        _check_writable,
         run_sweep_with_bar,
         success_table,
     )
@@ -133,12 +133,12 @@ def _run(
         parser.error(f"--threads must be >= 1, got {args.threads}")
     video = getattr(args, "video", None)
     if video is not None:
-        from geoaac_gym.harness.evaluation import _require_moviepy
+        from geoaac_gym.harness.evaluation import require_moviepy
 
         if args.video_episodes < 1:
             parser.error(f"--video-episodes must be >= 1, got {args.video_episodes}")
         try:
-            _require_moviepy()  # before the sweep, not after it
+            require_moviepy()  # before the sweep, not after it
         except ImportError as exc:
             parser.error(f"--video: {exc}")
     torch.set_num_threads(args.threads)
@@ -163,7 +163,7 @@ def _run(
         )
     except ValueError as exc:
         parser.error(str(exc))
-    problem = _check_writable(Path(args.out))
+    problem = check_writable(Path(args.out))
     if problem:
         parser.error(problem)
     started = time.perf_counter()
@@ -182,7 +182,7 @@ def _run(
     print(success_table(spec, episodes))
     if video is not None:
         try:
-            _record_videos(spec, episodes, Path(video), args.video_episodes)
+            record_videos(spec, episodes, Path(video), args.video_episodes)
         except (ValueError, OSError) as exc:
             parser.error(f"--video: {exc}")
     if report:

@@ -9,17 +9,17 @@ from pathlib import Path
 from typing import Any
 
 from geoaac_gym.envs.collect import resolve_tasks
+from geoaac_gym.harness.rundir import check_writable
 from geoaac_gym.harness.sweep import (
     BACKENDS,
     DEFAULT_BLOCK_SIZE,
     EPISODES_FILE,
     SweepSpec,
-    _check_writable,
-    _checkpoint_dir,
-    _integer,
     run_sweep_with_bar,
     success_table,
 )
+from geoaac_gym.policies.pretrained import resolve_checkpoint
+from geoaac_gym.utils.validation import check_int
 
 _EPILOG = """\
 layout: RUN_DIR/run.json (spec, command, versions, git commit, times);
@@ -119,10 +119,10 @@ def _main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
             stop_on_success=args.stop_on_success,
             max_episode_steps=args.max_episode_steps,
         )
-        _integer(args.workers, "--workers", 1)
-        _integer(args.threads, "--threads", 1)
-        _integer(args.block_size, "--block-size", 1)
-        _checkpoint_dir(spec.policy)
+        check_int(args.workers, "--workers", 1)
+        check_int(args.threads, "--threads", 1)
+        check_int(args.block_size, "--block-size", 1)
+        resolve_checkpoint(spec.policy)
     except ValueError as exc:  # an unknown task/selector, a bad number, no checkpoint
         parser.error(str(exc))  # exits with status 2
     if args.backend == "ray":
@@ -132,7 +132,7 @@ def _main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
             parser.error("--backend ray needs Ray: pip install 'geoaac-gym[ray]'")
     if args.backend == "inprocess" and args.workers != 1:
         parser.error("--workers > 1 needs --backend process or ray")
-    problem = _check_writable(Path(args.out))
+    problem = check_writable(Path(args.out))
     if problem:
         parser.error(problem)
 

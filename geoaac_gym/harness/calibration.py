@@ -98,6 +98,7 @@ from geoaac_gym.geometry import (
     prefix_velocity_norms,
     temporal_weights,
 )
+from geoaac_gym.utils.validation import check_int
 
 __all__ = [
     "DEFAULT_OUT",
@@ -655,12 +656,6 @@ def _within_groups(
 # --- the configuration -----------------------------------------------------------------------
 
 
-def _integer(value: Any, name: str, low: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
-    return int(value)
-
-
 @dataclasses.dataclass(frozen=True)
 class CalibrationConfig:
     """What :func:`run_calibration` measures.
@@ -707,19 +702,19 @@ class CalibrationConfig:
         if len(set(self.tasks)) != len(self.tasks):
             raise ValueError(f"tasks must not repeat a name, got {list(self.tasks)!r}")
         object.__setattr__(self, "tasks", tuple(self.tasks))
-        _integer(self.observations, "observations", 3)
+        check_int(self.observations, "observations", 3)
         if self.observations < len(self.tasks):
             raise ValueError(
                 f"observations must be at least the number of tasks ({len(self.tasks)}), one "
                 f"per task, got {self.observations!r}"
             )
-        _integer(self.samples, "samples", 3)
-        _integer(self.episodes, "episodes", 1)
-        _integer(self.rollout_horizon, "rollout_horizon", 1)
+        check_int(self.samples, "samples", 3)
+        check_int(self.episodes, "episodes", 1)
+        check_int(self.rollout_horizon, "rollout_horizon", 1)
         if self.max_episode_steps is not None:
-            _integer(self.max_episode_steps, "max_episode_steps", 1)
-        _integer(self.seed, "seed", 0)
-        _integer(self.bootstrap, "bootstrap", 1)
+            check_int(self.max_episode_steps, "max_episode_steps", 1)
+        check_int(self.seed, "seed", 0)
+        check_int(self.bootstrap, "bootstrap", 1)
         tol = self.fidelity_tol
         if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not (0 <= tol < math.inf):
             raise ValueError(f"fidelity_tol must be a finite number >= 0, got {tol!r}")
@@ -743,7 +738,7 @@ def observations_per_task(total: int, tasks: int) -> list[int]:
     >>> observations_per_task(200, 10)[:2], observations_per_task(7, 3)
     ([20, 20], [3, 2, 2])
     """
-    base, extra = divmod(_integer(total, "total", 1), _integer(tasks, "tasks", 1))
+    base, extra = divmod(check_int(total, "total", 1), check_int(tasks, "tasks", 1))
     return [base + (i < extra) for i in range(tasks)]
 
 
@@ -757,8 +752,8 @@ def select_decisions(lengths: Sequence[int], count: int) -> list[tuple[int, int]
     >>> select_decisions([9, 2, 20], 7)
     [(0, 1), (0, 4), (0, 7), (1, 0), (1, 1), (2, 5), (2, 15)]
     """
-    lengths = [_integer(n, "lengths[]", 1) for n in lengths]
-    count = _integer(count, "count", 0)
+    lengths = [check_int(n, "lengths[]", 1) for n in lengths]
+    count = check_int(count, "count", 0)
     if count > sum(lengths):
         raise ValueError(f"count {count} exceeds the {sum(lengths)} decisions of the episodes")
     quota = [0] * len(lengths)
@@ -988,20 +983,16 @@ def run_calibration(
     or when fewer than 3 observations pass the fidelity gate.
     """
     from geoaac_gym.envs.collect import _git_commit, _write_json
-    from geoaac_gym.harness.sweep import (
-        _check_policy_tasks,
-        _checkpoint_dir,
-        _fingerprint,
-        _load_policy,
-    )
+    from geoaac_gym.harness.sweep import check_policy_tasks
+    from geoaac_gym.policies.pretrained import fingerprint, load, resolve_checkpoint
 
     if not isinstance(config, CalibrationConfig):
         raise ValueError(f"config must be a CalibrationConfig, got {type(config).__name__}")
     started = time.perf_counter()
-    checkpoint = _checkpoint_dir(config.policy)
-    fingerprint = _fingerprint(config.policy)
-    policy = _load_policy(config.policy)
-    _check_policy_tasks(policy, config.tasks)
+    checkpoint = resolve_checkpoint(config.policy)
+    policy_sha = fingerprint(config.policy)
+    policy = load(config.policy)
+    check_policy_tasks(policy, config.tasks)
     horizon = int(policy.chunk_size)
     if config.rollout_horizon > horizon:
         raise ValueError(
@@ -1009,7 +1000,7 @@ def run_calibration(
             f"{config.rollout_horizon!r}"
         )
     out = Path(out)
-    key = _cache_key(config, fingerprint)
+    key = _cache_key(config, policy_sha)
     cache = out / CACHE_DIR / key
     quotas = observations_per_task(config.observations, len(config.tasks))
     offsets = np.concatenate([[0], np.cumsum(quotas)[:-1]]).astype(int).tolist()
@@ -1090,7 +1081,7 @@ def run_calibration(
         "policy": {
             "name": config.policy,
             "checkpoint": str(checkpoint),
-            "config_sha256": fingerprint,
+            "config_sha256": policy_sha,
             "chunk_size": horizon,
             "denoising_steps": int(velocities.shape[2]),
             "action_dim": int(actions.shape[-1]),
@@ -1161,7 +1152,7 @@ def _title(result: dict[str, Any]) -> str:
 
 def write_figures(result: dict[str, Any], out: str | os.PathLike) -> dict[str, Path]:
     """Figs. 3, 5a and 5b of a :func:`run_calibration` result (PNG, Agg) in ``out``."""
-    from geoaac_gym.harness.report import _figure, _save
+    from geoaac_gym.harness.plotting import new_figure, save_figure
 
     out = Path(out)
     k = result["k"]
@@ -1169,7 +1160,7 @@ def write_figures(result: dict[str, Any], out: str | os.PathLike) -> dict[str, P
     fig3, fig5a, fig5b = result["fig3"], result["fig5a"], result["fig5b"]
     paths = {}
 
-    fig = _figure(6.4, 4.0)
+    fig = new_figure(6.4, 4.0)
     ax = fig.add_subplot()
     _band(ax, k, fig3["U"], r"$U_k$ (Eq. 3)", color="tab:blue")
     _band(ax, k, fig3["U_tilde"], r"$\tilde U_k$ (Eq. 5)", color="tab:orange", linestyle="--")
@@ -1186,9 +1177,9 @@ def write_figures(result: dict[str, Any], out: str | os.PathLike) -> dict[str, P
     ax.set_title(f"Prefix geometry vs leave-one-out variance\n{_title(result)}", fontsize=9)
     ax.set_xticks(k)
     ax.legend(fontsize=8)
-    paths["fig3"] = _save(fig, out / FIGURES["fig3"])
+    paths["fig3"] = save_figure(fig, out / FIGURES["fig3"])
 
-    fig = _figure(6.4, 6.0)
+    fig = new_figure(6.4, 6.0)
     top, bottom = fig.subplots(2, 1, sharex=True)
     _band(top, t, fig5a["mean_c_H"], r"mean $c_H^{(t)}$", color="tab:green")
     top.set_ylabel(r"local variation $c_H^{(t)}$")
@@ -1204,9 +1195,9 @@ def write_figures(result: dict[str, Any], out: str | os.PathLike) -> dict[str, P
     bottom.set_ylabel(r"Spearman $\rho$")
     bottom.set_xticks(t)
     bottom.legend(fontsize=8)
-    paths["fig5a"] = _save(fig, out / FIGURES["fig5a"])
+    paths["fig5a"] = save_figure(fig, out / FIGURES["fig5a"])
 
-    fig = _figure(10.0, 4.0)
+    fig = new_figure(10.0, 4.0)
     left, right = fig.subplots(1, 2)
     _band(left, k, fig3["U"], r"$U_k$ (uncorrected)", color="tab:blue")
     _band(left, k, fig3["U_tilde"], r"$\tilde U_k$ (corrected)", color="tab:orange")
@@ -1222,7 +1213,7 @@ def write_figures(result: dict[str, Any], out: str | os.PathLike) -> dict[str, P
     right.set_title(_title(result), fontsize=9)
     right.set_xticks(k)
     right.legend(fontsize=8)
-    paths["fig5b"] = _save(fig, out / FIGURES["fig5b"])
+    paths["fig5b"] = save_figure(fig, out / FIGURES["fig5b"])
     return paths
 
 

@@ -32,7 +32,7 @@ DEFAULT_EPISODES = 10
 DEFAULT_RUN_DIR = "runs/compare"
 
 
-def _record_videos(spec: Any, episodes: list[dict[str, Any]], folder: Path, count: int) -> None:
+def record_videos(spec: Any, episodes: list[dict[str, Any]], folder: Path, count: int) -> None:
     """Rerun the first ``count`` episodes of each (task, selector) of ``spec`` in this process
     with ``evaluate(..., video_dir=folder)``, and check they gave the sweep's records.
 
@@ -40,9 +40,9 @@ def _record_videos(spec: Any, episodes: list[dict[str, Any]], folder: Path, coun
     exactly, so the videos show the very episodes of ``episodes.jsonl``.
     """
     from geoaac_gym.harness.evaluation import evaluate
-    from geoaac_gym.harness.sweep import _load_policy
+    from geoaac_gym.policies.pretrained import load
 
-    policy = _load_policy(spec.policy)
+    policy = load(spec.policy)
     ids = list(range(min(count, spec.episodes)))
     done = {(e["task"], e["method"], e["episode"]): e for e in episodes}
     keys = ("success", "episode_return", "length", "horizons")

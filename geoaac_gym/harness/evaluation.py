@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 import multiprocessing
 import re
 import time
@@ -39,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from geoaac_gym.harness import phases
+from geoaac_gym.harness.stats import wilson_interval
 from geoaac_gym.selectors import make_selector
 from geoaac_gym.selectors.base import HorizonSelector
 from geoaac_gym.types import ActionLayout
@@ -57,22 +57,6 @@ VECTOR_MODES = ("none", "sync", "async")
 
 #: What a missing moviepy tells the user to install.
 VIDEO_EXTRA = "pip install 'geoaac-gym[video]'"
-
-
-def wilson_interval(
-    successes: int, trials: int, z: float = 1.959963984540054
-) -> tuple[float, float]:
-    """The Wilson score interval of a binomial proportion (default 95 %)."""
-    if trials <= 0:
-        return (0.0, 1.0)
-    p = successes / trials
-    denom = 1 + z * z / trials
-    centre = (p + z * z / (2 * trials)) / denom
-    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denom
-    # At 0 or n successes the interval ends at exactly 0 or 1 (the formula rounds to 1e-17 off).
-    low = 0.0 if successes == 0 else max(0.0, centre - half)
-    high = 1.0 if successes == trials else min(1.0, centre + half)
-    return (low, high)
 
 
 def policy_rng(reset_seed: int) -> np.random.Generator:
@@ -322,7 +306,7 @@ def evaluate(
                 f"video_dir records in-process envs only: use vector='none', not {vector!r}"
             )
         _check_int(video_episodes, "video_episodes", 0)
-        _require_moviepy()
+        require_moviepy()
     new_selector = _selector_factory(selector, num_envs)
     layout = task_layout(task)
     make_kwargs: dict[str, Any] = {"chunk_size": policy.chunk_size, "layout": layout}
@@ -523,7 +507,7 @@ def _batched_action(
 # --- video -----------------------------------------------------------------------------------
 
 
-def _require_moviepy() -> None:
+def require_moviepy() -> None:
     try:
         import moviepy  # noqa: F401
     except ImportError as exc:

@@ -35,11 +35,11 @@ import re
 import statistics
 import warnings
 from collections.abc import Iterable, Sequence
-from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
-from geoaac_gym.harness.evaluation import wilson_interval
+from geoaac_gym.harness.plotting import new_figure, save_figure
+from geoaac_gym.harness.stats import mcnemar_exact, wilson_interval
 
 __all__ = [
     "POOLED",
@@ -256,27 +256,6 @@ def _pct_count(cell: dict[str, Any], key: str = "rate") -> str:
 
 
 # ----------------------------------------------------------------------------- paired tests
-
-
-def mcnemar_exact(b: int, c: int) -> float:
-    """The exact two-sided McNemar p-value of ``b`` and ``c`` discordant pairs.
-
-    Under the null each discordant pair goes either way with probability 1/2, so
-    ``p = min(1, 2 P[X <= min(b, c)])`` with ``X ~ Bin(b + c, 1/2)``; ``p = 1`` without
-    discordant pairs. Computed with exact integers, so small p-values are not rounded away.
-
-    >>> mcnemar_exact(0, 5), mcnemar_exact(3, 3), mcnemar_exact(0, 0)
-    (0.0625, 1.0, 1.0)
-    """
-    for name, value in (("b", b), ("c", c)):
-        if isinstance(value, bool) or int(value) != value or value < 0:
-            raise ValueError(f"{name} must be a non-negative integer, got {value!r}")
-    b, c = int(b), int(c)
-    n = b + c
-    if n == 0:
-        return 1.0
-    tail = sum(math.comb(n, k) for k in range(min(b, c) + 1))
-    return float(min(Fraction(1), Fraction(2 * tail, 2**n)))
 
 
 def _pair_row(
@@ -755,29 +734,13 @@ def _write_comparisons_csv(path: Path, comparisons: list[dict[str, Any]]) -> Non
 # ----------------------------------------------------------------------------- plots
 
 
-def _figure(width: float = 6.4, height: float = 4.0) -> Any:
-    """A figure on its own Agg canvas: no pyplot, no global backend switch."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    fig = Figure(figsize=(width, height), dpi=120)
-    FigureCanvasAgg(fig)
-    return fig
-
-
-def _save(fig: Any, path: Path) -> Path:
-    fig.tight_layout()
-    fig.savefig(path)
-    return path
-
-
 def _plot_success(path: Path, summaries: dict[str, dict[str, Any]]) -> Path:
     methods = list(summaries)
     rates = [summaries[m]["rate"] for m in methods]
     # max(0, ...): at a rate of exactly 0 or 1 the interval's end can round to just inside it.
     low = [max(0.0, r - summaries[m]["ci95"][0]) for m, r in zip(methods, rates, strict=True)]
     high = [max(0.0, summaries[m]["ci95"][1] - r) for m, r in zip(methods, rates, strict=True)]
-    fig = _figure(max(4.0, 0.9 * len(methods) + 2), 4.0)
+    fig = new_figure(max(4.0, 0.9 * len(methods) + 2), 4.0)
     ax = fig.add_subplot()
     colors = ["tab:gray" if _is_fixed(m) else "tab:blue" for m in methods]
     ax.bar(range(len(methods)), rates, yerr=[low, high], capsize=4, color=colors)
@@ -786,11 +749,11 @@ def _plot_success(path: Path, summaries: dict[str, dict[str, Any]]) -> Path:
     ax.set_ylabel("success rate (Wilson 95% CI)")
     ax.set_title("Success per method, pooled over tasks")
     ax.grid(axis="y", alpha=0.3)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _plot_cost_benefit(path: Path, summaries: dict[str, dict[str, Any]]) -> Path:
-    fig = _figure(11.0, 4.2)
+    fig = new_figure(11.0, 4.2)
     full, zoom = fig.subplots(1, 2)
     for ax in (full, zoom):
         _draw_cost_benefit(ax, summaries)
@@ -814,7 +777,7 @@ def _plot_cost_benefit(path: Path, summaries: dict[str, dict[str, Any]]) -> Path
         zoom.set_title("zoom on the adaptive methods")
     else:
         zoom.set_axis_off()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _draw_cost_benefit(ax: Any, summaries: dict[str, dict[str, Any]]) -> None:
@@ -880,12 +843,12 @@ def _plot_horizon_over_time(
 ) -> Path:
     adaptive = [m for m, s in summaries.items() if s["adaptive"]]
     chosen = _horizon_episode(episodes, adaptive) if adaptive else None
-    fig = _figure(7.0, 4.0)
+    fig = new_figure(7.0, 4.0)
     ax = fig.add_subplot()
     if chosen is None:
         ax.text(0.5, 0.5, "no adaptive method (all horizons constant)", ha="center")
         ax.set_axis_off()
-        return _save(fig, path)
+        return save_figure(fig, path)
     task, i, records = chosen
     for m, e in records.items():
         if not e["horizons"]:
@@ -909,7 +872,7 @@ def _plot_horizon_over_time(
     )
     ax.grid(alpha=0.3)
     ax.legend(loc="best", fontsize=8)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _plot_primitive_horizons(
@@ -918,7 +881,7 @@ def _plot_primitive_horizons(
     from geoaac_gym.harness.phases import PRIMITIVES
 
     names = [p for p in PRIMITIVES if any(p in v for v in by_primitive.values())]
-    fig = _figure(7.0, 4.0)
+    fig = new_figure(7.0, 4.0)
     ax = fig.add_subplot()
     width = 0.8 / max(len(by_primitive), 1)
     for j, (method, stats) in enumerate(by_primitive.items()):
@@ -932,7 +895,7 @@ def _plot_primitive_horizons(
     ax.set_title("Horizon per motion primitive (± s.e.)")
     ax.grid(alpha=0.3, axis="y")
     ax.legend(loc="best", fontsize=8)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _plot_horizon_distribution(path: Path, summaries: dict[str, dict[str, Any]]) -> Path:
@@ -941,7 +904,7 @@ def _plot_horizon_distribution(path: Path, summaries: dict[str, dict[str, Any]])
     methods = list(summaries)
     cols = min(3, len(methods))
     rows = math.ceil(len(methods) / cols)
-    fig = _figure(3.2 * cols, 2.4 * rows + 0.4)
+    fig = new_figure(3.2 * cols, 2.4 * rows + 0.4)
     axes = fig.subplots(rows, cols, squeeze=False, sharex=True)
     for k, ax in enumerate(axes.flat):
         if k >= len(methods):
@@ -958,7 +921,7 @@ def _plot_horizon_distribution(path: Path, summaries: dict[str, dict[str, Any]])
         ax.set_xlabel("horizon")
         ax.set_ylabel("fraction of decisions")
     fig.suptitle("Chosen horizons, pooled over tasks")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 # ----------------------------------------------------------------------------- report

@@ -44,7 +44,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import functools
-import hashlib
 import json
 import os
 import sys
@@ -303,7 +302,9 @@ class _UnitRunner:
 
         # Without this every worker would start one torch thread per core: oversubscription.
         torch.set_num_threads(max(1, threads))
-        self.policy = _load_policy(policy)
+        from geoaac_gym.policies.pretrained import load
+
+        self.policy = load(policy)
 
     def run(self, spec: SweepSpec, unit: WorkUnit) -> list[dict[str, Any]]:
         return _run_unit(self.policy, spec, unit)
@@ -324,7 +325,9 @@ def _run_pool_unit(spec: SweepSpec, unit: WorkUnit) -> list[dict[str, Any]]:
 
 def _worker_policy(spec: SweepSpec) -> str:
     # An absolute checkpoint path: a worker's working directory may not be ours.
-    return str(_checkpoint_dir(spec.policy).resolve())
+    from geoaac_gym.policies.pretrained import resolve_checkpoint
+
+    return str(resolve_checkpoint(spec.policy).resolve())
 
 
 def _threads_per_worker(workers: int) -> int:
@@ -399,34 +402,7 @@ def _run_ray(
 # --- the run directory -----------------------------------------------------------------------
 
 
-def _checkpoint_dir(policy: str) -> Path:
-    """The directory :func:`geoaac_gym.policies.load` reads for ``policy``."""
-    from geoaac_gym.policies.pretrained import BUNDLED_DIR, available
-
-    bundled = BUNDLED_DIR / policy
-    if (bundled / "config.json").is_file():
-        return bundled
-    path = Path(policy)
-    if path.is_dir():
-        return path
-    raise ValueError(
-        f"policy: no bundled policy or checkpoint directory {policy!r}; bundled: "
-        f"{', '.join(available()) or 'none'}"
-    )
-
-
-def _load_policy(policy: str) -> Any:
-    from geoaac_gym.policies.pretrained import load_policy
-
-    return load_policy(_checkpoint_dir(policy))
-
-
-def _fingerprint(policy: str) -> str:
-    """sha256 of the checkpoint's ``config.json``, which pins its weights' sha256."""
-    return hashlib.sha256((_checkpoint_dir(policy) / "config.json").read_bytes()).hexdigest()
-
-
-def _check_policy_tasks(policy: Any, tasks: Sequence[str]) -> None:
+def check_policy_tasks(policy: Any, tasks: Sequence[str]) -> None:
     known = tuple(getattr(policy, "tasks", ()) or ())
     if not known:
         return  # a single-task policy is told no task: any env with its spaces will do
@@ -615,9 +591,11 @@ def run_sweep(
     _integer(block_size, "block_size", 1)
     if backend == "inprocess" and workers != 1:
         raise ValueError(f"workers={workers} needs backend 'process' or 'ray'")
-    policy = _load_policy(spec.policy)  # also for the pool backends: fail here, not in a worker
-    sha = _fingerprint(spec.policy)
-    _check_policy_tasks(policy, spec.tasks)
+    from geoaac_gym.policies.pretrained import fingerprint, load
+
+    policy = load(spec.policy)  # also for the pool backends: fail here, not in a worker
+    sha = fingerprint(spec.policy)
+    check_policy_tasks(policy, spec.tasks)
 
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -768,15 +746,3 @@ def run_sweep_with_bar(
     finally:
         if bar is not None:
             bar.close()
-
-
-def _check_writable(path: Path) -> str | None:
-    """Why ``path`` cannot be a run directory, or ``None``."""
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-        probe = path / f".write-test-{os.getpid()}"
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as exc:
-        return f"--out {path}: cannot write there ({exc.strerror or exc})"
-    return None
