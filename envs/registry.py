@@ -242,7 +242,7 @@ def _metaworld_env(
     }
     env.set_task(Task(env_name=spec.env_name, data=pickle.dumps(data)))  # our own bytes
     if render_mode is not None:
-        env.model.vis.quality.shadowsize = 0  # ~100 ms -> ~20 ms a frame (stack.md)
+        env.model.vis.quality.shadowsize = 0  # ~100 ms -> ~20 ms a frame (measured here)
     return env
 
 

@@ -1,6 +1,6 @@
 """GeoAAC's equations as small pure functions (paper Sec. III-B/C, Eqs. 2-13).
 
-Every choice the paper leaves open is fixed as in ``shared/specs/geoaac.md``. Each function
+Every choice the paper leaves open is fixed as ``docs/method.md`` states it. Each function
 takes one trace or a batch: leading axes are carried through, so ``f(x[None])[0] == f(x)``.
 
 Shapes: ``velocities`` (..., T, H, D), ``times`` (T,) or (..., T), ``profile`` (..., H),
@@ -25,6 +25,8 @@ from functools import lru_cache
 from typing import Any
 
 import numpy as np
+
+from geoaac_gym.utils.validation import check_int
 
 __all__ = [
     "EPS",
@@ -78,9 +80,7 @@ def temporal_weights(steps: int) -> np.ndarray:
     >>> temporal_weights(3).round(6)   # s̄ = 1/6, 1/2: raw 25/216, 27/216
     array([0.961538, 1.038462])
     """
-    if isinstance(steps, bool) or int(steps) != steps or steps < 1:
-        raise ValueError(f"steps (T) must be an integer >= 1, got {steps!r}")
-    return _temporal_weights(int(steps))
+    return _temporal_weights(check_int(steps, "steps (T)", low=1))
 
 
 def _abs_time_steps(times: Any, velocities: np.ndarray) -> np.ndarray:
@@ -390,7 +390,7 @@ def chunk_motion(actions: np.ndarray, layout: Any) -> np.ndarray | float:
 
 
 def prefix_motion(actions: np.ndarray, layout: Any, toggle_weight: float = 0.2) -> np.ndarray:
-    """MS's movement of every prefix (baselines.md step 5): (..., H), entry k-1 for prefix k.
+    """MS's movement of every prefix (``docs/method.md``, MS step 4): (..., H), entry k-1 for prefix k.
 
     ``m_k = ‖Σ_{i≤k} a_i[trans]‖ + angle(R(a_k) ⋯ R(a_1)) + toggle_weight · (number of
     gripper toggles, binarised at 0, within a_1..a_k)``.

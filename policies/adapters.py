@@ -15,7 +15,7 @@ order, with the flow time of each evaluation. Three ways to get it:
 the trace is not the one that produced the actions (a guided or clamped sampler, a second
 generation recorded into the same trace, velocities in other units than the actions).
 
-Time conventions (``shared/specs/geoaac.md``): ``"gr00t"`` integrates τ from 0 (noise) to 1
+Time conventions (``docs/method.md``): ``"gr00t"`` integrates τ from 0 (noise) to 1
 (data), ``x ← x + (1/T)·v(x, t/T)``; ``"openpi"`` (alias ``"lerobot"``) from 1 (noise) to 0,
 ``x ← x + (−1/T)·v(x, 1 − t/T)``. The geometry uses ``|Δτ|`` only, so both give the same
 horizon for the same velocities; the sign matters for :func:`reintegrate`.

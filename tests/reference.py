@@ -1,6 +1,6 @@
 """A deliberately naive reference of the horizon rules, written from the spec text only.
 
-Sources: ``shared/specs/geoaac.md`` (GeoAAC, Eqs. 2-13) and ``shared/specs/baselines.md``
+Sources: ``docs/method.md`` (GeoAAC, Eqs. 2-13; MS; SA)
 (MS and SA). Nothing here imports :mod:`geoaac_gym`: every quantity is computed with plain
 Python loops over scalars, rotations use 3x3 matrices (Rodrigues' formula) instead of the
 package's quaternions, the quantile is interpolated by hand. It is slow on purpose and only
@@ -277,7 +277,7 @@ def ms_reference(
     move_threshold=3.0,
     executed_sample="first",
 ):
-    """MS (baselines.md steps 1-6). ``k_ent_candidates``: every k_ent a tie allows.
+    """MS (docs/method.md, steps 1-5). ``k_ent_candidates``: every k_ent a tie allows.
 
     ``executed_sample`` is the index of the sample nearest the mean chunk, or the set of the
     indices that tie for nearest (different samples at the same distance).
@@ -367,7 +367,7 @@ def quantile_reference(values, q):
 
 
 def pointer_reference(A, hold_threshold=0.3, run_length=1, entropy_quantile=0.9):
-    """Pointer(A) of baselines.md, steps 1-5: (mu, stop, fragile)."""
+    """Pointer(A) of docs/method.md (SA): (mu, stop, fragile)."""
     A = _tolist(A)
     H = len(A)
     rows = []
@@ -404,7 +404,7 @@ def pointer_reference(A, hold_threshold=0.3, run_length=1, entropy_quantile=0.9)
 
 
 def sa_reference(A, hold_threshold=0.3, run_length=1, entropy_quantile=0.9):
-    """SA's forward/backward rule of baselines.md."""
+    """SA's forward/backward rule of docs/method.md."""
     A = _tolist(A)
     H = len(A)
     if H == 1:

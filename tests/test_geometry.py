@@ -1,4 +1,4 @@
-"""GeoAAC's equations (geoaac.md, Eqs. 2-13) against small cases computed by hand.
+"""GeoAAC's equations (docs/method.md, Eqs. 2-13) against small cases computed by hand.
 
 Every expected number is written out: the comment next to it shows the arithmetic.
 ``eps=0.0`` is passed where a case needs exact arithmetic (ties at F = 0.5, k_hat = x.5);

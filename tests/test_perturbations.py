@@ -12,7 +12,7 @@ simulator state or against a twin env built and seeded the same way without the 
   twin, by noise of the right standard deviation; the same seed gives the same noise;
 * bad arguments and bad spec strings raise ValueError naming the value and the valid forms.
 
-MetaWorld traps (shared/specs/stack.md): ``reset(seed=)`` is ignored, so the Sawyer env is
+MetaWorld traps: ``reset(seed=)`` is ignored, so the Sawyer env is
 seeded with ``env.unwrapped.seed(s)`` after ``_freeze_rand_vec = False``,
 ``seeded_rand_vec = True``.
 """

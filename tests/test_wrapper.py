@@ -6,7 +6,7 @@ reward and the final observation (by replaying the same actions on a second env 
 the same seed), truncation and termination inside a chunk, the ``info`` contract, each
 selector's action space, the spec round-trip and Gymnasium's env checker.
 
-MetaWorld traps (shared/specs/stack.md): ``reset(seed=)`` is ignored, so the seed is given
+MetaWorld traps: ``reset(seed=)`` is ignored, so the seed is given
 to ``gym.make``; the Sawyer env truncates at 500 steps and raises ``ValueError`` on a step
 past it, so the wrapper must stop a chunk at truncation.
 """
@@ -761,3 +761,51 @@ def test_check_env_passes_on_the_registered_id():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         check_env(env, skip_render_check=True)
+
+
+# --------------------------------------------------------- the env's own action layout
+
+
+def test_raw_wrapper_uses_the_tasks_layout_like_make():
+    """Bug fixed in 0.2.0: ``ChunkedExecutionWrapper(gym.make(task), "ms")`` used
+    ``ActionLayout.for_box`` (no gripper), so MS's toggle term and the hold action differed
+    from ``geoaac_gym.make(task, ...)``. The task's env now carries its layout."""
+    raw = ChunkedExecutionWrapper(
+        gym.make("metaworld/push-v3"), "ms", inference_delay=1, delay_mode="hold"
+    )
+    made = geoaac_gym.make("metaworld/push-v3", selector="ms", inference_delay=1)
+    assert raw.layout == made.layout
+    assert raw.layout.gripper == 3 and raw.layout.translation == (0, 1, 2)
+    assert raw.unwrapped.action_layout.gripper == 3
+
+    # The gripper's toggle term of MS's movement (0.2 per prefix once the binarised gripper
+    # toggles) is in the raw wrapper's decision too, and the hold action repeats the gripper.
+    rng = np.random.default_rng(0)
+    actions = np.zeros((16, 4))
+    actions[8:, 3] = 1.0  # the gripper closes at action 9: +0.2 from prefix 9 on
+    samples = np.clip(actions + 0.01 * rng.standard_normal((20, 16, 4)), -1, 1)
+    samples[0] = actions
+    pred = ChunkPrediction(actions, samples=samples)
+    for env in (raw, made):
+        env.reset(seed=0)
+        _, _, _, _, info = env.step(pred)
+        movement = info["diagnostics"]["movement"]
+        assert movement[8] == pytest.approx(movement[7] + 0.2)
+        assert env.hold_action()[3] == pytest.approx(1.0)
+
+
+def test_wrapper_without_a_carried_layout_falls_back_to_the_box():
+    env = ChunkedExecutionWrapper(gym.make("Reacher-v5"), "fixed-4")
+    assert env.layout.translation == (0, 1) and env.layout.gripper is None
+
+
+def test_info_reports_the_chunk_it_executed_from():
+    env = geoaac_gym.make("metaworld/reach-v3", selector="ms[executed_sample=mean]")
+    env.reset(seed=0)
+    rng = np.random.default_rng(1)
+    samples = np.clip(0.3 * rng.standard_normal((20, 16, 4)), -1, 1)
+    pred = ChunkPrediction(samples[0], samples=samples)
+    _, _, _, _, info = env.step(pred)
+    chosen = info["diagnostics"]["executed_sample"]
+    assert chosen != 0  # the mean-nearest sample is not sample 0 here
+    np.testing.assert_array_equal(info["executed_chunk"], samples[chosen])

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from geoaac_gym.selectors.base import HorizonSelector
 from geoaac_gym.types import ActionLayout, ChunkBatch, ChunkPrediction, Decision
+from geoaac_gym.utils.validation import check_int
 
 __all__ = ["Fixed"]
 
@@ -22,9 +23,7 @@ class Fixed(HorizonSelector):
     name = "fixed"
 
     def __init__(self, h: int = 8) -> None:
-        if isinstance(h, bool) or int(h) != h or h < 1:
-            raise ValueError(f"h must be an integer >= 1, got {h!r}")
-        self.h = int(h)
+        self.h = check_int(h, "h", low=1)
 
     def _base_label(self) -> str:
         return f"fixed-{self.h}"

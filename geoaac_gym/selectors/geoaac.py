@@ -9,6 +9,7 @@ import numpy as np
 from geoaac_gym import geometry
 from geoaac_gym.selectors.base import HorizonSelector
 from geoaac_gym.types import ActionLayout, ChunkBatch, ChunkPrediction, Decision
+from geoaac_gym.utils.validation import check_int, check_number
 
 __all__ = ["GeoAAC"]
 
@@ -17,7 +18,7 @@ _NO_MOTION = {"k_motion": math.nan, "motion": math.nan, "q": math.nan}
 
 
 class GeoAAC(HorizonSelector):
-    """Geometry-aware adaptive action chunking, exactly as ``shared/specs/geoaac.md`` fixes it.
+    """Geometry-aware adaptive action chunking, exactly as ``docs/method.md`` fixes it.
 
     From the velocity trace of the generation: the prefix profile Ũ (Eqs. 2-6), the median
     of the cumulative positive relative growth k50 (Eqs. 7-10), and the motion-aware lower
@@ -66,14 +67,9 @@ class GeoAAC(HorizonSelector):
         motion_bound: bool = True,
         eps: float = geometry.EPS,
     ) -> None:
-        if isinstance(k_min, bool) or int(k_min) != k_min or k_min < 1:
-            raise ValueError(f"k_min must be an integer >= 1, got {k_min!r}")
-        if not (np.isfinite(alpha) and alpha > 0):
-            raise ValueError(f"alpha must be a finite number > 0, got {alpha!r}")
-        if not (np.isfinite(eps) and eps >= 0):
-            raise ValueError(f"eps must be a finite number >= 0, got {eps!r}")
-        self.k_min = int(k_min)
-        self.alpha = float(alpha)
+        self.k_min = check_int(k_min, "k_min", low=1)
+        self.alpha = check_number(alpha, "alpha", 0.0, strict=True)
+        check_number(eps, "eps", 0.0)
         self.temporal_correction = bool(temporal_correction)
         self.motion_bound = bool(motion_bound)
         self.eps = float(eps)

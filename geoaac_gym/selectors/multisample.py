@@ -7,6 +7,7 @@ import numpy as np
 from geoaac_gym import geometry
 from geoaac_gym.selectors.base import HorizonSelector
 from geoaac_gym.types import ActionLayout, ChunkBatch, ChunkPrediction, Decision
+from geoaac_gym.utils.validation import check_int, check_number
 
 __all__ = ["MultiSample", "gaussian_entropy", "bernoulli_entropy", "step_entropy"]
 
@@ -76,7 +77,7 @@ def _normalise(samples: np.ndarray, layout: ActionLayout) -> np.ndarray:
 class MultiSample(HorizonSelector):
     """MS: the horizon from the entropy of N stochastic chunks, floored by movement.
 
-    The exact rule of ``shared/specs/baselines.md`` (the authors' "gaussian_bernoulli"):
+    The exact rule of ``docs/method.md`` (MS) (the authors' "gaussian_bernoulli"):
 
     1. normalise the N samples to [-1, 1] with the layout's finite bounds;
     2. per step, Gaussian entropy of the translational and rotational groups plus the
@@ -126,12 +127,8 @@ class MultiSample(HorizonSelector):
         weights: tuple[float, float, float] = (1.0, 1.0, 1.0),
         toggle_weight: float = 0.2,
     ) -> None:
-        if not (np.isfinite(move_threshold) and move_threshold >= 0):
-            raise ValueError(f"move_threshold must be a finite number >= 0, got {move_threshold!r}")
-        if isinstance(num_samples, bool) or int(num_samples) != num_samples or num_samples < 2:
-            raise ValueError(
-                f"num_samples must be an integer >= 2 (a covariance needs two), got {num_samples!r}"
-            )
+        check_number(move_threshold, "move_threshold", 0.0)
+        check_int(num_samples, "num_samples (a covariance needs two)", low=2)
         if executed_sample not in ("first", "mean", "backward"):
             raise ValueError(
                 f"executed_sample must be 'first', 'mean' or 'backward', got {executed_sample!r}"

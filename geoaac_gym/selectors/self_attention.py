@@ -6,6 +6,7 @@ import numpy as np
 
 from geoaac_gym.selectors.base import HorizonSelector
 from geoaac_gym.types import ActionLayout, ChunkPrediction, Decision
+from geoaac_gym.utils.validation import check_int
 
 __all__ = ["SelfAttention", "soft_pointer"]
 
@@ -16,7 +17,7 @@ def soft_pointer(
     run_length: int = 1,
     entropy_quantile: float = 0.9,
 ) -> tuple[np.ndarray, int]:
-    """Pointer(A) of ``shared/specs/baselines.md``: the monotone soft pointer μ and the stop row.
+    """Pointer(A) of ``docs/method.md`` (SA): the monotone soft pointer μ and the stop row.
 
     1. row-normalise A; 2. ``μ_i = Σ_j j·A_ij`` (keys 0..H-1), made non-decreasing;
     3. row entropy ``e_i = -Σ_j A_ij ln A_ij / ln H``, reliable where ``e_i`` <= its
@@ -87,18 +88,10 @@ class SelfAttention(HorizonSelector):
     ) -> None:
         if not np.isfinite(hold_threshold):
             raise ValueError(f"hold_threshold must be finite, got {hold_threshold!r}")
-        if isinstance(run_length, bool) or int(run_length) != run_length or run_length < 1:
-            raise ValueError(f"run_length must be an integer >= 1, got {run_length!r}")
+        check_int(run_length, "run_length", low=1)
         if not 0.0 <= entropy_quantile <= 1.0:
             raise ValueError(f"entropy_quantile must be in [0, 1], got {entropy_quantile!r}")
-        if (
-            isinstance(attention_step, bool)
-            or int(attention_step) != attention_step
-            or attention_step < 1
-        ):
-            raise ValueError(
-                f"attention_step must be an integer >= 1 (1-indexed), got {attention_step!r}"
-            )
+        check_int(attention_step, "attention_step (1-indexed)", low=1)
         self.hold_threshold = float(hold_threshold)
         self.run_length = int(run_length)
         self.entropy_quantile = float(entropy_quantile)
