@@ -263,9 +263,9 @@ def _geoaac_stages(actions: np.ndarray, velocities: np.ndarray, batched: bool) -
         "  translation part only": lambda: geometry.chunk_motion(actions, ActionLayout()),
         "  axis_angle_to_quaternion": lambda: geometry.axis_angle_to_quaternion(rotations),
     }
-    stages["  left-multiplication matrices L(q)"] = lambda: geometry._left_matrix(quats)
-    left = geometry._left_matrix(quats)
-    stages["  _compose_all (log2 H matmuls)"] = lambda: geometry._compose_all(left)
+    stages["  left-multiplication matrices L(q)"] = lambda: geometry.quaternion_left_matrix(quats)
+    left = geometry.quaternion_left_matrix(quats)
+    stages["  compose_left_matrices (log2 H matmuls)"] = lambda: geometry.compose_left_matrices(left)
     stages["motion_level + motion_lower_bound"] = lambda: (
         geometry.motion_level(motion, 3.0),
         geometry.motion_lower_bound(motion, H, 4, 3.0),

@@ -33,6 +33,7 @@ __all__ = [
     "axis_angle_to_quaternion",
     "boundary",
     "chunk_motion",
+    "compose_left_matrices",
     "cumulative_evidence",
     "default_flow_times",
     "k50_boundary",
@@ -45,6 +46,7 @@ __all__ = [
     "prefix_motion",
     "prefix_velocity_norms",
     "quaternion_angle",
+    "quaternion_left_matrix",
     "quaternion_multiply",
     "relative_growth",
     "temporal_weights",
@@ -298,7 +300,7 @@ def axis_angle_to_quaternion(rotvec: np.ndarray) -> np.ndarray:
 def quaternion_multiply(p: np.ndarray, q: np.ndarray) -> np.ndarray:
     """Hamilton product ``p ⊗ q`` (apply q, then p) of (..., 4) quaternions."""
     return (
-        _left_matrix(np.asarray(p, dtype=np.float64)) @ np.asarray(q, dtype=np.float64)[..., None]
+        quaternion_left_matrix(np.asarray(p, dtype=np.float64)) @ np.asarray(q, dtype=np.float64)[..., None]
     )[..., 0]
 
 
@@ -320,17 +322,17 @@ _LEFT = np.array(
 ).reshape(4, 16)
 
 
-def _left_matrix(q: np.ndarray) -> np.ndarray:
+def quaternion_left_matrix(q: np.ndarray) -> np.ndarray:
     """The 4 x 4 left-multiplication matrices L(q) of quaternions (..., 4): (..., 4, 4)."""
     return (q @ _LEFT).reshape(*q.shape[:-1], 4, 4)
 
 
 def _rotation_matrices(rotvec: np.ndarray) -> np.ndarray:
     """L(q) of the quaternions of axis-angle vectors (..., H, 3): (..., H, 4, 4)."""
-    return _left_matrix(axis_angle_to_quaternion(rotvec))
+    return quaternion_left_matrix(axis_angle_to_quaternion(rotvec))
 
 
-def _compose_all(left: np.ndarray) -> np.ndarray:
+def compose_left_matrices(left: np.ndarray) -> np.ndarray:
     """``L_H ⋯ L_1`` of (..., H, 4, 4) by pairwise products (log2 H batched matmuls)."""
     count = left.shape[-3]
     padded = 1 << (count - 1).bit_length()
@@ -382,7 +384,7 @@ def chunk_motion(actions: np.ndarray, layout: Any) -> np.ndarray | float:
     if layout.translation:
         motion = _translation_norm(_dims(actions, layout.translation).sum(axis=-2))
     if layout.rotation:
-        composed = _compose_all(_rotation_matrices(_dims(actions, layout.rotation)))
+        composed = compose_left_matrices(_rotation_matrices(_dims(actions, layout.rotation)))
         motion = motion + quaternion_angle(composed[..., :, 0])  # L(q) e_0 = q
     if not layout.translation and not layout.rotation:
         motion = np.zeros(actions.shape[:-2])

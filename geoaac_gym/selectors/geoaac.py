@@ -90,7 +90,7 @@ class GeoAAC(HorizonSelector):
 
     def _profile(self, velocities: np.ndarray, times: np.ndarray | None) -> np.ndarray:
         steps = velocities.shape[-3]  # validated by ChunkPrediction: the cached weights directly
-        weights = geometry._temporal_weights(steps) if self.temporal_correction else None
+        weights = geometry.temporal_weights(steps) if self.temporal_correction else None
         return geometry.prefix_geometry(velocities, times, weights, self.eps)
 
     def _select(self, pred: ChunkPrediction, layout: ActionLayout) -> Decision:
