@@ -11,7 +11,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from geoaac_gym.planner import DELAY_MODES, plan_step
+from geoaac_gym.planner import DELAY_MODES, StepPlan, plan_step
 from geoaac_gym.selectors import HorizonSelector, make_selector
 from geoaac_gym.types import ActionLayout, ChunkPrediction
 from geoaac_gym.utils.validation import check_int
@@ -159,17 +159,7 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             "num_samples",
             low=1,
         )
-        if layout is None:  # the task's own layout when the env carries one (geoaac_gym.envs)
-            try:
-                layout = env.get_wrapper_attr("action_layout")
-            except AttributeError:
-                layout = ActionLayout.for_box(inner)
-        if not isinstance(layout, ActionLayout):
-            raise ValueError(f"layout must be an ActionLayout or None, got {type(layout).__name__}")
-        if layout.low is None:
-            layout = layout.with_bounds(inner.low, inner.high)
-        layout.check(inner.shape[0])
-        self.layout = layout
+        self.layout = _resolve_layout(env, layout)
         self.times = None
         if times is not None:
             self.times = ChunkPrediction(
@@ -178,29 +168,10 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.return_substeps = bool(return_substeps)
 
         horizon, dim = self.chunk_size, inner.shape[0]
-        fields = set(self.selector.required_fields)
-        action_fields: dict[str, spaces.Space] = {
-            "actions": spaces.Box(
-                np.tile(inner.low, (horizon, 1)),
-                np.tile(inner.high, (horizon, 1)),
-                dtype=inner.dtype,
-            )
-        }
-        trace = (self.denoising_steps, horizon, dim)
-        if "velocities" in fields:
-            action_fields["velocities"] = spaces.Box(-np.inf, np.inf, trace, dtype=np.float32)
-        if "samples" in fields:
-            action_fields["samples"] = spaces.Box(
-                np.tile(inner.low, (self.num_samples, horizon, 1)),
-                np.tile(inner.high, (self.num_samples, horizon, 1)),
-                dtype=inner.dtype,
-            )
-        if "attention" in fields:
-            action_fields["attention"] = spaces.Box(0.0, 1.0, (horizon, horizon), dtype=np.float32)
-        self.action_space = spaces.Dict(action_fields)
+        self.action_space = self._chunk_action_space(inner)
         self._expected = {
             "actions": (horizon, dim),
-            "velocities": trace,
+            "velocities": (self.denoising_steps, horizon, dim),
             "samples": (self.num_samples, horizon, dim),
             "attention": (horizon, horizon),
         }
@@ -215,20 +186,36 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 f"delay_mode='async' with inference_delay={inference_delay} needs chunk_size >= "
                 f"2 * inference_delay + 1 = {2 * self.inference_delay + 1}, got {horizon}"
             )
-        if hold_action is None:
-            hold = np.zeros(dim)
-        else:
-            hold = np.asarray(hold_action, dtype=np.float64)
-            if hold.shape != (dim,) or not np.isfinite(hold).all():
-                raise ValueError(
-                    f"hold_action must be a finite array of shape ({dim},), got {np.shape(hold_action)}"
-                )
-        self._hold = np.minimum(np.maximum(hold, self._low), self._high).astype(self._dtype)
+        self._hold = _hold_values(hold_action, inner)
         self._last_action: np.ndarray | None = None
         self._pending: np.ndarray | None = None  # async: the actions queued for the next step
         self._episode_over = False
         #: Entry points that build this wrapper themselves (set by ``make_chunked_env``).
         self._root_entry_points: tuple[Any, ...] = ()
+
+    def _chunk_action_space(self, inner: spaces.Box) -> spaces.Dict:
+        """The ``Dict`` of exactly the fields the selector reads, shaped (H, D), (T, H, D), ..."""
+        horizon = self.chunk_size
+        fields = set(self.selector.required_fields)
+        action_fields: dict[str, spaces.Space] = {
+            "actions": spaces.Box(
+                np.tile(inner.low, (horizon, 1)),
+                np.tile(inner.high, (horizon, 1)),
+                dtype=inner.dtype,
+            )
+        }
+        trace = (self.denoising_steps, horizon, inner.shape[0])
+        if "velocities" in fields:
+            action_fields["velocities"] = spaces.Box(-np.inf, np.inf, trace, dtype=np.float32)
+        if "samples" in fields:
+            action_fields["samples"] = spaces.Box(
+                np.tile(inner.low, (self.num_samples, horizon, 1)),
+                np.tile(inner.high, (self.num_samples, horizon, 1)),
+                dtype=inner.dtype,
+            )
+        if "attention" in fields:
+            action_fields["attention"] = spaces.Box(0.0, 1.0, (horizon, horizon), dtype=np.float32)
+        return spaces.Dict(action_fields)
 
     @property
     def spec(self) -> gym.envs.registration.EnvSpec | None:
@@ -311,41 +298,11 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             high=self._high,
             dtype=self._dtype,
         )
-        lead, own, horizon = plan.lead, plan.own, plan.horizon
+        horizon = plan.horizon
         self._pending = plan.queued
 
-        rewards: list[float] = []
-        success = False
-        terminated = truncated = False
-        keep = self.return_substeps
-        observations: list[Any] = []
-        infos: list[dict[str, Any]] = []
-        obs, info = None, {}
-        step = self.env.step
-        lead_run = 0
-        for phase in (lead, own):
-            if phase is None:
-                continue
-            for sub_action in phase:
-                obs, reward, terminated, truncated, info = step(sub_action)
-                rewards.append(float(reward))
-                if not success and (info.get("success") or info.get("is_success")):
-                    success = True
-                if keep:
-                    observations.append(obs)
-                    infos.append(info)
-                if terminated or truncated:
-                    break
-            if phase is lead:
-                lead_run = len(rewards)
-            if terminated or truncated:
-                break
-        self._episode_over = bool(terminated or truncated)
-        if len(rewards) > lead_run:
-            self._last_action = own[len(rewards) - lead_run - 1]
-        elif lead_run and lead is not None:
-            self._last_action = lead[lead_run - 1]
-
+        run = self._run(plan)
+        obs, info, rewards, lead_run = run.obs, run.info, run.rewards, run.lead_run
         info = dict(info)
         info.update(
             horizon=horizon,
@@ -353,7 +310,7 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             if self.delay_mode == "async" and delay
             else len(rewards) - lead_run,
             substep_rewards=rewards,
-            success=success,
+            success=run.success,
             diagnostics=decision.diagnostics,
             selector=self.selector.label,
             env_steps=len(rewards),
@@ -367,6 +324,82 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                     overlap=lead_run, requested_horizon=plan.requested, clamped=plan.clamped
                 )
         if self.return_substeps:
-            info["substep_observations"] = observations
-            info["substep_infos"] = infos
-        return obs, sum(rewards), terminated, truncated, info
+            info["substep_observations"] = run.observations
+            info["substep_infos"] = run.infos
+        return obs, sum(rewards), run.terminated, run.truncated, info
+
+    def _run(self, plan: StepPlan) -> _SubSteps:
+        """Step the inner env through the plan's lead, then its own actions, until the
+        episode ends; remembers the last action sent (the hold action's gripper)."""
+        run = _SubSteps()
+        keep = self.return_substeps
+        step = self.env.step
+        rewards = run.rewards
+        for phase in (plan.lead, plan.own):
+            if phase is None:
+                continue
+            for sub_action in phase:
+                run.obs, reward, run.terminated, run.truncated, run.info = step(sub_action)
+                rewards.append(float(reward))
+                if not run.success and (run.info.get("success") or run.info.get("is_success")):
+                    run.success = True
+                if keep:
+                    run.observations.append(run.obs)
+                    run.infos.append(run.info)
+                if run.terminated or run.truncated:
+                    break
+            if phase is plan.lead:
+                run.lead_run = len(rewards)
+            if run.terminated or run.truncated:
+                break
+        self._episode_over = bool(run.terminated or run.truncated)
+        if len(rewards) > run.lead_run:
+            self._last_action = plan.own[len(rewards) - run.lead_run - 1]
+        elif run.lead_run and plan.lead is not None:
+            self._last_action = plan.lead[run.lead_run - 1]
+        return run
+
+
+@dataclasses.dataclass
+class _SubSteps:
+    """What the inner env returned over one chunked step."""
+
+    obs: Any = None
+    info: dict[str, Any] = dataclasses.field(default_factory=dict)
+    rewards: list[float] = dataclasses.field(default_factory=list)
+    terminated: bool = False
+    truncated: bool = False
+    success: bool = False
+    lead_run: int = 0  # sub-steps of the lead (hold or queued actions) that ran
+    observations: list[Any] = dataclasses.field(default_factory=list)
+    infos: list[dict[str, Any]] = dataclasses.field(default_factory=list)
+
+
+def _resolve_layout(env: gym.Env, layout: ActionLayout | None) -> ActionLayout:
+    """``layout``, else the env's own ``action_layout``, else the box default; with bounds."""
+    inner = env.action_space
+    if layout is None:  # the task's own layout when the env carries one (geoaac_gym.envs)
+        try:
+            layout = env.get_wrapper_attr("action_layout")
+        except AttributeError:
+            layout = ActionLayout.for_box(inner)
+    if not isinstance(layout, ActionLayout):
+        raise ValueError(f"layout must be an ActionLayout or None, got {type(layout).__name__}")
+    if layout.low is None:
+        layout = layout.with_bounds(inner.low, inner.high)
+    layout.check(inner.shape[0])
+    return layout
+
+
+def _hold_values(hold_action: Any, inner: spaces.Box) -> np.ndarray:
+    """The hold action's values (default zeros), checked and clipped to the action space."""
+    dim = inner.shape[0]
+    if hold_action is None:
+        hold = np.zeros(dim)
+    else:
+        hold = np.asarray(hold_action, dtype=np.float64)
+        if hold.shape != (dim,) or not np.isfinite(hold).all():
+            raise ValueError(
+                f"hold_action must be a finite array of shape ({dim},), got {np.shape(hold_action)}"
+            )
+    return np.minimum(np.maximum(hold, inner.low), inner.high).astype(inner.dtype)
