@@ -265,7 +265,9 @@ def _geoaac_stages(actions: np.ndarray, velocities: np.ndarray, batched: bool) -
     }
     stages["  left-multiplication matrices L(q)"] = lambda: geometry.quaternion_left_matrix(quats)
     left = geometry.quaternion_left_matrix(quats)
-    stages["  compose_left_matrices (log2 H matmuls)"] = lambda: geometry.compose_left_matrices(left)
+    stages["  compose_left_matrices (log2 H matmuls)"] = lambda: geometry.compose_left_matrices(
+        left
+    )
     stages["motion_level + motion_lower_bound"] = lambda: (
         geometry.motion_level(motion, 3.0),
         geometry.motion_lower_bound(motion, H, 4, 3.0),

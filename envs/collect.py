@@ -3,9 +3,10 @@
 ``geoaac-gym collect --suite metaworld-mt10 --episodes 50 --out DIR`` runs the expert of every
 task (:func:`geoaac_gym.envs.experts.expert_for`) on seeded episodes and writes, per task, a
 Minari dataset (Farama's format for offline RL/IL datasets, HDF5 storage) under
-``DIR/datasets``. :func:`load_demonstrations` reads it back as dicts of NumPy arrays. The
-layout, the diversity options and resuming are described in ``envs/DEMONSTRATIONS.md``; in
-short:
+``DIR/datasets``; :func:`load_demonstrations` reads them back as dicts of NumPy arrays (the
+Minari side, dataset names, building and loading, is :mod:`geoaac_gym.envs.datasets`; its
+names are re-exported here). The layout, the diversity options and resuming are described in
+``envs/DEMONSTRATIONS.md``; in short:
 
 * episode ``i`` of a task is reset with ``episode_seed(seed, i)``; attempts that fail (and
   are dropped) still use up their index, so a run is a pure function of its options;
@@ -30,31 +31,34 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
-import math
 import os
-import re
 import shutil
-import subprocess
-import sys
 import time
 import warnings
 import zipfile
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 
-from geoaac_gym.envs.registry import (
-    SUITES,
-    TASKS,
-    episode_seed,
-    split_name,
-    suite_tasks,
-    task_layout,
-    task_spec,
+from geoaac_gym.envs.datasets import (
+    DATASETS,
+    MANIFEST,
+    build_dataset,
+    dataset_id,
+    dataset_path,
+    load_demonstrations,
+    slug,
 )
+from geoaac_gym.envs.registry import suite_tasks
+from geoaac_gym.seeding import episode_seed
+from geoaac_gym.tasks import SUITES, TASKS, split_name, task_layout, task_spec
+from geoaac_gym.utils.io_utils import atomic_write, remove_stale_temporaries, write_json
+from geoaac_gym.utils.progress import Progress
+from geoaac_gym.utils.provenance import git_commit, versions
+from geoaac_gym.utils.validation import check_int, check_number
 
 __all__ = [
     "CollectConfig",
@@ -70,10 +74,7 @@ __all__ = [
 
 #: Version of the staging layout and of the per-task ``config.json``.
 FORMAT_VERSION = 1
-DATASET_NAME = "expert-v0"
-MANIFEST = "manifest.json"
 STAGING = "staging"
-DATASETS = "datasets"
 #: The demonstration styles: the expert as is, or :mod:`geoaac_gym.envs.multimodal`.
 DEMO_STYLES = ("expert", "multimodal")
 
@@ -118,21 +119,19 @@ class CollectConfig:
     demo_style: str = "expert"
 
     def __post_init__(self) -> None:
-        def integer(value: Any, name: str, low: int) -> None:
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-                raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
-
-        integer(self.episodes, "episodes", 1)
-        integer(self.seed, "seed", 0)
-        if self.max_attempts is not None:
-            integer(self.max_attempts, "max_attempts", 1)
-        if self.max_episode_steps is not None:
-            integer(self.max_episode_steps, "max_episode_steps", 1)
-        if not (isinstance(self.dart_noise, (int, float)) and 0 <= self.dart_noise < math.inf):
-            raise ValueError(f"dart_noise must be a finite number >= 0, got {self.dart_noise!r}")
+        for name, low in (
+            ("episodes", 1),
+            ("seed", 0),
+            ("max_attempts", 1),
+            ("max_episode_steps", 1),
+        ):
+            value = getattr(self, name)
+            if value is not None or name in ("episodes", "seed"):
+                object.__setattr__(self, name, check_int(value, name, low))
+        check_number(self.dart_noise, "dart_noise", 0)
         if self.speed_range is not None:
             lo, hi = (float(v) for v in self.speed_range)
-            if not (0 < lo <= hi < math.inf):
+            if not (0 < lo <= hi < float("inf")):
                 raise ValueError(
                     f"speed_range must be (lo, hi) with 0 < lo <= hi, got {self.speed_range!r}"
                 )
@@ -299,55 +298,12 @@ def run_episode(
 # --- staging (resume) ------------------------------------------------------------------------
 
 
-def _slug(task: str) -> str:
-    """A file and Minari-id safe name: ``metaworld/push-v3@shift-0.3`` -> ``metaworld/push-v3_shift-0_3``."""
-    return re.sub(r"[^-\w/]", "_", task.replace("@", "_"))
-
-
-def dataset_id(task: str) -> str:
-    """The Minari dataset id of a task's demonstrations: ``<family>/<env>/expert-v0``."""
-    return f"{_slug(task)}/{DATASET_NAME}"
-
-
-def dataset_path(out: str | os.PathLike, task: str) -> Path:
-    """The Minari dataset directory of ``task`` under ``out`` (it holds ``data/``)."""
-    return Path(out) / DATASETS / dataset_id(task)
-
-
 def _staging_dir(out: Path, task: str) -> Path:
-    return out / STAGING / _slug(task).replace("/", "__")
+    return out / STAGING / slug(task).replace("/", "__")
 
 
 def _episode_file(staging: Path, index: int) -> Path:
     return staging / f"ep_{index:06d}.npz"
-
-
-def _fsync_dir(path: Path) -> None:
-    with contextlib.suppress(OSError):
-        fd = os.open(path, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-
-
-def _atomic_write(path: Path, write: Callable[[Any], None], mode: str = "wb") -> None:
-    """Write ``path`` through a temporary file in the same directory and a rename."""
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, mode) as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()
-    _fsync_dir(path.parent)
-
-
-def _write_json(path: Path, data: Any) -> None:
-    _atomic_write(path, lambda f: json.dump(data, f, indent=2, sort_keys=False), mode="w")
 
 
 def _save_episode(path: Path, episode: dict[str, Any], index: int) -> None:
@@ -358,7 +314,7 @@ def _save_episode(path: Path, episode: dict[str, Any], index: int) -> None:
         else:
             arrays[key] = np.asarray(value)
     arrays["index"] = np.asarray(index)
-    _atomic_write(path, lambda f: np.savez(f, **arrays))
+    atomic_write(path, lambda f: np.savez(f, **arrays))
 
 
 def _load_episode(path: Path) -> dict[str, Any] | None:
@@ -380,86 +336,7 @@ def _load_episode(path: Path) -> dict[str, Any] | None:
     return data
 
 
-def _clean_staging(staging: Path) -> None:
-    for tmp in staging.glob(".ep_*.tmp-*"):  # left by a run that was killed mid-write
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()
-
-
 # --- the run ---------------------------------------------------------------------------------
-
-
-class _Progress:
-    """A tqdm bar per task when tqdm is installed; otherwise one line per episode."""
-
-    def __init__(self, task: str, total: int, done: int, enabled: bool) -> None:
-        self.task, self.total, self.enabled = task, total, enabled
-        self.bar = None
-        if enabled:
-            try:
-                from tqdm.auto import tqdm
-            except ImportError:
-                tqdm = None
-            if tqdm is not None:
-                self.bar = tqdm(total=total, initial=done, desc=task, unit="ep", file=sys.stderr)
-
-    def episode(
-        self, index: int, episode: dict[str, Any], kept: int, attempts: int, successes: int
-    ):
-        if not self.enabled:
-            return
-        if self.bar is not None:
-            self.bar.n = kept
-            self.bar.set_postfix(attempts=attempts, success=f"{successes / attempts:.0%}")
-            return
-        outcome = "success" if episode["success"] else "failure"
-        steps = len(episode["rewards"])
-        print(
-            f"[{self.task}] episode {index} (seed {episode['seed']}): {outcome} in {steps} "
-            f"steps; kept {kept}/{self.total}, {successes}/{attempts} attempts successful",
-            file=sys.stderr,
-            flush=True,
-        )
-
-    def message(self, text: str) -> None:
-        if self.enabled:
-            if self.bar is not None:
-                self.bar.write(text, file=sys.stderr)
-            else:
-                print(text, file=sys.stderr, flush=True)
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
-
-
-def _versions() -> dict[str, str]:
-    from importlib import metadata
-
-    versions = {"python": sys.version.split()[0]}
-    for dist in (
-        "geoaac-gym", "minari", "h5py", "gymnasium", "gymnasium-robotics", "metaworld",
-        "mujoco", "numpy",
-    ):  # fmt: skip
-        with contextlib.suppress(metadata.PackageNotFoundError):
-            versions[dist] = metadata.version(dist)
-    return versions
-
-
-def _git_commit() -> dict[str, Any] | None:
-    root = Path(__file__).resolve().parent.parent
-    try:
-        commit = subprocess.run(
-            ["git", "-C", str(root), "rev-parse", "HEAD"],
-            capture_output=True, text=True, timeout=10, check=True,
-        ).stdout.strip()  # fmt: skip
-        dirty = subprocess.run(
-            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-            capture_output=True, text=True, timeout=10, check=True,
-        ).stdout.strip()  # fmt: skip
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return {"commit": commit, "dirty": bool(dirty)}
 
 
 def _task_config(task: str, config: CollectConfig, expert: str, flat: bool) -> dict[str, Any]:
@@ -477,100 +354,6 @@ def _task_config(task: str, config: CollectConfig, expert: str, flat: bool) -> d
         "stop_on_success": config.stop_on_success,
         "demo_style": config.demo_style,
     }
-
-
-@contextlib.contextmanager
-def _minari_root(path: Path) -> Iterator[None]:
-    """Point Minari at ``path`` (``MINARI_DATASETS_PATH``) for the duration of the block."""
-    old = os.environ.get("MINARI_DATASETS_PATH")
-    os.environ["MINARI_DATASETS_PATH"] = str(path)
-    try:
-        yield
-    finally:
-        if old is None:
-            os.environ.pop("MINARI_DATASETS_PATH", None)
-        else:
-            os.environ["MINARI_DATASETS_PATH"] = old
-
-
-def _requirements(task: str) -> list[str]:
-    from importlib import metadata
-
-    family = task_spec(task).family
-    dists = ["geoaac-gym", "gymnasium", "mujoco"]
-    dists += {"metaworld": ["metaworld"], "robotics": ["gymnasium-robotics"]}.get(family, [])
-    out = []
-    for dist in dists:
-        with contextlib.suppress(metadata.PackageNotFoundError):
-            out.append(f"{dist}=={metadata.version(dist)}")
-    return out
-
-
-def _build_dataset(
-    out: Path,
-    task: str,
-    episodes: list[dict[str, Any]],
-    env: gym.Env,
-    task_cfg: dict[str, Any],
-) -> Path:
-    """(Re)write the Minari dataset of ``task`` from its kept ``episodes``."""
-    import minari
-    from minari.data_collector import EpisodeBuffer
-
-    buffers = []
-    for i, ep in enumerate(episodes):
-        executed = ep["executed_actions"]
-        # Minari's infos hold T+1 rows (row 0: the reset); no action precedes the reset.
-        executed = np.concatenate(
-            [np.full((1, *executed.shape[1:]), np.nan, executed.dtype), executed]
-        )
-        buffers.append(
-            EpisodeBuffer(
-                id=i,
-                seed=int(ep["seed"]),
-                observations=ep["observations"],
-                actions=ep["actions"],
-                rewards=ep["rewards"],
-                terminations=ep["terminations"],
-                truncations=ep["truncations"],
-                infos={"success": ep["step_success"], "executed_action": executed},
-            )
-        )
-    root = out / DATASETS
-    target = dataset_path(out, task)
-    if target.exists():
-        shutil.rmtree(target)
-    options = ", ".join(f"{k}={v}" for k, v in task_cfg.items() if k not in ("format", "task"))
-    with _minari_root(root), warnings.catch_warnings():
-        # Minari advises setting author_email, code_permalink and eval_env: none apply here.
-        warnings.filterwarnings("ignore", message=r"`\w+` is set to None")
-        dataset = minari.create_dataset_from_buffers(
-            dataset_id=dataset_id(task),
-            buffer=buffers,
-            env=env,
-            algorithm_name=task_cfg["expert"],
-            author="geoaac-gym collect",
-            description=(
-                f"Expert demonstrations of {task} collected by `geoaac-gym collect` ({options}). "
-                "actions are the expert's labels; infos['executed_action'][t+1] is the action "
-                "executed at step t (differs with DART noise); infos['success'] per step."
-            ),
-            requirements=_requirements(task),
-        )
-        dataset.storage.update_episode_metadata(
-            [_episode_metadata(ep) for ep in episodes], range(len(episodes))
-        )
-        dataset.storage.update_metadata({"geoaac_gym_collect": json.dumps(task_cfg)})
-    return target
-
-
-def _episode_metadata(ep: dict[str, Any]) -> dict[str, Any]:
-    """The Minari attributes of an episode (the strategy only for multimodal ones)."""
-    meta = {"index": int(ep["index"]), "success": bool(ep["success"]), "speed": ep["speed"]}
-    for key in ("strategy", "strategy_info"):
-        if key in ep:
-            meta[key] = str(ep[key])
-    return meta
 
 
 def _flattener(env: gym.Env) -> Callable[[Any], np.ndarray]:
@@ -617,22 +400,26 @@ def _check_staging(out: Path, task: str, task_cfg: dict[str, Any]) -> None:
         )
 
 
-def _collect_task(
-    out: Path, task: str, config: CollectConfig, progress: bool, overwrite: bool
-) -> dict[str, Any]:
-    spec = task_spec(task)
-    expert = expert_for_task(task, config.demo_style)
-    flat = config.flat_obs and spec.dict_obs
-    task_cfg = _task_config(task, config, _expert_name(expert), flat)
+def _prepare_staging(out: Path, task: str, task_cfg: dict[str, Any], overwrite: bool) -> Path:
+    """The staging directory of ``task``, checked against ``task_cfg`` (or emptied)."""
     staging = _staging_dir(out, task)
     if overwrite:
         shutil.rmtree(staging, ignore_errors=True)
     _check_staging(out, task, task_cfg)
     staging.mkdir(parents=True, exist_ok=True)
-    _clean_staging(staging)
+    remove_stale_temporaries(staging, "ep_*")  # left by a run that was killed mid-write
     if not (staging / "config.json").exists():
-        _write_json(staging / "config.json", task_cfg)
+        write_json(staging / "config.json", task_cfg)
+    return staging
 
+
+def _collect_task(
+    out: Path, task: str, config: CollectConfig, progress: bool, overwrite: bool
+) -> dict[str, Any]:
+    expert = expert_for_task(task, config.demo_style)
+    flat = config.flat_obs and task_spec(task).dict_obs
+    task_cfg = _task_config(task, config, _expert_name(expert), flat)
+    staging = _prepare_staging(out, task, task_cfg, overwrite)
     env = _make_env(task, config, flat=False)  # the expert sees the env's own observations
     flatten = None
     record_env = env
@@ -645,7 +432,7 @@ def _collect_task(
     reused = 0
     kept: list[dict[str, Any]] = []
     successes = attempts = steps = 0
-    bar = _Progress(task, config.episodes, 0, progress)
+    bar = Progress(config.episodes, task, enabled=progress)
     start = time.perf_counter()
     try:
         for index in range(config.attempts):
@@ -667,17 +454,18 @@ def _collect_task(
             if episode["success"] or config.include_failures:
                 kept.append(episode)
                 steps += len(episode["rewards"])
-            bar.episode(index, episode, len(kept), attempts, successes)
+            bar.update(len(kept) - bar.n)
+            bar.set_postfix(f"attempts={attempts}, success={successes / attempts:.0%}")
     finally:
         bar.close()
     elapsed = time.perf_counter() - start
     complete = len(kept) >= config.episodes
-    if not complete:
-        bar.message(
+    if not complete and progress:
+        bar.write(
             f"[{task}] only {len(kept)}/{config.episodes} successful episodes in "
             f"{attempts} attempts; raise --max-attempts or pass --include-failures"
         )
-    path = _build_dataset(out, task, kept, record_env, task_cfg)
+    path = build_dataset(out, task, kept, record_env, task_cfg)
     env.close()
     if record_env is not env:
         record_env.close()
@@ -756,8 +544,8 @@ def collect(
                 "speed_range": None if config.speed_range is None else list(config.speed_range),
             },
             "minari_datasets_path": DATASETS,
-            "versions": _versions(),
-            "git": _git_commit(),
+            "versions": versions(),
+            "git": git_commit(),
             "updated": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         }
     )
@@ -765,86 +553,7 @@ def collect(
     for task in tasks:
         # Marked as in progress until its dataset is (re)built: the loader skips it meanwhile.
         manifest["tasks"][task] = {"status": "collecting", "dataset_id": dataset_id(task)}
-        _write_json(manifest_path, manifest)
+        write_json(manifest_path, manifest)
         manifest["tasks"][task] = _collect_task(out, task, config, progress, overwrite)
-        _write_json(manifest_path, manifest)
+        write_json(manifest_path, manifest)
     return manifest
-
-
-# --- loading ---------------------------------------------------------------------------------
-
-
-def _episodes_of(path: Path, task: str) -> list[dict[str, Any]]:
-    from minari import MinariDataset
-
-    dataset = MinariDataset(path / "data")
-    metadata = list(dataset.storage.get_episode_metadata(dataset.episode_indices))
-    episodes = []
-    for ep, meta in zip(dataset.iterate_episodes(), metadata, strict=True):
-        infos = ep.infos or {}
-        executed = infos.get("executed_action")
-        episodes.append(
-            {
-                "task": task,
-                "observations": ep.observations,
-                "actions": ep.actions,
-                "rewards": ep.rewards,
-                "terminations": ep.terminations,
-                "truncations": ep.truncations,
-                "success": bool(meta["success"]),
-                "seed": int(meta["seed"]),
-                "index": int(meta["index"]),
-                "speed": float(meta["speed"]),
-                "strategy": None if "strategy" not in meta else str(meta["strategy"]),
-                "strategy_info": (
-                    None if "strategy_info" not in meta else json.loads(meta["strategy_info"])
-                ),
-                "step_success": np.asarray(infos.get("success"), dtype=bool),
-                "executed_actions": None if executed is None else np.asarray(executed)[1:],
-            }
-        )
-    return episodes
-
-
-def load_demonstrations(out: str | os.PathLike, task: str | None = None) -> list[dict[str, Any]]:
-    """The episodes collected into ``out`` (all tasks, or one), read from the Minari datasets.
-
-    Each episode is a dict: ``task``; ``observations`` (T+1, ...) — a dict of arrays for
-    dict-observation tasks; ``actions`` (T, A) — the expert's labels; ``executed_actions``
-    (T, A) — what was executed (differs from ``actions`` with DART noise); ``rewards``,
-    ``terminations``, ``truncations`` (T,); ``step_success`` (T+1,); ``success`` (bool);
-    ``seed`` (the reset seed), ``index`` (the attempt index: ``seed ==
-    episode_seed(run_seed, index)``), ``speed`` (1.0 unless ``--speed-range``),
-    ``strategy`` (the multimodal path strategy, ``None`` for expert-style demonstrations)
-    and ``strategy_info`` (that episode's plan as a dict: magnitudes, via-point, pauses;
-    ``None`` for expert style).
-    Tasks come in the manifest's order, episodes in collection order. A task whose run was
-    interrupted before its dataset was built (manifest status ``collecting``) is skipped
-    with a warning, or raises ``ValueError`` when asked for by name.
-    """
-    out = Path(out)
-    manifest_path = out / MANIFEST
-    if not manifest_path.exists():
-        raise FileNotFoundError(f"no {MANIFEST} in {out}: not a `geoaac-gym collect` output")
-    manifest = json.loads(manifest_path.read_text())
-    entries = manifest.get("tasks", {})
-    tasks = list(entries)
-    if task is not None:
-        if task not in tasks:
-            raise ValueError(
-                f"{out} has no demonstrations of {task!r}; it has {', '.join(tasks) or 'none'}"
-            )
-        tasks = [task]
-    episodes: list[dict[str, Any]] = []
-    for name in tasks:
-        if entries[name].get("status") != "done":
-            message = (
-                f"the collection of {name} in {out} was interrupted before its dataset was "
-                "built; rerun the collect command to finish it"
-            )
-            if task is not None:
-                raise ValueError(message)
-            warnings.warn(message + " (skipped)", stacklevel=2)
-            continue
-        episodes.extend(_episodes_of(out / entries[name]["dataset_path"], name))
-    return episodes

@@ -58,6 +58,7 @@ from typing import Any
 import numpy as np
 
 from geoaac_gym.envs.experts import MetaWorldExpert
+from geoaac_gym.utils.validation import check_int
 
 __all__ = [
     "APPROACHES",
@@ -87,9 +88,7 @@ _VIA_HIGH = np.array([0.45, 0.95, 0.48])
 
 def plan_rng(seed: int) -> np.random.Generator:
     """The plan generator of an episode reset with ``seed`` (a stream of its own)."""
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
-    return np.random.default_rng(np.random.SeedSequence([int(seed), PLAN_STREAM]))
+    return np.random.default_rng(np.random.SeedSequence([check_int(seed, "seed"), PLAN_STREAM]))
 
 
 # --- where each expert goes first -------------------------------------------------------------

@@ -1,9 +1,9 @@
 """Train a Stable-Baselines3 SAC expert for a Gymnasium MuJoCo task and export its actor.
 
-Run it as a module::
+This is the library side (export, verification, evaluation, saving); the command line that
+trains is ``geoaac-gym train-sac-expert`` (:mod:`geoaac_gym.cli.sac_expert`)::
 
-    python -m geoaac_gym.envs.train_sac_expert --env Reacher-v5 --steps 30000 --seed 0 \
-        --out envs/experts_data/
+    geoaac-gym train-sac-expert --env Reacher-v5 --steps 30000 --seed 0 --out envs/experts_data/
 
 What is saved (the only files meant for the repository):
 
@@ -32,13 +32,12 @@ Success criteria (measured on the final state of an episode, deterministic polic
   more than 0.17 from the goal, so 0.05 means it was really pushed there (the cylinder's
   radius is about 0.05).
 
-Progress is printed by a small callback (tqdm / rich, which SB3's ``progress_bar=True``
-needs, are not dependencies of this project).
+Progress is printed by a small callback, :class:`PrintProgress` (SB3's ``progress_bar=True``
+needs rich, which is not a dependency of this project).
 """
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 
@@ -46,6 +45,7 @@ import gymnasium as gym
 import numpy as np
 
 from geoaac_gym.envs.registry import SUCCESS_RADIUS, goal_distance
+from geoaac_gym.utils.io_utils import atomic_write, write_json
 
 SUCCESS_THRESHOLDS = SUCCESS_RADIUS  # the registry's criterion, so info["success"] agrees
 SUCCESS_CRITERIA = {
@@ -180,7 +180,7 @@ def save_expert(model, env_id: str, out: Path, meta: dict, eval_episodes: int) -
     ev = evaluate(env_id, lambda ob: numpy_actor(arrays, ob), eval_episodes)
     out.mkdir(parents=True, exist_ok=True)
     stem = f"sac_{env_id}"
-    np.savez(out / f"{stem}.npz", **arrays)
+    atomic_write(out / f"{stem}.npz", lambda f: np.savez(f, **arrays))
     ref_idx = [0, 10, 25, 50, 70]
     info = {
         "env_id": env_id,
@@ -204,7 +204,7 @@ def save_expert(model, env_id: str, out: Path, meta: dict, eval_episodes: int) -
             "sb3_action": np.asarray(sb3_actions)[ref_idx].astype(float).tolist(),
         },
     }
-    (out / f"{stem}.json").write_text(json.dumps(info, indent=2) + "\n")
+    write_json(out / f"{stem}.json", info)
     print(
         f"saved {out / stem}.npz/.json: return {ev['mean_return']:.2f} "
         f"success {ev['success_rate']:.2f} (numpy vs sb3 err {err:.1e})",

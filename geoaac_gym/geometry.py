@@ -300,7 +300,8 @@ def axis_angle_to_quaternion(rotvec: np.ndarray) -> np.ndarray:
 def quaternion_multiply(p: np.ndarray, q: np.ndarray) -> np.ndarray:
     """Hamilton product ``p ⊗ q`` (apply q, then p) of (..., 4) quaternions."""
     return (
-        quaternion_left_matrix(np.asarray(p, dtype=np.float64)) @ np.asarray(q, dtype=np.float64)[..., None]
+        quaternion_left_matrix(np.asarray(p, dtype=np.float64))
+        @ np.asarray(q, dtype=np.float64)[..., None]
     )[..., 0]
 
 

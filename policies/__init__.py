@@ -5,7 +5,8 @@
 * The reference policy: :class:`FlowMatchingPolicy` (a small DiT-style action transformer,
   rectified flow, T Euler steps), configured by :class:`FlowPolicyConfig`, trained by
   ``geoaac-gym train`` (:mod:`geoaac_gym.policies.train`), saved as safetensors + JSON
-  (:mod:`geoaac_gym.policies.checkpoint`).
+  (:mod:`geoaac_gym.policies.checkpoint`; the resumable training state:
+  :mod:`geoaac_gym.policies.training_state`).
 * Bundled checkpoints: :func:`load` (``load("metaworld-mt10")``), :func:`available`.
 * Adapters for third-party flow policies: :func:`trace_euler`, :class:`VelocityRecorder`,
   :func:`record_velocities`, :func:`reintegrate`, :func:`unnormalize`

@@ -38,13 +38,13 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import inspect
-import numbers
 from collections.abc import Callable, Iterator
 from typing import Any
 
 import numpy as np
 
 from geoaac_gym.types import ChunkBatch, ChunkPrediction
+from geoaac_gym.utils.validation import check_int
 
 __all__ = [
     "CONVENTIONS",
@@ -212,12 +212,6 @@ def _convention_start(convention: Any) -> float:
     return CONVENTIONS[key]
 
 
-def _check_steps(steps: Any) -> int:
-    if isinstance(steps, bool) or not isinstance(steps, numbers.Integral) or steps < 1:
-        raise ValueError(f"steps must be a positive int, got {steps!r}")
-    return int(steps)
-
-
 def _prediction(
     actions: Any, velocities: np.ndarray, times: np.ndarray, noise: np.ndarray
 ) -> ChunkPrediction | ChunkBatch:
@@ -265,7 +259,7 @@ def trace_euler(
     ([1.0, 0.5], [2.25, 2.25, 2.25])
     """
     start = _convention_start(convention)
-    steps = _check_steps(steps)
+    steps = check_int(steps, "steps", 1)
     if not callable(velocity_fn):
         raise ValueError(f"velocity_fn must be callable, got {type(velocity_fn).__name__}")
     torch_mode = _is_tensor(x0)
@@ -479,14 +473,10 @@ class VelocityRecorder:
             xs, vs = xs[:, 0], vs[:, 0]
         if action_dim is not None:
             full = xs.shape[-1]
-            if (
-                isinstance(action_dim, bool)
-                or not isinstance(action_dim, numbers.Integral)
-                or not (1 <= action_dim <= full)
-            ):
-                raise ValueError(
-                    f"action_dim must be an int in [1, {full}] (the recorded D), got {action_dim!r}"
-                )
+            try:
+                action_dim = check_int(action_dim, "action_dim", 1, full)
+            except ValueError as err:
+                raise ValueError(f"{err} (the recorded D is {full})") from None
             xs, vs = xs[..., :action_dim], vs[..., :action_dim]
         if actions is None:
             actions = xs[-1] + euler_steps(times)[-1] * vs[-1]

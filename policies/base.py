@@ -18,7 +18,15 @@ Conventions:
   ``predict(obs[b], rng=rngs[b])`` would give it.
 * ``reset(seed=None)``: start an episode (stateful policies clear their state); a seed
   reseeds the policy's own generator.
-* ``chunk_size`` (H) and ``action_dim`` (D); a multi-task policy also has ``tasks``.
+* ``chunk_size`` (H) and ``action_dim`` (D) of the chunks it predicts;
+* ``tasks``: the task names a multi-task policy knows (``predict(task=...)`` takes one of
+  them), ``()`` for a single-task policy;
+* ``denoising_steps``: T, the number of velocity evaluations in ``pred.velocities`` (what the
+  wrapper's ``denoising_steps`` must match), or ``None`` for a policy that records no
+  velocity trace (a scripted expert).
+
+These are everything the harness reads of a policy besides its predictions, so it never
+has to guess with ``getattr``.
 """
 
 from __future__ import annotations
@@ -42,6 +50,12 @@ class ChunkPolicy(Protocol):
 
     @property
     def action_dim(self) -> int: ...
+
+    @property
+    def tasks(self) -> tuple[str, ...]: ...
+
+    @property
+    def denoising_steps(self) -> int | None: ...
 
     def predict(
         self,

@@ -20,6 +20,8 @@ import dataclasses
 from collections.abc import Mapping
 from typing import Any
 
+from geoaac_gym.utils.validation import check_int
+
 __all__ = ["TIME_SAMPLING", "FlowPolicyConfig"]
 
 #: How training draws the flow time τ (GR00T convention: 0 = noise, 1 = data).
@@ -75,9 +77,7 @@ class FlowPolicyConfig:
             "ff_mult",
             "obs_hidden",
         ):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+            object.__setattr__(self, name, check_int(getattr(self, name), name, 1))
         if self.d_model % self.num_heads:
             raise ValueError(
                 f"d_model ({self.d_model}) must be divisible by num_heads ({self.num_heads})"

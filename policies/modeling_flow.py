@@ -31,6 +31,7 @@ from torch import nn
 from geoaac_gym.policies.configuration_flow import FlowPolicyConfig
 from geoaac_gym.policies.processing_flow import pad_observations
 from geoaac_gym.types import ChunkBatch, ChunkPrediction
+from geoaac_gym.utils.validation import check_int
 
 __all__ = ["DEFAULT_ATTENTION_STEP", "FlowActionHead", "FlowMatchingPolicy"]
 
@@ -255,6 +256,10 @@ class FlowMatchingPolicy:
         return self.config.tasks
 
     @property
+    def denoising_steps(self) -> int:
+        return self.config.denoising_steps
+
+    @property
     def task(self) -> str | None:
         return self._task
 
@@ -320,11 +325,11 @@ class FlowMatchingPolicy:
         """
         obs_array = self._obs(obs, batched=True)
         batch = obs_array.shape[0]
-        n = _positive_int(num_samples, "num_samples")
+        n = check_int(num_samples, "num_samples", 1)
         if not isinstance(record_attention, bool):
             raise ValueError(f"record_attention must be a bool, got {record_attention!r}")
         step_index = min(
-            _positive_int(attention_step, "attention_step"), self.config.denoising_steps
+            check_int(attention_step, "attention_step", 1), self.config.denoising_steps
         )
         task_ids = self._task_ids(tasks, batch)
         if rngs is None:
@@ -460,9 +465,3 @@ def _as_list(tasks: Any, batch: int) -> list[Any]:
     if tasks is None or isinstance(tasks, str):
         return [tasks] * batch
     return list(tasks)
-
-
-def _positive_int(value: Any, name: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
-    return int(value)

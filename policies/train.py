@@ -17,7 +17,9 @@ seeded and a pure function of the options:
   ``CKPT/train/loss.png`` plots it;
 * at the end the policy is evaluated on every task at one fixed horizon
   (``--eval-horizon``, ``--eval-episodes``, evaluation seed ``--eval-seed``, kept apart from
-  the demonstration seeds) and the results go into the checkpoint's metadata.
+  the demonstration seeds) and the results go into the checkpoint's metadata (the library
+  function :func:`train` takes the demonstrations and this evaluation as arguments,
+  ``evaluate_fn``: it depends on neither the envs nor the harness).
 
 The checkpoint (``CKPT/config.json`` + ``CKPT/model.safetensors``) loads with
 ``geoaac_gym.policies.load(CKPT)``.
@@ -32,13 +34,16 @@ import json
 import math
 import os
 import shutil
-import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from geoaac_gym.utils.io_utils import atomic_write_text, write_json
+from geoaac_gym.utils.progress import Progress
+from geoaac_gym.utils.validation import check_int
 
 __all__ = ["TrainConfig", "build_chunks", "train"]
 
@@ -77,13 +82,8 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         for name in ("steps", "batch_size", "warmup_steps", "save_every", "log_every"):
-            value = getattr(self, name)
-            if (
-                isinstance(value, bool)
-                or not isinstance(value, int)
-                or value < (0 if name == "warmup_steps" else 1)
-            ):
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+            low = 0 if name == "warmup_steps" else 1
+            object.__setattr__(self, name, check_int(getattr(self, name), name, low))
         if not (self.lr > 0 and math.isfinite(self.lr)):
             raise ValueError(f"lr must be a positive number, got {self.lr!r}")
         if not 0.0 <= self.ema_decay < 1.0:
@@ -188,9 +188,7 @@ def _read_losses(path: Path, upto: int) -> list[dict[str, Any]]:
 
 
 def _write_losses(path: Path, rows: list[dict[str, Any]]) -> None:
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text("".join(json.dumps(r) + "\n" for r in rows))
-    os.replace(tmp, path)
+    atomic_write_text(path, "".join(json.dumps(r) + "\n" for r in rows))
 
 
 def plot_losses(rows: list[dict[str, Any]], path: Path, title: str) -> None:
@@ -214,60 +212,214 @@ def plot_losses(rows: list[dict[str, Any]], path: Path, title: str) -> None:
 
 # --- training --------------------------------------------------------------------------------
 
+#: ``evaluate_fn(policy, tasks) -> dict``: the final evaluation of a trained policy, stored as
+#: the checkpoint's ``metadata["evaluation"]`` (``geoaac-gym train`` passes one built on
+#: :func:`geoaac_gym.harness.evaluation.evaluate`).
+EvaluateFn = Callable[[Any, Sequence[str]], Mapping[str, Any]]
+
+
+def select_demonstrations(
+    demonstrations: Sequence[Mapping[str, Any]], tasks: Sequence[str] = (), source: str = ""
+) -> tuple[list[str], list[Mapping[str, Any]]]:
+    """The task names (first-seen order) and episodes to train on: all, or those of ``tasks``."""
+    episodes = list(demonstrations)
+    names = list(dict.fromkeys(ep["task"] for ep in episodes))
+    if tasks:
+        missing = sorted(set(tasks) - set(names))
+        if missing:
+            raise ValueError(
+                f"{source or 'the data'} has no demonstrations of {missing}; it has {names}"
+            )
+        names = [t for t in names if t in set(tasks)]
+        episodes = [ep for ep in episodes if ep["task"] in set(tasks)]
+    if not episodes:
+        raise ValueError(f"{source or 'the data'} holds no finished demonstrations")
+    return names, episodes
+
+
+@dataclasses.dataclass
+class _Run:
+    """A training run in progress: what the steps update and every save writes."""
+
+    out: Path
+    config: TrainConfig
+    model: Any
+    ema: Any
+    optimizer: Any
+    losses: list[dict[str, Any]]
+    window: list[float]  # losses since the last log line (kept across a resume)
+    start_step: int = 0
+    elapsed: float = 0.0
+
+    @property
+    def train_dir(self) -> Path:
+        return self.out / TRAIN_DIR
+
+    def save(self, step: int) -> None:
+        from geoaac_gym.policies.pretrained import save_policy
+        from geoaac_gym.policies.training_state import save_training_state
+
+        training = {"step": step, "steps": self.config.steps, "seconds": round(self.elapsed, 1)}
+        save_policy(self.model, self.train_dir / RAW_DIR, {"training": training})
+        save_policy(self.ema, self.out, {"training": training})
+        save_training_state(
+            self.train_dir / STATE_FILE,
+            step=step,
+            optimizer_state=self.optimizer.state_dict(),
+            extra={"seconds": self.elapsed, "window": self.window},
+        )
+        _write_losses(self.train_dir / LOSSES, self.losses)
+
+
+def _start(
+    out: Path, config: TrainConfig, model_config: Any, samples: dict[str, np.ndarray],
+    run: dict[str, Any], overwrite: bool,
+) -> _Run:  # fmt: skip
+    """A fresh run, or the one saved in ``out`` (same options) resumed where it stopped."""
+    import torch
+
+    from geoaac_gym.policies.modeling_flow import FlowActionHead
+    from geoaac_gym.policies.processing_flow import fit_normalization
+
+    train_dir = out / TRAIN_DIR
+    if overwrite and train_dir.exists():
+        shutil.rmtree(train_dir)
+    torch.manual_seed(config.seed)
+    model = FlowActionHead(model_config)
+    model.set_normalization(
+        fit_normalization(samples["obs"], samples["actions"], samples["valid"] > 0)
+    )
+    optimizer = torch.optim.AdamW(
+        model.parameters(), lr=config.lr, weight_decay=config.weight_decay, betas=(0.9, 0.95)
+    )
+    state = _Run(out, config, model, copy.deepcopy(model), optimizer, [], [])
+    if (train_dir / RUN_CONFIG).exists() and _state_exists(train_dir / STATE_FILE):
+        _resume(state, run)
+    else:
+        train_dir.mkdir(parents=True, exist_ok=True)
+        write_json(train_dir / RUN_CONFIG, run)
+    state.losses = _read_losses(train_dir / LOSSES, state.start_step)
+    return state
+
+
+def _resume(state: _Run, run: dict[str, Any]) -> None:
+    """Load the saved weights, EMA weights, optimizer state and counters into ``state``."""
+    from geoaac_gym.policies.pretrained import load_policy
+    from geoaac_gym.policies.training_state import load_training_state
+
+    train_dir = state.train_dir
+    previous = json.loads((train_dir / RUN_CONFIG).read_text())
+    if previous != run:
+        changed = sorted(k for k in run if previous.get(k) != run[k])
+        raise ValueError(
+            f"{state.out} holds a training run with different options ({', '.join(changed)} "
+            "differ); rerun with the same options to resume it, or pass --overwrite to start over"
+        )
+    saved = load_training_state(train_dir / STATE_FILE)
+    raw, ema = load_policy(train_dir / RAW_DIR), load_policy(state.out)
+    steps = {raw.metadata["training"]["step"], ema.metadata["training"]["step"], saved["step"]}
+    if len(steps) > 1:  # a save was interrupted between its files
+        raise ValueError(
+            f"{state.out}: the weights, averaged weights and training state are of different "
+            f"steps {sorted(steps)} (a save was interrupted); pass --overwrite to start over"
+        )
+    state.model.load_state_dict(raw.model.state_dict())
+    state.ema.load_state_dict(ema.model.state_dict())
+    state.optimizer.load_state_dict(saved["optimizer_state"])
+    state.start_step = int(saved["step"])
+    state.elapsed = float(saved["extra"].get("seconds", 0.0))
+    state.window = [float(x) for x in saved["extra"].get("window", [])]
+
+
+def _fit(state: _Run, samples: dict[str, np.ndarray], end: int, progress: bool) -> None:
+    """Steps ``state.start_step .. end - 1``, saving every ``save_every`` steps and at ``end``."""
+    import torch
+
+    config, model, optimizer = state.config, state.model, state.optimizer
+    tensors = {k: torch.as_tensor(v) for k, v in samples.items()}
+    count = len(samples["obs"])
+    ema_params, params = list(state.ema.parameters()), list(model.parameters())
+    model.train()
+    last_save = state.start_step
+    clock = time.perf_counter()
+    with Progress(
+        config.steps, "train", done=state.start_step, unit="step", enabled=progress
+    ) as bar:
+        for step in range(state.start_step, end):
+            rng = np.random.default_rng(_step_seed(config.seed, step, 0))
+            index = torch.as_tensor(rng.integers(count, size=config.batch_size))
+            generator = torch.Generator().manual_seed(_step_seed(config.seed, step, 1))
+            for group in optimizer.param_groups:
+                group["lr"] = config.learning_rate(step)
+            loss = model.loss(
+                tensors["obs"][index], tensors["task"][index], tensors["actions"][index],
+                tensors["valid"][index], generator,
+            )  # fmt: skip
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
+            optimizer.step()
+            with torch.no_grad():
+                decay = min(config.ema_decay, (1 + step) / (10 + step))
+                for p_ema, p in zip(ema_params, params, strict=True):
+                    p_ema.lerp_(p, 1 - decay)
+            state.window.append(loss.item())
+            done = step + 1
+            if done % config.log_every == 0 or done == config.steps:
+                mean = float(np.mean(state.window))
+                state.losses.append({"step": done, "loss": mean, "lr": config.learning_rate(step)})
+                state.window = []
+                bar.set_postfix(f"loss={mean:.4f}")
+            bar.update(1)
+            if done % config.save_every == 0 or done == config.steps:
+                now = time.perf_counter()
+                state.elapsed += now - clock
+                clock = now
+                state.save(done)
+                last_save = done
+    if last_save < end:  # stopped early (stop_after): keep what was done
+        state.elapsed += time.perf_counter() - clock
+        state.save(end)
+
 
 def train(
-    data: str | os.PathLike,
+    demonstrations: Sequence[Mapping[str, Any]],
     out: str | os.PathLike,
     config: TrainConfig = TrainConfig(),
     *,
+    source: str | os.PathLike | None = None,
     tasks: Sequence[str] = (),
     overwrite: bool = False,
     progress: bool = True,
-    eval_episodes: int = 10,
-    eval_horizon: int = 8,
-    eval_seed: int = 1000,
+    evaluate_fn: EvaluateFn | None = None,
     command: Sequence[str] | None = None,
     stop_after: int | None = None,
 ) -> dict[str, Any]:
-    """Train (or resume training) a flow policy on the demonstrations in ``data``.
+    """Train (or resume training) a flow policy on ``demonstrations``.
 
     Args:
-        data: a ``geoaac-gym collect`` output directory.
+        demonstrations: episodes as :func:`geoaac_gym.envs.collect.load_demonstrations`
+            returns them (``task``, ``observations``, ``actions``).
         out: the checkpoint directory (``out/train/`` holds the resumable state).
         config: the training options.
-        tasks: train on these tasks of ``data`` only (default all).
+        source: where the demonstrations came from (a ``geoaac-gym collect`` directory):
+            recorded in the metadata, and a resumed run must name the same one.
+        tasks: train on these tasks of the demonstrations only (default all).
         overwrite: discard a previous run in ``out`` instead of resuming it.
-        progress: a tqdm bar with the loss.
-        eval_episodes: episodes per task of the final evaluation (0: none).
-        eval_horizon: the fixed horizon of the final evaluation.
-        eval_seed: the run seed of the final evaluation.
+        progress: a progress bar with the loss.
+        evaluate_fn: ``evaluate_fn(policy, task_names) -> dict``, run once training is done;
+            its result is stored as the metadata's ``evaluation`` (``None``: no evaluation).
         command: the command line, recorded in the metadata.
         stop_after: stop (as if interrupted) after this many steps of this call; for tests.
 
     Returns the checkpoint's metadata.
     """
-    import torch
-
-    from geoaac_gym.envs.collect import load_demonstrations
-    from geoaac_gym.policies.checkpoint import load_training_state, save_training_state
     from geoaac_gym.policies.configuration_flow import FlowPolicyConfig
-    from geoaac_gym.policies.modeling_flow import FlowActionHead, FlowMatchingPolicy
-    from geoaac_gym.policies.pretrained import load_policy, save_policy
-    from geoaac_gym.policies.processing_flow import fit_normalization
 
-    out = Path(out)
-    train_dir = out / TRAIN_DIR
     started = time.perf_counter()
-    episodes = load_demonstrations(data)
-    names = list(dict.fromkeys(ep["task"] for ep in episodes))
-    if tasks:
-        missing = sorted(set(tasks) - set(names))
-        if missing:
-            raise ValueError(f"{data} has no demonstrations of {missing}; it has {names}")
-        names = [t for t in names if t in set(tasks)]
-        episodes = [ep for ep in episodes if ep["task"] in set(tasks)]
-    if not episodes:
-        raise ValueError(f"{data} holds no finished demonstrations")
+    out = Path(out)
+    source = None if source is None else str(Path(source).resolve())
+    names, episodes = select_demonstrations(demonstrations, tasks, source or "")
     # Tasks of different observation sizes (FetchReach 13, FetchPush 28): zero-pad to the
     # largest, here and (pad_obs in the config) at inference.
     obs_dims = {
@@ -289,131 +441,38 @@ def train(
     run = {
         "train": dataclasses.asdict(config),
         "model": model_config.to_dict(),
-        "data": str(Path(data).resolve()),
+        "data": source,
         "samples": int(len(samples["obs"])),
         "episodes": len(episodes),
     }
-
-    if overwrite and train_dir.exists():
-        shutil.rmtree(train_dir)
-    state_path = train_dir / STATE_FILE
-    torch.manual_seed(config.seed)
-    model = FlowActionHead(model_config)
-    model.set_normalization(
-        fit_normalization(samples["obs"], samples["actions"], samples["valid"] > 0)
-    )
-    ema = copy.deepcopy(model)
-    optimizer = torch.optim.AdamW(
-        model.parameters(), lr=config.lr, weight_decay=config.weight_decay, betas=(0.9, 0.95)
-    )
-    start_step, elapsed = 0, 0.0
-    window: list[float] = []  # losses since the last log line (kept across a resume)
-    if (train_dir / RUN_CONFIG).exists() and _state_exists(state_path):
-        previous = json.loads((train_dir / RUN_CONFIG).read_text())
-        if previous != run:
-            changed = sorted(k for k in run if previous.get(k) != run[k])
-            raise ValueError(
-                f"{out} holds a training run with different options ({', '.join(changed)} differ); "
-                "rerun with the same options to resume it, or pass --overwrite to start over"
-            )
-        state = load_training_state(state_path)
-        raw = load_policy(train_dir / RAW_DIR)
-        model.load_state_dict(raw.model.state_dict())
-        ema.load_state_dict(load_policy(out).model.state_dict())
-        optimizer.load_state_dict(state["optimizer_state"])
-        start_step = int(state["step"])
-        elapsed = float(state["extra"].get("seconds", 0.0))
-        window = [float(x) for x in state["extra"].get("window", [])]
-    else:
-        train_dir.mkdir(parents=True, exist_ok=True)
-        (train_dir / RUN_CONFIG).write_text(json.dumps(run, indent=2))
-    losses = _read_losses(train_dir / LOSSES, start_step)
-
-    tensors = {k: torch.as_tensor(v) for k, v in samples.items()}
-    count = len(samples["obs"])
-    ema_params = list(ema.parameters())
-    params = list(model.parameters())
-
-    def save(step: int) -> None:
-        metadata = {"training": {"step": step, "steps": config.steps, "seconds": round(elapsed, 1)}}
-        save_policy(model, train_dir / RAW_DIR, metadata)
-        save_policy(ema, out, metadata)
-        save_training_state(
-            state_path,
-            step=step,
-            optimizer_state=optimizer.state_dict(),
-            rng_state={},
-            extra={"seconds": elapsed, "window": window},
-        )
-        _write_losses(train_dir / LOSSES, losses)
-
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(
-            total=config.steps,
-            initial=start_step,
-            desc="train",
-            dynamic_ncols=True,
-            file=sys.stderr,
-        )
-    model.train()
-    last_save = start_step
-    clock = time.perf_counter()
-    end = config.steps if stop_after is None else min(config.steps, start_step + stop_after)
-    for step in range(start_step, end):
-        rng = np.random.default_rng(_step_seed(config.seed, step, 0))
-        index = torch.as_tensor(rng.integers(count, size=config.batch_size))
-        generator = torch.Generator().manual_seed(_step_seed(config.seed, step, 1))
-        for group in optimizer.param_groups:
-            group["lr"] = config.learning_rate(step)
-        loss = model.loss(
-            tensors["obs"][index],
-            tensors["task"][index],
-            tensors["actions"][index],
-            tensors["valid"][index],
-            generator,
-        )
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
-        optimizer.step()
-        with torch.no_grad():
-            decay = min(config.ema_decay, (1 + step) / (10 + step))
-            for p_ema, p in zip(ema_params, params, strict=True):
-                p_ema.lerp_(p, 1 - decay)
-        window.append(loss.item())
-        done = step + 1
-        if done % config.log_every == 0 or done == config.steps:
-            losses.append(
-                {"step": done, "loss": float(np.mean(window)), "lr": config.learning_rate(step)}
-            )
-            window = []
-            if bar is not None:
-                bar.set_postfix(loss=f"{losses[-1]['loss']:.4f}")
-        if bar is not None:
-            bar.update(1)
-        if done % config.save_every == 0 or done == config.steps:
-            now = time.perf_counter()
-            elapsed += now - clock
-            clock = now
-            save(done)
-            last_save = done
-    if bar is not None:
-        bar.close()
-    if last_save < end:  # stopped early (stop_after): keep what was done
-        elapsed += time.perf_counter() - clock
-        save(end)
+    state = _start(out, config, model_config, samples, run, overwrite)
+    end = config.steps if stop_after is None else min(config.steps, state.start_step + stop_after)
+    _fit(state, samples, end, progress)
     if end < config.steps:
         return {"training": {"step": end, "steps": config.steps}}
+    metadata = _finish(state, run, names, obs_dims, evaluate_fn, command)
+    metadata["wall_seconds"] = round(time.perf_counter() - started, 1)
+    return metadata
 
-    plot_losses(losses, train_dir / LOSS_PLOT, f"{out.name}: {len(names)} task(s), {count} samples")
+
+def _finish(
+    state: _Run, run: dict[str, Any], names: list[str], obs_dims: dict[str, int],
+    evaluate_fn: EvaluateFn | None, command: Sequence[str] | None,
+) -> dict[str, Any]:  # fmt: skip
+    """Plot the losses, evaluate, and save the final checkpoint with its metadata."""
+    import torch
+
+    from geoaac_gym.policies.modeling_flow import FlowMatchingPolicy
+    from geoaac_gym.policies.pretrained import save_policy
+
+    config, losses = state.config, state.losses
+    title = f"{state.out.name}: {len(names)} task(s), {run['samples']} samples"
+    plot_losses(losses, state.train_dir / LOSS_PLOT, title)
     metadata: dict[str, Any] = {
         "training": {
             "command": list(command) if command is not None else None,
             "step": config.steps,
-            "seconds": round(elapsed, 1),
+            "seconds": round(state.elapsed, 1),
             "final_loss": losses[-1]["loss"] if losses else None,
             "options": dataclasses.asdict(config),
             "torch_threads": torch.get_num_threads(),
@@ -421,42 +480,20 @@ def train(
         "data": {
             "path": run["data"],
             "tasks": names,
-            "episodes": len(episodes),
-            "samples": count,
+            "episodes": run["episodes"],
+            "samples": run["samples"],
             "obs_dims": obs_dims,
         },
-        "parameters": int(sum(p.numel() for p in model.parameters())),
+        "parameters": int(sum(p.numel() for p in state.model.parameters())),
     }
-    policy = FlowMatchingPolicy(ema)
-    if eval_episodes > 0:
-        from geoaac_gym.harness.evaluation import evaluate
-
-        results = {}
-        for name in names:
-            result = evaluate(
-                policy,
-                name,
-                f"fixed-{eval_horizon}",
-                episodes=eval_episodes,
-                seed=eval_seed,
-                num_envs=min(eval_episodes, 10),
-            )
-            results[name] = result.success_rate
-            if progress:
-                print(
-                    f"eval {name} fixed-{eval_horizon}: {result.success_rate:.2f}", file=sys.stderr
-                )
-        metadata["evaluation"] = {
-            "selector": f"fixed-{eval_horizon}",
-            "episodes": eval_episodes,
-            "seed": eval_seed,
-            "success": results,
-            "mean_success": float(np.mean(list(results.values()))),
-        }
-    save_policy(policy, out, metadata)
-    metadata["wall_seconds"] = round(time.perf_counter() - started, 1)
+    policy = FlowMatchingPolicy(state.ema)
+    if evaluate_fn is not None:
+        metadata["evaluation"] = dict(evaluate_fn(policy, list(names)))
+    save_policy(policy, state.out, metadata)
     return metadata
 
 
 def _state_exists(path: Path) -> bool:
-    return any(path.parent.glob(path.name + "*")) if path.parent.exists() else False
+    from geoaac_gym.policies.training_state import TRAINING_STATE_FILE
+
+    return (path / TRAINING_STATE_FILE).is_file()

@@ -473,7 +473,7 @@ def test_unnormalize_keeps_the_trace_faithful_and_the_geometry_only_under_a_glob
 
 @pytest.mark.parametrize("steps", [0, -3, 2.5, True, "4", None])
 def test_trace_euler_rejects_bad_steps(steps):
-    with raises(f"steps must be a positive int, got {steps!r}"):
+    with raises(f"steps must be an integer >= 1, got {steps!r}"):
         trace_euler(constant, noise(), steps)
 
 
@@ -557,7 +557,7 @@ def test_recorder_errors():
         rec(x_t=np.zeros((2, H, D)), timestep=0.1)
     with raises("squeeze_batch=True needs a recorded x of shape (1, H, D), got (6, 3)"):
         rec.prediction(squeeze_batch=True)
-    with raises("action_dim must be an int in [1, 3] (the recorded D), got 4"):
+    with raises("action_dim must be an integer in [1, 3], got 4 (the recorded D is 3)"):
         rec.prediction(action_dim=4)
     with raises("actions must have the shape of the recorded x, (6, 3), got (5, 3)"):
         rec.prediction(actions=np.zeros((5, D)))

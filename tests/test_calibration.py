@@ -13,7 +13,7 @@ from scipy import stats as scipy_stats
 
 from geoaac_gym import cli
 from geoaac_gym.geometry import prefix_geometry, temporal_weights
-from geoaac_gym.harness import calibration
+from geoaac_gym.harness import calibration, stats
 from geoaac_gym.harness.calibration import (
     CalibrationConfig,
     average_ranks,
@@ -140,9 +140,9 @@ def test_average_ranks_and_spearman_match_scipy_with_ties():
 def test_numpy_fallback_ranks(monkeypatch):
     rng = np.random.default_rng(2)
     x = rng.integers(0, 4, size=(12, 5)).astype(float)
-    with_scipy = calibration.rank_columns(x)
-    monkeypatch.setattr(calibration, "_scipy_rankdata", lambda: None)
-    np.testing.assert_array_equal(calibration.rank_columns(x), with_scipy)
+    with_scipy = stats.rank_columns(x)
+    monkeypatch.setattr(stats, "scipy_rankdata", lambda: None)
+    np.testing.assert_array_equal(stats.rank_columns(x), with_scipy)
 
 
 def test_bootstrap_spearman_equals_spearman_of_the_resamples():
@@ -222,7 +222,7 @@ def test_fidelity_gate_refuses_a_corrupted_trace():
     assert errors[1] == pytest.approx(1e-6, rel=1e-3) and errors[[0, 2]].max() <= 1e-12
     # The per-observation gate of run_calibration: (O, N) arrays, an observation is refused
     # when any of its chunks fails.
-    obs_errors = calibration._trace_errors(
+    obs_errors = calibration.trace_errors(
         bad.actions.reshape(1, 3, 16, 4),
         bad.velocities.reshape(1, 3, 8, 16, 4),
         np.arange(8) / 8,

@@ -11,6 +11,7 @@ import hashlib
 import json
 import math
 import pickle
+import random
 import re
 from pathlib import Path
 from typing import Any
@@ -20,10 +21,9 @@ import pytest
 import torch
 from torch import nn
 
-from geoaac_gym.policies import checkpoint as ckpt
+from geoaac_gym.policies import serialization
 from geoaac_gym.policies.checkpoint import (
     CheckpointError,
-    atomic_write_bytes,
     check_state_dict,
     load_checkpoint,
     load_training_state,
@@ -186,9 +186,9 @@ def test_overwrite_existing_checkpoint(tmp_path: Path) -> None:
 def test_failed_save_leaves_old_checkpoint_intact(tmp_path: Path) -> None:
     _save_small(tmp_path)
     before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
-    with pytest.raises(CheckpointError):
+    with pytest.raises(CheckpointError, match="'a' is a str, not a torch.Tensor"):
         save_checkpoint(tmp_path, {"a": "not a tensor"}, policy_type="flow", config={})  # type: ignore[dict-item]
-    with pytest.raises(CheckpointError):
+    with pytest.raises(CheckpointError, match=r"config\['x'\] is a numpy.float32, which is not"):
         save_checkpoint(tmp_path, {}, policy_type="flow", config={"x": np.float32(1)})
     assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before
 
@@ -197,14 +197,6 @@ def test_save_creates_nested_directory(tmp_path: Path) -> None:
     target = tmp_path / "runs" / "a" / "ckpt"
     assert save_checkpoint(target, {}, policy_type="flow", config={}) == target
     load_checkpoint(target)
-
-
-def test_atomic_write_bytes(tmp_path: Path) -> None:
-    target = tmp_path / "f.bin"
-    target.write_bytes(b"old")
-    assert atomic_write_bytes(target, b"new") == target
-    assert target.read_bytes() == b"new"
-    assert [p.name for p in tmp_path.iterdir()] == ["f.bin"]
 
 
 def test_interrupted_save_is_reported_incomplete(
@@ -220,8 +212,8 @@ def test_interrupted_save_is_reported_incomplete(
             raise KeyboardInterrupt
         return real(path, data)
 
-    real = ckpt.atomic_write_bytes
-    monkeypatch.setattr(ckpt, "atomic_write_bytes", crash_on_config)
+    real = serialization.atomic_write_bytes
+    monkeypatch.setattr(serialization, "atomic_write_bytes", crash_on_config)
     with pytest.raises(KeyboardInterrupt):
         save_checkpoint(tmp_path, {"new": torch.zeros(2)}, policy_type="flow", config={})
     assert calls == ["model.safetensors", "config.json"]  # weights first, config last
@@ -450,10 +442,18 @@ def test_pickle_disguised_as_weights_is_not_executed(tmp_path: Path, writer: str
 
 def test_pickle_disguised_as_training_state_is_not_executed(tmp_path: Path) -> None:
     marker = tmp_path / "pwned"
-    path = tmp_path / "train.safetensors"
-    torch.save({"step": _Exploit(marker)}, path)
+    state = save_training_state(tmp_path / "s", step=0, optimizer_state={})
+    tensors = state / "training_state.safetensors"
+    torch.save({"step": _Exploit(marker)}, tensors)
+    doc = json.loads((state / "training_state.json").read_text())
+    doc["tensors"]["sha256"] = hashlib.sha256(tensors.read_bytes()).hexdigest()
+    (state / "training_state.json").write_text(json.dumps(doc))
     with pytest.raises(CheckpointError, match="not a valid safetensors file"):
-        load_training_state(path)
+        load_training_state(state)
+    assert not marker.exists()
+    torch.save({"step": _Exploit(marker)}, tmp_path / "file")  # a file: never opened as one
+    with pytest.raises(CheckpointError, match="is a file, not a training-state directory"):
+        load_training_state(tmp_path / "file")
     assert not marker.exists()
 
 
@@ -529,7 +529,13 @@ def test_bad_state_dict_values(tmp_path: Path) -> None:
 
 def test_check_state_dict_accepts_matching() -> None:
     net = _Net()
-    check_state_dict(net.state_dict(), _Net().state_dict(), source="ckpt")
+    assert check_state_dict(net.state_dict(), _Net().state_dict(), source="ckpt") is None
+    # dtypes are not compared (load_state_dict casts); one changed shape is refused
+    cast = {k: v.double() if v.is_floating_point() else v for k, v in net.state_dict().items()}
+    assert check_state_dict(net.state_dict(), cast, source="ckpt") is None
+    cast["scale"] = torch.zeros(3)
+    with pytest.raises(CheckpointError, match=re.escape("scale: expected (2,) vs found (3,)")):
+        check_state_dict(net.state_dict(), cast, source="ckpt")
 
 
 def test_check_state_dict_reports_everything() -> None:
@@ -562,38 +568,27 @@ def test_check_state_dict_bounds_long_lists() -> None:
 # Training state
 
 
-def test_training_state_round_trip_of_awkward_values(tmp_path: Path) -> None:
+def test_training_state_round_trip_of_rng_states_and_extras(tmp_path: Path) -> None:
     np_rng = np.random.default_rng(123)
     np_rng.random(3)
     mt = np.random.Generator(np.random.MT19937(5))
-    shared = torch.arange(4.0)
+    py = random.Random(7)
     rng_state = {
-        "torch": torch.get_rng_state(),
+        "torch": torch.get_rng_state(),  # a uint8 tensor: stored as one
         "numpy": np_rng.bit_generator.state,  # 128-bit ints
-        "mt19937": mt.bit_generator.state,  # a uint32 array
-        "python": (3, tuple(range(5)), None),
+        "mt19937": mt.bit_generator.state,  # a uint32 array: stored as a list
+        "python": py.getstate(),  # nested tuples: stored as lists
+        "legacy": np.random.RandomState(3).get_state(legacy=False),
     }
     extra = {
         "best": float("inf"),
-        "worst": float("-inf"),
         "nan": float("nan"),
+        "window": [0.5, 0.25],
         "np_scalar": np.float32(1.5),
-        "np_int": np.int64(-7),
-        "np_array": np.arange(6, dtype=np.float16).reshape(2, 3),
-        "empty_array": np.zeros((0, 2)),
-        1: "int key",
-        (1, "a"): "tuple key",
-        None: [],
-        "nested": {
-            "t": shared,
-            "t_again": shared,
-            "view": shared[1:3],
-            "bf16": torch.ones(2, dtype=torch.bfloat16),
-        },
-        "looks_like_a_tag": {"tensor": "0", "tuple": [1]},
         "big": -(2**130),
+        "nested": {"a": [1, None, True, "x"]},
     }
-    path = tmp_path / "state.safetensors"
+    path = tmp_path / "state"
     assert (
         save_training_state(path, step=42, optimizer_state={}, rng_state=rng_state, extra=extra)
         == path
@@ -601,24 +596,41 @@ def test_training_state_round_trip_of_awkward_values(tmp_path: Path) -> None:
     loaded = load_training_state(path)
     assert list(loaded) == ["step", "optimizer_state", "rng_state", "extra"]
     assert loaded["step"] == 42 and loaded["optimizer_state"] == {}
-    _assert_same(rng_state, loaded["rng_state"], "rng_state")
-    _assert_same(extra, loaded["extra"], "extra")
+    assert sorted(p.name for p in path.iterdir()) == [
+        "training_state.json", "training_state.safetensors"
+    ]  # fmt: skip
+    got = loaded["rng_state"]
+    assert set(got) == set(rng_state)
+    _assert_same(rng_state["torch"], got["torch"], "torch")
+    assert got["numpy"] == rng_state["numpy"]
+    assert math.isinf(loaded["extra"]["best"]) and math.isnan(loaded["extra"]["nan"])
+    assert loaded["extra"]["np_scalar"] == 1.5 and type(loaded["extra"]["np_scalar"]) is float
+    assert {k: loaded["extra"][k] for k in ("window", "big", "nested")} == {
+        k: extra[k] for k in ("window", "big", "nested")
+    }
     # The states really restore the generators.
     restored = np.random.default_rng()
-    restored.bit_generator.state = loaded["rng_state"]["numpy"]
+    restored.bit_generator.state = got["numpy"]
     assert restored.random() == np_rng.random()
     mt_restored = np.random.Generator(np.random.MT19937())
-    mt_restored.bit_generator.state = loaded["rng_state"]["mt19937"]
+    mt_restored.bit_generator.state = got["mt19937"]
     assert mt_restored.integers(0, 2**62) == mt.integers(0, 2**62)
-    torch.set_rng_state(loaded["rng_state"]["torch"])
+    py_restored = random.Random()
+    version, internal, gauss = got["python"]
+    py_restored.setstate((version, tuple(internal), gauss))
+    assert py_restored.random() == py.random()
+    legacy = np.random.RandomState()
+    legacy.set_state(got["legacy"])
+    assert legacy.random() == np.random.RandomState(3).random()
+    torch.set_rng_state(got["torch"])
     a = torch.rand(3)
     torch.set_rng_state(rng_state["torch"])
     assert torch.equal(a, torch.rand(3))
 
 
 def test_training_state_extra_defaults_to_empty(tmp_path: Path) -> None:
-    path = tmp_path / "s.safetensors"
-    save_training_state(path, step=0, optimizer_state={}, rng_state={})
+    path = tmp_path / "s"
+    save_training_state(path, step=0, optimizer_state={})
     assert load_training_state(path) == {
         "step": 0,
         "optimizer_state": {},
@@ -636,97 +648,159 @@ def test_adamw_state_dict_round_trips_exactly(tmp_path: Path) -> None:
         opt.step()
     state = opt.state_dict()
     assert isinstance(state["state"][0]["step"], torch.Tensor)
-    path = tmp_path / "opt.safetensors"
+    path = tmp_path / "opt"
     save_training_state(path, step=3, optimizer_state=state, rng_state={})
     loaded = load_training_state(path)["optimizer_state"]
     _assert_same(state, loaded, "optimizer_state")
     assert isinstance(loaded["param_groups"][0]["betas"], tuple)
     assert list(loaded["state"]) == [0, 1]  # int keys, as load_state_dict needs
+    # LeRobot's layout: the tensors flat in one safetensors file, the rest in the JSON.
+    from safetensors.torch import load_file
+
+    names = sorted(load_file(path / "training_state.safetensors"))
+    assert names == [
+        f"optimizer.state.{i}.{k}" for i in (0, 1) for k in ("exp_avg", "exp_avg_sq", "step")
+    ]
+    doc = json.loads((path / "training_state.json").read_text())
+    assert doc["format_version"] == 2 and doc["optimizer"]["param_groups"][0]["betas"] == [
+        0.8,
+        0.99,
+    ]
+    fresh = torch.optim.AdamW(model.parameters(), lr=1e-2, betas=(0.8, 0.99), weight_decay=0.1)
+    fresh.load_state_dict(loaded)
+    _assert_same(state, fresh.state_dict(), "loaded into an optimizer")
 
 
 def test_float_step_round_trips(tmp_path: Path) -> None:
     """Older torch (and some optimizers) keep ``step`` as a float: it must stay one."""
     state = {
-        "state": {0: {"step": 5.0, "buf": torch.ones(2)}},
-        "param_groups": [{"lr": 0.1, "params": [0]}],
+        "state": {0: {"step": 5.0, "buf": torch.ones(2), "n": 3}},
+        "param_groups": [{"lr": 0.1, "params": [0], "nesterov": False, "betas": (0.9, 0.9)}],
     }
-    path = tmp_path / "opt.safetensors"
+    path = tmp_path / "opt"
     save_training_state(path, step=5, optimizer_state=state, rng_state={})
     _assert_same(state, load_training_state(path)["optimizer_state"])
 
 
 def test_training_state_errors(tmp_path: Path) -> None:
-    path = tmp_path / "s.safetensors"
+    path = tmp_path / "s"
     with pytest.raises(CheckpointError, match="training state file .* does not exist"):
         load_training_state(path)
     with pytest.raises(
-        CheckpointError, match=re.escape("extra['f'] has type function, which cannot be stored")
+        CheckpointError, match=re.escape("extra['f'] has type function, which is not JSON")
     ):
-        save_training_state(path, step=0, optimizer_state={}, rng_state={}, extra={"f": lambda: 0})
-    with pytest.raises(CheckpointError, match="step must be an int"):
-        save_training_state(path, step=1.0, optimizer_state={}, rng_state={})  # type: ignore[arg-type]
-    assert not path.exists()
-    # A model checkpoint's weights are safetensors but not a training state.
+        save_training_state(path, step=0, optimizer_state={}, extra={"f": lambda: 0})
+    with pytest.raises(CheckpointError, match=re.escape("extra has the key 1 of type int")):
+        save_training_state(path, step=0, optimizer_state={}, extra={1: 0})
+    with pytest.raises(CheckpointError, match="step must be an integer >= 0, got 1.0"):
+        save_training_state(path, step=1.0, optimizer_state={})  # type: ignore[arg-type]
+    with pytest.raises(CheckpointError, match="optimizer_state must be an optimizer.state_dict"):
+        save_training_state(path, step=0, optimizer_state={"oops": 1})
+    with pytest.raises(CheckpointError, match=r"rng_state\['g'\]\[0\] is a torch.Tensor"):
+        save_training_state(path, step=0, optimizer_state={}, rng_state={"g": [torch.ones(1)]})
+    assert not path.exists()  # nothing written by a refused save
+    # A model checkpoint is not a training state.
     save_checkpoint(tmp_path / "c", {"a": torch.ones(1)}, policy_type="flow", config={})
-    with pytest.raises(CheckpointError, match="is not a geoaac-gym training state: format is None"):
-        load_training_state(tmp_path / "c" / "model.safetensors")
+    (tmp_path / "c" / "training_state.json").write_text(
+        (tmp_path / "c" / "config.json").read_text()
+    )
+    with pytest.raises(
+        CheckpointError, match="is not a geoaac-gym training state: format is 'geoaac-gym-policy'"
+    ):
+        load_training_state(tmp_path / "c")
 
 
 def test_training_state_corruption_detected(tmp_path: Path) -> None:
-    path = tmp_path / "s.safetensors"
+    path = tmp_path / "s"
     save_training_state(path, step=1, optimizer_state={}, rng_state={"t": torch.zeros(8)})
-    data = bytearray(path.read_bytes())
+    tensors = path / "training_state.safetensors"
+    data = bytearray(tensors.read_bytes())
     data[-3] ^= 0x10
-    path.write_bytes(bytes(data))
+    tensors.write_bytes(bytes(data))
     with pytest.raises(CheckpointError, match="the file was modified or is corrupted"):
         load_training_state(path)
-    path.write_bytes(bytes(data[:-1]))
+    tensors.write_bytes(bytes(data[:-1]))
+    _rewrite_training_state(path)
     with pytest.raises(CheckpointError, match="not a valid safetensors file"):
+        load_training_state(path)
+    tensors.unlink()
+    with pytest.raises(CheckpointError, match="is incomplete: missing training_state.safetensors"):
         load_training_state(path)
 
 
-def _rewrite_training_header(path: Path, **meta: str) -> None:
-    """Re-serialise a training-state file with changed header metadata (same tensors)."""
-    from safetensors.torch import load, save
+def test_an_interrupted_training_state_save_is_reported(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    path = save_training_state(tmp_path / "s", step=1, optimizer_state={})
+    real = serialization.atomic_write_bytes
 
-    blob = path.read_bytes()
-    header = json.loads(blob[8 : 8 + int.from_bytes(blob[:8], "little")])
-    metadata = {**header["__metadata__"], **meta}
-    path.write_bytes(save(load(blob), metadata=metadata))
+    def crash_on_json(target: Any, data: bytes) -> Path:
+        if Path(target).name == "training_state.json":
+            raise KeyboardInterrupt
+        return real(target, data)
+
+    monkeypatch.setattr(serialization, "atomic_write_bytes", crash_on_json)
+    with pytest.raises(KeyboardInterrupt):
+        save_training_state(path, step=2, optimizer_state={}, rng_state={"t": torch.ones(1)})
+    with pytest.raises(CheckpointError, match="training state file .* does not exist"):
+        load_training_state(path)  # the old JSON went first: no mix of old and new loads
+
+
+def test_training_state_tensors_not_referenced(tmp_path: Path) -> None:
+    from safetensors.torch import save_file
+
+    path = save_training_state(tmp_path / "s", step=1, optimizer_state={})
+    save_file({"stray": torch.ones(1)}, path / "training_state.safetensors")
+    _rewrite_training_state(path)
+    with pytest.raises(
+        CheckpointError, match="malformed training state: tensors not referenced: stray"
+    ):
+        load_training_state(path)
+
+
+def _rewrite_training_state(path: Path, **changes: Any) -> None:
+    """Change entries of a training state's JSON and re-pin the current tensors file."""
+    doc = json.loads((path / "training_state.json").read_text())
+    doc.update(changes)
+    blob = (path / "training_state.safetensors").read_bytes()
+    doc["tensors"]["sha256"] = hashlib.sha256(blob).hexdigest()
+    (path / "training_state.json").write_text(json.dumps(doc))
+
+
+_OPT = {"keys": ["buf"], "values": {}}
 
 
 @pytest.mark.parametrize(
-    ("meta", "message"),
+    ("changes", "message"),
     [
+        ({"format_version": 1}, "training-state format_version 1 is not supported (supported: 2)"),
+        ({"step": -1}, "malformed training state: TypeError step is -1"),
+        ({"optimizer": []}, "malformed training state: TypeError"),
+        ({"rng": None}, "malformed training state: TypeError"),
         (
-            {"format_version": "2"},
-            "training-state format_version '2' is not supported (supported: 1)",
-        ),
-        ({"state": "{oops"}, "the training-state header is not valid JSON"),
-        ({"state": '{"step": 1}'}, "malformed training state: expected the keys"),
-        (
-            {
-                "state": '{"step": 1, "optimizer_state": {"tensor": "9"}, "rng_state": [], "extra": []}'
-            },
-            "malformed training state: tensor '9' is referenced but not in the file",
+            {"tensors": {"file": "x.safetensors"}},
+            "malformed training state: ValueError tensors.file",
         ),
         (
-            {"state": '{"step": 1, "optimizer_state": {"evil": 1}, "rng_state": [], "extra": []}'},
-            "malformed training state: unknown tag 'evil'",
+            {"optimizer": {"state": {"0": _OPT}, "param_groups": [], "tuple_keys": []}},
+            "tensor 'optimizer.state.0.buf' is referenced but not in training_state.safetensors",
         ),
         (
-            {"state": '{"step": 1, "optimizer_state": [], "rng_state": [], "extra": []}'},
-            "malformed training state: tensors not referenced: 0",
+            {"optimizer": {"state": {}, "param_groups": [{}], "tuple_keys": []}},
+            "malformed training state: ValueError",
         ),
     ],
 )
-def test_training_state_malformed_header(
-    tmp_path: Path, meta: dict[str, str], message: str
+def test_training_state_malformed_json(
+    tmp_path: Path, changes: dict[str, Any], message: str
 ) -> None:
-    path = tmp_path / "s.safetensors"
+    path = tmp_path / "s"
     save_training_state(path, step=1, optimizer_state={}, rng_state={"t": torch.zeros(2)})
-    _rewrite_training_header(path, **meta)
+    _rewrite_training_state(path, **changes)
     with pytest.raises(CheckpointError, match=re.escape(message)):
+        load_training_state(path)
+    (path / "training_state.json").write_text("{oops")
+    with pytest.raises(CheckpointError, match="training_state.json is not valid JSON"):
         load_training_state(path)
 
 
@@ -766,7 +840,7 @@ def _save_all(
         tmp / "model", model.state_dict(), policy_type="linear", config={"in": 3, "out": 2}
     )
     save_training_state(
-        tmp / "train.safetensors",
+        tmp / "train",
         step=step,
         optimizer_state=opt.state_dict(),
         rng_state={"torch": torch.get_rng_state(), "numpy": np_rng.bit_generator.state},
@@ -782,7 +856,7 @@ def _resume(
     state, _, _ = load_checkpoint(tmp / "model", policy_type="linear")
     check_state_dict(model.state_dict(), state, source=str(tmp / "model"))
     model.load_state_dict(state)
-    training = load_training_state(tmp / "train.safetensors")
+    training = load_training_state(tmp / "train")
     if restore_optimizer:
         opt.load_state_dict(training["optimizer_state"])
     if restore_rng:

@@ -292,7 +292,7 @@ def test_task_without_expert_and_bad_options_are_refused(tmp_path):
     with pytest.raises(CollectError, match="joint torques"):
         collect(tmp_path, ["mujoco/Reacher-v5"], CollectConfig(speed_range=(0.5, 1.0)))
     for bad in ({"episodes": 0}, {"dart_noise": -1.0}, {"speed_range": (1.0, 0.5)}):
-        with pytest.raises(ValueError):
+        with pytest.raises(ValueError, match=rf"^{next(iter(bad))} must be .*, got "):
             CollectConfig(**bad)
     assert not list(tmp_path.iterdir())
 
@@ -329,3 +329,34 @@ def test_mt10_suite_collects_every_task(tmp_path):
     episodes = load_demonstrations(tmp_path)
     assert len(episodes) == 20 and all(e["success"] for e in episodes)
     assert {e["task"] for e in episodes} == set(manifest["tasks"])
+
+
+def test_every_file_is_written_atomically_and_stale_temporaries_are_removed(tmp_path, monkeypatch):
+    """Staged episodes, the staging config and the manifest go through temp + fsync + rename
+    (:mod:`geoaac_gym.utils.io_utils`); a rerun deletes the temporaries a killed run left."""
+    from geoaac_gym.envs import collect as collect_module
+    from geoaac_gym.utils import io_utils
+
+    written = []
+
+    def recording(real):
+        def write(path, *args, **kwargs):
+            written.append(Path(path).relative_to(tmp_path).as_posix())
+            return real(path, *args, **kwargs)
+
+        return write
+
+    monkeypatch.setattr(collect_module, "atomic_write", recording(io_utils.atomic_write))
+    monkeypatch.setattr(collect_module, "write_json", recording(io_utils.write_json))
+    _run(tmp_path, episodes=1)
+    staging = "staging/metaworld__reach-v3"
+    assert f"{staging}/ep_000000.npz" in written and f"{staging}/config.json" in written
+    assert written.count("manifest.json") == 2  # "collecting", then "done"
+    staged = sorted(p.name for p in (tmp_path / staging).iterdir())
+    assert staged == ["config.json", "ep_000000.npz"]  # no temporaries left
+    stale = tmp_path / staging / ".ep_000001.npz.tmp-4242-0a1b2c3d"
+    stale.write_bytes(b"half an episode")
+    other = tmp_path / staging / ".notes.txt.tmp-1-ff"  # not an episode's: kept
+    other.write_bytes(b"")
+    assert _run(tmp_path, episodes=1)["tasks"][REACH]["reused_episodes"] == 1
+    assert not stale.exists() and other.exists()

@@ -130,7 +130,7 @@ def test_eval_video_errors(tmp_path, capsys, monkeypatch):
     argv = ["eval", "--task", TASK, "--episodes", "1", "--out", str(tmp_path / "run"), "--quiet"]
     argv += ["--video", str(tmp_path / "videos")]
     assert cli.main([*argv, "--video-episodes", "0"]) == 2
-    assert "--video-episodes must be >= 1, got 0" in capsys.readouterr().err
+    assert "--video-episodes must be an integer >= 1, got 0" in capsys.readouterr().err
     monkeypatch.setitem(sys.modules, "moviepy", None)  # as if moviepy were not installed
     assert cli.main(argv) == 2
     err = capsys.readouterr().err

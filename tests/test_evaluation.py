@@ -150,3 +150,84 @@ def test_video_without_moviepy_names_the_extra(policy, tmp_path, monkeypatch):
     with pytest.raises(ImportError, match=r"pip install 'geoaac-gym\[video\]'"):
         evaluate(policy, TASK, video_dir=tmp_path)
     assert not any(tmp_path.iterdir())
+
+
+# --- pinning the loop: seeds, noise, success, order ------------------------------------------
+
+
+class _NoiseLog:
+    """Records the first draw of each call's generator and moves like ``inner``: what an
+    episode's noise stream is, checked against the pairing contract."""
+
+    def __init__(self, inner):
+        self.inner, self.draws = inner, []
+        self.chunk_size, self.action_dim = inner.chunk_size, inner.action_dim
+        self.tasks, self.denoising_steps = inner.tasks, inner.denoising_steps
+
+    def predict_batch(self, obs, *, rngs, **kwargs):
+        self.draws.append([float(_copy(r).random()) for r in rngs])  # leaves ``rngs`` as they are
+        return self.inner.predict_batch(obs, rngs=rngs, **kwargs)
+
+
+def _copy(rng: np.random.Generator) -> np.random.Generator:
+    twin = np.random.Generator(type(rng.bit_generator)())
+    twin.bit_generator.state = rng.bit_generator.state
+    return twin
+
+
+def test_episodes_use_the_pairing_contract_seeds_and_noise(policy):
+    from geoaac_gym.seeding import episode_seed, policy_rng
+
+    logged = _NoiseLog(policy)
+    result = evaluate(logged, TASK, "fixed-8", episodes=3, seed=21, max_episode_steps=8)
+    assert [r.seed for r in result.records] == [episode_seed(21, i) for i in range(3)]
+    # One decision per episode: its first draw is that of policy_rng(reset seed), fresh.
+    expected = [float(policy_rng(episode_seed(21, i)).random()) for i in range(3)]
+    assert [d[0] for d in logged.draws] == expected
+
+
+class _ReachThenLeave:
+    """Steers the MetaWorld hand to the goal (obs[36:39]); once there, drives it away for
+    good, so an episode succeeds at some step but not at its last one."""
+
+    chunk_size, action_dim, tasks, denoising_steps = 4, 4, (), None
+
+    def reset(self, seed=None):
+        self.leaving = False
+
+    def predict_batch(self, obs, *, rngs, **kwargs):
+        from geoaac_gym.types import ChunkBatch
+
+        (row,) = obs
+        gap = row[36:39] - row[0:3]
+        self.leaving = self.leaving or np.linalg.norm(gap) < 0.02
+        move = np.array([0.0, 0.0, 1.0]) if self.leaving else np.clip(10 * gap, -1, 1)
+        return ChunkBatch(np.tile(np.append(move, -1.0), (1, 4, 1)))
+
+
+def test_success_is_any_step_and_stop_on_success_ends_the_episode():
+    steps = 120
+    kwargs = dict(episodes=1, seed=2, max_episode_steps=steps)
+    stopped = evaluate(_ReachThenLeave(), TASK, "fixed-4", **kwargs).records[0]
+    last = {}
+    from geoaac_gym.harness.evaluation import rollout
+
+    full = rollout(
+        _ReachThenLeave(), TASK, "fixed-4", [0], seed=2, max_episode_steps=steps,
+        stop_on_success=False, observer=lambda e, o, info: last.update(success=info["success"]),
+    ).records[0]  # fmt: skip
+    assert stopped.success and stopped.length < steps  # ended at the first success
+    assert full.length == steps and full.inferences == steps // 4  # ran on to the limit
+    assert full.success and not last["success"]  # successful at some step, not the last
+    assert full.horizons[: stopped.inferences] == stopped.horizons
+
+
+def test_records_come_in_episode_order_not_finish_order(bundled):
+    # Different lengths on 2 in-process envs: episode 1 may finish before episode 0.
+    ids, finished = [2, 0, 3, 1], []
+    result = evaluate(
+        bundled, TASK, "geoaac", episode_ids=ids, num_envs=2, seed=11, max_episode_steps=60,
+        progress=lambda record: finished.append(record.episode),
+    )  # fmt: skip
+    assert sorted(finished) == sorted(ids) and finished != ids  # the case that tells them apart
+    assert [r.episode for r in result.records] == ids

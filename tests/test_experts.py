@@ -79,6 +79,48 @@ def test_fetch_evaluation_can_end_at_the_first_success_as_policy_evaluation_does
     assert stopped["success_rate"] == stopped["success_any_step"] == full["success_any_step"]
 
 
+def _plain_loop(task: str, seeds, stop_on_success: bool) -> dict:
+    """The expert evaluation written as its own loop on the raw registry env (what
+    ``evaluate_task`` did before it ran in the one rollout loop): the reference it must equal."""
+    family = task.split("/")[0]
+    expert, env = expert_for(task), make_env(task)
+    rows = []
+    for seed in seeds:
+        obs, _ = env.reset(seed=seed)
+        expert.reset()
+        ret, steps, ever = 0.0, 0, False
+        while True:
+            obs, reward, terminated, truncated, info = env.step(expert(obs))
+            ret, steps, ever = ret + float(reward), steps + 1, ever or info["success"]
+            if (family == "metaworld" or stop_on_success) and info["success"]:
+                success = True
+                break
+            if terminated or truncated:
+                success = info["success"] if family != "metaworld" else ever
+                break
+        rows.append((success, ever, ret, steps))
+    env.close()
+    success, ever, ret, steps = (list(c) for c in zip(*rows, strict=True))
+    return {
+        "success_rate": float(np.mean(success)), "n_success": int(np.sum(success)),
+        "success_any_step": float(np.mean(ever)), "mean_return": float(np.mean(ret)),
+        "mean_length": float(np.mean(steps)),
+    }  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("task", "stop"),
+    [("metaworld/reach-v3", False), ("robotics/FetchPush-v4", False),
+     ("robotics/FetchReach-v4", True), ("mujoco/Reacher-v5", False)],
+)  # fmt: skip
+def test_evaluate_task_equals_the_plain_loop(task, stop):
+    # evaluate_task runs the expert in harness.evaluation.rollout (fixed-1 chunks of one
+    # action): success (last step or first success), returns and lengths must not change.
+    row = evaluate_task(task, episodes=2, seeds=[4, 9], stop_on_success=stop)
+    expected = _plain_loop(task, [4, 9], stop)
+    assert {k: row[k] for k in expected} == expected
+
+
 def test_all_metaworld_tasks_have_experts():
     from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 
@@ -135,13 +177,14 @@ def test_missing_checkpoint_says_how_to_train(tmp_path):
 
 @pytest.mark.slow
 def test_train_script_exports_a_verified_actor(tmp_path):
-    from geoaac_gym.cli import sac_expert as train_sac_expert
+    from geoaac_gym import cli
 
     out, ckpt = tmp_path / "out", tmp_path / "ckpt"
-    common = ["--env", "Reacher-v5", "--seed", "1", "--out", str(out), "--ckpt-dir", str(ckpt)]
-    common += ["--eval-episodes", "2", "--learning-starts", "100", "--save-every", "150"]
-    assert train_sac_expert.main([*common, "--steps", "300"]) == 0
-    assert train_sac_expert.main([*common, "--steps", "400", "--resume"]) == 0
+    common = ["train-sac-expert", "--env", "Reacher-v5", "--seed", "1", "--out", str(out)]
+    common += ["--ckpt-dir", str(ckpt), "--eval-episodes", "2", "--learning-starts", "100"]
+    common += ["--save-every", "150"]
+    assert cli.main([*common, "--steps", "300"]) == 0
+    assert cli.main([*common, "--steps", "400", "--resume"]) == 0
     meta = json.loads((out / "sac_Reacher-v5.json").read_text())
     assert meta["training_steps"] == 400 and meta["numpy_vs_sb3_max_abs_err"] < 1e-5
     actor = expert_for("mujoco/Reacher-v5", data_dir=out)

@@ -54,7 +54,7 @@ def test_weights_mean_one_and_edge_cases():
         assert temporal_weights(steps).shape == (steps - 1,)
         assert temporal_weights(steps).mean() == pytest.approx(1.0, abs=1e-14)
     assert temporal_weights(1).shape == (0,)  # T = 1: no transition
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="read-only"):
         temporal_weights(3)[0] = 5.0  # the cached array is read-only
     for bad in (0, -1, 2.5, True):
         with pytest.raises(ValueError, match="steps"):

@@ -272,3 +272,13 @@ def test_planted_cycle_private_import_and_cli_import_are_caught(sources: dict[st
         "\n\ndef _planted():\n    from geoaac_gym.policies import load\n"
     )
     assert any(v.startswith("geoaac_gym.envs.collect:") for v in layer_violations(planted))
+
+
+def test_every_package_is_listed_for_the_wheel(sources: dict[str, str]) -> None:
+    """A package missing from pyproject's ``packages`` works in the editable install and is
+    silently left out of a built wheel."""
+    text = (ROOT / "pyproject.toml").read_text()
+    listed = text.split("\npackages = [", 1)[1].split("]", 1)[0]
+    packages = {m for m in _packages(sources) if m in sources}
+    missing = sorted(p for p in packages if f'"{p}"' not in listed)
+    assert missing == []

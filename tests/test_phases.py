@@ -86,3 +86,59 @@ def test_records_hold_one_primitive_per_decision():
         assert len(record.phases) == record.inferences > 1
         assert set(record.phases) <= set(PRIMITIVES)
         assert record.to_dict()["phases"] == record.phases
+
+
+class _SplitSamplesPolicy:
+    """Sample 0 (the prediction's ``actions``) moves fast with an open hand; every other
+    sample moves slowly. The sample nearest the mean chunk is a slow one, so
+    ``ms[executed_sample=mean]`` executes an ``align`` chunk while ``actions`` says ``reach``."""
+
+    chunk_size, action_dim, tasks, denoising_steps = 8, 4, (), None
+
+    def predict_batch(self, obs, *, tasks=None, num_samples=1, record_attention=False,
+                      attention_step=3, rngs=None):  # fmt: skip
+        from geoaac_gym.types import ChunkBatch
+
+        rows = []
+        for rng in rngs:
+            samples = np.tile(chunk(0.05, -1.0, self.chunk_size), (num_samples, 1, 1))
+            samples[0] = chunk(1.0, -1.0, self.chunk_size)
+            samples[..., :3] += 0.01 * rng.standard_normal(samples[..., :3].shape)
+            rows.append(samples)
+        samples = np.stack(rows)
+        return ChunkBatch(samples[:, 0].copy(), samples=samples)
+
+
+@pytest.mark.parametrize("vector", ["none", "sync"])
+def test_phases_label_the_chunk_the_wrapper_executed(vector):
+    # Issue 12, bug 2: the label came from sample 0 (``pred.actions``), not from the chunk the
+    # wrapper ran (``info["executed_chunk"]``); in a vector env that info arrives batched.
+    result = evaluate(
+        _SplitSamplesPolicy(), "metaworld/reach-v3", "ms[executed_sample=mean, num_samples=4]",
+        episodes=2, seed=2, num_envs=2 if vector != "none" else 1, vector=vector,
+        max_episode_steps=24, stop_on_success=False,
+    )  # fmt: skip
+    for record in result.records:
+        assert 0 not in record.diagnostics["executed_sample"]  # a slow sample ran every time
+        assert record.phases == ["align"] * record.inferences  # sample 0 would say "reach"
+
+
+@pytest.mark.parametrize("executed", ["first", "mean", "backward"])
+def test_the_observer_sees_what_the_labels_come_from(executed):
+    from geoaac_gym.harness.evaluation import rollout
+
+    seen: list[tuple[int, str]] = []
+
+    def observer(episode, obs, info):
+        assert obs.shape == (39,) and obs.dtype == np.float64
+        seen.append((episode, motion_primitive(info["executed_chunk"], LAYOUT, -1.0)))
+
+    result = rollout(
+        _SplitSamplesPolicy(), "metaworld/reach-v3",
+        f"ms[executed_sample={executed}, num_samples=4]", iter([1, 0]), seed=2,
+        max_episode_steps=24, stop_on_success=False, observer=observer,
+    )  # fmt: skip
+    first, second = result.records
+    assert [first.episode, second.episode] == [1, 0]  # in the order they were drawn
+    assert [p for _, p in seen] == first.phases + second.phases
+    assert [e for e, _ in seen] == [1] * first.inferences + [0] * second.inferences

@@ -48,6 +48,30 @@ def obs_batch(b: int, seed: int = 1) -> np.ndarray:
 def test_implements_the_protocol(policy):
     assert isinstance(policy, ChunkPolicy)
     assert (policy.chunk_size, policy.action_dim, policy.tasks) == (H, D, TASKS)
+    assert policy.denoising_steps == T == policy.predict(obs_batch(1)[0], rng=0).velocities.shape[0]
+    single = FlowMatchingPolicy.init(
+        FlowPolicyConfig(obs_dim=3, action_dim=2, d_model=16, num_heads=2)
+    )
+    assert single.tasks == () and isinstance(single, ChunkPolicy)
+
+
+def test_the_protocol_declares_what_the_harness_reads():
+    """tasks and denoising_steps are part of the protocol: a policy without them is not one."""
+
+    class Bare:
+        chunk_size, action_dim = 4, 2
+
+        def predict(self, obs, **kwargs): ...
+
+        def predict_batch(self, obs, **kwargs): ...
+
+        def reset(self, seed=None): ...
+
+    assert not isinstance(Bare(), ChunkPolicy)
+    Bare.tasks, Bare.denoising_steps = (), None  # e.g. a scripted expert: no velocity trace
+    assert isinstance(Bare(), ChunkPolicy)
+    members = {"chunk_size", "action_dim", "tasks", "denoising_steps", "predict", "predict_batch"}
+    assert members <= set(dir(ChunkPolicy))
 
 
 def test_prediction_fields_shapes_and_conventions(policy):

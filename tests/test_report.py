@@ -422,9 +422,9 @@ def test_horizon_episode_is_a_common_episode_of_median_length() -> None:
     eps = [e for e in _episodes() if not (e["method"] == "ms" and e["episode"] < 3)]
     for e in eps:  # lengths 10 * episode: common episodes 3..9 of both tasks, median 60
         e["length"] = 10 * e["episode"]
-    task, i, records = report._horizon_episode(eps, ["ms", "geoaac"])
+    task, i, records = report.horizon_episode(eps, ["ms", "geoaac"])
     assert (task, i, sorted(records)) == (PUSH, 6, ["geoaac", "ms"])
-    assert report._horizon_episode(eps, ["ms", "nope"]) is None
+    assert report.horizon_episode(eps, ["ms", "nope"]) is None
 
 
 def test_import_is_cheap() -> None:
@@ -578,3 +578,18 @@ def test_primitive_horizons_and_their_plot(tmp_path: Path) -> None:
     text = written["report"].read_text()
     assert "## Mean horizon per motion primitive" in text and "| geoaac | 10.00 (60%) |" in text
     assert "## Against the fixed-horizon trade-off" in text
+
+
+def test_a_fixed_horizon_of_exactly_equal_cost_is_a_rival() -> None:
+    got = pareto_positions(
+        {
+            "fixed-4": _summary(20.0, 0.90, False),
+            "fixed-8": _summary(10.0, 0.80, False),
+            "tie": _summary(10.0, 0.80, True),  # as cheap and as good as fixed-8: on it
+            "worse": _summary(20.0, 0.85, True),  # fixed-4 costs exactly as much, does better
+        }
+    )
+    assert {m: (p["position"], p["rival"]) for m, p in got.items()} == {
+        "tie": ("on", "fixed-8"),
+        "worse": ("below", "fixed-4"),
+    }

@@ -172,7 +172,7 @@ def test_geoaac_time_conventions_agree_exactly():
 def test_geoaac_validation_and_labels():
     for kwargs in ({"k_min": 0}, {"k_min": 2.5}, {"k_min": True}, {"alpha": 0.0}, {"alpha": -1.0},
                    {"alpha": float("inf")}, {"eps": -1e-9}, {"eps": float("nan")}):  # fmt: skip
-        with pytest.raises(ValueError):
+        with pytest.raises(ValueError, match=rf"^{next(iter(kwargs))}\b.*, got "):
             GeoAAC(**kwargs)
     assert GeoAAC().label == "geoaac"
     assert GeoAAC(temporal_correction=False).label == "geoaac-uncorrected"
@@ -441,7 +441,7 @@ def test_ms_needs_two_samples():
         MultiSample().select(ChunkPrediction(np.zeros((4, 3))))
     for kwargs in ({"num_samples": 1}, {"move_threshold": -1.0}, {"executed_sample": "last"},
                    {"weights": (1.0, 1.0)}, {"move_threshold": float("nan")}):  # fmt: skip
-        with pytest.raises(ValueError):
+        with pytest.raises(ValueError, match=rf"^{next(iter(kwargs))}\b.*, got "):
             MultiSample(**kwargs)
     assert MultiSample(num_samples=7).samples_per_decision == 7
     assert MultiSample().move_threshold == 3.0 and MultiSample().samples_per_decision == 20
@@ -586,7 +586,7 @@ def test_sa_H1_and_validation():
     assert d.horizon == 1
     for kwargs in ({"run_length": 0}, {"run_length": 1.5}, {"entropy_quantile": 1.5},
                    {"entropy_quantile": -0.1}, {"hold_threshold": float("inf")}, {"attention_step": 0}):  # fmt: skip
-        with pytest.raises(ValueError):
+        with pytest.raises(ValueError, match=rf"^{next(iter(kwargs))}\b.*, got "):
             SelfAttention(**kwargs)
 
 

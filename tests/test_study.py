@@ -10,7 +10,8 @@ import pytest
 from tiny_policies import saved_random_policy
 
 from geoaac_gym.cli import main
-from geoaac_gym.harness import study
+from geoaac_gym.harness import rundir, study
+from geoaac_gym.harness.rundir import spec_extends
 from geoaac_gym.harness.study import (
     REGIMES,
     STUDY_METHODS,
@@ -19,7 +20,6 @@ from geoaac_gym.harness.study import (
     run_regime,
     unpack_episodes,
 )
-from geoaac_gym.harness.sweep import _extends
 
 TASK = "metaworld/reach-v3"
 RESULTS = Path(__file__).resolve().parents[1] / "results" / "study"
@@ -48,7 +48,7 @@ def test_every_committed_regime_matches_its_definition():
         if path.exists():
             saved = json.loads(path.read_text())["spec"]
             wanted = regime.spec().to_dict()
-            assert saved == wanted or _extends(saved, wanted), name
+            assert saved == wanted or spec_extends(saved, wanted), name
             found += 1
     assert found >= 4  # hold-4, async-4, multimodal, multimodal-hold-4 at least
 
@@ -64,7 +64,7 @@ def test_regimes_share_methods_seeds_and_tuning_budget():
         m: sum(s.startswith(m + "[") for s in tuning.selectors) for m in ("geoaac", "ms", "sa")
     }
     assert budget == {"geoaac": 8, "ms": 8, "sa": 8}
-    labels = study._labels(tuning.selectors)
+    labels = tuning.spec().methods
     assert tuning.reference in labels and len(set(labels)) == len(labels)
     assert REGIMES["fetch"].spec().tasks[0] == "robotics/FetchReach-v4"
 
@@ -79,7 +79,7 @@ def test_pack_is_canonical_and_byte_stable_and_unpack_keeps_a_newer_file(tmp_pat
         {"task": t, "method": m, "episode": i, "success": True}
         for t in ("a", "b") for m in ("fixed-4", "geoaac") for i in (1, 0)
     ]  # fmt: skip
-    plain = run_dir / study.EPISODES_FILE
+    plain = run_dir / rundir.EPISODES_FILE
     plain.write_text("".join(json.dumps(r) + "\n" for r in records) + '{"torn')
     packed = pack_episodes(run_dir)
     assert not plain.exists()
@@ -92,6 +92,7 @@ def test_pack_is_canonical_and_byte_stable_and_unpack_keeps_a_newer_file(tmp_pat
     assert plain.exists()
     pack_episodes(run_dir)
     assert packed.read_bytes() == first  # no timestamp, same order: same bytes
+    assert first[4:8] == b"\0\0\0\0"  # the gzip header's MTIME
     unpack_episodes(run_dir)
     plain.write_text(plain.read_text() + json.dumps({**records[0], "episode": 7}) + "\n")
     unpack_episodes(run_dir)  # the plain file is the newer: kept
@@ -106,9 +107,9 @@ def test_run_regime_resumes_extends_and_reports(tmp_path, checkpoint, monkeypatc
     run_dir = results / "tiny"
     assert (run_dir / "episodes.jsonl.gz").exists() and not (run_dir / "episodes.jsonl").exists()
     # An interruption after the first new episode: it is kept, packed, and the rerun finishes.
-    from geoaac_gym.harness import sweep
+    from geoaac_gym.harness import backends
 
-    real = sweep._run_unit
+    real = backends.run_unit
     calls = []
 
     def interrupted(policy, spec, unit, **kwargs):
@@ -117,10 +118,10 @@ def test_run_regime_resumes_extends_and_reports(tmp_path, checkpoint, monkeypatc
             raise KeyboardInterrupt
         return real(policy, spec, unit, **kwargs)
 
-    monkeypatch.setattr(sweep, "_run_unit", interrupted)
+    monkeypatch.setattr(backends, "run_unit", interrupted)
     with pytest.raises(KeyboardInterrupt):
         run_regime(tiny(checkpoint), results, command=["two"])
-    monkeypatch.setattr(sweep, "_run_unit", real)
+    monkeypatch.setattr(backends, "run_unit", real)
     packed = gzip.decompress((run_dir / "episodes.jsonl.gz").read_bytes()).splitlines()
     assert 3 < len(packed) < 6  # the fixed-4 episodes and the first geoaac unit
     done = run_regime(tiny(checkpoint), results, command=["three"])
@@ -146,6 +147,21 @@ def test_summary_and_cli(tmp_path, checkpoint, monkeypatch, capsys):
     summary = json.loads((results / "summary.json").read_text())
     assert [r["regime"] for r in summary] == ["clean"]
     assert set(summary[0]["methods"]) == {"fixed-1", "fixed-2", "geoaac"}
+    # the pooled paired test of the reference against each method, as the report computes it
+    from geoaac_gym.harness.report import POOLED, load_episodes, paired_comparisons
+
+    pooled = {
+        r["method"]: r
+        for r in paired_comparisons(load_episodes(results / "clean"), "geoaac")
+        if r["task"] == POOLED
+    }
+    assert set(pooled) == {"fixed-1", "fixed-2"}
+    for method, row in pooled.items():
+        mine = summary[0]["methods"][method]
+        assert (mine["wins"], mine["losses"], mine["p_value"]) == (
+            row["wins"], row["losses"], row["p_value"],
+        )  # fmt: skip
+    assert summary[0]["methods"]["geoaac"]["wins"] is None
     text = (results / "summary.md").read_text()
     assert "| `clean` |" in text and "GeoAAC against each method" in text
     assert main(["study", "--summary", "--results", str(results)]) == 0
@@ -170,12 +186,12 @@ def test_committed_episodes_reproduce(name):
     from geoaac_gym.policies import load
 
     run_dir = RESULTS / name
-    if not (run_dir / study.PACKED_FILE).exists():
+    if not (run_dir / rundir.PACKED_FILE).exists():
         pytest.skip(f"{name} is not committed yet")
     regime = REGIMES[name]
     episodes = load_episodes(run_dir)
     policy = load(regime.policy)
-    methods = study._labels(regime.selectors)
+    methods = regime.spec().methods
     chosen = {}
     for e in episodes:  # per adaptive method, its first episode in the file
         if not e["method"].startswith("fixed-") and e["method"] in methods:

@@ -16,9 +16,10 @@ from tiny_policies import saved_random_policy
 
 from geoaac_gym import cli
 from geoaac_gym.envs.registry import episode_seed
-from geoaac_gym.harness import sweep
+from geoaac_gym.harness import backends, rundir, sweep
 from geoaac_gym.harness.evaluation import evaluate
-from geoaac_gym.harness.sweep import SweepSpec, read_episodes, run_sweep, work_units
+from geoaac_gym.harness.rundir import read_episodes
+from geoaac_gym.harness.sweep import SweepSpec, run_sweep, work_units
 from geoaac_gym.policies import load
 
 TASK = "metaworld/reach-v3"
@@ -63,7 +64,7 @@ def reference(checkpoint: Path) -> list[dict]:
 
 
 def file_episodes(run_dir: Path) -> list[dict]:
-    lines = (run_dir / sweep.EPISODES_FILE).read_text().splitlines()
+    lines = (run_dir / rundir.EPISODES_FILE).read_text().splitlines()
     return [json.loads(line) for line in lines]  # every line parses: valid JSONL
 
 
@@ -131,7 +132,7 @@ def test_inprocess_sweep_equals_evaluate_and_is_paired(tmp_path, checkpoint, ref
         seeds = {e["seed"] for e in episodes if e["episode"] == i}
         assert seeds == {episode_seed(SEED, i)}
     assert len({e["seed"] for e in episodes}) == EPISODES
-    run = json.loads((tmp_path / "run" / sweep.RUN_FILE).read_text())
+    run = json.loads((tmp_path / "run" / rundir.RUN_FILE).read_text())
     assert run["spec"] == make_spec(checkpoint).to_dict()
     assert run["episodes_done"] == run["episodes_total"] == 2 * EPISODES
     assert {"command", "versions", "git", "started", "updated", "policy_sha256"} <= set(run)
@@ -147,12 +148,12 @@ def test_resume_runs_only_the_missing_episodes(tmp_path, checkpoint, reference, 
     full = run_sweep(make_spec(checkpoint), run_dir)
     missing = {("fixed-4", 1), ("geoaac", 0), ("geoaac", 5)}
     kept = [e for e in full if (e["method"], e["episode"]) not in missing]
-    (run_dir / sweep.EPISODES_FILE).write_text("".join(json.dumps(e) + "\n" for e in kept))
+    (run_dir / rundir.EPISODES_FILE).write_text("".join(json.dumps(e) + "\n" for e in kept))
     ran = []
-    run_unit = sweep._run_unit
+    run_unit = backends.run_unit
     monkeypatch.setattr(
-        sweep,
-        "_run_unit",
+        backends,
+        "run_unit",
         lambda policy, spec, unit, **kw: (
             ran.extend((unit.method, i) for i in unit.episode_ids)
             or run_unit(policy, spec, unit, **kw)
@@ -192,7 +193,7 @@ def test_resume_after_a_kill(tmp_path, checkpoint, reference):
         "--seed", str(SEED), "--max-episode-steps", str(STEPS), "--block-size", "2",
         "--out", str(run_dir), "--quiet",
     ]  # fmt: skip
-    episodes_file = run_dir / sweep.EPISODES_FILE
+    episodes_file = run_dir / rundir.EPISODES_FILE
     env = {**os.environ, "OMP_NUM_THREADS": "1"}  # see one_torch_thread
     proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=env)
     try:
@@ -220,7 +221,7 @@ def test_resume_after_a_kill(tmp_path, checkpoint, reference):
     assert len(keys) == len(set(keys)) == 2 * EPISODES  # every episode exactly once
     assert after[: len(before)] == before  # kept as written (seconds too): not rerun
     assert strip(canonical(after)) == reference  # what an uninterrupted run gives
-    run = json.loads((run_dir / sweep.RUN_FILE).read_text())
+    run = json.loads((run_dir / rundir.RUN_FILE).read_text())
     assert run["command"][:2] == ["geoaac-gym", "sweep"] and "--quiet" in run["command"]
 
 
@@ -229,13 +230,13 @@ def test_read_episodes_drops_a_torn_last_line_only(tmp_path):
     good = [{"task": "t", "method": "m", "episode": i} for i in range(2)]
     text = "".join(json.dumps(e) + "\n" for e in good)
     path.write_text(text + '{"task": "t", "meth')
-    assert read_episodes(path) == good and path.read_text() != text  # read only
-    assert read_episodes(path, repair=True) == good and path.read_text() == text
+    assert read_episodes(path, duplicates="first") == good and path.read_text() != text  # read only
+    assert read_episodes(path, duplicates="first", repair=True) == good and path.read_text() == text
     path.write_text(text + "\x00\x00\x00\n")  # a garbled last line (a crash), then a newline
-    assert read_episodes(path, repair=True) == good and path.read_text() == text
+    assert read_episodes(path, duplicates="first", repair=True) == good and path.read_text() == text
     path.write_text(json.dumps(good[0]) + "\nnot json\n" + json.dumps(good[1]) + "\n")
     with pytest.raises(ValueError, match=r"episodes.jsonl:2: not an episode record"):
-        read_episodes(path)
+        read_episodes(path, duplicates="first")
 
 
 def test_other_spec_is_refused_and_overwrite_starts_afresh(tmp_path, checkpoint, reference):
@@ -249,7 +250,7 @@ def test_other_spec_is_refused_and_overwrite_starts_afresh(tmp_path, checkpoint,
     episodes = run_sweep(other, run_dir, overwrite=True)
     assert file_episodes(run_dir) == episodes
     assert strip(episodes) == [e for e in reference if e["method"] == "geoaac"][:2]
-    run = json.loads((run_dir / sweep.RUN_FILE).read_text())
+    run = json.loads((run_dir / rundir.RUN_FILE).read_text())
     assert run["spec"] == other.to_dict()
 
 
@@ -257,10 +258,10 @@ def test_adding_selectors_extends_a_run_in_place(tmp_path, checkpoint, reference
     run_dir = tmp_path / "run"
     run_sweep(make_spec(checkpoint, selectors=["fixed-4"]), run_dir, command=["first"])
     ran = []
-    run_unit = sweep._run_unit
+    run_unit = backends.run_unit
     monkeypatch.setattr(
-        sweep,
-        "_run_unit",
+        backends,
+        "run_unit",
         lambda policy, spec, unit, **kw: (
             ran.append(unit.method) or run_unit(policy, spec, unit, **kw)
         ),
@@ -268,7 +269,7 @@ def test_adding_selectors_extends_a_run_in_place(tmp_path, checkpoint, reference
     episodes = run_sweep(make_spec(checkpoint), run_dir, command=["second"])
     assert set(ran) == {"geoaac"}  # the fixed-4 episodes were kept, not rerun
     assert strip(episodes) == reference
-    run = json.loads((run_dir / sweep.RUN_FILE).read_text())
+    run = json.loads((run_dir / rundir.RUN_FILE).read_text())
     assert run["spec"] == make_spec(checkpoint).to_dict()
     assert run["commands"] == [["first"], ["second"]] and run["command"] == ["second"]
     # Dropping a selector is another spec, not an extension.
@@ -287,7 +288,7 @@ def test_selector_options_in_the_name_label_the_records(tmp_path, checkpoint):
 
 def test_a_running_sweep_locks_its_directory(tmp_path, checkpoint):
     (tmp_path / "run").mkdir()
-    with sweep._locked(tmp_path / "run"), pytest.raises(ValueError, match="another sweep"):
+    with rundir.locked(tmp_path / "run"), pytest.raises(ValueError, match="another sweep"):
         run_sweep(make_spec(checkpoint, episodes=1), tmp_path / "run")
 
 
@@ -313,7 +314,7 @@ def test_cli_errors_exit_nonzero_with_clear_messages(tmp_path, checkpoint, capsy
         status = cli.main(["sweep", *base, *extra])
         err = capsys.readouterr().err
         assert status == 2 and message in err, (extra, err)
-    assert not (tmp_path / "run" / sweep.EPISODES_FILE).exists()
+    assert not (tmp_path / "run" / rundir.EPISODES_FILE).exists()
 
     empty = tmp_path / "empty-ckpt"
     empty.mkdir()  # a directory that is no checkpoint
@@ -326,3 +327,83 @@ def test_cli_errors_exit_nonzero_with_clear_messages(tmp_path, checkpoint, capsy
     assert cli.main(["sweep", *base, "--episodes", "2", "--overwrite"]) == 0
     out = capsys.readouterr().out
     assert "task" in out and "fixed-4" in out and "/2 (" in out  # the success table
+
+
+# --- pinning: duplicates, re-emitted keys, the checkpoint, the options ------------------------
+
+
+def test_resume_keeps_the_first_record_of_a_key_and_never_writes_one_twice(
+    tmp_path, checkpoint, monkeypatch
+):
+    run_dir = tmp_path / "run"
+    spec = make_spec(checkpoint, episodes=2, selectors=["fixed-4"])
+    first = run_sweep(spec, run_dir)
+    stale = {**first[0], "success": not first[0]["success"], "seconds": -1.0}
+    with open(run_dir / rundir.EPISODES_FILE, "a") as f:  # a second line of episode 0
+        f.write(json.dumps(stale) + "\n")
+    assert run_sweep(spec, run_dir) == first  # the first line of a key is its record
+    # A unit that hands back an episode already done (here: the stale copy) writes nothing.
+    kept = [e for e in file_episodes(run_dir) if e["episode"] == 0]
+    (run_dir / rundir.EPISODES_FILE).write_text("".join(json.dumps(e) + "\n" for e in kept))
+    real = backends.run_unit
+
+    def re_emitting(policy, spec, unit, on_episode=None):
+        on_episode(stale)
+        return real(policy, spec, unit, on_episode=on_episode)
+
+    monkeypatch.setattr(backends, "run_unit", re_emitting)
+    assert strip(run_sweep(spec, run_dir)) == strip(first)
+    written = file_episodes(run_dir)
+    assert written[:2] == kept and len(written) == 3  # episode 1 once, nothing of episode 0
+    assert [e["episode"] for e in written[2:]] == [1]
+
+
+def test_a_changed_checkpoint_is_refused(tmp_path, checkpoint):
+    import shutil
+
+    copy = tmp_path / "ckpt"
+    shutil.copytree(checkpoint, copy)
+    spec = make_spec(copy, episodes=1, selectors=["fixed-4"])
+    run_sweep(spec, tmp_path / "run")
+    config = copy / "config.json"
+    config.write_text(config.read_text() + "\n")  # the same settings, another file: refused
+    with pytest.raises(ValueError, match=r"the checkpoint .* changed since .*config.json sha256"):
+        run_sweep(spec, tmp_path / "run")
+
+
+def test_a_unit_passes_the_spec_to_evaluate(monkeypatch, checkpoint):
+    from geoaac_gym.harness import evaluation
+
+    calls = []
+
+    class Record:
+        def __init__(self, episode):
+            self.episode = episode
+
+        def to_dict(self):
+            return {"episode": self.episode, "success": False}
+
+    def fake(policy, task, selector, **kwargs):
+        calls.append((policy, task, selector, kwargs))
+        for i in kwargs["episode_ids"]:
+            kwargs["progress"](Record(i))
+        return type("Result", (), {"selector": "fixed-4"})()
+
+    monkeypatch.setattr(evaluation, "evaluate", fake)
+    spec = make_spec(checkpoint, num_envs=3, stop_on_success=False, seed=7)
+    unit = sweep.WorkUnit(TASK, "fixed-4", "fixed-4", (4, 2))
+    seen = []
+    episodes = backends.run_unit("POLICY", spec, unit, on_episode=seen.append)
+    assert (
+        episodes
+        == seen
+        == [{"task": TASK, "method": "fixed-4", "episode": i, "success": False} for i in (4, 2)]
+    )
+    ((policy, task, selector, kwargs),) = calls
+    assert (policy, task, selector) == ("POLICY", TASK, "fixed-4")
+    assert {k: v for k, v in kwargs.items() if k != "progress"} == {
+        "seed": 7, "num_envs": 3, "stop_on_success": False, "max_episode_steps": STEPS,
+        "episode_ids": [4, 2],
+    }  # fmt: skip
+    with pytest.raises(RuntimeError, match="ran as 'fixed-4', not 'geoaac'"):
+        backends.run_unit("POLICY", spec, sweep.WorkUnit(TASK, "geoaac", "geoaac", (0,)))

@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from geoaac_gym.cli import main
-from geoaac_gym.envs.collect import CollectConfig, collect
+from geoaac_gym.cli.train import final_evaluation
+from geoaac_gym.envs.collect import CollectConfig, collect, load_demonstrations
 from geoaac_gym.harness.evaluation import evaluate
 from geoaac_gym.policies import load, load_policy
 from geoaac_gym.policies.checkpoint import CheckpointError
@@ -34,6 +35,14 @@ def demos(tmp_path_factory):
     out = tmp_path_factory.mktemp("demos")
     collect(out, TASKS, CollectConfig(episodes=2, seed=0, stop_on_success=True), progress=False)
     return out
+
+
+def run_train(data, out, config, *, eval_episodes=0, eval_horizon=8, **kwargs):
+    """``geoaac-gym train`` as a call: the demonstrations of ``data``, the final evaluation."""
+    evaluate_fn = final_evaluation(eval_episodes, eval_horizon)
+    return train(
+        load_demonstrations(data), out, config, source=data, evaluate_fn=evaluate_fn, **kwargs
+    )
 
 
 def state_of(directory):
@@ -81,7 +90,7 @@ def test_fetch_tasks_of_different_observation_sizes_train_and_evaluate(tmp_path)
     config = CollectConfig(episodes=2, seed=0, stop_on_success=True, flat_obs=True)
     collect(data, fetch, config, progress=False)
     out = tmp_path / "ckpt"
-    metadata = train(
+    metadata = run_train(
         data, out, TrainConfig(steps=10, save_every=10, **TINY), progress=False, eval_episodes=1
     )
     assert set(metadata["evaluation"]["success"]) == set(fetch)  # train's own evaluation ran
@@ -96,7 +105,7 @@ def test_fetch_tasks_of_different_observation_sizes_train_and_evaluate(tmp_path)
     serial = evaluate(policy, fetch[0], "fixed-4", episodes=2)
     assert [r.horizons for r in sync.records] == [r.horizons for r in serial.records]
     # One observation size: no padding, the config says so.
-    single = train(
+    single = run_train(
         data, tmp_path / "push", TrainConfig(steps=2, save_every=2, **TINY),
         tasks=[fetch[1]], progress=False, eval_episodes=0,
     )  # fmt: skip
@@ -107,7 +116,7 @@ def test_fetch_tasks_of_different_observation_sizes_train_and_evaluate(tmp_path)
 def test_training_lowers_the_loss_and_saves_a_loadable_checkpoint(demos, tmp_path):
     out = tmp_path / "ckpt"
     config = TrainConfig(steps=60, save_every=30, seed=1, **TINY)
-    metadata = train(demos, out, config, progress=False, eval_episodes=1, eval_horizon=8)
+    metadata = run_train(demos, out, config, progress=False, eval_episodes=1, eval_horizon=8)
     losses = [
         json.loads(line)["loss"]
         for line in (out / "train" / "losses.jsonl").read_text().splitlines()
@@ -133,10 +142,10 @@ def test_training_lowers_the_loss_and_saves_a_loadable_checkpoint(demos, tmp_pat
 def test_an_interrupted_run_resumes_bit_for_bit(demos, tmp_path):
     config = TrainConfig(steps=40, save_every=10, seed=2, **TINY)
     whole, parts = tmp_path / "whole", tmp_path / "parts"
-    train(demos, whole, config, progress=False, eval_episodes=0)
-    partial = train(demos, parts, config, progress=False, eval_episodes=0, stop_after=17)
+    run_train(demos, whole, config, progress=False, eval_episodes=0)
+    partial = run_train(demos, parts, config, progress=False, eval_episodes=0, stop_after=17)
     assert partial["training"]["step"] == 17
-    train(demos, parts, config, progress=False, eval_episodes=0)  # the same call resumes
+    run_train(demos, parts, config, progress=False, eval_episodes=0)  # the same call resumes
     for name in ("", "train/raw"):
         a, b = state_of(whole / name), state_of(parts / name)
         for key in a:
@@ -145,7 +154,7 @@ def test_an_interrupted_run_resumes_bit_for_bit(demos, tmp_path):
         parts / "train" / "losses.jsonl"
     ).read_text()
     with pytest.raises(ValueError, match=r"different options \(train differ\).*--overwrite"):
-        train(
+        run_train(
             demos,
             parts,
             TrainConfig(steps=41, save_every=10, seed=2, **TINY),
@@ -156,7 +165,9 @@ def test_an_interrupted_run_resumes_bit_for_bit(demos, tmp_path):
 
 def test_a_corrupted_checkpoint_is_refused(demos, tmp_path):
     out = tmp_path / "ckpt"
-    train(demos, out, TrainConfig(steps=5, save_every=5, **TINY), progress=False, eval_episodes=0)
+    run_train(
+        demos, out, TrainConfig(steps=5, save_every=5, **TINY), progress=False, eval_episodes=0
+    )
     weights = out / "model.safetensors"
     data = bytearray(weights.read_bytes())
     data[-3] ^= 0xFF
@@ -167,7 +178,9 @@ def test_a_corrupted_checkpoint_is_refused(demos, tmp_path):
 
 def test_a_config_that_does_not_match_the_weights_is_refused(demos, tmp_path):
     out = tmp_path / "ckpt"
-    train(demos, out, TrainConfig(steps=5, save_every=5, **TINY), progress=False, eval_episodes=0)
+    run_train(
+        demos, out, TrainConfig(steps=5, save_every=5, **TINY), progress=False, eval_episodes=0
+    )
     config = json.loads((out / "config.json").read_text())
     config["config"]["d_model"] = 32
     (out / "config.json").write_text(json.dumps(config))
@@ -181,6 +194,71 @@ def test_cli_errors_are_clear(tmp_path, capsys):
     assert (
         main(["train", "--data", str(tmp_path), "--out", str(tmp_path / "o"), "--steps", "0"]) == 2
     )
-    assert "steps must be a positive integer, got 0" in capsys.readouterr().err
+    assert "steps must be an integer >= 1, got 0" in capsys.readouterr().err
     with pytest.raises(ValueError, match="no bundled policy or checkpoint directory 'nope'"):
         load("nope")
+
+
+def synthetic_demos(tasks=("a", "b")):
+    rng = np.random.default_rng(0)
+    return [
+        {"task": t, "observations": rng.normal(size=(6, 3)), "actions": rng.normal(size=(5, 2))}
+        for t in tasks
+        for _ in range(2)
+    ]
+
+
+def test_train_takes_demonstrations_and_an_injected_evaluation(tmp_path):
+    calls = []
+
+    def evaluate_fn(policy, tasks):
+        calls.append((policy.tasks, list(tasks)))
+        return {"success": {t: 1.0 for t in tasks}}
+
+    config = TrainConfig(steps=4, save_every=2, chunk_size=4, **TINY)
+    out = tmp_path / "c"
+    metadata = train(synthetic_demos(), out, config, progress=False, evaluate_fn=evaluate_fn)
+    assert calls == [(("a", "b"), ["a", "b"])]  # once, with the trained policy and its tasks
+    assert metadata["evaluation"] == {"success": {"a": 1.0, "b": 1.0}}
+    assert load(out).metadata["evaluation"] == metadata["evaluation"]
+    assert metadata["data"]["path"] is None and metadata["training"]["step"] == 4
+    assert "evaluation" not in train(synthetic_demos(), tmp_path / "e", config, progress=False)
+    with pytest.raises(ValueError, match=r"the data has no demonstrations of \['z'\]"):
+        train(synthetic_demos(), tmp_path / "d", config, tasks=["z"], progress=False)
+    with pytest.raises(ValueError, match="the data holds no finished demonstrations"):
+        train([], tmp_path / "d", config, progress=False)
+
+
+def test_a_save_interrupted_between_its_files_is_not_resumed(tmp_path):
+    config = TrainConfig(steps=6, save_every=2, chunk_size=4, **TINY)
+    out = tmp_path / "c"
+    train(synthetic_demos(), out, config, progress=False, stop_after=2)
+    # As if the raw weights of step 4 were written and the run died before the others.
+    raw = out / "train" / "raw" / "config.json"
+    document = json.loads(raw.read_text())
+    document["metadata"]["training"]["step"] = 4
+    raw.write_text(json.dumps(document))
+    with pytest.raises(ValueError, match=r"different steps \[2, 4\].*--overwrite"):
+        train(synthetic_demos(), out, config, progress=False)
+    assert (
+        train(synthetic_demos(), out, config, progress=False, overwrite=True)["training"]["step"]
+        == 6
+    )
+
+
+def test_training_state_layout(tmp_path):
+    out = tmp_path / "c"
+    train(
+        synthetic_demos(),
+        out,
+        TrainConfig(steps=2, save_every=2, chunk_size=4, **TINY),
+        progress=False,
+    )
+    state = out / "train" / "training_state"
+    assert sorted(p.name for p in state.iterdir()) == [
+        "training_state.json",
+        "training_state.safetensors",
+    ]
+    document = json.loads((state / "training_state.json").read_text())
+    assert document["step"] == 2 and document["optimizer"]["tuple_keys"][0] == ["betas"]
+    assert set(document["extra"]) == {"seconds", "window"}

@@ -185,7 +185,7 @@ def test_negative_attention_rejected():
 
 def test_frozen():
     pred = ChunkPrediction(np.zeros((H, D)))
-    with pytest.raises(AttributeError):
+    with pytest.raises(AttributeError, match="cannot assign to field 'actions'"):
         pred.actions = np.ones((H, D))
 
 

@@ -294,7 +294,7 @@ def test_termination_mid_chunk_stops_the_chunk():
     _, _, terminated, truncated, info = env.step({"actions": np.zeros((H, 2))})
     assert terminated and not truncated
     assert (info["horizon"], info["executed"], recorder.steps) == (8, 3, 11)
-    with pytest.raises(RuntimeError):
+    with pytest.raises(RuntimeError, match=r"after the episode terminated .* call reset\(\) first"):
         env.step({"actions": np.zeros((H, 2))})
     assert recorder.steps == 11
 

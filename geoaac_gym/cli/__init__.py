@@ -1,9 +1,13 @@
 """The ``geoaac-gym`` command line: one subcommand per job (``collect``, ``train``, ``report``, ...).
 
-Each subcommand lives in its own module, which defines ``add_<name>_parser(subparsers)``:
-that function adds the subcommand's parser to ``subparsers`` (an ``argparse`` sub-parsers
-action) and sets ``func`` — a callable taking the parsed ``argparse.Namespace`` and returning
-the exit status — with ``parser.set_defaults(func=...)``. To add a command, add one line to
+Each subcommand lives in a module, which defines ``add_<name>_parser(subparsers)``, the
+name's dashes written as underscores (``evaluate-policy``: ``add_evaluate_policy_parser``;
+:func:`parser_function`): that function adds the subcommand's parser to ``subparsers`` (an
+``argparse`` sub-parsers action) and sets ``func`` — a callable taking the parsed
+``argparse.Namespace`` and returning the exit status — with
+:func:`geoaac_gym.cli.common.set_command`, which also turns a user's ``ValueError`` into a
+usage error (exit status 2). The common options and the options derived from the library's
+config dataclasses come from :mod:`geoaac_gym.cli.common`. To add a command, add one line to
 :data:`COMMANDS`.
 
 The modules are imported lazily: ``geoaac-gym --help`` lists the commands from
@@ -23,7 +27,7 @@ import importlib
 import sys
 from collections.abc import Sequence
 
-__all__ = ["COMMANDS", "build_parser", "command_line", "main"]
+__all__ = ["COMMANDS", "build_parser", "command_line", "main", "parser_function"]
 
 #: Subcommands: name -> (module defining ``add_<name>_parser``, one-line help).
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -59,7 +63,25 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "geoaac_gym.cli.analyze",
         "analyses of the denoising geometry: calibration against sampling uncertainty (paper Figs. 3, 5)",
     ),
+    "evaluate-experts": (
+        "geoaac_gym.cli.experts",
+        "success, return and length of the bundled experts on seeded episodes (envs/EXPERTS.md)",
+    ),
+    "evaluate-policy": (
+        "geoaac_gym.cli.model_card",
+        "a policy's model-card results: success per task at fixed horizons, beside the experts",
+    ),
+    "train-sac-expert": (
+        "geoaac_gym.cli.sac_expert",
+        "train a Stable-Baselines3 SAC expert for a MuJoCo task and export its NumPy actor",
+    ),
 }
+
+
+def parser_function(name: str) -> str:
+    """The name of the function that adds command ``name``'s parser: ``add_<name>_parser``,
+    dashes as underscores (``parser_function("evaluate-policy") == "add_evaluate_policy_parser"``)."""
+    return f"add_{name.replace('-', '_')}_parser"
 
 
 def _requested_command(argv: Sequence[str]) -> str | None:
@@ -86,7 +108,7 @@ def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
     wanted = _requested_command(argv)
     for name, (module, help_text) in COMMANDS.items():
         if name == wanted:
-            add_parser = getattr(importlib.import_module(module), f"add_{name}_parser")
+            add_parser = getattr(importlib.import_module(module), parser_function(name))
             add_parser(subparsers)
         else:  # a placeholder: listed in --help, replaced when the command is requested
             subparsers.add_parser(name, help=help_text, add_help=False)

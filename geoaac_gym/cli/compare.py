@@ -1,16 +1,5 @@
-"""The main job, ``geoaac-gym compare``, and ``geoaac-gym eval``.
-
-``geoaac-gym compare`` with no arguments evaluates the bundled MT10 policy with fixed-{2, 4,
-8, 12, 16}, MS, SA and GeoAAC on :data:`DEFAULT_TASKS` × :data:`DEFAULT_EPISODES` paired
-episodes (sized to finish in under 10 minutes on 2 CPU cores), prints the success table and
-writes the report (:mod:`geoaac_gym.harness.report`) into ``runs/compare/report/``.
-``--suite metaworld-mt10 --episodes 50`` gives the full paper-style comparison. It is a
-:mod:`geoaac_gym.harness.sweep` underneath, so an interrupted run resumes when rerun.
-
-``geoaac-gym eval --policy NAME --task T --selector S`` is the everyday single evaluation:
-the same machinery for one or a few selectors (default GeoAAC), 10 episodes; ``--video DIR``
-also records the first episodes of each selector as MP4 files (needs moviepy).
-"""
+"""The main job, ``geoaac-gym compare``, and ``geoaac-gym eval``: sweeps
+(:mod:`geoaac_gym.harness.sweep`) with the defaults of :mod:`geoaac_gym.harness.compare`."""
 
 from __future__ import annotations
 
@@ -19,6 +8,18 @@ import time
 from pathlib import Path
 from typing import Any
 
+from geoaac_gym.cli.common import (
+    REQUIRED,
+    add_command_parser,
+    add_dataclass_options,
+    add_policy_option,
+    add_run_options,
+    add_task_options,
+    config_from_args,
+    set_command,
+)
+from geoaac_gym.cli.sweep import SPEC_HELP, run_spec
+from geoaac_gym.envs.collect import resolve_tasks
 from geoaac_gym.harness.compare import (
     DEFAULT_EPISODES,
     DEFAULT_RUN_DIR,
@@ -26,77 +27,63 @@ from geoaac_gym.harness.compare import (
     DEFAULT_TASKS,
     record_videos,
 )
-from geoaac_gym.harness.rundir import check_writable
+from geoaac_gym.harness.sweep import SweepSpec
+from geoaac_gym.utils.validation import check_int
+
+_COMPARE = f"""\
+geoaac-gym compare with no arguments evaluates the bundled MT10 policy with fixed-{{2, 4, 8,
+12, 16}}, MS, SA and GeoAAC on {len(DEFAULT_TASKS)} MT10 tasks x {DEFAULT_EPISODES} paired
+episodes (sized to finish in under 10 minutes on 2 CPU cores), prints the success table and
+writes the report (as geoaac-gym report) into {DEFAULT_RUN_DIR}/report/. --suite
+metaworld-mt10 --episodes 50 gives the full paper-style comparison. It is a sweep underneath,
+so an interrupted run resumes when rerun."""
+
+_EVAL = """\
+geoaac-gym eval --policy NAME --task T --selector S is the everyday single evaluation: the
+same machinery for one or a few selectors (default GeoAAC), 10 episodes; --video DIR also
+records the first episodes of each selector as MP4 files (needs moviepy)."""
+
+#: ``eval``'s defaults, where they differ from ``compare``'s.
+EVAL_EPISODES = 10
+EVAL_SELECTORS = ("geoaac",)
+#: Envs stepped together (batched inference) by both commands; the same results as 1.
+NUM_ENVS = 10
 
 
 def _add_common(p: argparse.ArgumentParser, *, episodes: int, run_dir: str | None) -> None:
-    from geoaac_gym.envs.registry import SUITES
-    from geoaac_gym.harness.sweep import BACKENDS
-
-    p.add_argument(
-        "--policy", default="metaworld-mt10", metavar="NAME",
-        help="a bundled policy name or a checkpoint directory (default metaworld-mt10)",
+    add_policy_option(p)
+    add_task_options(p)
+    add_dataclass_options(
+        p, SweepSpec, help=SPEC_HELP, only=("episodes", "seed", "num_envs"),
+        defaults={"episodes": episodes, "num_envs": NUM_ENVS},
     )  # fmt: skip
-    p.add_argument(
-        "--suite", action="append", default=[], metavar="SUITE",
-        help=f"a suite of tasks (repeatable): {', '.join(SUITES)}; '@' suffixes allowed "
-        "(e.g. metaworld-mt10@shift-0.3, metaworld-mt10@delay-4)",
+    add_run_options(
+        p, out=REQUIRED if run_dir is None else run_dir, backend=True, threads=1,
+        threads_note=": fastest for these small models on a busy machine",
+        overwrite="start over instead of resuming",
     )  # fmt: skip
-    p.add_argument(
-        "--task", action="append", default=[], metavar="TASK", help="a task (repeatable)"
-    )
-    p.add_argument(
-        "--episodes",
-        type=int,
-        default=episodes,
-        help=f"episodes per task and method (default {episodes})",
-    )
-    p.add_argument("--seed", type=int, default=1000, help="the run seed (default 1000)")
-    p.add_argument(
-        "--num-envs", type=int, default=10, metavar="N",
-        help="envs stepped together with batched inference (default 10; same results as 1)",
-    )  # fmt: skip
-    p.add_argument("--backend", choices=BACKENDS, default="inprocess", help="default inprocess")
-    p.add_argument("--workers", type=int, default=1, metavar="N", help="workers for process/ray")
-    p.add_argument(
-        "--threads", type=int, default=1, metavar="N",
-        help="torch threads per process (default 1: fastest for these small models on a busy machine)",
-    )  # fmt: skip
-    p.add_argument(
-        "--out", default=run_dir, required=run_dir is None, metavar="RUN_DIR",
-        help="the run directory" + (f" (default {run_dir})" if run_dir else ""),
-    )  # fmt: skip
-    p.add_argument("--overwrite", action="store_true", help="start over instead of resuming")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
 def add_compare_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Add ``compare`` to the ``geoaac-gym`` sub-parsers."""
-    p = subparsers.add_parser(
-        "compare",
-        help="the main job: fixed horizons, MS, SA and GeoAAC on paired episodes, with a report",
-        description=__doc__.split("\n\n")[1],
-    )
+    p = add_command_parser(subparsers, "compare", _COMPARE)
     _add_common(p, episodes=DEFAULT_EPISODES, run_dir=DEFAULT_RUN_DIR)
     p.add_argument(
         "--selector", action="append", default=[], metavar="NAME",
         help=f"methods (repeatable; default {' '.join(DEFAULT_SELECTORS)})",
     )  # fmt: skip
-    p.set_defaults(func=lambda args: _run(args, p, DEFAULT_SELECTORS, DEFAULT_TASKS, report=True))
-    return p
+    return set_command(
+        p, lambda args: _run(args, DEFAULT_SELECTORS, DEFAULT_TASKS, report=True), _ERRORS
+    )
 
 
 def add_eval_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Add ``eval`` to the ``geoaac-gym`` sub-parsers."""
-    p = subparsers.add_parser(
-        "eval",
-        help="evaluate a policy with one or a few selectors on seeded episodes",
-        description=__doc__.split("\n\n")[2],
-    )
-    _add_common(p, episodes=10, run_dir=None)
+    p = add_command_parser(subparsers, "eval", _EVAL)
+    _add_common(p, episodes=EVAL_EPISODES, run_dir=None)
     p.add_argument(
         "--selector", action="append", default=[], metavar="NAME",
-        help="horizon selector(s) (repeatable; default geoaac)",
+        help=f"horizon selector(s) (repeatable; default {' '.join(EVAL_SELECTORS)})",
     )  # fmt: skip
     p.add_argument("--report", action="store_true", help="also write the report")
     p.add_argument(
@@ -108,83 +95,46 @@ def add_eval_parser(subparsers: Any) -> argparse.ArgumentParser:
         "--video-episodes", type=int, default=3, metavar="N",
         help="with --video: record the first N episodes of each task and selector (default 3)",
     )  # fmt: skip
-    p.set_defaults(func=lambda args: _run(args, p, ("geoaac",), (), report=args.report))
-    return p
+    return set_command(p, lambda args: _run(args, EVAL_SELECTORS, (), report=args.report), _ERRORS)
+
+
+#: What ends compare/eval with a usage error: bad values, a run directory that cannot be used.
+_ERRORS = (ValueError, OSError)
+
+
+def _check_video(args: argparse.Namespace) -> None:
+    """``--video``: a usable ``--video-episodes`` and moviepy, before the sweep runs."""
+    from geoaac_gym.harness.video import require_moviepy
+
+    check_int(args.video_episodes, "--video-episodes", 1)
+    try:
+        require_moviepy()
+    except ImportError as exc:
+        raise ValueError(f"--video: {exc}") from None
 
 
 def _run(
     args: argparse.Namespace,
-    parser: argparse.ArgumentParser,
     default_selectors: tuple[str, ...],
     default_tasks: tuple[str, ...],
     *,
     report: bool,
 ) -> int:
-    import torch
-
-    from geoaac_gym.envs.collect import resolve_tasks
-    from geoaac_gym.harness.sweep import (
-        SweepSpec,
-        run_sweep_with_bar,
-        success_table,
-    )
-
-    if args.threads < 1:
-        parser.error(f"--threads must be >= 1, got {args.threads}")
     video = getattr(args, "video", None)
     if video is not None:
-        from geoaac_gym.harness.evaluation import require_moviepy
-
-        if args.video_episodes < 1:
-            parser.error(f"--video-episodes must be >= 1, got {args.video_episodes}")
-        try:
-            require_moviepy()  # before the sweep, not after it
-        except ImportError as exc:
-            parser.error(f"--video: {exc}")
-    torch.set_num_threads(args.threads)
-    from geoaac_gym.cli import command_line
-
-    command = command_line(args)
-    try:
-        tasks = (
-            resolve_tasks(args.suite, args.task)
-            if (args.suite or args.task)
-            else list(default_tasks)
-        )
-        if not tasks:
-            raise ValueError("name the tasks: --task TASK or --suite SUITE")
-        spec = SweepSpec(
-            policy=args.policy,
-            tasks=tasks,
-            selectors=args.selector or list(default_selectors),
-            episodes=args.episodes,
-            seed=args.seed,
-            num_envs=args.num_envs,
-        )
-    except ValueError as exc:
-        parser.error(str(exc))
-    problem = check_writable(Path(args.out))
-    if problem:
-        parser.error(problem)
+        _check_video(args)
+    tasks = resolve_tasks(args.suite, args.task) if (args.suite or args.task) else default_tasks
+    if not tasks:
+        raise ValueError("name the tasks: --task TASK or --suite SUITE")
+    selectors = args.selector or list(default_selectors)
+    spec = config_from_args(SweepSpec, args, tasks=list(tasks), selectors=selectors)
     started = time.perf_counter()
-    try:
-        episodes = run_sweep_with_bar(
-            spec,
-            args.out,
-            quiet=args.quiet,
-            backend=args.backend,
-            workers=args.workers,
-            overwrite=args.overwrite,
-            command=command,
-        )
-    except (ValueError, OSError) as exc:
-        parser.error(str(exc))
-    print(success_table(spec, episodes))
+    episodes = run_spec(spec, args)
     if video is not None:
         try:
             record_videos(spec, episodes, Path(video), args.video_episodes)
         except (ValueError, OSError) as exc:
-            parser.error(f"--video: {exc}")
+            raise ValueError(f"--video: {exc}") from exc
     if report:
         from geoaac_gym.harness.report import write_report
 

@@ -1,26 +1,43 @@
-"""``geoaac-gym experts``: the command line of :mod:`geoaac_gym.harness.experts`."""
+"""``geoaac-gym evaluate-experts``: the command line of :mod:`geoaac_gym.harness.experts`."""
 
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import time
+from typing import Any
 
-from geoaac_gym.harness.experts import (
-    DEFAULT_TASKS,
-    evaluate_task,
-    format_table,
-)
+from geoaac_gym.cli.common import add_command_parser, add_episode_options, set_command
+from geoaac_gym.harness import experts as experts_module
+from geoaac_gym.harness.experts import DEFAULT_TASKS, evaluate_task, format_table
+from geoaac_gym.utils.io_utils import write_json
+from geoaac_gym.utils.validation import check_int
+
+#: Episodes per task (envs/EXPERTS.md reports 50).
+EPISODES = 50
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description="Evaluate the experts on seeded episodes.")
-    p.add_argument("--episodes", type=int, default=50)
-    p.add_argument("--seed0", type=int, default=0, help="episode i is reset with seed0 + i")
-    p.add_argument("--tasks", nargs="+", default=list(DEFAULT_TASKS))
-    p.add_argument("--json", type=str, default=None, help="write the results here")
-    args = p.parse_args(argv)
+def add_evaluate_experts_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Add ``evaluate-experts`` to the ``geoaac-gym`` sub-parsers (see :mod:`geoaac_gym.cli`)."""
+    # the module docstring less its title line
+    p = add_command_parser(
+        subparsers, "evaluate-experts", "\n\n".join(experts_module.__doc__.split("\n\n")[1:])
+    )
+    add_episode_options(p, episodes=EPISODES)
+    p.add_argument(
+        "--seed0", type=int, default=0, metavar="N", help="episode i is reset with seed0 + i"
+    )
+    p.add_argument(
+        "--tasks", nargs="+", default=list(DEFAULT_TASKS), metavar="TASK",
+        help="the tasks (default: the MT10 tasks, the Fetch tasks with experts, Reacher, Pusher)",
+    )  # fmt: skip
+    p.add_argument("--json", default=None, metavar="PATH", help="also write the results here")
+    return set_command(p, _evaluate_experts)
+
+
+def _evaluate_experts(args: argparse.Namespace) -> int:
+    check_int(args.episodes, "--episodes", 1)
+    check_int(args.seed0, "--seed0", 0)
     rows = []
     for task in args.tasks:
         r = evaluate_task(task, args.episodes, args.seed0)
@@ -40,7 +57,5 @@ def main(argv: list[str] | None = None) -> int:
             "episodes": args.episodes,
             "seed0": args.seed0,
         }
-        with open(args.json, "w") as f:
-            json.dump({"meta": meta, "results": rows}, f, indent=2)
-            f.write("\n")
+        write_json(args.json, {"meta": meta, "results": rows})
     return 0

@@ -7,6 +7,8 @@ import shlex
 from pathlib import Path
 from typing import Any
 
+from geoaac_gym.cli import command_line
+from geoaac_gym.cli.common import add_command_parser, add_run_options, set_command
 from geoaac_gym.harness.study import (
     REGIMES,
     RESULTS_DIR,
@@ -17,12 +19,11 @@ from geoaac_gym.harness.study import (
 
 def add_study_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Add ``study`` to the ``geoaac-gym`` sub-parsers (see :mod:`geoaac_gym.cli`)."""
-    p = subparsers.add_parser(
+    p = add_command_parser(
+        subparsers,
         "study",
-        help="the study: every selector in every regime, resumable, with reports and a summary",
-        description="Run (resume, extend) regimes of the study and write their reports.",
+        "Run (resume, extend) regimes of the study and write their reports.",
         epilog="Regimes:\n" + "\n".join(f"  {n:<18} {r.description}" for n, r in REGIMES.items()),
-        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("regimes", nargs="*", metavar="REGIME", help="regimes to run (see below)")
     p.add_argument("--all", action="store_true", help="run every regime, in the order listed")
@@ -32,20 +33,11 @@ def add_study_parser(subparsers: Any) -> argparse.ArgumentParser:
         "--results", default=str(RESULTS_DIR), metavar="DIR",
         help=f"the results directory (default {RESULTS_DIR})",
     )  # fmt: skip
-    p.add_argument(
-        "--backend", default="inprocess", choices=("inprocess", "process", "ray"),
-        help="how to run each sweep (default inprocess; same records)",
-    )  # fmt: skip
-    p.add_argument("--workers", type=int, default=1, metavar="N", help="workers for process/ray")
-    p.add_argument("--threads", type=int, default=1, metavar="N", help="torch threads in-process")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=lambda args: _main(args, p))
-    return p
+    add_run_options(p, backend=True, threads=1)
+    return set_command(p, _study)
 
 
-def _main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    from geoaac_gym.cli import command_line
-
+def _study(args: argparse.Namespace) -> int:
     if args.list:
         for name, regime in REGIMES.items():
             command = shlex.join(regime.sweep_command(Path(args.results) / name))
@@ -54,15 +46,9 @@ def _main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     names = list(REGIMES) if args.all else list(args.regimes)
     unknown = [n for n in names if n not in REGIMES]
     if unknown:
-        parser.error(f"unknown regime(s) {unknown}; expected some of {', '.join(REGIMES)}")
+        raise ValueError(f"unknown regime(s) {unknown}; expected some of {', '.join(REGIMES)}")
     if not names and not args.summary:
-        parser.error("name a REGIME (or --all, --summary, --list)")
-    if args.workers < 1 or args.threads < 1:
-        parser.error(f"--workers and --threads must be >= 1, got {args.workers}, {args.threads}")
-    if args.backend == "inprocess":
-        import torch
-
-        torch.set_num_threads(args.threads)
+        raise ValueError("name a REGIME (or --all, --summary, --list)")
     for name in names:
         try:
             result = run_regime(
@@ -70,7 +56,7 @@ def _main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
                 workers=args.workers, command=command_line(args),
             )  # fmt: skip
         except ValueError as exc:
-            parser.error(f"regime {name}: {exc}")
+            raise ValueError(f"regime {name}: {exc}") from exc
         print(
             f"{name}: {result['episodes']} episodes ({result['ran']} run now, "
             f"{result['seconds']:.0f} s) -> {result['report']}"

@@ -3,117 +3,155 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
+import sys
 from pathlib import Path
 from typing import Any
 
-from geoaac_gym.policies import train as train_module
-from geoaac_gym.policies.train import (
-    TrainConfig,
-    train,
+from geoaac_gym.cli import command_line
+from geoaac_gym.cli.common import (
+    REQUIRED,
+    add_command_parser,
+    add_dataclass_options,
+    add_run_options,
+    add_task_options,
+    config_from_args,
+    set_command,
 )
+from geoaac_gym.policies import train as train_module
+from geoaac_gym.policies.configuration_flow import TIME_SAMPLING
+from geoaac_gym.policies.train import TrainConfig, train
+
+#: Help of the options derived from :class:`TrainConfig`.
+CONFIG_HELP = {
+    "steps": "optimizer steps",
+    "batch_size": "chunks per minibatch",
+    "lr": "peak learning rate (AdamW)",
+    "weight_decay": "AdamW weight decay",
+    "warmup_steps": "linear learning-rate warm-up steps, then cosine decay",
+    "min_lr_ratio": "the cosine decay ends at this fraction of --lr",
+    "grad_clip": "gradient-norm clip",
+    "ema_decay": "decay of the averaged (EMA) weights the checkpoint holds",
+    "seed": "the training seed (minibatches, noise, flow times, initial weights)",
+    "save_every": "write the checkpoint and the training state every N steps",
+    "log_every": "log the mean loss of every N steps",
+    "chunk_size": "actions per predicted chunk (H)",
+    "denoising_steps": "T, Euler steps per generation",
+    "d_model": "width of the action transformer",
+    "num_layers": "transformer blocks",
+    "num_heads": "attention heads per block",
+    "ff_mult": "feed-forward width, in multiples of --d-model",
+    "obs_hidden": "width of the observation encoder's hidden layer",
+    "time_sampling": "how training draws the flow times",
+}
+#: The final evaluation (``train(eval_episodes=..., ...)``).
+EVAL_EPISODES, EVAL_HORIZON, EVAL_SEED = 10, 8, 1000
 
 
 def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Add ``train`` to the ``geoaac-gym`` sub-parsers (see :mod:`geoaac_gym.cli`)."""
-    defaults = TrainConfig()
-    p = subparsers.add_parser(
-        "train",
-        help="train the reference flow-matching policy on collected demonstrations",
-        description=train_module.__doc__.split("\n\n")[1],
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
+    # the module docstring less its title line: what it reads, how it trains, what it writes
+    p = add_command_parser(subparsers, "train", "\n\n".join(train_module.__doc__.split("\n\n")[1:]))
     p.add_argument(
         "--data", required=True, metavar="DIR", help="a `geoaac-gym collect` output directory"
     )
-    p.add_argument("--out", required=True, metavar="CKPT", help="the checkpoint directory")
-    p.add_argument(
-        "--task",
-        action="append",
-        default=[],
-        metavar="TASK",
-        help="train on this task of DIR only (repeatable; default all)",
+    add_run_options(
+        p, out=REQUIRED, out_metavar="CKPT", out_help="the checkpoint directory", quiet=None
     )
-    for field in dataclasses.fields(TrainConfig):
-        flag = "--" + field.name.replace("_", "-")
-        kind = type(getattr(defaults, field.name))
-        p.add_argument(
-            flag,
-            type=kind,
-            default=getattr(defaults, field.name),
-            help=f"(default {getattr(defaults, field.name)})",
-        )
-    p.add_argument(
-        "--threads", type=int, default=None, help="torch threads (default: torch's choice)"
+    add_task_options(
+        p, suites=False, task_help="train on this task of DIR only (repeatable; default all)"
     )
-    p.add_argument(
-        "--eval-episodes",
-        type=int,
-        default=10,
-        help="episodes per task of the final evaluation (0: skip; default 10)",
+    config = p.add_argument_group("training and the network")
+    add_dataclass_options(
+        config, TrainConfig, help=CONFIG_HELP, choices={"time_sampling": TIME_SAMPLING}
     )
-    p.add_argument(
-        "--eval-horizon",
-        type=int,
-        default=8,
-        help="fixed horizon of the final evaluation (default 8)",
-    )
-    p.add_argument(
-        "--eval-seed",
-        type=int,
-        default=1000,
-        help="run seed of the final evaluation (default 1000)",
-    )
-    p.add_argument(
-        "--overwrite", action="store_true", help="start over instead of resuming a run in CKPT"
-    )
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=lambda args: _main(args, p))
-    return p
+    final = p.add_argument_group("the final evaluation")
+    final.add_argument(
+        "--eval-episodes", type=int, default=EVAL_EPISODES, metavar="N",
+        help=f"episodes per task (0: skip; default {EVAL_EPISODES})",
+    )  # fmt: skip
+    final.add_argument(
+        "--eval-horizon", type=int, default=EVAL_HORIZON, metavar="H",
+        help=f"its fixed horizon (default {EVAL_HORIZON})",
+    )  # fmt: skip
+    final.add_argument(
+        "--eval-seed", type=int, default=EVAL_SEED, metavar="N",
+        help=f"its run seed (default {EVAL_SEED})",
+    )  # fmt: skip
+    run = p.add_argument_group("run")
+    add_run_options(run, threads=None, overwrite="start over instead of resuming a run in CKPT")
+    return set_command(p, _train)
 
 
-def _main(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
-    import torch
-
-    if args.threads is not None:
-        torch.set_num_threads(args.threads)
-    try:
-        config = TrainConfig(
-            **{f.name: getattr(args, f.name) for f in dataclasses.fields(TrainConfig)}
-        )
-    except ValueError as exc:
-        parser.error(str(exc))
+def _train(args: argparse.Namespace) -> int:
+    config = config_from_args(TrainConfig, args)
     if not (Path(args.data) / "manifest.json").exists():
-        parser.error(
+        raise ValueError(
             f"--data {args.data}: no manifest.json there; is it a `geoaac-gym collect` output?"
         )
-    from geoaac_gym.cli import command_line
+    from geoaac_gym.envs.collect import load_demonstrations
 
-    command = command_line(args)
-    try:
-        metadata = train(
-            args.data,
-            args.out,
-            config,
-            tasks=args.task,
-            overwrite=args.overwrite,
-            progress=not args.quiet,
-            eval_episodes=args.eval_episodes,
-            eval_horizon=args.eval_horizon,
-            eval_seed=args.eval_seed,
-            command=command,
-        )
-    except ValueError as exc:
-        parser.error(str(exc))
+    metadata = train(
+        load_demonstrations(args.data),
+        args.out,
+        config,
+        source=args.data,
+        tasks=args.task,
+        overwrite=args.overwrite,
+        progress=not args.quiet,
+        evaluate_fn=final_evaluation(
+            args.eval_episodes, args.eval_horizon, args.eval_seed, verbose=not args.quiet
+        ),
+        command=command_line(args),
+    )
     training = metadata["training"]
     print(
-        f"trained {training['step']} steps in {training.get('seconds')} s; final loss {training.get('final_loss')}; -> {args.out}"
+        f"trained {training['step']} steps in {training.get('seconds')} s; "
+        f"final loss {training.get('final_loss')}; -> {args.out}"
     )
     if "evaluation" in metadata:
         ev = metadata["evaluation"]
         print(
-            f"{ev['selector']} success over {ev['episodes']} episodes/task: mean {ev['mean_success']:.3f}"
+            f"{ev['selector']} success over {ev['episodes']} episodes/task: "
+            f"mean {ev['mean_success']:.3f}"
         )
         for task, rate in ev["success"].items():
             print(f"  {task}: {rate:.2f}")
     return 0
+
+
+def final_evaluation(
+    episodes: int = EVAL_EPISODES,
+    horizon: int = EVAL_HORIZON,
+    seed: int = EVAL_SEED,
+    *,
+    verbose: bool = False,
+) -> Any:
+    """The ``evaluate_fn`` of :func:`geoaac_gym.policies.train.train`: ``episodes`` episodes
+    per task at the fixed horizon ``horizon`` from run seed ``seed``
+    (:func:`geoaac_gym.harness.evaluation.evaluate`); ``None`` when ``episodes`` is 0."""
+    if episodes <= 0:
+        return None
+
+    def evaluate_tasks(policy: Any, tasks: Any) -> dict[str, Any]:
+        import numpy as np
+
+        from geoaac_gym.harness.evaluation import evaluate
+
+        selector = f"fixed-{horizon}"
+        success = {}
+        for name in tasks:
+            result = evaluate(
+                policy, name, selector, episodes=episodes, seed=seed, num_envs=min(episodes, 10)
+            )
+            success[name] = result.success_rate
+            if verbose:
+                print(f"eval {name} {selector}: {result.success_rate:.2f}", file=sys.stderr)
+        return {
+            "selector": selector,
+            "episodes": episodes,
+            "seed": seed,
+            "success": success,
+            "mean_success": float(np.mean(list(success.values()))),
+        }
+
+    return evaluate_tasks

@@ -1,13 +1,14 @@
-"""Seeded evaluation of a chunk policy with a horizon selector: :func:`evaluate`.
+"""Seeded evaluation of a chunk policy with a horizon selector: :func:`evaluate`, and
+:func:`rollout`, the one rollout loop under it (calibration and expert evaluation use it too).
 
 The data path, in one place: ``obs -> policy.predict_batch -> ChunkBatch -> one
 ChunkedExecutionWrapper.step per env (selector picks h, h sub-steps run) -> next obs``.
 
 Episode ``i`` of a run seeded ``seed`` resets its env with ``episode_seed(seed, i)`` and
-draws the policy's noise from its own generator, seeded by that episode seed alone, so an
-episode's record does not depend on which other episodes ran beside it: ``num_envs=4``
-gives the records of ``num_envs=1`` exactly (tested; the reference policy's batched
-inference is bit-identical to one-by-one).
+draws the policy's noise from its own generator, ``policy_rng`` of that episode seed alone
+(:mod:`geoaac_gym.seeding`), so an episode's record does not depend on which other episodes
+ran beside it: ``num_envs=4`` gives the records of ``num_envs=1`` exactly (tested; the
+reference policy's batched inference is bit-identical to one-by-one).
 
 The envs are stepped in this process (``vector="none"``, the default) or by a Gymnasium
 vector env: ``vector="sync"`` (:class:`gymnasium.vector.SyncVectorEnv`, the same work in
@@ -16,11 +17,12 @@ worker process per env, started with ``forkserver`` (``spawn`` where there is no
 that the envs step in parallel while this process runs inference). All three give the same
 records. A script that uses ``vector="async"`` needs the ``if __name__ == "__main__":``
 guard, as for any spawned process, and the selector (or its factory) must pickle.
-``video_dir`` records episodes as MP4 files (in-process only; needs moviepy).
+``video_dir`` records episodes as MP4 files (in-process only; needs moviepy;
+:mod:`geoaac_gym.harness.video`).
 
->>> import numpy as np
->>> wilson_interval(8, 10)  # doctest: +ELLIPSIS
-(0.49..., 0.94...)
+What a decision executed is the wrapper's to say: the motion primitives of a record
+(:mod:`geoaac_gym.harness.phases`) are labelled from ``info["executed_chunk"]``, the chunk
+the wrapper ran (with ``ms[executed_sample=mean]`` not the prediction's ``actions``).
 """
 
 from __future__ import annotations
@@ -28,40 +30,38 @@ from __future__ import annotations
 import dataclasses
 import functools
 import multiprocessing
-import re
 import time
-import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence, Sized
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from geoaac_gym.harness import phases
+from geoaac_gym.harness import phases, video
 from geoaac_gym.harness.stats import wilson_interval
+from geoaac_gym.seeding import episode_seed, policy_rng
 from geoaac_gym.selectors import make_selector
 from geoaac_gym.selectors.base import HorizonSelector
 from geoaac_gym.types import ActionLayout
+from geoaac_gym.utils.validation import check_int
 
 __all__ = [
     "VECTOR_MODES",
     "EpisodeRecord",
     "EvaluationResult",
+    "Observer",
+    "env_kwargs",
     "evaluate",
-    "policy_rng",
+    "rollout",
     "wilson_interval",
 ]
 
 #: How :func:`evaluate` steps its envs: in-process list, ``SyncVectorEnv``, ``AsyncVectorEnv``.
 VECTOR_MODES = ("none", "sync", "async")
 
-#: What a missing moviepy tells the user to install.
-VIDEO_EXTRA = "pip install 'geoaac-gym[video]'"
-
-
-def policy_rng(reset_seed: int) -> np.random.Generator:
-    """The policy-noise generator of the episode reset with ``reset_seed``."""
-    return np.random.default_rng(np.random.SeedSequence([int(reset_seed), 0x5EED]))
+#: ``observer(episode, obs, info)``: called after every decision with the run's episode
+#: index, the observation (float64) the decision was made on and the wrapper's info.
+Observer = Callable[[int, np.ndarray, dict[str, Any]], None]
 
 
 @dataclasses.dataclass
@@ -112,17 +112,17 @@ class EvaluationResult:
             "successes": successes,
             "success_rate": successes / n if n else float("nan"),
             "success_ci95": list(wilson_interval(successes, n)),
-            "mean_return": float(np.mean([r.episode_return for r in self.records]))
-            if n
-            else float("nan"),
+            "mean_return": _mean([r.episode_return for r in self.records]),
             "mean_length": steps / n if n else float("nan"),
-            "mean_horizon": float(np.mean(horizons)) if horizons else float("nan"),
+            "mean_horizon": _mean(horizons),
             "median_horizon": float(np.median(horizons)) if horizons else float("nan"),
-            "inferences_per_episode": float(np.mean([r.inferences for r in self.records]))
-            if n
-            else float("nan"),
+            "inferences_per_episode": _mean([r.inferences for r in self.records]),
             "env_steps_per_second": steps / seconds if seconds > 0 else float("nan"),
         }
+
+
+def _mean(values: list[Any]) -> float:
+    return float(np.mean(values)) if values else float("nan")
 
 
 @dataclasses.dataclass
@@ -145,45 +145,50 @@ class _Slot:
     started: float = 0.0
 
 
+@dataclasses.dataclass
+class _Settings:
+    """What :func:`rollout` was asked, besides the envs: shared by both stepping paths."""
+
+    policy: Any
+    task: str
+    episodes: Iterable[int]
+    seed: int
+    reset_seeds: Callable[[int], int] | None
+    stop_on_success: bool
+    progress: Callable[[EpisodeRecord], None] | None
+    observer: Observer | None
+    layout: ActionLayout | None
+
+
 class _Episodes:
     """What both stepping paths share: the episode queue, inference and the records."""
 
-    def __init__(
-        self,
-        policy: Any,
-        task: str,
-        ids: list[int],
-        seed: int,
-        probe: HorizonSelector,
-        stop_on_success: bool,
-        progress: Callable[[EpisodeRecord], None] | None,
-        layout: ActionLayout | None = None,
-    ) -> None:
-        self.policy = policy
-        self.layout = layout if phases.has_primitives(layout) else None
-        self.seed = seed
-        self.stop_on_success = stop_on_success
-        self.progress = progress
-        self.queue = iter(ids)
+    def __init__(self, settings: _Settings, probe: HorizonSelector) -> None:
+        self.settings, self.policy = settings, settings.policy
+        self.layout = settings.layout if phases.has_primitives(settings.layout) else None
+        self.queue = iter(settings.episodes)
+        self.order: list[int] = []  # the episodes in the order the queue gave them
         self.records: dict[int, EpisodeRecord] = {}
         self.num_samples = max(1, int(probe.samples_per_decision))
         self.record_attention = "attention" in probe.required_fields
-        self.attention_step = getattr(probe, "attention_step", 3)
+        self.attention_step = getattr(probe, "attention_step", 3)  # a selector's own option
         #: The fields the wrapper's Dict action space holds (what a vector env batches).
         self.fields = ("actions", *(f for f in probe.required_fields if f != "actions"))
-        tasks = tuple(getattr(policy, "tasks", ()) or ())
-        self.task_arg = task if tasks else None
+        self.task_arg = settings.task if _policy_tasks(self.policy) else None
 
     def next_episode(self, slot: _Slot) -> bool:
         """Give ``slot`` the next episode of the queue (``False`` when there is none).
 
         The caller resets the slot's env with ``slot.seed``."""
-        from geoaac_gym.envs.registry import episode_seed
-
         slot.episode = next(self.queue, -1)
         if slot.episode < 0:
             return False
-        slot.seed = episode_seed(self.seed, slot.episode)
+        self.order.append(slot.episode)
+        reset_seeds = self.settings.reset_seeds
+        if reset_seeds is None:
+            slot.seed = episode_seed(self.settings.seed, slot.episode)
+        else:
+            slot.seed = int(reset_seeds(slot.episode))
         slot.rng = policy_rng(slot.seed)
         slot.total, slot.length, slot.success, slot.horizons = 0.0, 0, False, []
         slot.diagnostics, slot.phases, slot.start_gripper = {}, [], 0.0
@@ -202,22 +207,26 @@ class _Episodes:
         )
 
     def add_step(
-        self, slot: _Slot, reward: Any, terminated: bool, truncated: bool, horizon: int,
-        env_steps: int, success: bool, diagnostics: Any = None, actions: Any = None,
+        self, slot: _Slot, obs: np.ndarray, reward: Any, terminated: bool, truncated: bool,
+        info: dict[str, Any],
     ) -> bool:  # fmt: skip
-        """Account one decision of ``slot`` (``actions``: its chunk); ``True`` (and the record
-        kept) if its episode ended."""
-        if self.layout is not None and actions is not None:
+        """Account one decision of ``slot``, made on ``obs``, whose step returned ``reward``,
+        ``terminated``, ``truncated`` and ``info`` (one env's); ``True`` (and the record kept)
+        if its episode ended."""
+        if self.settings.observer is not None:
+            self.settings.observer(slot.episode, obs, info)
+        executed = info.get("executed_chunk")  # the wrapper's word on what ran, never re-derived
+        if self.layout is not None and executed is not None:
             if not slot.horizons:
-                slot.start_gripper = phases.mean_gripper(actions, self.layout)
-            slot.phases.append(phases.motion_primitive(actions, self.layout, slot.start_gripper))
+                slot.start_gripper = phases.mean_gripper(executed, self.layout)
+            slot.phases.append(phases.motion_primitive(executed, self.layout, slot.start_gripper))
         slot.total += float(reward)
-        slot.length += int(env_steps)
-        slot.horizons.append(int(horizon))
-        for key, value in _scalar_diagnostics(diagnostics).items():
+        slot.length += int(info["env_steps"])
+        slot.horizons.append(int(info["horizon"]))
+        for key, value in _scalar_diagnostics(info.get("diagnostics")).items():
             slot.diagnostics.setdefault(key, []).append(value)
-        slot.success = slot.success or bool(success)
-        if not (terminated or truncated or (self.stop_on_success and slot.success)):
+        slot.success = slot.success or bool(info.get("success", False))
+        if not (terminated or truncated or (self.settings.stop_on_success and slot.success)):
             return False
         record = EpisodeRecord(
             episode=slot.episode,
@@ -232,8 +241,8 @@ class _Episodes:
             phases=slot.phases,
         )
         self.records[slot.episode] = record
-        if self.progress is not None:
-            self.progress(record)
+        if self.settings.progress is not None:
+            self.settings.progress(record)
         return True
 
 
@@ -288,16 +297,9 @@ def evaluate(
         video_episodes: how many episodes to record: the first ``video_episodes`` of the run
             (of ``episode_ids`` if given); 0 records none.
     """
-    from geoaac_gym.envs.registry import task_layout, task_spec
-
-    if episode_ids is None:
-        ids = list(range(_check_int(episodes, "episodes", 1)))
-    else:
-        ids = [_check_int(i, "episode_ids[]", 0) for i in episode_ids]
-        if len(set(ids)) != len(ids) or not ids:
-            raise ValueError(f"episode_ids must be distinct indices, at least one, got {ids!r}")
-    _check_int(num_envs, "num_envs", 1)
-    _check_int(seed, "seed", 0)
+    ids = _episode_ids(episodes, episode_ids)
+    check_int(num_envs, "num_envs", 1)
+    check_int(seed, "seed", 0)
     if vector not in VECTOR_MODES:
         raise ValueError(f"vector must be one of {list(VECTOR_MODES)}, got {vector!r}")
     if video_dir is not None:
@@ -305,50 +307,119 @@ def evaluate(
             raise ValueError(
                 f"video_dir records in-process envs only: use vector='none', not {vector!r}"
             )
-        _check_int(video_episodes, "video_episodes", 0)
-        require_moviepy()
-    new_selector = _selector_factory(selector, num_envs)
-    layout = task_layout(task)
-    make_kwargs: dict[str, Any] = {"chunk_size": policy.chunk_size, "layout": layout}
-    steps = _denoising_steps(policy)
-    if steps is not None:  # the velocity trace's T: the wrapper checks (and batches) that shape
-        make_kwargs["denoising_steps"] = steps
-    if max_episode_steps is not None:
-        make_kwargs["max_episode_steps"] = max_episode_steps
-    if task_spec(task).dict_obs:  # Fetch: policies see [observation, desired_goal], as trained
-        make_kwargs["flat_obs"] = True
-    num_slots = min(num_envs, len(ids))
+        check_int(video_episodes, "video_episodes", 0)
+        video.require_moviepy()
+    return rollout(
+        policy, task, selector, ids, seed=seed, num_envs=num_envs,
+        stop_on_success=stop_on_success, max_episode_steps=max_episode_steps,
+        progress=progress, vector=vector, video_dir=video_dir, video_episodes=video_episodes,
+    )  # fmt: skip
 
+
+def rollout(
+    policy: Any,
+    task: str,
+    selector: str | HorizonSelector | Callable[[], HorizonSelector],
+    episodes: Iterable[int],
+    *,
+    seed: int = 1000,
+    reset_seeds: Callable[[int], int] | None = None,
+    num_envs: int = 1,
+    stop_on_success: bool = True,
+    max_episode_steps: int | None = None,
+    progress: Callable[[EpisodeRecord], None] | None = None,
+    observer: Observer | None = None,
+    vector: str = "none",
+    video_dir: str | Path | None = None,
+    video_episodes: int = 0,
+) -> EvaluationResult:
+    """The rollout loop: the episodes ``episodes`` gives, as :func:`evaluate` (which checks
+    the arguments and calls this) runs them. ``episodes``: distinct indices, drawn lazily (with
+    one in-process env the next only after the previous episode ended, so a generator can
+    decide from what ``observer`` saw whether to go on; a vector env needs a sized sequence).
+    ``reset_seeds(i)`` replaces ``episode_seed(seed, i)`` as episode ``i``'s reset seed (its
+    noise is still ``policy_rng`` of it). The records come in the order they were drawn."""
+    make_kwargs = env_kwargs(policy, task, max_episode_steps=max_episode_steps)
+    new_selector = _selector_factory(selector, num_envs)
+    if video_dir is not None:
+        episodes = list(episodes)
+    num_slots = min(num_envs, len(episodes)) if isinstance(episodes, Sized) else num_envs
+    settings = _Settings(
+        policy, task, episodes, seed, reset_seeds, stop_on_success, progress, observer,
+        make_kwargs["layout"],
+    )  # fmt: skip
     if vector == "none":
-        env_kwargs = {**make_kwargs, **(_render_kwargs(task) if video_dir is not None else {})}
-        envs = [_inprocess_env(task, new_selector(), env_kwargs) for _ in range(num_slots)]
-        probe = envs[0].selector
-        run = _Episodes(policy, task, ids, seed, probe, stop_on_success, progress, layout)
-        recorders = [None] * num_slots
-        if video_dir is not None:
-            try:
-                envs, recorders = _with_video(envs, task, probe.label, Path(video_dir))
-            except BaseException:
-                for env in envs:
-                    env.close()
-                raise
-        _run_inprocess(run, envs, recorders, set(ids[:video_episodes] if video_dir else ()))
+        record = set(list(episodes)[:video_episodes]) if video_dir is not None else set()
+        run, label = _inprocess(settings, new_selector, make_kwargs, num_slots, video_dir, record)
     else:
+        if not isinstance(episodes, Sized):
+            raise ValueError(f"vector={vector!r} needs a sized sequence of episodes")
         # One local instance for the label and the fields; the envs build their own.
         probe = make_selector(selector) if isinstance(selector, str) else new_selector()
-        run = _Episodes(policy, task, ids, seed, probe, stop_on_success, progress, layout)
+        run, label = _Episodes(settings, probe), probe.label
         sub_selector = selector if isinstance(selector, str) else new_selector
         _run_vector(run, vector, task, sub_selector, make_kwargs, num_slots)
-    return EvaluationResult(task=task, selector=probe.label, records=[run.records[i] for i in ids])
+    return EvaluationResult(task=task, selector=label, records=[run.records[i] for i in run.order])
+
+
+def env_kwargs(policy: Any, task: str, *, max_episode_steps: int | None = None) -> dict[str, Any]:
+    """The :func:`geoaac_gym.make` arguments of ``task``'s env for ``policy``: the chunk size,
+    the task's action layout, the velocity trace's T where the policy says, the episode limit
+    if given, and ``flat_obs=True`` for dict-observation tasks (Fetch: policies see
+    ``[observation, desired_goal]``, as trained)."""
+    from geoaac_gym.tasks import task_layout, task_spec
+
+    kwargs: dict[str, Any] = {"chunk_size": policy.chunk_size, "layout": task_layout(task)}
+    steps = _denoising_steps(policy)
+    if steps is not None:  # the velocity trace's T: the wrapper checks (and batches) that shape
+        kwargs["denoising_steps"] = steps
+    if max_episode_steps is not None:
+        kwargs["max_episode_steps"] = max_episode_steps
+    if task_spec(task).dict_obs:
+        kwargs["flat_obs"] = True
+    return kwargs
+
+
+def _episode_ids(episodes: int, episode_ids: Sequence[int] | None) -> list[int]:
+    if episode_ids is None:
+        return list(range(check_int(episodes, "episodes", 1)))
+    ids = [check_int(i, "episode_ids[]", 0) for i in episode_ids]
+    if len(set(ids)) != len(ids) or not ids:
+        raise ValueError(f"episode_ids must be distinct indices, at least one, got {ids!r}")
+    return ids
 
 
 # --- in-process ------------------------------------------------------------------------------
 
 
-def _inprocess_env(task: str, selector: Any, make_kwargs: dict[str, Any]) -> Any:
+def _make_env(task: str, selector: Any, make_kwargs: dict[str, Any]) -> Any:
+    """One env: in this process, or a vector env's sub-env (in the worker with ``"async"``)."""
     from geoaac_gym.make import make
 
+    if callable(selector) and not isinstance(selector, (str, HorizonSelector)):
+        selector = selector()  # a factory: one instance per sub-env
     return make(task, selector=selector, **make_kwargs)
+
+
+def _inprocess(
+    settings: _Settings,
+    new_selector: Callable[[], Any],
+    make_kwargs: dict[str, Any],
+    num_slots: int,
+    video_dir: str | Path | None,
+    record: set[int],
+) -> tuple[_Episodes, str]:
+    """Build ``num_slots`` envs (recorded ones with ``video_dir``) and run them: (run, label)."""
+    task = settings.task
+    kwargs = {**make_kwargs, **(video.render_kwargs(task) if video_dir is not None else {})}
+    envs = [_make_env(task, new_selector(), kwargs) for _ in range(num_slots)]
+    probe = envs[0].selector
+    run = _Episodes(settings, probe)
+    recorders = [None] * num_slots
+    if video_dir is not None:  # (closes the envs if it fails)
+        envs, recorders = video.with_video(envs, task, probe.label, Path(video_dir))
+    _run_inprocess(run, envs, recorders, record)
+    return run, probe.label
 
 
 def _run_inprocess(run: _Episodes, envs: list[Any], recorders: list[Any], record: set[int]) -> None:
@@ -375,11 +446,7 @@ def _run_inprocess(run: _Episodes, envs: list[Any], recorders: list[Any], record
             still = []
             for i, slot in enumerate(active):
                 slot.obs, reward, terminated, truncated, info = slot.env.step(batch[i])
-                ended = run.add_step(
-                    slot, reward, terminated, truncated,
-                    info["horizon"], info["env_steps"], info.get("success", False),
-                    info.get("diagnostics"), batch.actions[i],
-                )  # fmt: skip
+                ended = run.add_step(slot, obs[i], reward, terminated, truncated, info)
                 if not ended or start(slot):
                     still.append(slot)
             active = still
@@ -391,16 +458,19 @@ def _run_inprocess(run: _Episodes, envs: list[Any], recorders: list[Any], record
 # --- gymnasium.vector ------------------------------------------------------------------------
 
 
-def _sub_env(task: str, selector: Any, make_kwargs: dict[str, Any]) -> Any:
-    """A vector env's sub-env (runs in the worker with ``vector="async"``)."""
-    if callable(selector) and not isinstance(selector, (str, HorizonSelector)):
-        selector = selector()  # a factory: one instance per sub-env
-    return _inprocess_env(task, selector, make_kwargs)
-
-
 def _start_method() -> str:
     # MuJoCo's EGL context and fork do not mix; forkserver forks from a clean server process.
     return "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
+
+
+def _vector_env(mode: str, task: str, selector: Any, make_kwargs: dict[str, Any], n: int) -> Any:
+    import gymnasium as gym
+
+    fns = [functools.partial(_make_env, task, selector, make_kwargs) for _ in range(n)]
+    disabled = gym.vector.AutoresetMode.DISABLED
+    if mode == "sync":
+        return gym.vector.SyncVectorEnv(fns, autoreset_mode=disabled)
+    return gym.vector.AsyncVectorEnv(fns, context=_start_method(), autoreset_mode=disabled)
 
 
 def _run_vector(
@@ -414,20 +484,11 @@ def _run_vector(
     """Step a Sync/AsyncVectorEnv of ``num_slots`` sub-envs until the queue is empty.
 
     Autoreset is off: each sub-env is reset by hand (a masked ``reset``) with its next
-    episode's seed, exactly as the in-process path resets it. A sub-env left without an
-    episode (fewer remaining than sub-envs) is still stepped, as a vector env steps them
-    all, with a copy of an active row's chunk, and reset whenever its episode ends (a
-    finished wrapper refuses to step); its results are dropped and, each sub-env being its
-    own env with its own selector, it affects no other.
+    episode's seed, as in-process. A sub-env left without an episode is still stepped (a
+    vector env steps them all) with a copy of an active row's chunk, and reset when its
+    episode ends; its results are dropped and, its env and selector its own, change nothing.
     """
-    import gymnasium as gym
-
-    fns = [functools.partial(_sub_env, task, selector, make_kwargs) for _ in range(num_slots)]
-    disabled = gym.vector.AutoresetMode.DISABLED
-    if mode == "sync":
-        vec = gym.vector.SyncVectorEnv(fns, autoreset_mode=disabled)
-    else:
-        vec = gym.vector.AsyncVectorEnv(fns, context=_start_method(), autoreset_mode=disabled)
+    vec = _vector_env(mode, task, selector, make_kwargs, num_slots)
     policy = run.policy
     slots = [_Slot() for _ in range(num_slots)]
     try:
@@ -440,28 +501,23 @@ def _run_vector(
             policy.reset()
         active = list(range(num_slots))
         while active:
-            batch = run.predict(
-                np.asarray(obs[active], dtype=np.float64), [slots[i] for i in active]
-            )
+            rows = np.asarray(obs[active], dtype=np.float64)
+            batch = run.predict(rows, [slots[i] for i in active])
             obs, rewards, terms, truncs, infos = vec.step(
                 _batched_action(batch, active, num_slots, run.fields)
             )
             reset_mask = np.zeros(num_slots, dtype=np.bool_)
-            seeds: list[int | None] = [
-                None
-            ] * num_slots  # None: whatever an idle env draws is unused
+            seeds: list[int | None] = [None] * num_slots  # None: an idle env's draw is unused
             still = []
             for i in range(num_slots):
                 if i not in active:  # idle: only keep it steppable
                     reset_mask[i] = bool(terms[i] or truncs[i])
                     continue
-                ended = run.add_step(
-                    slots[i], rewards[i], bool(terms[i]), bool(truncs[i]),
-                    infos["horizon"][i], infos["env_steps"][i], infos["success"][i],
-                    {k: v[i] for k, v in infos.get("diagnostics", {}).items() if not k.startswith("_")},
-                    batch.actions[active.index(i)],
-                )  # fmt: skip
-                if not ended:
+                info = _info_row(infos, i)
+                row = rows[active.index(i)]
+                if not run.add_step(
+                    slots[i], row, rewards[i], bool(terms[i]), bool(truncs[i]), info
+                ):
                     still.append(i)
                 elif run.next_episode(slots[i]):
                     reset_mask[i], seeds[i] = True, slots[i].seed
@@ -481,16 +537,24 @@ def _run_vector(
         vec.close()
 
 
+def _info_row(infos: dict[str, Any], i: int) -> dict[str, Any]:
+    """Sub-env ``i``'s info from a vector env's batched ``infos`` (the ``_key`` masks left out;
+    nested dicts, such as the diagnostics, row by row too)."""
+    return {
+        key: _info_row(value, i) if isinstance(value, dict) else value[i]
+        for key, value in infos.items()
+        if not key.startswith("_")
+    }
+
+
 def _batched_action(
     batch: Any, active: list[int], num_slots: int, fields: tuple[str, ...]
 ) -> dict[str, np.ndarray]:
     """The vector env's Dict action: ``fields`` of ``batch`` (rows of the ``active`` sub-envs)
     stacked to ``num_slots`` rows, an idle sub-env getting a copy of the first active row.
 
-    The arrays stay float64, the ChunkBatch's own values: the wrapper reads them as a
-    ChunkPrediction (float64) just as in-process; casting to the spaces' float32 would round
-    the velocity trace and could move a GeoAAC boundary, so the records would differ.
-    """
+    The arrays stay float64, as in-process: casting to the spaces' float32 would round the
+    velocity trace and could move a GeoAAC boundary, so the records would differ."""
     out = {}
     for name in fields:
         values = np.asarray(getattr(batch, name))
@@ -504,87 +568,19 @@ def _batched_action(
     return out
 
 
-# --- video -----------------------------------------------------------------------------------
+# --- what the policy says ---------------------------------------------------------------------
 
 
-def require_moviepy() -> None:
-    try:
-        import moviepy  # noqa: F401
-    except ImportError as exc:
-        raise ImportError(
-            f"video recording needs moviepy: {VIDEO_EXTRA} (or pip install moviepy)"
-        ) from exc
-
-
-def _slug(text: str) -> str:
-    return re.sub(r"[^A-Za-z0-9._-]+", "-", text).strip("-")
-
-
-def _episode_video_class() -> type:
-    from gymnasium.wrappers import RecordVideo
-
-    class EpisodeVideo(RecordVideo):
-        """``RecordVideo`` told from outside which episode comes next and whether to record it,
-        so that a file is named by the run's episode index, not by this env's reset count."""
-
-        def __init__(self, env: Any, folder: Path, prefix: str) -> None:
-            self._record_next = False
-            super().__init__(
-                env,
-                str(folder),
-                episode_trigger=lambda _: self._record_next,
-                name_prefix=prefix,
-                disable_logger=True,
-            )
-
-        def next_episode(self, episode: int, record: bool) -> None:
-            self.episode_id = episode - 1  # reset() increments it, then names the file
-            self._record_next = bool(record)
-
-    return EpisodeVideo
-
-
-def _with_video(
-    envs: list[Any], task: str, label: str, folder: Path
-) -> tuple[list[Any], list[Any]]:
-    """Rebuild each ChunkedExecutionWrapper around a ``RecordVideo`` of its inner env.
-
-    The recorder sits *below* the chunk wrapper so that every control step (held, overlap
-    and executed ones) is a frame, not just the last step of each decision."""
-    from geoaac_gym.wrappers import ChunkedExecutionWrapper
-
-    video_class = _episode_video_class()
-    folder.mkdir(parents=True, exist_ok=True)
-    prefix = f"{_slug(task)}-{_slug(label)}"
-    wrapped, recorders = [], []
-    for env in envs:
-        with warnings.catch_warnings():  # names are per task, selector and episode
-            warnings.filterwarnings("ignore", message=".*Overwriting existing videos.*")
-            recorder = video_class(env.env, folder, prefix)
-        # The wrapper's recorded constructor arguments (selector, layout, latency, ...).
-        wrapped.append(ChunkedExecutionWrapper(recorder, **env._saved_kwargs))
-        recorders.append(recorder)
-    return wrapped, recorders
-
-
-def _render_kwargs(task: str) -> dict[str, Any]:
-    """``gym.make`` arguments of a task's recordable env."""
-    from geoaac_gym.envs.registry import task_spec
-
-    kwargs: dict[str, Any] = {"render_mode": "rgb_array"}
-    if task_spec(task).family == "metaworld":
-        kwargs["camera"] = "corner"  # the view of MetaWorld's own videos (flipped upright)
-    return kwargs
-
-
-# --- argument checks -------------------------------------------------------------------------
+def _policy_tasks(policy: Any) -> tuple[str, ...]:
+    """``policy.tasks`` (:class:`~geoaac_gym.policies.ChunkPolicy`): ``()`` for a single-task
+    policy, or for a minimal one that leaves it out (``examples/evaluate_own_policy.py``)."""
+    return tuple(getattr(policy, "tasks", ()) or ())
 
 
 def _denoising_steps(policy: Any) -> int | None:
-    """T of the policy's velocity trace, where it says (``policy.config.denoising_steps``)."""
+    """``policy.denoising_steps`` (T of the velocity trace); ``None`` where a policy records
+    no trace (an expert) or, a minimal one, leaves it out."""
     steps = getattr(policy, "denoising_steps", None)
-    if steps is None:
-        steps = getattr(getattr(policy, "config", None), "denoising_steps", None)
     return steps if isinstance(steps, (int, np.integer)) and not isinstance(steps, bool) else None
 
 
@@ -599,12 +595,6 @@ def _scalar_diagnostics(diagnostics: Any) -> dict[str, float | int]:
         elif isinstance(value, (float, np.floating)) and np.isfinite(value):
             out[key] = round(float(value), 4)
     return out
-
-
-def _check_int(value: Any, name: str, low: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
-        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
-    return int(value)
 
 
 def _selector_factory(selector: Any, num_envs: int) -> Callable[[], Any]:

@@ -2,11 +2,12 @@
 
 ::
 
-    python -m geoaac_gym.harness.experts --episodes 50 [--json PATH] [--tasks T ...]
+    geoaac-gym evaluate-experts --episodes 50 [--json PATH] [--tasks T ...]
 
 Episode ``i`` is reset with seed ``i`` (``--seed0`` shifts them), on the registry's envs
-(:func:`geoaac_gym.envs.make_env`: exact seeding, MetaWorld included, and a bool
-``info["success"]`` with the registry's criteria):
+(exact seeding, MetaWorld included, and a bool ``info["success"]`` with the registry's
+criteria), in the one rollout loop (:func:`geoaac_gym.harness.evaluation.rollout`: the
+expert as a one-action chunk policy, :class:`ExpertPolicy`, executed with ``fixed-1``):
 
 * MetaWorld: success at any step; the episode ends at the first success (as MetaWorld's
   ``terminate_on_success`` does) or after 500 steps, so ``length`` is steps to success.
@@ -31,7 +32,8 @@ from typing import Any
 import numpy as np
 
 from geoaac_gym.envs.experts import expert_for
-from geoaac_gym.envs.registry import METAWORLD_MT10, make_env, task_spec
+from geoaac_gym.envs.registry import METAWORLD_MT10, task_spec
+from geoaac_gym.types import ChunkBatch, ChunkPrediction
 
 DEFAULT_TASKS = (
     *(f"metaworld/{n}" for n in METAWORLD_MT10),
@@ -41,6 +43,48 @@ DEFAULT_TASKS = (
     "mujoco/Reacher-v5",
     "mujoco/Pusher-v5",
 )
+
+
+class ExpertPolicy:
+    """An expert (:class:`geoaac_gym.envs.experts.Expert`) as a chunk policy of one action,
+    so that :func:`geoaac_gym.harness.evaluation.rollout` runs it: with ``fixed-1`` every
+    decision is one env step, the expert's action (the wrapper clips it to the action space,
+    which the experts' actions are within)."""
+
+    chunk_size = 1
+    tasks: tuple[str, ...] = ()
+    denoising_steps = None
+
+    def __init__(self, expert: Any, action_dim: int) -> None:
+        self.expert = expert
+        self.name = expert.name
+        self.action_dim = int(action_dim)
+
+    def reset(self, seed: int | None = None) -> None:
+        self.expert.reset()
+
+    def predict(self, obs: Any, **kwargs: Any) -> ChunkPrediction:
+        """The expert's action for one observation, as a (1, D) chunk."""
+        return self.predict_batch(np.asarray(obs)[None], **kwargs)[0]
+
+    def predict_batch(
+        self, obs: Any, *, tasks: Any = None, num_samples: int = 1, record_attention: bool = False,
+        attention_step: int = 3, rngs: Any = None,
+    ) -> ChunkBatch:  # fmt: skip
+        """One action per row of ``obs``, as a (B, 1, D) chunk (the noise arguments unused)."""
+        actions = [np.asarray(self.expert(row), dtype=np.float64) for row in obs]
+        return ChunkBatch(np.stack(actions)[:, None, :])
+
+
+def expert_policy(task: str) -> ExpertPolicy:
+    """``expert_for(task)`` as an :class:`ExpertPolicy`."""
+    layout = task_spec(task).layout
+    dims = (
+        *layout.translation,
+        *layout.rotation,
+        *(() if layout.gripper is None else (layout.gripper,)),
+    )
+    return ExpertPolicy(expert_for(task), max(dims) + 1)
 
 
 def evaluate_task(
@@ -55,47 +99,40 @@ def evaluate_task(
     Episode ``i`` is reset with ``seed0 + i``, or with ``seeds[i]`` when given (e.g. the
     ``episode_seed(run_seed, i)`` seeds of :func:`geoaac_gym.harness.evaluation.evaluate`).
     ``stop_on_success``: every episode ends at its first successful step, which counts as
-    success (MetaWorld's always do); otherwise the module's criteria.
+    success (MetaWorld's always do); otherwise the module's criteria. The episodes run in
+    :func:`geoaac_gym.harness.evaluation.rollout` (``fixed-1``, one action per decision).
     """
+    from geoaac_gym.harness.evaluation import rollout
+
     family = task_spec(task).family
-    expert = expert_for(task)
-    env = make_env(task)
+    policy = expert_policy(task)
     if seeds is None:
         seeds = range(seed0, seed0 + episodes)
     elif len(seeds) != episodes:
         raise ValueError(f"seeds must hold {episodes} seeds (one per episode), got {len(seeds)}")
-    successes, evers, returns, lengths = [], [], [], []
+    last_success: dict[int, bool] = {}  # the criterion on each episode's last step
+
+    def observer(episode: int, obs: np.ndarray, info: dict[str, Any]) -> None:
+        last_success[episode] = bool(info["success"])
+
+    stops = family == "metaworld" or stop_on_success
     t0 = time.time()
-    for seed in seeds:
-        obs, _ = env.reset(seed=seed)
-        expert.reset()
-        ret, steps, success, ever = 0.0, 0, False, False
-        while True:
-            obs, reward, terminated, truncated, info = env.step(expert(obs))
-            ret += float(reward)
-            steps += 1
-            ever = ever or info["success"]
-            if (family == "metaworld" or stop_on_success) and info["success"]:
-                success = True
-                break
-            if terminated or truncated:
-                success = info["success"] if family != "metaworld" else ever
-                break
-        successes.append(success)
-        evers.append(ever)
-        returns.append(ret)
-        lengths.append(steps)
-    env.close()
+    records = rollout(
+        policy, task, "fixed-1", range(episodes), reset_seeds=lambda i: int(seeds[i]),
+        stop_on_success=stops, observer=observer,
+    ).records  # fmt: skip
+    evers = [r.success for r in records]  # the wrapper's success: at any step
+    successes = evers if stops else [last_success[r.episode] for r in records]
     return {
         "task": task,
-        "expert": expert.name,
+        "expert": policy.name,
         "episodes": episodes,
         "seeds": [int(seeds[0]), int(seeds[-1])],
         "success_rate": float(np.mean(successes)),
         "n_success": int(np.sum(successes)),
         "success_any_step": float(np.mean(evers)),
-        "mean_return": float(np.mean(returns)),
-        "mean_length": float(np.mean(lengths)),
+        "mean_return": float(np.mean([r.episode_return for r in records])),
+        "mean_length": float(np.mean([r.length for r in records])),
         "wall_s": round(time.time() - t0, 1),
     }
 

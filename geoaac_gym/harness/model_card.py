@@ -1,11 +1,14 @@
 """Success of a policy at fixed horizons, per task, beside the scripted experts: the model card's table.
 
-``python -m geoaac_gym.harness.model_card CKPT --suite metaworld-mt10 --horizons 1 2 4
-8 16 --episodes 50 --out results.json`` evaluates the policy (a bundled name or a checkpoint
+``geoaac-gym evaluate-policy CKPT --suite metaworld-mt10 --horizons 1 2 4 8 16
+--episodes 50 --out results.json`` evaluates the policy (a bundled name or a checkpoint
 directory) with ``fixed-h`` for every h on the same seeded episodes (run seed ``--seed``,
 default 1000, apart from the demonstrations' 0), and the task's expert on those episodes too.
 Each (task, method) result is appended to ``results.json.jsonl`` as it finishes, so an
 interrupted run resumes; the JSON summary and a Markdown table are written at the end.
+Both run in the one rollout loop (:func:`geoaac_gym.harness.evaluation.rollout`): the policy
+through :func:`~geoaac_gym.harness.evaluation.evaluate`, the expert through
+:func:`geoaac_gym.harness.experts.evaluate_task`.
 """
 
 from __future__ import annotations
@@ -23,8 +26,8 @@ __all__ = ["evaluate_expert", "markdown_table", "run"]
 
 def evaluate_expert(task: str, episodes: int, seed: int) -> dict[str, Any]:
     """The task's expert on the evaluation episodes (``episode_seed(seed, i)``), ending at success."""
-    from geoaac_gym.envs.registry import episode_seed
     from geoaac_gym.harness.experts import evaluate_task
+    from geoaac_gym.seeding import episode_seed
 
     seeds = [episode_seed(seed, i) for i in range(episodes)]
     row = evaluate_task(task, episodes, seeds=seeds, stop_on_success=True)  # as evaluate()

@@ -2,9 +2,11 @@
 
 The paper groups GeoAAC's horizons by action primitive (reach, align, transport, place, ...)
 labelled by hand. We label every decision automatically, from what the policy is about to do:
-the first :data:`WINDOW` actions of the predicted chunk (the same actions whatever horizon the
-selector then picks, so the labels of different methods are comparable), in a delta-action
-layout with a gripper (MetaWorld, Fetch):
+the first :data:`WINDOW` actions of the chunk the wrapper executes, ``info["executed_chunk"]``
+(the prediction's ``actions``, or the sample ``ms[executed_sample=mean|backward]`` chose; the
+harness takes it from the wrapper and never re-derives it). The window is the same whatever
+horizon the selector then picks, so the labels of different methods are comparable. Labels
+need a delta-action layout with a gripper (MetaWorld, Fetch):
 
 * ``grasp/release`` — the gripper command changes by more than :data:`GRIP_CHANGE` within
   the window;

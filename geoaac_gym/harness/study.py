@@ -21,7 +21,8 @@ Each regime directory holds::
 
 While a regime runs, its episodes go to ``episodes.jsonl`` (appended and fsync-ed per
 episode, see :mod:`geoaac_gym.harness.sweep`); the file is packed into ``episodes.jsonl.gz`` when
-the run ends or is interrupted, and unpacked again to resume. ``timings.jsonl`` in the
+the run ends or is interrupted, and unpacked again to resume
+(:func:`~geoaac_gym.harness.rundir.pack_episodes`, re-exported here). ``timings.jsonl`` in the
 results directory logs every invocation (regime, episodes run, wall seconds, machine).
 
 >>> sorted(REGIMES)[:3]
@@ -33,15 +34,15 @@ results directory logs every invocation (regime, episodes run, wall seconds, mac
 from __future__ import annotations
 
 import dataclasses
-import gzip
 import json
 import os
 import platform
-import shutil
 import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
+
+from geoaac_gym.harness.rundir import EPISODES_FILE, REPORT_DIR, pack_episodes, unpack_episodes
 
 __all__ = [
     "REGIMES",
@@ -71,8 +72,6 @@ TUNING_METHODS = (
 )
 
 RESULTS_DIR = Path("results/study")
-EPISODES_FILE = "episodes.jsonl"
-PACKED_FILE = "episodes.jsonl.gz"
 TIMINGS_FILE = "timings.jsonl"
 SUMMARY_FILE = "summary.md"
 SUMMARY_JSON = "summary.json"
@@ -178,66 +177,6 @@ REGIMES: dict[str, Regime] = _regimes(
 )
 
 
-# --- packing ---------------------------------------------------------------------------------
-
-
-def pack_episodes(run_dir: str | Path) -> Path | None:
-    """``episodes.jsonl`` -> ``episodes.jsonl.gz`` (canonical order, no timestamp); the plain
-    file is removed. Returns the packed path, or ``None`` when there is nothing to pack."""
-    from geoaac_gym.harness.sweep import read_episodes
-
-    run_dir = Path(run_dir)
-    plain, packed = run_dir / EPISODES_FILE, run_dir / PACKED_FILE
-    if not plain.exists():
-        return packed if packed.exists() else None
-    episodes = read_episodes(plain, repair=True)
-    order = _canonical_order(run_dir)
-    episodes.sort(key=lambda e: order(e))
-    text = "".join(json.dumps(e, sort_keys=False) + "\n" for e in episodes).encode()
-    tmp = packed.with_suffix(".gz.tmp")
-    with open(tmp, "wb") as raw, gzip.GzipFile(fileobj=raw, mode="wb", mtime=0, filename="") as gz:
-        gz.write(text)
-    os.replace(tmp, packed)
-    plain.unlink()
-    return packed
-
-
-def unpack_episodes(run_dir: str | Path) -> None:
-    """``episodes.jsonl.gz`` -> ``episodes.jsonl`` unless the plain file (the newer) exists."""
-    run_dir = Path(run_dir)
-    plain, packed = run_dir / EPISODES_FILE, run_dir / PACKED_FILE
-    if plain.exists() or not packed.exists():
-        return
-    tmp = plain.with_suffix(".tmp")
-    with gzip.open(packed, "rb") as src, open(tmp, "wb") as dst:
-        shutil.copyfileobj(src, dst)
-    os.replace(tmp, plain)
-
-
-def _canonical_order(run_dir: Path) -> Any:
-    """A sort key: task, then method in the spec's order (run.json), then episode."""
-    try:
-        spec = json.loads((run_dir / "run.json").read_text())["spec"]
-        tasks, methods = spec["tasks"], _labels(spec["selectors"])
-    except (OSError, ValueError, KeyError):
-        tasks, methods = [], []
-
-    def key(e: dict[str, Any]) -> tuple[int, str, int, str, int]:
-        t, m = e["task"], e["method"]
-        return (
-            tasks.index(t) if t in tasks else len(tasks), t,
-            methods.index(m) if m in methods else len(methods), m, int(e["episode"]),
-        )  # fmt: skip
-
-    return key
-
-
-def _labels(selectors: Sequence[str]) -> list[str]:
-    from geoaac_gym.selectors import make_selector
-
-    return [make_selector(s).label for s in selectors]
-
-
 # --- running ---------------------------------------------------------------------------------
 
 
@@ -279,7 +218,7 @@ def run_regime(
             _log_timing(Path(results), regime.name, ran, seconds, backend, workers)
     present = {e["method"] for e in episodes}
     reference = regime.reference if regime.reference in present else None  # not run yet
-    paths = write_report(run_dir, run_dir / "report", reference=reference)
+    paths = write_report(run_dir, run_dir / REPORT_DIR, reference=reference)
     return {
         "regime": regime.name,
         "episodes": len(episodes),

@@ -1,0 +1,407 @@
+"""What the ``geoaac-gym`` commands share: their common options, the options derived from the
+library's config dataclasses, the one command skeleton, and help text rendered from docstrings.
+
+* :func:`add_command_parser` adds a command's parser (help from :data:`geoaac_gym.cli.COMMANDS`,
+  description and epilog shown as written).
+* :func:`add_task_options` (``--suite``/``--task``), :func:`add_policy_option` (``--policy``),
+  :func:`add_episode_options` (``--episodes``/``--seed``) and :func:`add_run_options`
+  (``--out``/``--overwrite``/``--backend``/``--workers``/``--threads``/``--quiet``) define each
+  common option once.
+* :func:`add_dataclass_options` derives options from a config dataclass (name, type and default
+  from :func:`dataclasses.fields`; the help text stays here, in the CLI) and
+  :func:`config_from_args` builds the config back from the parsed arguments, its errors naming
+  the option (``--episodes must be ...``).
+* :func:`set_command` makes a function of the parsed arguments the command: the common run
+  options are checked, the torch threads set, and a ``ValueError`` (a user's mistake) becomes
+  ``parser.error(...)``: exit status 2 and the message, no traceback.
+
+Nothing heavy is imported here: ``geoaac-gym --help`` stays fast.
+
+>>> plain("The :mod:`geoaac_gym.harness.sweep` of ``episodes.jsonl`` (:func:`~a.b.load`)")
+'The geoaac_gym.harness.sweep of episodes.jsonl (load)'
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import re
+import textwrap
+import types
+import typing
+from collections.abc import Callable, Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+from geoaac_gym.utils.validation import check_int
+
+__all__ = [
+    "REQUIRED",
+    "add_command_parser",
+    "add_dataclass_options",
+    "add_episode_options",
+    "add_policy_option",
+    "add_run_options",
+    "add_task_options",
+    "check_out",
+    "config_from_args",
+    "describe",
+    "plain",
+    "set_command",
+]
+
+#: ``add_run_options(out=REQUIRED)``: ``--out`` has no default.
+REQUIRED: Any = object()
+#: The bundled policy the evaluation commands use by default.
+DEFAULT_POLICY = "metaworld-mt10"
+WIDTH = 88  # descriptions are filled to this width
+
+# --- help text ---------------------------------------------------------------------------------
+
+_ROLE = re.compile(r":[a-z]+(?::[a-z]+)?:`([^`<]*?)(?:\s*<[^>]*>)?`")
+_LITERAL = re.compile(r"``(.+?)``", re.DOTALL)
+
+
+def _role_text(match: re.Match[str]) -> str:
+    target = match.group(1).strip()
+    return target.rsplit(".", 1)[-1] if target.startswith("~") else target
+
+
+def plain(text: str) -> str:
+    """``text`` with its reST markup rendered as plain text: ``:role:`x``` -> ``x``
+    (``~a.b`` -> ``b``), double-backtick literals -> their content, ``::`` -> ``:``."""
+    text = _ROLE.sub(_role_text, text)
+    text = _LITERAL.sub(lambda m: m.group(1), text)
+    return re.sub(r"(\S)::(\s|$)", r"\1:\2", text)
+
+
+def _fill(paragraph: str) -> str:
+    """One paragraph refilled to :data:`WIDTH`; a bullet list item by item."""
+    lines = paragraph.splitlines()
+    if not lines[0].lstrip().startswith(("* ", "- ")):
+        return textwrap.fill(
+            " ".join(line.strip() for line in lines), WIDTH, break_on_hyphens=False
+        )
+    items: list[list[str]] = []
+    for line in lines:
+        if line.lstrip().startswith(("* ", "- ")):
+            items.append([line.strip()[2:]])
+        else:
+            items[-1].append(line.strip())
+    return "\n".join(
+        textwrap.fill(
+            " ".join(item),
+            WIDTH,
+            initial_indent="* ",
+            subsequent_indent="  ",
+            break_on_hyphens=False,
+        )
+        for item in items
+    )
+
+
+def describe(text: str | None) -> str:
+    """``text`` (docstring paragraphs, or prose written here) as plain text for ``--help``:
+    markup rendered (:func:`plain`), paragraphs and bullet items refilled; doctests, literal
+    (indented) blocks and lone ``::`` left out (a docstring's usage example is the library's
+    view; ``--help`` shows the usage)."""
+    paragraphs = [p.strip("\n") for p in (text or "").split("\n\n") if p.strip()]
+    shown = []
+    for p in paragraphs:
+        if not (p[:1].isspace() or p.startswith(">>>") or p.strip() == "::"):
+            shown.append(_fill(plain(p)))
+    return "\n\n".join(shown)
+
+
+def add_command_parser(
+    subparsers: Any,
+    name: str,
+    description: str,
+    *,
+    epilog: str | None = None,
+    help: str | None = None,
+) -> argparse.ArgumentParser:
+    """The parser of command ``name``; its one-line help is ``COMMANDS[name]``'s unless given.
+    ``description`` is prose or reST (rendered by :func:`describe`); the epilog is kept as is."""
+    if help is None:
+        from geoaac_gym.cli import COMMANDS
+
+        help = COMMANDS[name][1]
+    return subparsers.add_parser(
+        name,
+        help=help,
+        description=describe(description),
+        epilog=epilog,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+
+
+# --- the common options ------------------------------------------------------------------------
+
+
+def add_task_options(
+    group: Any, *, suites: bool = True, suite_help: str = "", task_help: str = "a task (repeatable)"
+) -> None:
+    """``--suite SUITE`` (repeatable; unless ``suites=False``) and ``--task TASK`` (repeatable),
+    collected into the lists ``args.suite`` and ``args.task``."""
+    if suites:
+        from geoaac_gym.tasks import SUITES
+
+        names = ", ".join(SUITES)
+        group.add_argument(
+            "--suite", action="append", default=[], metavar="SUITE",
+            help=f"a suite of tasks (repeatable{suite_help}): {names}; '@' suffixes allowed "
+            "(e.g. metaworld-mt10@shift-0.3, metaworld-mt10@delay-4)",
+        )  # fmt: skip
+    group.add_argument("--task", action="append", default=[], metavar="TASK", help=task_help)
+
+
+def add_policy_option(
+    group: Any, *, default: str | None = DEFAULT_POLICY, positional: bool = False
+) -> None:
+    """``--policy NAME`` (required when ``default`` is None), or a positional ``policy``."""
+    text = "a bundled policy name or a checkpoint directory"
+    if positional:
+        group.add_argument("policy", metavar="POLICY", help=text)
+    elif default is None:
+        group.add_argument("--policy", required=True, metavar="NAME", help=text)
+    else:
+        group.add_argument(
+            "--policy", default=default, metavar="NAME", help=f"{text} (default {default})"
+        )
+
+
+def add_episode_options(
+    group: Any,
+    *,
+    episodes: int | None = None,
+    seed: int | None = None,
+    episodes_help: str = "episodes per task",
+    seed_help: str = "the run seed",
+) -> None:
+    """``--episodes N`` and ``--seed N`` for the commands whose defaults no config holds
+    (each left out when its default is None)."""
+    if episodes is not None:
+        group.add_argument(
+            "--episodes", type=int, default=episodes, metavar="N",
+            help=f"{episodes_help} (default {episodes})",
+        )  # fmt: skip
+    if seed is not None:
+        group.add_argument(
+            "--seed", type=int, default=seed, metavar="N", help=f"{seed_help} (default {seed})"
+        )
+
+
+def add_run_options(
+    group: Any,
+    *,
+    out: Any = None,
+    out_metavar: str = "RUN_DIR",
+    out_help: str = "the run directory",
+    overwrite: str | None = None,
+    backend: bool = False,
+    threads: int | None | bool = False,
+    threads_note: str = "",
+    quiet: str | None = "no progress bar",
+) -> None:
+    """How a command runs, each option only when asked for:
+
+    * ``--out`` when ``out`` is :data:`REQUIRED` or a default (not None);
+    * ``--overwrite`` when ``overwrite`` is its help text;
+    * ``--backend inprocess|process|ray`` and ``--workers N`` when ``backend``;
+    * ``--threads N`` when ``threads`` is its default (an int, or None: torch's choice),
+      ``threads_note`` said after the default;
+    * ``--quiet`` when ``quiet`` is its help text.
+    """
+    if out is REQUIRED:
+        group.add_argument("--out", required=True, metavar=out_metavar, help=out_help)
+    elif out is not None:
+        group.add_argument(
+            "--out", default=str(out), metavar=out_metavar, help=f"{out_help} (default {out})"
+        )
+    if overwrite is not None:
+        group.add_argument("--overwrite", action="store_true", help=overwrite)
+    if backend:
+        from geoaac_gym.harness.backends import BACKENDS  # light: no torch, no MuJoCo
+
+        group.add_argument(
+            "--backend", choices=BACKENDS, default="inprocess",
+            help="where episodes run: in this process, a process pool or Ray workers (default "
+            "inprocess; the same records)",
+        )  # fmt: skip
+        group.add_argument(
+            "--workers", type=int, default=1, metavar="N",
+            help="worker processes for --backend process/ray (default 1)",
+        )  # fmt: skip
+    if threads is not False:
+        shown = "torch's choice" if threads is None else threads
+        group.add_argument(
+            "--threads", type=int, default=threads, metavar="N",
+            help=f"torch threads of this process (default {shown}{threads_note})",
+        )  # fmt: skip
+    if quiet is not None:
+        group.add_argument("--quiet", action="store_true", help=quiet)
+
+
+def check_out(path: str | Path) -> None:
+    """A ``ValueError`` when the run directory ``path`` cannot be written."""
+    from geoaac_gym.harness.rundir import check_writable
+
+    problem = check_writable(Path(path))
+    if problem:
+        raise ValueError(problem)
+
+
+# --- options derived from config dataclasses ---------------------------------------------------
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def _option_type(hint: Any) -> tuple[type, int | str | None]:
+    """(argparse ``type``, ``nargs``) of a field's type: ``X | None`` -> X, ``tuple[X, X]`` -> X, 2."""
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        kinds = [a for a in typing.get_args(hint) if a is not type(None)]
+        if len(kinds) != 1:
+            raise TypeError(f"no option type for {hint!r}")
+        hint = kinds[0]
+    if typing.get_origin(hint) is tuple:
+        items = typing.get_args(hint)
+        nargs: int | str = "+" if items[-1] is Ellipsis else len(items)
+        return items[0], nargs
+    if not isinstance(hint, type):
+        raise TypeError(f"no option type for {hint!r}")
+    return hint, None
+
+
+def _field_default(cls: type, field: dataclasses.Field, defaults: Mapping[str, Any]) -> Any:
+    if field.name in defaults:
+        return defaults[field.name]
+    if field.default is not dataclasses.MISSING:
+        return field.default
+    if field.default_factory is not dataclasses.MISSING:
+        return field.default_factory()
+    raise TypeError(f"{cls.__name__}.{field.name} has no default: give one in defaults=")
+
+
+def add_dataclass_options(
+    group: Any,
+    cls: type,
+    *,
+    help: Mapping[str, str],
+    only: Iterable[str] | None = None,
+    exclude: Iterable[str] = (),
+    defaults: Mapping[str, Any] | None = None,
+    metavar: Mapping[str, Any] | None = None,
+    choices: Mapping[str, Iterable[Any]] | None = None,
+) -> list[str]:
+    """Add an option for each field of the dataclass ``cls`` (those in ``only``, if given, less
+    ``exclude``); returns the field names. The option is ``--field-name`` with the field's type
+    and default (an int's metavar is N unless ``metavar`` names one): a bool that defaults to False is ``--name`` (store true), one that defaults
+    to True ``--no-name``; ``X | None`` takes an X; ``tuple[X, X]`` takes two. ``help`` holds
+    each field's help text ("(default ...)" is appended unless it mentions its default);
+    ``defaults`` the few defaults a command deliberately sets apart from the dataclass.
+    """
+    hints = typing.get_type_hints(cls)
+    wanted = None if only is None else set(only)
+    defaults, metavar, choices = defaults or {}, metavar or {}, choices or {}
+    added = []
+    for field in dataclasses.fields(cls):
+        if (wanted is not None and field.name not in wanted) or field.name in exclude:
+            continue
+        default = _field_default(cls, field, defaults)
+        kind, nargs = _option_type(hints[field.name])
+        text = help[field.name]  # a KeyError: every option needs its help text
+        if kind is bool:
+            flag = _flag(("no_" if default else "") + field.name)
+            action = "store_false" if default else "store_true"
+            group.add_argument(flag, dest=field.name, action=action, default=default, help=text)
+        else:
+            if "default" not in text:
+                text = f"{text} (default {'none' if default is None else default})"
+            options: dict[str, Any] = {"type": kind, "default": default, "help": text}
+            if nargs is not None:
+                options["nargs"] = nargs
+            if field.name in metavar or kind is int:
+                options["metavar"] = metavar.get(field.name, "N")
+            if field.name in choices:
+                options["choices"] = tuple(choices[field.name])
+            group.add_argument(_flag(field.name), dest=field.name, **options)
+        added.append(field.name)
+    return added
+
+
+def config_from_args(cls: type, args: argparse.Namespace, **values: Any) -> Any:
+    """``cls(...)`` from the parsed options of :func:`add_dataclass_options` (lists become
+    tuples) and ``values``; a field with neither keeps its default. A ``ValueError`` of the
+    dataclass names the option: ``episodes must be ...`` -> ``--episodes must be ...``."""
+    kwargs, flags = {}, {}
+    for field in dataclasses.fields(cls):
+        if field.name in values:
+            kwargs[field.name] = values[field.name]
+        elif hasattr(args, field.name):
+            value = getattr(args, field.name)
+            kwargs[field.name] = tuple(value) if isinstance(value, list) else value
+            flags[field.name] = _flag(field.name)
+    try:
+        return cls(**kwargs)
+    except ValueError as exc:
+        message = str(exc)
+        for name, flag in flags.items():
+            if message.startswith(name + " "):
+                message = flag + message[len(name) :]
+                break
+        raise ValueError(message) from exc
+
+
+# --- the command skeleton ----------------------------------------------------------------------
+
+
+def _check_run_options(args: argparse.Namespace) -> None:
+    """The options of :func:`add_run_options`: numbers in range, a backend that can run."""
+    threads = getattr(args, "threads", None)
+    if threads is not None:
+        check_int(threads, "--threads", 1)
+    backend = getattr(args, "backend", None)
+    if backend is None:
+        return
+    check_int(args.workers, "--workers", 1)
+    if backend == "inprocess" and args.workers != 1:
+        raise ValueError("--workers > 1 needs --backend process or ray")
+    if backend == "ray":
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            raise ValueError("--backend ray needs Ray: pip install 'geoaac-gym[ray]'") from None
+
+
+def run_command(
+    parser: argparse.ArgumentParser,
+    body: Callable[[argparse.Namespace], int | None],
+    args: argparse.Namespace,
+    errors: tuple[type[BaseException], ...] = (ValueError,),
+) -> int:
+    """Check the run options, set the torch threads (``--threads``), run ``body(args)``; one of
+    ``errors`` (a bad value, an unknown name, a run directory in use) ends the command with
+    ``parser.error(message)``: exit status 2, no traceback. Returns the exit status."""
+    try:
+        _check_run_options(args)
+        if getattr(args, "threads", None) is not None:
+            import torch
+
+            torch.set_num_threads(args.threads)
+        return int(body(args) or 0)
+    except errors as exc:
+        parser.error(str(exc))  # raises SystemExit(2)
+
+
+def set_command(
+    parser: argparse.ArgumentParser,
+    body: Callable[[argparse.Namespace], int | None],
+    errors: tuple[type[BaseException], ...] = (ValueError,),
+) -> argparse.ArgumentParser:
+    """Make ``body`` (parsed arguments -> exit status) the command of ``parser``, run by
+    :func:`run_command`; returns ``parser``."""
+    parser.set_defaults(func=lambda args: run_command(parser, body, args, errors))
+    return parser

@@ -1,0 +1,126 @@
+"""Tables, paired tests and plots of an evaluation run: ``geoaac-gym report RUN_DIR``.
+
+A run directory holds ``episodes.jsonl`` — one JSON object per finished episode, with
+``task``, ``method`` (the selector label), ``episode``, ``seed``, ``success``,
+``episode_return``, ``length``, ``inferences``, ``horizons`` and ``seconds`` — and optionally
+``run.json`` (free metadata: command, versions, commit). Episodes are *paired*: episode ``i``
+of every method of a task starts from the same reset seed, so methods are compared episode by
+episode with McNemar's exact test rather than as two independent proportions.
+
+``geoaac-gym report RUN_DIR`` writes into ``RUN_DIR/report/``:
+
+* ``report.md`` — the tasks × methods success table (the paper's Table III; best per row in
+  bold), the paired comparisons of the reference (default ``geoaac``) against every other
+  method, the per-method cost table and the plots;
+* ``table.csv`` (success rates), ``comparisons.csv`` (paired counts and p-values);
+* ``success.png``, ``cost_benefit.png``, ``horizon_over_time.png``,
+  ``horizon_distribution.png`` and, when the records carry motion primitives
+  (:mod:`geoaac_gym.harness.phases`), ``horizon_by_primitive.png`` (the paper's Fig. 4 analogue).
+
+The package: :mod:`~geoaac_gym.harness.report.tables` (loading, tables, paired tests, cost,
+CSV files), :mod:`~geoaac_gym.harness.report.markdown` (the text of ``report.md``) and
+:mod:`~geoaac_gym.harness.report.plots` (the figures). Matplotlib is imported only when
+plotting, so ``import geoaac_gym.harness.report`` stays cheap.
+
+>>> mcnemar_exact(1, 9)
+0.021484375
+>>> method_order(["geoaac", "fixed-16", "sa", "fixed-4", "ms"])
+['fixed-4', 'fixed-16', 'ms', 'sa', 'geoaac']
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from geoaac_gym.harness.report.markdown import markdown_report
+from geoaac_gym.harness.report.plots import write_plots
+from geoaac_gym.harness.report.tables import (
+    POOLED,
+    format_table,
+    horizon_episode,
+    horizon_histogram,
+    load_episodes,
+    method_order,
+    method_summaries,
+    paired_comparisons,
+    pareto_positions,
+    primitive_horizons,
+    success_table,
+    write_comparisons_csv,
+    write_table_csv,
+)
+from geoaac_gym.harness.rundir import REPORT_DIR, episodes_path
+from geoaac_gym.harness.stats import mcnemar_exact
+
+__all__ = [
+    "POOLED",
+    "format_table",
+    "horizon_episode",
+    "horizon_histogram",
+    "load_episodes",
+    "mcnemar_exact",
+    "method_order",
+    "method_summaries",
+    "paired_comparisons",
+    "pareto_positions",
+    "primitive_horizons",
+    "success_table",
+    "write_report",
+    "write_report_from_episodes",
+]
+
+
+def write_report(
+    run_dir: str | Path, out_dir: str | Path | None = None, reference: str | None = "geoaac"
+) -> dict[str, Path]:
+    """Write the report of a run (see the module docstring); returns the written paths.
+
+    Args:
+        run_dir: the run directory (or its ``episodes.jsonl``).
+        out_dir: where to write; default ``RUN_DIR/report/``.
+        reference: the method the paired comparisons test the others against; ``None``
+            leaves the comparisons out (``comparisons.csv`` is not written).
+
+    Returns:
+        ``{"report", "table", "comparisons", "success", "cost_benefit", "horizon_over_time",
+        "horizon_distribution"}`` -> path (``"comparisons"`` only with a reference).
+
+    Raises:
+        FileNotFoundError, ValueError: as :func:`load_episodes`; ValueError also when
+        ``reference`` is not a method of the run.
+    """
+    source = Path(run_dir)
+    return write_report_from_episodes(load_episodes(source), source, out_dir, reference)
+
+
+def write_report_from_episodes(
+    episodes: Sequence[dict[str, Any]],
+    source: str | Path,
+    out_dir: str | Path | None = None,
+    reference: str | None = "geoaac",
+) -> dict[str, Path]:
+    """:func:`write_report` of episodes already loaded (:func:`load_episodes`) from
+    ``source``, the run directory or its episodes file."""
+    source = Path(source)
+    run_dir = source if source.is_dir() else source.parent
+    comparisons = None if reference is None else paired_comparisons(episodes, reference)
+    out = Path(out_dir) if out_dir is not None else run_dir / REPORT_DIR
+    out.mkdir(parents=True, exist_ok=True)
+    table = success_table(episodes)
+    summaries = method_summaries(episodes)
+    paths: dict[str, Path] = {"table": out / "table.csv"}
+    write_table_csv(paths["table"], table)
+    if comparisons is not None:
+        paths["comparisons"] = out / "comparisons.csv"
+        write_comparisons_csv(paths["comparisons"], comparisons)
+    plots = write_plots(out, episodes, summaries, primitive_horizons(episodes))
+    paths.update(plots)
+    paths["report"] = out / "report.md"
+    text = markdown_report(
+        episodes_path(source), run_dir, episodes, table, comparisons, reference, summaries,
+        plots, out,
+    )  # fmt: skip
+    paths["report"].write_text(text, encoding="utf-8")
+    return paths

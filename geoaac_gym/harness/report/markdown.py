@@ -1,0 +1,283 @@
+"""The text of ``report.md``: one function per section, joined by :func:`markdown_report`."""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+from geoaac_gym.harness.report.tables import POOLED, pareto_positions, percent, primitive_horizons
+from geoaac_gym.harness.rundir import RUN_FILE
+
+__all__ = ["markdown_report"]
+
+
+def markdown_report(
+    source: Path,
+    run_dir: Path,
+    episodes: Sequence[dict[str, Any]],
+    table: dict[str, Any],
+    comparisons: list[dict[str, Any]] | None,
+    reference: str | None,
+    summaries: dict[str, dict[str, Any]],
+    plots: dict[str, Path],
+    out_dir: Path,
+) -> str:
+    """``report.md`` of a run: header, success table, paired comparisons (unless
+    ``comparisons`` is ``None``), cost, trade-off position, horizon per primitive, plots
+    (their paths relative to ``out_dir``)."""
+    lines = _header(source, run_dir, episodes, table)
+    lines += _success_section(table)
+    if comparisons is not None:
+        lines += _comparisons_section(comparisons, reference)
+    lines += _cost_section(summaries)
+    lines += _pareto_section(summaries)
+    lines += _primitive_section(episodes)
+    lines += _plots_section(plots, out_dir)
+    return "\n".join(lines).rstrip() + "\n"
+
+
+# ----------------------------------------------------------------------------- sections
+
+
+def _header(
+    source: Path, run_dir: Path, episodes: Sequence[dict[str, Any]], table: dict[str, Any]
+) -> list[str]:
+    lines = [f"# Evaluation report: `{run_dir.name or run_dir}`", ""]
+    lines += [
+        f"- **episodes**: {len(episodes)} ({len(table['tasks'])} task(s) × "
+        f"{len(table['methods'])} method(s)) from `{source}`"
+    ]
+    return lines + _run_header(run_dir)
+
+
+def _success_section(table: dict[str, Any]) -> list[str]:
+    methods = table["methods"]
+    lines = ["", "## Success rate (%)", ""]
+    lines += _markdown_table(["task", *methods], _md_success_rows(table))
+    lines += [
+        "",
+        "Cells: success rate in % (successes/episodes); the best method of each row in bold "
+        "(ties all bold). **overall**: the mean of the per-task rates, with the successes and "
+        "episodes pooled over tasks.",
+    ]
+    partial = [m for m, c in table["overall"].items() if c["tasks"] < len(table["tasks"])]
+    if partial:
+        lines += [
+            "",
+            f"† {', '.join(partial)}: the mean of fewer tasks than the others (not ranked).",
+        ]
+    unequal = [t for t in table["tasks"] if len({c["n"] for c in table["cells"][t].values()}) > 1]
+    missing = [t for t in table["tasks"] if len(table["cells"][t]) < len(methods)]
+    if unequal or missing:
+        lines += [
+            "",
+            "**Note:** not every method ran the same episodes of "
+            f"{', '.join(f'`{t}`' for t in dict.fromkeys(unequal + missing))}; "
+            "compare those cells with care (the paired tests below use common episodes only).",
+        ]
+    return lines
+
+
+def _comparisons_section(comparisons: list[dict[str, Any]], reference: str | None) -> list[str]:
+    lines = ["", f"## Paired comparisons: `{reference}` against each method", ""]
+    lines += [
+        "Episodes paired on (task, episode), i.e. the same initial state. **wins**: "
+        f"`{reference}` succeeded and the other failed; **losses**: the reverse. p: exact "
+        "two-sided McNemar test on the discordant pairs (pooled: all tasks' pairs).",
+        "",
+    ]
+    if not comparisons:
+        return [*lines, "No other method to compare with."]
+    header = ["method", "task", "pairs", "wins", "losses", "both ✓", "both ✗", "p"]
+    ordered = [r for r in comparisons if r["task"] == POOLED] + [
+        r for r in comparisons if r["task"] != POOLED
+    ]
+    return lines + _markdown_table(
+        header,
+        (
+            [
+                r["method"],
+                "**pooled**" if r["task"] == POOLED else f"`{r['task']}`",
+                str(r["pairs"]),
+                str(r["wins"]),
+                str(r["losses"]),
+                str(r["both_success"]),
+                str(r["both_fail"]),
+                _fmt_p(r["p_value"]),
+            ]
+            for r in ordered
+        ),
+    )
+
+
+def _cost_section(summaries: dict[str, dict[str, Any]]) -> list[str]:
+    lines = ["", "## Cost per method (pooled over tasks)", ""]
+    lines += _markdown_table(
+        [
+            "method",
+            "success % [95% CI]",
+            "inferences / episode",
+            "env steps / episode",
+            "mean horizon",
+            "median horizon",
+        ],
+        (
+            [
+                m,
+                f"{percent(s['rate'])} [{percent(s['ci95'][0])}, {percent(s['ci95'][1])}]",
+                f"{s['mean_inferences']:.2f}",
+                f"{s['mean_length']:.1f}",
+                f"{s['mean_horizon']:.2f}",
+                f"{s['median_horizon']:g}",
+            ]
+            for m, s in summaries.items()
+        ),
+    )
+    return lines + [
+        "",
+        "Episodes end at their first success, so a method that succeeds more also runs "
+        "shorter episodes: compare inferences per env step (1 / mean horizon) as well.",
+    ]
+
+
+def _pareto_section(summaries: dict[str, dict[str, Any]]) -> list[str]:
+    positions = pareto_positions(summaries)
+    if not positions:
+        return []
+    lines = ["", "## Against the fixed-horizon trade-off", ""]
+    lines += _markdown_table(
+        ["method", "success %", "inferences / episode", "position", "rival fixed-h"],
+        (
+            [
+                m,
+                percent(summaries[m]["rate"]),
+                f"{summaries[m]['mean_inferences']:.2f}",
+                p["position"],
+                "—"
+                if p["rival"] is None
+                else f"{p['rival']} ({percent(p['rival_rate'])} at {p['rival_inferences']:.2f})",
+            ]
+            for m, p in positions.items()
+        ),
+    )
+    return lines + [
+        "",
+        "**rival**: the most successful fixed horizon that costs no more inferences per "
+        "episode. **above**: more successful than it (or no fixed horizon is as cheap); "
+        "**on**: as successful; **below**: less successful, i.e. dominated. Point "
+        "estimates: the paired tests above say which differences are more than noise.",
+    ]
+
+
+def _primitive_section(episodes: Sequence[dict[str, Any]]) -> list[str]:
+    by_primitive = primitive_horizons(episodes)
+    if not by_primitive:
+        return []
+    from geoaac_gym.harness.phases import PRIMITIVES
+
+    names = [p for p in PRIMITIVES if any(p in v for v in by_primitive.values())]
+    lines = ["", "## Mean horizon per motion primitive", ""]
+    lines += _markdown_table(
+        ["method", *names],
+        (
+            [
+                m,
+                *(
+                    f"{v[p]['mean_horizon']:.2f} ({v[p]['share']:.0%})" if p in v else "—"
+                    for p in names
+                ),
+            ]
+            for m, v in by_primitive.items()
+        ),
+    )
+    return lines + [
+        "",
+        "Each decision is labelled by the first actions of its chunk "
+        "(`geoaac_gym.harness.phases`: gripper change → grasp/release; gripper as at the start → "
+        "reach (fast) or align (slow); gripper changed → transport (fast) or place "
+        "(slow)). Cells: mean horizon (share of the method's decisions).",
+    ]
+
+
+def _plots_section(plots: dict[str, Path], out_dir: Path) -> list[str]:
+    lines = ["", "## Plots", ""]
+    for name, path in plots.items():
+        rel = path.relative_to(out_dir).as_posix()
+        lines += [f"### {name.replace('_', ' ')}", "", f"![{name}]({rel})", ""]
+    return lines
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def _markdown_table(header: Sequence[str], rows: Iterable[Sequence[str]]) -> list[str]:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(row) + " |" for row in rows]
+    return lines
+
+
+def _md_success_rows(table: dict[str, Any]) -> list[list[str]]:
+    """Table III rows: rate in % (bold where best in the row) and (successes/n)."""
+    methods = table["methods"]
+    rows = []
+    for task in table["tasks"]:
+        row = table["cells"][task]
+        best = _best({m: cell["rate"] for m, cell in row.items()})
+        rows.append([f"`{task}`", *(_md_cell(row.get(m), "rate", m in best) for m in methods)])
+    overall = table["overall"]
+    # a mean over fewer tasks is another average: it is marked and never the best
+    complete = {m: c["mean_rate"] for m, c in overall.items() if c["tasks"] == len(table["tasks"])}
+    best = _best(complete)
+    rows.append(
+        [
+            "**overall**",
+            *(
+                _md_cell(overall[m], "mean_rate", m in best) + ("" if m in complete else " †")
+                for m in methods
+            ),
+        ]
+    )
+    return rows
+
+
+def _md_cell(cell: dict[str, Any] | None, key: str, bold: bool) -> str:
+    if cell is None:
+        return "–"
+    rate = percent(cell[key])
+    return f"{f'**{rate}**' if bold else rate} ({cell['successes']}/{cell['n']})"
+
+
+def _fmt_p(p: float) -> str:
+    return f"{p:.3g}" if p >= 1e-3 else f"{p:.2e}"
+
+
+def _run_header(run_dir: Path) -> list[str]:
+    """``run.json`` as a bullet list (nested values as inline JSON)."""
+    path = run_dir / RUN_FILE
+    if not path.is_file():
+        return []
+    try:
+        meta = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as exc:
+        return [f"- `{RUN_FILE}`: unreadable ({exc})"]
+    if not isinstance(meta, dict):
+        return [f"- `{RUN_FILE}`: `{json.dumps(meta)}`"]
+    lines = []
+    for key, value in meta.items():
+        if isinstance(value, list) and all(isinstance(v, str) for v in value):
+            value = " ".join(value)  # a command line
+        text = value if isinstance(value, str) else json.dumps(value, sort_keys=True)
+        lines.append(f"- **{key}**: `{text}`")
+    return lines
+
+
+def _best(values: dict[str, float]) -> set[str]:
+    """The keys of the highest value, ties (up to rounding) included."""
+    finite = {k: v for k, v in values.items() if not math.isnan(v)}
+    if not finite:
+        return set()
+    top = max(finite.values())
+    return {k for k, v in finite.items() if math.isclose(v, top, rel_tol=1e-12, abs_tol=1e-15)}

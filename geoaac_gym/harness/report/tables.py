@@ -1,0 +1,480 @@
+"""The numbers of a run's report: the episodes it reads, success tables, paired McNemar
+comparisons, per-method cost, positions against the fixed-horizon front, horizons per motion
+primitive, and the CSV files of the tables.
+
+Pure Python on the episode dicts of :func:`load_episodes` (no NumPy, no plotting).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import re
+import statistics
+import warnings
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+from geoaac_gym.harness.rundir import episodes_path, read_episodes
+from geoaac_gym.harness.stats import mcnemar_exact, wilson_interval
+
+__all__ = [
+    "COMPARISON_FIELDS",
+    "POOLED",
+    "REQUIRED",
+    "format_table",
+    "horizon_episode",
+    "horizon_histogram",
+    "is_fixed",
+    "load_episodes",
+    "method_order",
+    "method_summaries",
+    "paired_comparisons",
+    "pareto_positions",
+    "percent",
+    "primitive_horizons",
+    "run_tasks",
+    "success_table",
+    "write_comparisons_csv",
+    "write_table_csv",
+]
+
+#: The ``task`` of the comparison rows pooled over all tasks (task ids contain a ``/``).
+POOLED = "pooled"
+#: The keys every episode record of a report must have.
+REQUIRED = ("task", "method", "episode", "success")
+_FIXED = re.compile(r"fixed-(\d+)")
+#: Adaptive selectors in the order the paper lists them; others follow alphabetically.
+_NAMED_ORDER = ("ms", "sa", "geoaac")
+
+
+# ----------------------------------------------------------------------------- loading
+
+
+def load_episodes(run_dir_or_file: str | Path) -> list[dict[str, Any]]:
+    """The episode records of a run: ``RUN_DIR/episodes.jsonl`` or a ``.jsonl`` file itself
+    (gzipped ``episodes.jsonl.gz`` too, the form committed results take).
+
+    Read with :func:`geoaac_gym.harness.rundir.read_episodes` by the report's rules: a key
+    written twice (``(task, method, episode)``) keeps its last record, in the place of the
+    first (``duplicates="last"``: a stale record followed by the one that superseded it); a
+    line that is not valid JSON — the truncated last line of a killed process, or the
+    fragment a resumed run appended to — is skipped with a warning (``bad_lines="skip"``).
+    Unknown keys are kept; the keys the report uses get their types (JSON ints may be floats).
+
+    Raises:
+        FileNotFoundError: no such directory or file.
+        ValueError: a record lacks a required key, or the file holds no episode.
+    """
+    path = episodes_path(run_dir_or_file)
+    if not path.is_file():
+        raise FileNotFoundError(f"no episodes file: {path}")
+    records = read_episodes(path, duplicates="last", bad_lines="skip", required=REQUIRED)
+    if not records:
+        raise ValueError(f"{path}: no episode records found")
+    return [_normalise(record) for record in records]
+
+
+def _normalise(record: dict[str, Any]) -> dict[str, Any]:
+    """Coerce the types of the keys the report needs."""
+    out = dict(record)
+    out["task"] = str(record["task"])
+    out["method"] = str(record["method"])
+    out["episode"] = int(record["episode"])
+    out["success"] = bool(record["success"])
+    out["horizons"] = [int(h) for h in record.get("horizons") or []]
+    out["inferences"] = int(record.get("inferences", len(out["horizons"])))
+    if "length" in record:
+        out["length"] = int(record["length"])
+    return out
+
+
+# ----------------------------------------------------------------------------- ordering
+
+
+def method_order(methods: Iterable[str]) -> list[str]:
+    """Methods in report order: ``fixed-h`` by ``h``, then ms, sa, geoaac, then the rest A–Z.
+
+    >>> method_order(["zeta", "geoaac-uncorrected", "fixed-8", "geoaac", "fixed-2"])
+    ['fixed-2', 'fixed-8', 'geoaac', 'geoaac-uncorrected', 'zeta']
+    """
+
+    def key(method: str) -> tuple[int, int, str]:
+        fixed = _FIXED.fullmatch(method)
+        if fixed:
+            return (0, int(fixed.group(1)), method)
+        if method in _NAMED_ORDER:
+            return (1, _NAMED_ORDER.index(method), method)
+        return (2, 0, method)
+
+    return sorted(set(methods), key=key)
+
+
+def run_tasks(episodes: Sequence[dict[str, Any]]) -> list[str]:
+    """Tasks in order of first appearance (the order the run evaluated them)."""
+    return list(dict.fromkeys(e["task"] for e in episodes))
+
+
+def is_fixed(method: str) -> bool:
+    return _FIXED.fullmatch(method) is not None
+
+
+# ----------------------------------------------------------------------------- success
+
+
+def _cell(successes: int, n: int) -> dict[str, Any]:
+    return {
+        "successes": successes,
+        "n": n,
+        "rate": successes / n if n else float("nan"),
+        "ci95": wilson_interval(successes, n),
+    }
+
+
+def success_table(episodes: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Success of every method on every task, with Wilson 95 % intervals.
+
+    Returns ``{"tasks": [...], "methods": [...], "cells": {task: {method: cell}},
+    "overall": {method: cell}}``; a cell is ``{"successes", "n", "rate", "ci95"}`` (a task a
+    method did not run has no cell). An overall cell pools the successes and episodes of all
+    tasks and adds ``"mean_rate"``, the mean of the per-task rates (the paper's average, which
+    weighs tasks equally) and ``"tasks"``, how many tasks it averages.
+
+    >>> t = success_table([{"task": "a", "method": "m", "success": s} for s in (1, 1, 0, 1)])
+    >>> t["cells"]["a"]["m"]["rate"], t["overall"]["m"]["mean_rate"]
+    (0.75, 0.75)
+    """
+    tasks = run_tasks(episodes)
+    methods = method_order(e["method"] for e in episodes)
+    counts: dict[tuple[str, str], list[int]] = {}
+    for e in episodes:
+        c = counts.setdefault((e["task"], e["method"]), [0, 0])
+        c[0] += bool(e["success"])
+        c[1] += 1
+    cells = {
+        task: {m: _cell(*counts[(task, m)]) for m in methods if (task, m) in counts}
+        for task in tasks
+    }
+    overall = {}
+    for m in methods:
+        rates = [row[m]["rate"] for row in cells.values() if m in row]
+        pooled = _cell(
+            sum(row[m]["successes"] for row in cells.values() if m in row),
+            sum(row[m]["n"] for row in cells.values() if m in row),
+        )
+        overall[m] = {**pooled, "mean_rate": sum(rates) / len(rates), "tasks": len(rates)}
+    return {"tasks": tasks, "methods": methods, "cells": cells, "overall": overall}
+
+
+def format_table(table: dict[str, Any]) -> str:
+    """A :func:`success_table` as fixed-width text for a terminal (rates in %).
+
+    >>> print(format_table(success_table([{"task": "a", "method": "m", "success": True}])))
+    task     m
+    a        100.0 (1/1)
+    overall  100.0 (1/1)
+    """
+    methods = table["methods"]
+    rows = [["task", *methods]]
+    for task in table["tasks"]:
+        row = table["cells"][task]
+        rows.append([task, *(_pct_count(row[m]) if m in row else "-" for m in methods)])
+    rows.append(["overall", *(_pct_count(table["overall"][m], "mean_rate") for m in methods)])
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    return "\n".join(
+        "  ".join(cell.ljust(w) for cell, w in zip(r, widths, strict=True)).rstrip() for r in rows
+    )
+
+
+def percent(rate: float) -> str:
+    return f"{100 * rate:.1f}"
+
+
+def _pct_count(cell: dict[str, Any], key: str = "rate") -> str:
+    return f"{percent(cell[key])} ({cell['successes']}/{cell['n']})"
+
+
+# ----------------------------------------------------------------------------- paired tests
+
+
+def _pair_row(
+    reference: str, method: str, task: str, pairs: list[tuple[bool, bool]]
+) -> dict[str, Any]:
+    wins = sum(r and not o for r, o in pairs)
+    losses = sum(o and not r for r, o in pairs)
+    n = len(pairs)
+    return {
+        "reference": reference,
+        "method": method,
+        "task": task,
+        "pairs": n,
+        "wins": wins,
+        "losses": losses,
+        "both_success": sum(r and o for r, o in pairs),
+        "both_fail": sum(not r and not o for r, o in pairs),
+        "reference_rate": sum(r for r, _ in pairs) / n if n else float("nan"),
+        "method_rate": sum(o for _, o in pairs) / n if n else float("nan"),
+        "p_value": mcnemar_exact(wins, losses),
+    }
+
+
+def paired_comparisons(
+    episodes: Sequence[dict[str, Any]], reference: str = "geoaac"
+) -> list[dict[str, Any]]:
+    """McNemar comparisons of ``reference`` against every other method, per task and pooled.
+
+    Episodes are paired on ``(task, episode)``; only episodes both methods ran count. Each
+    row: ``reference, method, task`` (:data:`POOLED` for the row over all tasks), ``pairs``,
+    ``wins`` (reference succeeded, the other failed), ``losses``, ``both_success``,
+    ``both_fail``, ``reference_rate`` and ``method_rate`` (over the pairs) and ``p_value``
+    (:func:`mcnemar_exact`; the pooled test pools the discordant pairs of all tasks). Rows
+    come method by method (report order), the tasks in run order, then the pooled row; a
+    task without pairs has no row. Paired episodes whose reset seeds differ are not paired
+    at all (different initial states): a warning names how many.
+
+    Raises:
+        ValueError: ``reference`` is not a method of ``episodes``.
+    """
+    methods = method_order(e["method"] for e in episodes)
+    if reference not in methods:
+        raise ValueError(
+            f"reference method {reference!r} is not in the run; methods present: "
+            f"{', '.join(methods)}"
+        )
+    by_key = {(e["task"], e["method"], e["episode"]): e for e in episodes}
+    tasks = run_tasks(episodes)
+    rows = []
+    mismatched = 0
+    for method in methods:
+        if method == reference:
+            continue
+        pooled: list[tuple[bool, bool]] = []
+        for task in tasks:
+            pairs = []
+            for (t, m, i), ref in by_key.items():
+                other = by_key.get((task, method, i))
+                if t != task or m != reference or other is None:
+                    continue
+                if _seed_mismatch(ref, other):
+                    mismatched += 1
+                    continue
+                pairs.append((ref["success"], other["success"]))
+            if pairs:
+                rows.append(_pair_row(reference, method, task, pairs))
+                pooled.extend(pairs)
+        rows.append(_pair_row(reference, method, POOLED, pooled))
+    if mismatched:
+        warnings.warn(
+            f"{mismatched} episode pair(s) have different reset seeds for the same (task, "
+            "episode) and were left out: were the methods run with different --seed?",
+            stacklevel=2,
+        )
+    return rows
+
+
+def _seed_mismatch(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    return a.get("seed") is not None and b.get("seed") is not None and a["seed"] != b["seed"]
+
+
+# ----------------------------------------------------------------------------- cost
+
+
+def horizon_histogram(horizons: Iterable[int], max_horizon: int) -> list[int]:
+    """Counts of the horizons ``1..max_horizon`` (index ``h - 1``).
+
+    >>> horizon_histogram([1, 3, 3, 4], 4)
+    [1, 0, 2, 1]
+    """
+    counts = [0] * max_horizon
+    for h in horizons:
+        if not 1 <= h <= max_horizon:
+            raise ValueError(f"horizon {h} outside [1, {max_horizon}]")
+        counts[h - 1] += 1
+    return counts
+
+
+def _max_horizon(episodes: Sequence[dict[str, Any]]) -> int:
+    return max((h for e in episodes for h in e["horizons"]), default=1)
+
+
+def method_summaries(
+    episodes: Sequence[dict[str, Any]], max_horizon: int | None = None
+) -> dict[str, dict[str, Any]]:
+    """Per method, pooled over tasks: success and what it cost.
+
+    Each value: ``episodes``, ``successes``, ``rate``, ``ci95``, ``mean_inferences`` (policy
+    calls per episode), ``mean_length`` (env steps per episode; NaN if not recorded),
+    ``decisions``, ``mean_horizon`` and ``median_horizon`` (over all decisions), ``adaptive``
+    (whether its horizons vary) and ``horizon_histogram`` (counts of ``1..max_horizon``;
+    default the largest horizon in ``episodes``, so all methods share one axis).
+    """
+    max_horizon = _max_horizon(episodes) if max_horizon is None else max_horizon
+    out = {}
+    for method in method_order(e["method"] for e in episodes):
+        mine = [e for e in episodes if e["method"] == method]
+        horizons = [h for e in mine for h in e["horizons"]]
+        lengths = [e["length"] for e in mine if "length" in e]
+        successes = sum(e["success"] for e in mine)
+        out[method] = {
+            **_cell(successes, len(mine)),
+            "episodes": len(mine),
+            "mean_inferences": statistics.fmean(e["inferences"] for e in mine),
+            "mean_length": statistics.fmean(lengths) if lengths else float("nan"),
+            "decisions": len(horizons),
+            "mean_horizon": statistics.fmean(horizons) if horizons else float("nan"),
+            "median_horizon": float(statistics.median(horizons)) if horizons else float("nan"),
+            "adaptive": len(set(horizons)) > 1,
+            "horizon_histogram": horizon_histogram(horizons, max_horizon),
+        }
+    return out
+
+
+def pareto_positions(summaries: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """Where each adaptive method lies against the fixed-horizon trade-off (cost-benefit plot).
+
+    Cost is policy inferences per episode. For an adaptive method M, the fixed horizon that
+    matters is the most successful one that costs no more than M (``rival``): M is *above*
+    the fixed-h front if it beats that rival (or no fixed horizon is as cheap), *on* it if it
+    ties, *below* it if the rival is both cheaper and more successful. Point estimates: read
+    them with the paired tests. Methods that are neither fixed nor adaptive are left out.
+
+    >>> s = {"fixed-4": {"mean_inferences": 20.0, "rate": 0.9, "adaptive": False},
+    ...      "fixed-8": {"mean_inferences": 10.0, "rate": 0.8, "adaptive": False},
+    ...      "geoaac": {"mean_inferences": 12.0, "rate": 0.85, "adaptive": True}}
+    >>> pareto_positions(s)["geoaac"]["position"], pareto_positions(s)["geoaac"]["rival"]
+    ('above', 'fixed-8')
+    """
+    fixed = {m: v for m, v in summaries.items() if is_fixed(m)}
+    out = {}
+    for method, summary in summaries.items():
+        if is_fixed(method) or not summary.get("adaptive"):
+            continue
+        cheaper = {
+            m: v for m, v in fixed.items() if v["mean_inferences"] <= summary["mean_inferences"]
+        }
+        rival = max(
+            cheaper,
+            key=lambda m: (cheaper[m]["rate"], -cheaper[m]["mean_inferences"]),
+            default=None,
+        )
+        if rival is None or summary["rate"] > cheaper[rival]["rate"]:
+            position = "above"
+        elif summary["rate"] == cheaper[rival]["rate"]:
+            position = "on"
+        else:
+            position = "below"
+        out[method] = {
+            "position": position,
+            "rival": rival,
+            "rival_rate": None if rival is None else cheaper[rival]["rate"],
+            "rival_inferences": None if rival is None else cheaper[rival]["mean_inferences"],
+        }
+    return out
+
+
+def primitive_horizons(episodes: Sequence[dict[str, Any]]) -> dict[str, dict[str, dict[str, Any]]]:
+    """Mean horizon per motion primitive and adaptive method: ``{method: {primitive: stats}}``.
+
+    Uses the episodes' ``phases`` (one primitive per decision, :mod:`geoaac_gym.harness.phases`);
+    episodes without them and fixed horizons are left out. Stats: ``decisions``, ``share``
+    (of the method's labelled decisions), ``mean_horizon`` and ``sem`` (its standard error).
+
+    >>> eps = [{"method": "geoaac", "horizons": [4, 12, 8], "phases": ["align", "reach", "reach"]}]
+    >>> primitive_horizons(eps)["geoaac"]["reach"]["mean_horizon"]
+    10.0
+    """
+    from geoaac_gym.harness.phases import PRIMITIVES
+
+    out: dict[str, dict[str, dict[str, Any]]] = {}
+    for method in method_order(e["method"] for e in episodes):
+        if is_fixed(method):
+            continue
+        by_phase: dict[str, list[int]] = {}
+        for e in episodes:
+            phases = e.get("phases") or []
+            if e["method"] != method or len(phases) != len(e["horizons"]):
+                continue
+            for phase, h in zip(phases, e["horizons"], strict=True):
+                by_phase.setdefault(phase, []).append(h)
+        total = sum(len(v) for v in by_phase.values())
+        if not total:
+            continue
+        order = [p for p in PRIMITIVES if p in by_phase] + sorted(set(by_phase) - set(PRIMITIVES))
+        out[method] = {
+            phase: {
+                "decisions": len(by_phase[phase]),
+                "share": len(by_phase[phase]) / total,
+                "mean_horizon": statistics.fmean(by_phase[phase]),
+                "sem": (
+                    statistics.stdev(by_phase[phase]) / math.sqrt(len(by_phase[phase]))
+                    if len(by_phase[phase]) > 1
+                    else float("nan")
+                ),
+            }
+            for phase in order
+        }
+    return out
+
+
+def horizon_episode(
+    episodes: Sequence[dict[str, Any]], methods: Sequence[str]
+) -> tuple[str, int, dict[str, dict[str, Any]]] | None:
+    """A typical episode that all ``methods`` ran: of median length.
+
+    Among the (task, episode) pairs every method ran, the one whose mean length over the
+    methods is nearest the median of those means (the first in run order on ties); records
+    without a length count as length 0, so the first common episode is then chosen.
+    """
+    by_key = {(e["task"], e["method"], e["episode"]): e for e in episodes}
+    common = []
+    for task in run_tasks(episodes):
+        ids = None
+        for m in methods:
+            mine = {i for (t, mm, i) in by_key if t == task and mm == m}
+            ids = mine if ids is None else ids & mine
+        common += [(task, i) for i in sorted(ids or ())]
+    if not common:
+        return None
+    means = [
+        statistics.fmean(by_key[(t, m, i)].get("length", 0) for m in methods) for t, i in common
+    ]
+    median = statistics.median(means)
+    task, i = common[min(range(len(common)), key=lambda j: abs(means[j] - median))]
+    return task, i, {m: by_key[(task, m, i)] for m in methods}
+
+
+# ----------------------------------------------------------------------------- csv
+
+
+def write_table_csv(path: Path, table: dict[str, Any]) -> None:
+    methods = table["methods"]
+    with path.open("w", newline="", encoding="utf-8") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(["task", *methods])
+        for task in table["tasks"]:
+            row = table["cells"][task]
+            writer.writerow([task, *(row[m]["rate"] if m in row else "" for m in methods)])
+        writer.writerow(["overall", *(table["overall"][m]["mean_rate"] for m in methods)])
+
+
+COMPARISON_FIELDS = (
+    "reference",
+    "method",
+    "task",
+    "pairs",
+    "wins",
+    "losses",
+    "both_success",
+    "both_fail",
+    "reference_rate",
+    "method_rate",
+    "p_value",
+)
+
+
+def write_comparisons_csv(path: Path, comparisons: list[dict[str, Any]]) -> None:
+    with path.open("w", newline="", encoding="utf-8") as fh:
+        writer = csv.DictWriter(fh, fieldnames=COMPARISON_FIELDS, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerows(comparisons)
