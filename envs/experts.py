@@ -342,7 +342,7 @@ def expert_for(task: str, data_dir: str | Path | None = None) -> Expert:
         if not path.exists():
             raise FileNotFoundError(
                 f"no SAC checkpoint at {path}; train one with "
-                f"`python -m geoaac_gym.envs.train_sac_expert --env {name} --steps N`"
+                f"`geoaac-gym train-sac-expert --env {name} --steps N`"
             )
         return MLPActor(path)
     mw = metaworld_names()

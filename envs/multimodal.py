@@ -58,6 +58,7 @@ from typing import Any
 import numpy as np
 
 from geoaac_gym.envs.experts import MetaWorldExpert
+from geoaac_gym.tasks import split_name
 from geoaac_gym.utils.validation import check_int
 
 __all__ = [
@@ -280,7 +281,7 @@ def via_point(
 
 def _env_name(task: str) -> str:
     """``"metaworld/push-v3@shift-0.3"`` or ``"push-v3"`` -> ``"push-v3"``."""
-    base = task.split("@", 1)[0]
+    base, _ = split_name(task)
     family, sep, name = base.partition("/")
     if not sep:
         return family

@@ -30,6 +30,7 @@ from torch import nn
 
 from geoaac_gym.policies.configuration_flow import FlowPolicyConfig
 from geoaac_gym.policies.processing_flow import pad_observations
+from geoaac_gym.tasks import split_name
 from geoaac_gym.types import ChunkBatch, ChunkPrediction
 from geoaac_gym.utils.validation import check_int
 
@@ -417,7 +418,7 @@ class FlowMatchingPolicy:
             raise ValueError(f"this policy is single-task: it takes no {label}, got {name!r}")
         if not isinstance(name, str):
             raise ValueError(f"{label} must be a task name, got {name!r}")
-        base = name.split("@", 1)[0]  # perturbations change the env, not the task
+        base, _ = split_name(name)  # perturbations change the env, not the task
         if base not in self.config.tasks:
             raise ValueError(
                 f"{label} {name!r} is not one of this policy's tasks: {', '.join(self.config.tasks)}"

@@ -171,7 +171,7 @@ def test_sac_reacher_reaches():
 
 
 def test_missing_checkpoint_says_how_to_train(tmp_path):
-    with pytest.raises(FileNotFoundError, match="train_sac_expert"):
+    with pytest.raises(FileNotFoundError, match="geoaac-gym train-sac-expert"):
         expert_for("mujoco/Reacher-v5", data_dir=tmp_path)
 
 

@@ -9,9 +9,9 @@ import pytest
 import torch
 
 from geoaac_gym.cli import main
-from geoaac_gym.cli.train import final_evaluation
 from geoaac_gym.envs.collect import CollectConfig, collect, load_demonstrations
 from geoaac_gym.harness.evaluation import evaluate
+from geoaac_gym.harness.model_card import training_evaluation
 from geoaac_gym.policies import load, load_policy
 from geoaac_gym.policies.checkpoint import CheckpointError
 from geoaac_gym.policies.train import TrainConfig, build_chunks, train
@@ -39,7 +39,7 @@ def demos(tmp_path_factory):
 
 def run_train(data, out, config, *, eval_episodes=0, eval_horizon=8, **kwargs):
     """``geoaac-gym train`` as a call: the demonstrations of ``data``, the final evaluation."""
-    evaluate_fn = final_evaluation(eval_episodes, eval_horizon)
+    evaluate_fn = training_evaluation(eval_episodes, eval_horizon)
     return train(
         load_demonstrations(data), out, config, source=data, evaluate_fn=evaluate_fn, **kwargs
     )

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +15,12 @@ from geoaac_gym.cli.common import (
     add_task_options,
     config_from_args,
     set_command,
+)
+from geoaac_gym.harness.model_card import (
+    EVAL_EPISODES,
+    EVAL_HORIZON,
+    EVAL_SEED,
+    training_evaluation,
 )
 from geoaac_gym.policies import train as train_module
 from geoaac_gym.policies.configuration_flow import TIME_SAMPLING
@@ -44,7 +49,6 @@ CONFIG_HELP = {
     "time_sampling": "how training draws the flow times",
 }
 #: The final evaluation (``train(eval_episodes=..., ...)``).
-EVAL_EPISODES, EVAL_HORIZON, EVAL_SEED = 10, 8, 1000
 
 
 def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -98,7 +102,7 @@ def _train(args: argparse.Namespace) -> int:
         tasks=args.task,
         overwrite=args.overwrite,
         progress=not args.quiet,
-        evaluate_fn=final_evaluation(
+        evaluate_fn=training_evaluation(
             args.eval_episodes, args.eval_horizon, args.eval_seed, verbose=not args.quiet
         ),
         command=command_line(args),
@@ -117,41 +121,3 @@ def _train(args: argparse.Namespace) -> int:
         for task, rate in ev["success"].items():
             print(f"  {task}: {rate:.2f}")
     return 0
-
-
-def final_evaluation(
-    episodes: int = EVAL_EPISODES,
-    horizon: int = EVAL_HORIZON,
-    seed: int = EVAL_SEED,
-    *,
-    verbose: bool = False,
-) -> Any:
-    """The ``evaluate_fn`` of :func:`geoaac_gym.policies.train.train`: ``episodes`` episodes
-    per task at the fixed horizon ``horizon`` from run seed ``seed``
-    (:func:`geoaac_gym.harness.evaluation.evaluate`); ``None`` when ``episodes`` is 0."""
-    if episodes <= 0:
-        return None
-
-    def evaluate_tasks(policy: Any, tasks: Any) -> dict[str, Any]:
-        import numpy as np
-
-        from geoaac_gym.harness.evaluation import evaluate
-
-        selector = f"fixed-{horizon}"
-        success = {}
-        for name in tasks:
-            result = evaluate(
-                policy, name, selector, episodes=episodes, seed=seed, num_envs=min(episodes, 10)
-            )
-            success[name] = result.success_rate
-            if verbose:
-                print(f"eval {name} {selector}: {result.success_rate:.2f}", file=sys.stderr)
-        return {
-            "selector": selector,
-            "episodes": episodes,
-            "seed": seed,
-            "success": success,
-            "mean_success": float(np.mean(list(success.values()))),
-        }
-
-    return evaluate_tasks

@@ -21,7 +21,18 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["evaluate_expert", "markdown_table", "run"]
+__all__ = [
+    "EVAL_EPISODES",
+    "EVAL_HORIZON",
+    "EVAL_SEED",
+    "evaluate_expert",
+    "markdown_table",
+    "run",
+    "training_evaluation",
+]
+
+#: The evaluation at the end of ``geoaac-gym train``: episodes per task, fixed horizon, run seed.
+EVAL_EPISODES, EVAL_HORIZON, EVAL_SEED = 10, 8, 1000
 
 
 def evaluate_expert(task: str, episodes: int, seed: int) -> dict[str, Any]:
@@ -120,3 +131,39 @@ def markdown_table(result: dict[str, Any]) -> str:
         ]
         lines.append(f"| {task.removeprefix('metaworld/')} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def training_evaluation(
+    episodes: int = EVAL_EPISODES,
+    horizon: int = EVAL_HORIZON,
+    seed: int = EVAL_SEED,
+    *,
+    verbose: bool = False,
+) -> Any:
+    """The ``evaluate_fn`` of :func:`geoaac_gym.policies.train.train`: ``episodes`` episodes
+    per task at the fixed horizon ``horizon`` from run seed ``seed``
+    (:func:`geoaac_gym.harness.evaluation.evaluate`); ``None`` when ``episodes`` is 0."""
+    if episodes <= 0:
+        return None
+
+    def evaluate_tasks(policy: Any, tasks: Any) -> dict[str, Any]:
+        from geoaac_gym.harness.evaluation import evaluate
+
+        selector = f"fixed-{horizon}"
+        success = {}
+        for name in tasks:
+            result = evaluate(
+                policy, name, selector, episodes=episodes, seed=seed, num_envs=min(episodes, 10)
+            )
+            success[name] = result.success_rate
+            if verbose:
+                print(f"eval {name} {selector}: {result.success_rate:.2f}", file=sys.stderr)
+        return {
+            "selector": selector,
+            "episodes": episodes,
+            "seed": seed,
+            "success": success,
+            "mean_success": float(np.mean(list(success.values()))),
+        }
+
+    return evaluate_tasks
