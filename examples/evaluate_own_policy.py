@@ -1,7 +1,8 @@
 """Evaluate your own flow policy with GeoAAC and a fixed horizon, in about 20 lines.
 
-A policy only needs ``chunk_size``, ``action_dim`` and ``predict_batch`` returning a
-ChunkBatch; ``trace_euler`` records the velocity trace of its Euler sampler. Here the
+A policy needs ``chunk_size``, ``action_dim``, ``tasks`` (``()`` for a single-task
+policy), ``denoising_steps`` (T of its velocity trace) and ``predict_batch`` returning a
+ChunkBatch (the ``ChunkPolicy`` protocol); ``trace_euler`` records the velocity trace of its Euler sampler. Here the
 "policy" is a toy flow that steers the MetaWorld hand towards the goal (obs[36:39]).
 Run: MUJOCO_GL=egl .venv/bin/python examples/evaluate_own_policy.py
 """
@@ -14,7 +15,7 @@ from geoaac_gym.policies import trace_euler
 
 
 class ToyFlowPolicy:
-    chunk_size, action_dim = 16, 4
+    chunk_size, action_dim, tasks, denoising_steps = 16, 4, (), 8
 
     def predict_batch(self, obs, *, rngs, **_):
         preds = []

@@ -38,7 +38,10 @@ import numpy as np
 
 from geoaac_gym.types import ChunkBatch, ChunkPrediction
 
-__all__ = ["ChunkPolicy"]
+__all__ = ["POLICY_MEMBERS", "ChunkPolicy", "check_policy"]
+
+#: What the harness reads of a policy besides its predictions.
+POLICY_MEMBERS = ("chunk_size", "action_dim", "tasks", "denoising_steps", "predict_batch")
 
 
 @runtime_checkable
@@ -80,3 +83,30 @@ class ChunkPolicy(Protocol):
     ) -> ChunkBatch: ...
 
     def reset(self, seed: int | None = None) -> None: ...
+
+
+def check_policy(policy: Any) -> None:
+    """Raise a ``ValueError`` naming what ``policy`` lacks of the protocol the harness reads.
+
+    >>> class Minimal:
+    ...     chunk_size, action_dim = 16, 4
+    ...     def predict_batch(self, obs, **kwargs): ...
+    >>> check_policy(Minimal())
+    Traceback (most recent call last):
+    ...
+    ValueError: policy Minimal lacks tasks, denoising_steps of the ChunkPolicy protocol (geoaac_gym.policies.ChunkPolicy): declare tasks = () for a single-task policy and denoising_steps = T of its velocity trace (None if it records none)
+    """
+    missing = [name for name in POLICY_MEMBERS if not hasattr(policy, name)]
+    if missing:
+        raise ValueError(
+            f"policy {type(policy).__name__} lacks {', '.join(missing)} of the ChunkPolicy "
+            "protocol (geoaac_gym.policies.ChunkPolicy): declare tasks = () for a single-task "
+            "policy and denoising_steps = T of its velocity trace (None if it records none)"
+        )
+    steps = policy.denoising_steps
+    if steps is not None and (
+        isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1
+    ):
+        raise ValueError(f"policy.denoising_steps must be an integer >= 1 or None, got {steps!r}")
+    if isinstance(policy.tasks, str) or not all(isinstance(t, str) for t in policy.tasks):
+        raise ValueError(f"policy.tasks must be a tuple of task names, got {policy.tasks!r}")

@@ -39,6 +39,7 @@ import numpy as np
 
 from geoaac_gym.harness import phases, video
 from geoaac_gym.harness.stats import wilson_interval
+from geoaac_gym.policies.base import check_policy
 from geoaac_gym.seeding import episode_seed, policy_rng
 from geoaac_gym.selectors import make_selector
 from geoaac_gym.selectors.base import HorizonSelector
@@ -174,7 +175,7 @@ class _Episodes:
         self.attention_step = getattr(probe, "attention_step", 3)  # a selector's own option
         #: The fields the wrapper's Dict action space holds (what a vector env batches).
         self.fields = ("actions", *(f for f in probe.required_fields if f != "actions"))
-        self.task_arg = settings.task if _policy_tasks(self.policy) else None
+        self.task_arg = settings.task if self.policy.tasks else None
 
     def next_episode(self, slot: _Slot) -> bool:
         """Give ``slot`` the next episode of the queue (``False`` when there is none).
@@ -339,6 +340,7 @@ def rollout(
     decide from what ``observer`` saw whether to go on; a vector env needs a sized sequence).
     ``reset_seeds(i)`` replaces ``episode_seed(seed, i)`` as episode ``i``'s reset seed (its
     noise is still ``policy_rng`` of it). The records come in the order they were drawn."""
+    check_policy(policy)
     make_kwargs = env_kwargs(policy, task, max_episode_steps=max_episode_steps)
     new_selector = _selector_factory(selector, num_envs)
     if video_dir is not None:
@@ -370,7 +372,7 @@ def env_kwargs(policy: Any, task: str, *, max_episode_steps: int | None = None) 
     from geoaac_gym.tasks import task_layout, task_spec
 
     kwargs: dict[str, Any] = {"chunk_size": policy.chunk_size, "layout": task_layout(task)}
-    steps = _denoising_steps(policy)
+    steps = policy.denoising_steps
     if steps is not None:  # the velocity trace's T: the wrapper checks (and batches) that shape
         kwargs["denoising_steps"] = steps
     if max_episode_steps is not None:
@@ -569,19 +571,6 @@ def _batched_action(
 
 
 # --- what the policy says ---------------------------------------------------------------------
-
-
-def _policy_tasks(policy: Any) -> tuple[str, ...]:
-    """``policy.tasks`` (:class:`~geoaac_gym.policies.ChunkPolicy`): ``()`` for a single-task
-    policy, or for a minimal one that leaves it out (``examples/evaluate_own_policy.py``)."""
-    return tuple(getattr(policy, "tasks", ()) or ())
-
-
-def _denoising_steps(policy: Any) -> int | None:
-    """``policy.denoising_steps`` (T of the velocity trace); ``None`` where a policy records
-    no trace (an expert) or, a minimal one, leaves it out."""
-    steps = getattr(policy, "denoising_steps", None)
-    return steps if isinstance(steps, (int, np.integer)) and not isinstance(steps, bool) else None
 
 
 def _scalar_diagnostics(diagnostics: Any) -> dict[str, float | int]:
