@@ -20,7 +20,7 @@ import dataclasses
 from collections.abc import Mapping
 from typing import Any
 
-from geoaac_gym.utils.validation import check_int
+from geoaac_gym.utils.validation import check_int, check_known_keys
 
 __all__ = ["TIME_SAMPLING", "FlowPolicyConfig"]
 
@@ -108,10 +108,7 @@ class FlowPolicyConfig:
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> FlowPolicyConfig:
         """The config of a ``to_dict`` result; unknown or missing keys are an error."""
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - names)
-        if unknown:
-            raise ValueError(f"unknown FlowPolicyConfig field(s) {unknown}; known: {sorted(names)}")
+        check_known_keys(data, "FlowPolicyConfig", (f.name for f in dataclasses.fields(cls)))
         required = {"obs_dim", "action_dim"} - set(data)
         if required:
             raise ValueError(f"FlowPolicyConfig needs {sorted(required)}")

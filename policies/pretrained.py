@@ -31,6 +31,7 @@ __all__ = [
     "fingerprint",
     "load",
     "load_policy",
+    "policy_name",
     "resolve_checkpoint",
     "save_policy",
 ]
@@ -83,6 +84,15 @@ def load_policy(directory: str | os.PathLike, *, task: str | None = None, seed: 
     model.load_state_dict(state)
     policy = FlowMatchingPolicy(model, task=task, seed=seed)
     policy.metadata = metadata
+    return policy
+
+
+def policy_name(policy: str | os.PathLike) -> str:
+    """A policy argument as it is recorded: a bundled name or a directory path, as a string."""
+    if isinstance(policy, os.PathLike):
+        policy = os.fspath(policy)
+    if not isinstance(policy, str) or not policy:
+        raise ValueError(f"policy must be a bundled name or a checkpoint directory, got {policy!r}")
     return policy
 
 

@@ -63,11 +63,12 @@ from geoaac_gym.harness.rundir import (
     read_episodes,
     read_run,
 )
+from geoaac_gym.policies.pretrained import policy_name
 from geoaac_gym.tasks import split_latency, split_name, task_spec
 from geoaac_gym.utils.io_utils import write_json
 from geoaac_gym.utils.progress import Progress
 from geoaac_gym.utils.provenance import git_commit, versions
-from geoaac_gym.utils.validation import check_int
+from geoaac_gym.utils.validation import check_int, check_known_keys
 
 __all__ = [
     "BACKENDS",
@@ -154,12 +155,7 @@ class SweepSpec:
     max_episode_steps: int | None = None
 
     def __post_init__(self) -> None:
-        if isinstance(self.policy, os.PathLike):
-            object.__setattr__(self, "policy", os.fspath(self.policy))
-        if not isinstance(self.policy, str) or not self.policy:
-            raise ValueError(
-                f"policy must be a bundled name or a checkpoint directory, got {self.policy!r}"
-            )
+        object.__setattr__(self, "policy", policy_name(self.policy))
         for name in ("tasks", "selectors"):
             value = getattr(self, name)
             if isinstance(value, str) or not isinstance(value, Sequence):
@@ -202,10 +198,7 @@ class SweepSpec:
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> SweepSpec:
         """The spec of :meth:`to_dict`'s dict; unknown keys are an error."""
-        fields = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - fields)
-        if unknown:
-            raise ValueError(f"unknown SweepSpec fields {unknown}; fields are {sorted(fields)}")
+        check_known_keys(data, "SweepSpec", (f.name for f in dataclasses.fields(cls)))
         return cls(**data)
 
 

@@ -13,12 +13,12 @@ ValueError: episodes must be an integer >= 0, got True
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
-__all__ = ["check_choice", "check_int", "check_number"]
+__all__ = ["check_choice", "check_int", "check_known_keys", "check_number"]
 
 
 def check_int(value: Any, name: str, low: int = 0, high: int | None = None) -> int:
@@ -59,3 +59,17 @@ def check_choice(value: Any, name: str, choices: Sequence[Any]) -> Any:
     if value not in choices:
         raise ValueError(f"{name} must be one of {tuple(choices)}, got {value!r}")
     return value
+
+
+def check_known_keys(data: Mapping[str, Any], what: str, known: Iterable[str]) -> None:
+    """Refuse keys of ``data`` (a saved config, a spec file) that ``what`` does not know.
+
+    >>> check_known_keys({"seed": 0, "sed": 1}, "SweepSpec", ("seed", "episodes"))
+    Traceback (most recent call last):
+    ...
+    ValueError: unknown SweepSpec field(s) ['sed']; known: ['episodes', 'seed']
+    """
+    known = tuple(known)
+    unknown = sorted(set(data) - set(known))
+    if unknown:
+        raise ValueError(f"unknown {what} field(s) {unknown}; known: {sorted(known)}")

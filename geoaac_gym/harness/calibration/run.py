@@ -25,6 +25,7 @@ import numpy as np
 from geoaac_gym.harness.calibration.analysis import analyze_traces, trace_errors
 from geoaac_gym.harness.calibration.figures import write_figures
 from geoaac_gym.harness.stats import scipy_rankdata
+from geoaac_gym.policies.pretrained import policy_name
 from geoaac_gym.utils.io_utils import atomic_write, write_json
 from geoaac_gym.utils.progress import Progress
 from geoaac_gym.utils.provenance import git_commit, versions
@@ -97,12 +98,7 @@ class CalibrationConfig:
     fidelity_tol: float = 1e-9
 
     def __post_init__(self) -> None:
-        if isinstance(self.policy, os.PathLike):
-            object.__setattr__(self, "policy", os.fspath(self.policy))
-        if not isinstance(self.policy, str) or not self.policy:
-            raise ValueError(
-                f"policy must be a bundled name or a checkpoint directory, got {self.policy!r}"
-            )
+        object.__setattr__(self, "policy", policy_name(self.policy))
         if isinstance(self.tasks, str) or not isinstance(self.tasks, Sequence) or not self.tasks:
             raise ValueError(f"tasks must be a non-empty list of task names, got {self.tasks!r}")
         if len(set(self.tasks)) != len(self.tasks):
