@@ -6,6 +6,7 @@ import gzip
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 from tiny_policies import saved_random_policy
 
@@ -202,4 +203,14 @@ def test_committed_episodes_reproduce(name):
             policy, saved["task"], selector, episode_ids=[saved["episode"]], seed=regime.seed
         ).records[0]
         fresh = {k: v for k, v in again.to_dict().items() if k != "seconds"}
+        # The committed runs were measured on an AMD EPYC; torch's CPU kernels differ in the
+        # last bits between CPUs (on an Intel Xeon the returns differ by up to 2.5e-6
+        # relative, with every horizon, length and success the same), so the return is
+        # compared to 1e-5, the diagnostics (4 decimals, drifting late in long episodes) to
+        # 1e-3, and everything discrete (horizons, lengths, success, phases) exactly.
+        returned, diagnostics = fresh.pop("episode_return"), fresh.pop("diagnostics")
         assert fresh == {k: saved[k] for k in fresh}, (name, method)
+        assert returned == pytest.approx(saved["episode_return"], rel=1e-5), (name, method)
+        assert diagnostics.keys() == saved["diagnostics"].keys()
+        for key, values in diagnostics.items():
+            np.testing.assert_allclose(values, saved["diagnostics"][key], rtol=1e-3, atol=1e-3)
