@@ -7,7 +7,7 @@ velocity is E[a - x0 | x_s] = mu + (s sigma^2 - (1 - s)) / ((1 - s)^2 + s^2 sigm
 ToyFlowPolicy is written like LeRobot's pi0/SmolVLA: time tau = 1 - s runs from 1 (noise) to 0,
 x <- x + dt v with dt = -1/T, and the velocity E[x0 - a | x] comes from ``denoise_step``.
 
-    python examples/adapt_flow_policy.py
+    .venv/bin/python examples/adapt_flow_policy.py
 """
 
 from __future__ import annotations

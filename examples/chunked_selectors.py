@@ -16,7 +16,7 @@ so Euler integration with T steps (GR00T convention, tau from 0 to 1) yields a r
 trace whose geometry depends on sigma_k. SA needs attention maps: we compute a single
 self-attention layer with identity projections over the H action tokens at the 3rd step.
 
-    python examples/chunked_selectors.py --episodes 5 --seed 0
+    .venv/bin/python examples/chunked_selectors.py --episodes 5 --seed 0
 """
 
 from __future__ import annotations
