@@ -39,7 +39,7 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_core.py
-	$(BIN)/python benchmarks/bench_policy.py
+	$(BIN)/python benchmarks/bench_policy.py --threads 1  # as the documented figures
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis .ruff_cache *.egg-info

@@ -8,7 +8,9 @@ Run from the repository root::
 For B = 1 and 16 observations and N = 1 and 20 samples per observation, the time of one
 ``predict_batch`` call (T = 8 Euler steps, the velocity trace recorded; with and without the
 attention map), the best and the median over ``--repeats`` repeats. "per chunk" divides by B:
-the cost of one decision of one env. Inference only: no env.
+the cost of one decision of one env. Inference only: no env. One torch thread unless
+``--threads N`` (``--threads 0``: torch's default, one per core), as the evaluation commands
+run and as the documented figures (benchmarks/README.md) were measured.
 """
 
 from __future__ import annotations
@@ -44,9 +46,15 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--policy", default="metaworld-mt10", help="bundled name or checkpoint dir")
     parser.add_argument("--repeats", type=int, default=20)
-    parser.add_argument("--threads", type=int, default=None, help="torch threads")
+    parser.add_argument(
+        "--threads", type=int, default=1,
+        help="torch threads (default 1, as the evaluation commands and the documented figures; "
+        "0: torch's default, one per core)",
+    )  # fmt: skip
     parser.add_argument("--json", metavar="PATH")
     args = parser.parse_args(argv)
+    if args.threads < 0:
+        parser.error(f"--threads must be an integer >= 0, got {args.threads}")
     if args.threads:
         torch.set_num_threads(args.threads)
     policy = load(args.policy)

@@ -521,7 +521,9 @@ def collect(
             )
     if experts_missing:
         raise CollectError("cannot collect:\n" + "\n".join(experts_missing))
-    out = Path(out)
+    # Absolute once, here: Minari mishandles a relative MINARI_DATASETS_PATH (it joins the
+    # dataset's own relative path onto itself), so a relative ``out`` must not reach it.
+    out = Path(os.path.abspath(out))
     if not overwrite:  # before any episode runs: refuse staged episodes of other settings
         for task in tasks:
             expert = _expert_name(expert_for_task(task, config.demo_style))

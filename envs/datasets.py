@@ -60,9 +60,13 @@ def dataset_path(out: str | os.PathLike, task: str) -> Path:
 
 @contextlib.contextmanager
 def _minari_root(path: Path) -> Iterator[None]:
-    """Point Minari at ``path`` (``MINARI_DATASETS_PATH``) for the duration of the block."""
+    """Point Minari at ``path`` (``MINARI_DATASETS_PATH``) for the duration of the block.
+
+    The path is made absolute: with a relative one Minari's size bookkeeping joins the data
+    directory onto itself (``.../data/DIR/datasets/.../data/main_data.hdf5``) and fails.
+    """
     old = os.environ.get("MINARI_DATASETS_PATH")
-    os.environ["MINARI_DATASETS_PATH"] = str(path)
+    os.environ["MINARI_DATASETS_PATH"] = os.path.abspath(path)
     try:
         yield
     finally:
@@ -224,5 +228,6 @@ def load_demonstrations(out: str | os.PathLike, task: str | None = None) -> list
                 raise ValueError(message)
             warnings.warn(message + " (skipped)", stacklevel=2)
             continue
-        episodes.extend(_episodes_of(out / entries[name]["dataset_path"], name))
+        path = Path(os.path.abspath(out / entries[name]["dataset_path"]))  # Minari: absolute
+        episodes.extend(_episodes_of(path, name))
     return episodes

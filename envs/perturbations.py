@@ -65,6 +65,8 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
+from geoaac_gym.tasks import LATENCY_FORMS, LATENCY_SPEC, latency_error
+
 __all__ = [
     "ActionNoise",
     "OBJECT_DISTURBANCE_METAWORLD_TASKS",
@@ -736,9 +738,15 @@ class Perturbation:
 
 
 def _invalid(spec: Any, reason: str = "") -> ValueError:
+    latency = latency_error(spec)
+    if latency is not None:  # "delay--1": the latency forms are what is wanted
+        return ValueError(f"{latency}. Perturbations: {'; '.join(VALID_FORMS)}")
+    if not reason and isinstance(spec, str) and LATENCY_SPEC.match(spec.strip()):
+        reason = "that is a latency suffix, which geoaac_gym.make applies, not an env perturbation"
     reason = f": {reason}" if reason else ""
     return ValueError(
-        f"invalid perturbation spec {spec!r}{reason}. Valid forms: {'; '.join(VALID_FORMS)}"
+        f"invalid perturbation spec {spec!r}{reason}. Valid forms: {'; '.join(VALID_FORMS)}; "
+        f"in a task name also one latency suffix: {'; '.join(LATENCY_FORMS)}"
     )
 
 

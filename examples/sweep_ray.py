@@ -6,7 +6,7 @@ two workers. Interrupt it and run it again: it resumes from runs/example-ray/epi
 Run: MUJOCO_GL=egl .venv/bin/python examples/sweep_ray.py
 """
 
-from geoaac_gym.harness.report import format_table, success_table, write_report
+from geoaac_gym.harness.report import format_summary, write_report
 from geoaac_gym.harness.sweep import SweepSpec, run_sweep
 
 spec = SweepSpec(
@@ -17,5 +17,5 @@ spec = SweepSpec(
     seed=1000,
 )
 episodes = run_sweep(spec, "runs/example-ray", backend="ray", workers=2)
-print(format_table(success_table(episodes)))
+print(format_summary(episodes))
 print("report:", write_report("runs/example-ray")["report"])

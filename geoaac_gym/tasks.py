@@ -33,6 +33,7 @@ from geoaac_gym.types import ActionLayout
 __all__ = [
     "FAMILIES",
     "FETCH_TASKS",
+    "LATENCY_FORMS",
     "LATENCY_SPEC",
     "METAWORLD_MT10",
     "METAWORLD_MT50",
@@ -40,6 +41,7 @@ __all__ = [
     "SUITES",
     "TASKS",
     "TaskSpec",
+    "latency_error",
     "register_tasks",
     "split_latency",
     "split_name",
@@ -75,6 +77,31 @@ FAMILIES = ("metaworld", "robotics", "mujoco")
 #: A latency suffix (``@delay-4``, ``@async-4``): execution semantics of the chunked wrapper,
 #: not an env perturbation; :func:`geoaac_gym.make` applies it, ``make_env`` refuses it.
 LATENCY_SPEC = re.compile(r"^(delay|async)-(\d+)$")
+
+#: The latency suffixes' forms (quoted in the errors for a bad ``@`` suffix).
+LATENCY_FORMS: tuple[str, ...] = (
+    "'delay-<d>' (d >= 0 control steps of inference latency, holding still, e.g. 'delay-4')",
+    "'async-<d>' (d >= 0, executing the previous chunk meanwhile, e.g. 'async-4')",
+)
+
+# What a latency suffix with a wrong value looks like: "delay--1", "async-x", "delay".
+_LATENCY_LIKE = re.compile(r"^\s*(delay|async)(-|\s*$)", re.IGNORECASE)
+
+
+def latency_error(spec: str) -> str | None:
+    """The error for ``spec`` if it is a latency suffix with a wrong value, else ``None``.
+
+    >>> latency_error("delay--1").split(". ")[0]
+    "invalid latency suffix 'delay--1': write 'delay-<d>' or 'async-<d>' (lower case) with d an integer >= 0"
+    >>> latency_error("delay-4") is latency_error("shift-0.3") is None
+    True
+    """
+    if not isinstance(spec, str) or LATENCY_SPEC.match(spec) or not _LATENCY_LIKE.match(spec):
+        return None
+    return (
+        f"invalid latency suffix {spec!r}: write 'delay-<d>' or 'async-<d>' (lower case) with d "
+        f"an integer >= 0. Latency suffixes, at most one per task name: {'; '.join(LATENCY_FORMS)}"
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -143,6 +170,9 @@ def split_latency(specs: tuple[str, ...]) -> tuple[tuple[str, ...], dict[str, An
     for spec in specs:
         match = LATENCY_SPEC.match(spec)
         if match is None:
+            error = latency_error(spec)
+            if error is not None:
+                raise ValueError(error)
             rest.append(spec)
             continue
         if latency:

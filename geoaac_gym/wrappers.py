@@ -95,7 +95,8 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     Args:
         env: the env to execute on; its action space must be a ``Box`` of shape (D,).
         selector: a :class:`~geoaac_gym.selectors.HorizonSelector` or a name for
-            :func:`~geoaac_gym.selectors.make_selector` (``"geoaac"``, ``"fixed-8"``, ``"ms"``...).
+            :func:`~geoaac_gym.selectors.make_selector` (``"geoaac"``, ``"fixed-8"``, ``"ms"``...,
+            or your own as ``"package.module:Class[key=value,...]"``).
         chunk_size: H, the actions per predicted chunk.
         denoising_steps: T, the integration steps of the velocity trace.
         num_samples: N, stochastic chunks per decision (MS); default the selector's.
@@ -265,15 +266,23 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             )
         elif self.times is not None and action.times is None and action.velocities is not None:
             action = dataclasses.replace(action, times=self.times)
-        for name in self.selector.required_fields + ("actions",):
+        for name in ("actions", *self.selector.required_fields):
             value = getattr(action, name)
             if value is not None and value.shape != self._expected[name]:
-                raise ValueError(
-                    f"{name} must have shape {self._expected[name]} for this wrapper "
-                    f"(chunk_size={self.chunk_size}, denoising_steps={self.denoising_steps}, "
-                    f"num_samples={self.num_samples}), got {value.shape}"
-                )
+                raise ValueError(self._shape_error(name, value.shape))
         return action
+
+    def _shape_error(self, name: str, shape: tuple[int, ...]) -> str:
+        """What a field of the wrong shape should have been, in this env's terms."""
+        horizon, dim = self._expected["actions"]
+        env = f"this env's actions have D={dim} dims (chunk_size={horizon})"
+        why = {
+            "actions": env,
+            "velocities": f"{env}, denoising_steps={self.denoising_steps}",
+            "samples": f"{env}, num_samples={self.num_samples}",
+            "attention": f"chunk_size={horizon}",
+        }.get(name, env)
+        return f"{why}: {name} must have shape {self._expected[name]}, got {shape}"
 
     def step(
         self, action: ChunkPrediction | Mapping[str, Any]

@@ -406,12 +406,31 @@ class FlowMatchingPolicy:
             or 0 in array.shape
         ):
             shown = ", ".join(map(str, expected)) + ("" if batched else ",")
-            raise ValueError(f"obs must have shape ({shown}), got {array.shape}")
+            raise ValueError(
+                f"obs must have shape ({shown}), got {array.shape}{self._env_hint(array, len(expected))}"
+            )
         if not np.isfinite(array).all():
             raise ValueError(
                 f"obs must be finite, got non-finite entries at {np.argwhere(~np.isfinite(array))[0].tolist()}"
             )
         return array
+
+    def _env_hint(self, array: np.ndarray, ndim: int) -> str:
+        """Where an observation of the wrong size likely came from: another env than the
+        policy's (only for an array of the right rank)."""
+        if array.ndim != ndim or 0 in array.shape:
+            return ""
+        tasks = list(self.config.tasks)
+        trained = (
+            f"its tasks are {', '.join(tasks[:3])}{', ...' if len(tasks) > 3 else ''}"
+            if tasks
+            else "it is single-task"
+        )
+        return (
+            f": {array.shape[-1]} numbers per observation, where this policy takes "
+            f"{self.config.obs_dim} ({trained}); is the env one it was trained on? "
+            "(geoaac_gym.policies.available() lists the bundled policies, e.g. fetch for Fetch)"
+        )
 
     def _task_name(self, name: Any, label: str) -> str:
         if not self.config.tasks:

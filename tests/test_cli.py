@@ -81,7 +81,8 @@ def test_the_side_entry_points_are_commands():
 COMMON = [
     ("--suite", ("sweep", "eval", "compare", "collect", "evaluate-policy"), []),
     ("--task", ("sweep", "eval", "compare", "collect", "train", "evaluate-policy"), []),
-    ("--policy", ("eval", "compare"), "metaworld-mt10"),
+    ("--policy", ("sweep", "eval", "compare"), "metaworld-mt10"),
+    ("--num-envs", ("sweep", "eval", "compare"), 10),
     ("--backend", ("sweep", "eval", "compare", "study"), "inprocess"),
     ("--workers", ("sweep", "eval", "compare", "study"), 1),
     ("--threads", ("sweep", "eval", "compare", "study", "train-sac-expert"), 1),
@@ -111,7 +112,7 @@ def test_analysis_shares_the_common_options():
 
 
 def test_required_options():
-    assert options(command_parser("sweep"))["--policy"].required
+    assert not options(command_parser("sweep"))["--policy"].required  # as eval and compare
     assert options(command_parser("sweep"))["--out"].required
     assert options(command_parser("eval"))["--out"].required
     assert options(command_parser("compare"))["--out"].default == "runs/compare"
@@ -132,7 +133,7 @@ def _configs():
         (("collect",), CollectConfig, (), {}),
         (("train",), TrainConfig, (), {}),
         (("analyze", "calibration"), CalibrationConfig, ("policy", "tasks"), {}),
-        (("sweep",), SweepSpec, ("policy", "tasks", "selectors"), {"episodes": 50}),
+        (("sweep",), SweepSpec, ("policy", "tasks", "selectors"), {"episodes": 50, "num_envs": 10}),
         (
             ("compare",),
             SweepSpec,
@@ -268,7 +269,26 @@ BAD = [
     (["evaluate-policy", "p", "--task", REACH, "--out", "{tmp}/r.json", "--horizons", "0"],
      "--horizons must be an integer >= 1, got 0"),
     (["evaluate-policy", "p", "--task", "metaworld/nope-v3", "--out", "{tmp}/r.json"],
-     "unknown task 'metaworld/nope-v3'"),
+     "--task metaworld/nope-v3: unknown task 'metaworld/nope-v3'"),
+    (["evaluate-policy", "p", "--suite", "metaworld-mt05", "--out", "{tmp}/r.json"],
+     "--suite metaworld-mt05: unknown suite 'metaworld-mt05'. Did you mean metaworld-mt50 or"),
+    (["sweep", "--task", "reach-v3", "--selector", "fixed-4", "--out", "{tmp}"],
+     "--task reach-v3: unknown task 'reach-v3'; tasks are metaworld/..."),
+    (["sweep", "--task", "reach-v3", "--selector", "fixed-4", "--out", "{tmp}"],
+     "Did you mean metaworld/reach-v3"),
+    (["sweep", "--task", "robotics/FetchReach-v4", "--task", "robotics/FetchPush-v4@shift-0.2",
+      "--selector", "fixed-4", "--out", "{tmp}/new/run"],
+     "metaworld-mt10 was not trained on robotics/FetchReach-v4, robotics/FetchPush-v4@shift-0.2 "
+     "(its tasks: metaworld/reach-v3"),
+    (["sweep", "--task", "robotics/FetchReach-v4", "--task", "robotics/FetchPush-v4@shift-0.2",
+      "--selector", "fixed-4", "--out", "{tmp}/new/run"],
+     "; the bundled policy `fetch` knows them: --policy fetch"),
+    (["sweep", "--suite", "fetch", "--selector", "fixed-4", "--out", "{tmp}/new/run"],
+     "; the bundled policy `fetch` knows robotics/FetchReach-v4, robotics/FetchPush-v4, "
+     "robotics/FetchPickAndPlace-v4: --policy fetch"),
+    (["collect", "--suite", "mt10", "--out", "{tmp}"], "Did you mean metaworld-mt10?"),
+    (["analyze", "calibration", "--suite", "Fetch", "--out", "{tmp}"], "Did you mean fetch?"),
+    (["study", "shift-02"], "REGIME shift-02: unknown regime. Did you mean shift-0.2"),
     (["train-sac-expert", "--env", "Reacher-v5", "--steps", "0"], "--steps must be an integer >= 1"),
     (["train-sac-expert", "--env", "Walker-v5", "--steps", "10"], "argument --env: invalid choice"),
 ]  # fmt: skip
@@ -285,6 +305,103 @@ def test_bad_values_are_usage_errors(argv, message, tmp_path, capsys):
     assert f"geoaac-gym {command}: error: " in err and message in err, err
     assert "Traceback" not in err
     assert not (tmp_path / "out").exists()  # refused before anything was written
+
+
+# --- the command skeleton: failures leave no empty directories; Ctrl-C --------------------------
+
+
+def _skeleton(body, **kwargs) -> tuple[argparse.ArgumentParser, argparse.Namespace]:
+    parser = argparse.ArgumentParser(prog="geoaac-gym demo")
+    common.add_run_options(parser, out="unused", quiet="q")
+    common.set_command(parser, body, **kwargs)
+    return parser, parser.parse_args([])
+
+
+def test_a_failed_command_removes_the_directories_it_made_empty(tmp_path, capsys):
+    out = tmp_path / "a" / "b" / "run"
+
+    def fails_after_mkdir(args):
+        common.check_out(args.out)  # makes --out (and its parents)
+        raise ValueError("--episodes must be an integer >= 1, got 0")
+
+    parser, args = _skeleton(fails_after_mkdir)
+    args.out = str(out)
+    with pytest.raises(SystemExit) as exit_:
+        args.func(args)
+    assert exit_.value.code == 2 and "--episodes must be" in capsys.readouterr().err
+    assert not (tmp_path / "a").exists()  # every directory the command made is gone
+
+    (tmp_path / "kept").mkdir()
+    args.out = str(tmp_path / "kept" / "run")
+
+    def fails_after_writing(args):
+        common.check_out(args.out)
+        (tmp_path / "kept" / "run" / "run.json").write_text("{}")
+        raise ValueError("later")
+
+    parser, _ = _skeleton(fails_after_writing)
+    with pytest.raises(SystemExit):
+        parser.get_default("func")(args)
+    assert (tmp_path / "kept" / "run" / "run.json").exists()  # something written: kept
+
+
+def test_ctrl_c_is_one_line_and_status_130(tmp_path, capsys):
+    from geoaac_gym.utils.progress import JobCount, track
+
+    def interrupted_body(args):
+        job = track(JobCount(480, done=None))
+        job.done = 200
+        job.update(3)
+        raise KeyboardInterrupt
+
+    _, args = _skeleton(interrupted_body, saved="finished episodes are saved in {out}")
+    args.out = str(tmp_path / "run")
+    assert args.func(args) == 130
+    err = capsys.readouterr().err
+    assert err == (
+        f"interrupted after 3 episodes (203/480 done); finished episodes are saved in "
+        f"{tmp_path / 'run'}; rerun the same command to resume\n"
+    )
+
+    def before_any_job(args):
+        raise KeyboardInterrupt
+
+    _, args = _skeleton(before_any_job)
+    assert args.func(args) == 130
+    assert capsys.readouterr().err == "interrupted; rerun the same command to resume\n"
+
+
+def test_progress_words():
+    from geoaac_gym.utils.progress import JobCount, Progress, current_job, plural
+
+    assert [plural(n, "episode") for n in (0, 1, 2)] == ["0 episodes", "1 episode", "2 episodes"]
+    assert JobCount(480).resume_line() is None  # a fresh run says nothing
+    assert JobCount(480, done=200).resume_line() == "resuming: 200/480 episodes already done"
+    assert JobCount(1, done=1).resume_line() == "nothing to do: all 1 episode already done"
+    job = JobCount(480, done=200)
+    job.update(280)
+    assert job.finish_line(125.4, "runs/x") == "ran 280 episodes in 125 s (480/480 done) -> runs/x"
+    job = JobCount(2, done=1)
+    job.update(1)
+    assert job.finish_line(0.2) == "ran 1 episode in 0 s (2/2 done)"
+    with Progress(50, "train", done=20, unit="step", enabled=False) as bar:
+        bar.update(1)
+        bar.resume(4)  # known later: done before, not run now
+    assert current_job() is bar.job
+    assert bar.job.interrupt_line() == "interrupted after 1 step (25/50 done)"
+
+
+def test_policy_obs_of_another_env_names_the_likely_mismatch():
+    import numpy as np
+
+    from geoaac_gym.policies import load
+
+    policy = load("metaworld-mt10")
+    with pytest.raises(ValueError) as error:
+        policy.predict_batch(np.zeros((1, 28)), tasks=REACH)
+    message = str(error.value)
+    assert message.startswith("obs must have shape (B, 39), got (1, 28): 28 numbers per ")
+    assert "its tasks are metaworld/reach-v3" in message and "fetch" in message
 
 
 # --- the new commands, through cli.main --------------------------------------------------------

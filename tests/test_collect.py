@@ -170,6 +170,54 @@ def test_dart_labels_are_the_clean_expert_actions_and_speed_scales_translation(t
         assert ep["success"]
 
 
+# --- relative paths (the documented commands) -------------------------------------------------
+
+
+def test_relative_out_from_another_working_directory_collects_resumes_and_trains(
+    tmp_path, monkeypatch
+):
+    """``collect --out data/mt10`` as the README writes it: relative to the working directory.
+
+    Minari mishandles a relative ``MINARI_DATASETS_PATH`` (the first task's dataset failed with
+    a doubled ``.../data/data/mt10/...`` path); the path is made absolute once, in ``collect``.
+    """
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("MINARI_DATASETS_PATH", raising=False)
+    tasks = ["--task", REACH, "--task", "metaworld/push-v3"]
+    args = ["collect", *tasks, "--episodes", "2", "--stop-on-success", "--out", "data/mt10"]
+    assert main([*args, "--quiet"]) == 0
+    assert "MINARI_DATASETS_PATH" not in os.environ
+    manifest = json.loads(Path("data/mt10/manifest.json").read_text())
+    assert [manifest["tasks"][t]["status"] for t in (REACH, "metaworld/push-v3")] == ["done"] * 2
+    for entry in manifest["tasks"].values():  # stored relative to DIR, so DIR can be moved
+        assert entry["dataset_path"] == f"datasets/{entry['dataset_id']}"
+        assert (tmp_path / "data/mt10" / entry["dataset_path"] / "data").is_dir()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["data"]  # nothing outside DIR
+    first = load_demonstrations("data/mt10")
+    assert [(e["task"], e["index"]) for e in first] == [
+        (REACH, 0),
+        (REACH, 1),
+        ("metaworld/push-v3", 0),
+        ("metaworld/push-v3", 1),
+    ]
+    assert all(e["success"] and e["terminations"][-1] for e in first)
+
+    assert main([*args, "--quiet"]) == 0  # the same command again: resumes, reuses every episode
+    manifest = json.loads(Path("data/mt10/manifest.json").read_text())
+    assert [e["reused_episodes"] for e in manifest["tasks"].values()] == [2, 2]
+    _assert_same(first, load_demonstrations(tmp_path / "data" / "mt10"))
+
+    # ... and the next documented step reads it with the same relative path.
+    pytest.importorskip("torch")
+    from geoaac_gym.policies import load
+
+    train = ["train", "--data", "data/mt10", "--out", "ckpt/mt10", "--steps", "4"]
+    train += ["--batch-size", "8", "--save-every", "2", "--d-model", "16", "--num-layers", "1"]
+    train += ["--num-heads", "2", "--obs-hidden", "16", "--eval-episodes", "0", "--threads", "1"]
+    assert main([*train, "--quiet"]) == 0
+    assert set(load("ckpt/mt10").tasks) == {REACH, "metaworld/push-v3"}
+
+
 # --- resume ------------------------------------------------------------------------------------
 
 

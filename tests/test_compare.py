@@ -25,14 +25,19 @@ def episodes_of(run_dir: Path) -> list[dict]:
 
 
 def table_cells(stdout: str, methods: list[str]) -> dict[str, tuple[int, int]]:
-    """The ``k/n`` cells of the printed success table's row for TASK, by method."""
+    """The ``rate (k/n)`` cells (the report's form) of the printed success table's row for
+    TASK, by method; the rate must be ``k/n`` in %, and the table must end with the cost rows."""
     lines = stdout.splitlines()
     header = next(i for i, line in enumerate(lines) if line.split()[:1] == ["task"])
     assert lines[header].split()[1:] == methods
     row = next(line for line in lines[header + 1 :] if line.startswith(TASK))
-    cells = re.findall(r"(\d+)/(\d+) \(\d+%\)", row)
+    cells = re.findall(r"(\d+\.\d) \((\d+)/(\d+)\)", row)
     assert len(cells) == len(methods), row
-    return {m: (int(k), int(n)) for m, (k, n) in zip(methods, cells, strict=True)}
+    for rate, k, n in cells:
+        assert float(rate) == pytest.approx(100 * int(k) / int(n), abs=0.05)
+    names = [" ".join(line.split()[: -len(methods)]) for line in lines[header + 1 : header + 5]]
+    assert names[-2:] == ["inferences / episode", "mean horizon"], names
+    return {m: (int(k), int(n)) for m, (_, k, n) in zip(methods, cells, strict=True)}
 
 
 def test_compare_writes_a_report_that_matches_the_episodes(tmp_path, capsys):
@@ -69,11 +74,15 @@ def test_compare_writes_a_report_that_matches_the_episodes(tmp_path, capsys):
         assert float(cols[2]) == pytest.approx(sum(e["inferences"] for e in mine) / 2, abs=0.005)
         assert float(cols[3]) == pytest.approx(sum(e["length"] for e in mine) / 2, abs=0.05)
     assert f"{cells['geoaac'][0]}/2" in report
-    assert "4 episodes in" in stdout and "report:" in stdout
+    assert "ran 4 episodes in " in stdout and f"(4/4 done) -> {out}" in stdout
+    assert "report:" in stdout
 
-    # Rerunning resumes: nothing left to run, the same table.
+    # Rerunning resumes: nothing left to run, the same table; the words say so.
     assert cli.main([*argv, "--out", str(out)]) == 0
-    assert table_cells(capsys.readouterr().out, methods) == cells
+    captured = capsys.readouterr()
+    assert table_cells(captured.out, methods) == cells
+    assert "nothing to do: all 4 episodes already done" in captured.err
+    assert "ran 0 episodes in " in captured.out and "(4/4 done)" in captured.out
     assert len(episodes_of(out)) == 4
 
 
@@ -111,6 +120,18 @@ def test_eval_is_seeded_and_records_videos(tmp_path, capsys):
         (["--policy", "{tmp}/no-checkpoint"], "no bundled policy or checkpoint directory"),
         (["--out", "{tmp}/a-file/run"], "Not a directory"),
         (["--episodes", "0"], "episodes must be an integer >= 1"),
+        (
+            ["--task", "robotics/FetchPush-v4"],
+            "metaworld-mt10 was not trained on robotics/FetchPush-v4 (its tasks: "
+            "metaworld/reach-v3, ",
+        ),
+        (
+            ["--task", "robotics/FetchPush-v4"],
+            "the bundled policy `fetch` knows it: --policy fetch",
+        ),
+        (["--task", "push-v3"], "--task push-v3: unknown task 'push-v3'"),
+        (["--task", "push-v3"], "Did you mean metaworld/push-v3"),
+        (["--suite", "mt10"], "--suite mt10: unknown suite 'mt10'. Did you mean metaworld-mt10?"),
     ],
 )
 @pytest.mark.parametrize("command", ["eval", "compare"])
@@ -123,7 +144,8 @@ def test_command_line_errors(tmp_path, capsys, command, extra, message):
     assert cli.main(argv) == 2
     err = capsys.readouterr().err
     assert f"geoaac-gym {command}: error:" in err and message in err, err
-    assert not (tmp_path / "run" / "episodes.jsonl").exists()
+    assert "Traceback" not in err
+    assert not (tmp_path / "run").exists()  # a failed command leaves no empty run directory
 
 
 def test_eval_video_errors(tmp_path, capsys, monkeypatch):
@@ -136,3 +158,49 @@ def test_eval_video_errors(tmp_path, capsys, monkeypatch):
     err = capsys.readouterr().err
     assert "needs moviepy: pip install 'geoaac-gym[video]'" in err
     assert not (tmp_path / "run").exists()  # refused before the sweep ran
+
+
+def test_the_default_job_shows_the_trade_off_of_its_description():
+    """The default tasks are the study's hold-4 tasks on its seed, so the committed episodes
+    (results/study/hold-4, the first DEFAULT_EPISODES of each task) are the default job's:
+    on them GeoAAC beats fixed-2 and fixed-4 in the paired test, and the short horizons cost
+    several times the inferences, as the help says."""
+    from geoaac_gym.harness.compare import (
+        DEFAULT_DESCRIPTION,
+        DEFAULT_EPISODES,
+        DEFAULT_SELECTORS,
+        DEFAULT_TASKS,
+    )
+    from geoaac_gym.harness.report import (
+        POOLED,
+        load_episodes,
+        method_summaries,
+        paired_comparisons,
+    )
+    from geoaac_gym.harness.sweep import SweepSpec
+
+    study = Path(__file__).resolve().parents[1] / "results" / "study" / "hold-4"
+    spec = json.loads((study / "run.json").read_text())["spec"]
+    assert set(DEFAULT_TASKS) <= set(spec["tasks"]) and set(DEFAULT_SELECTORS) <= set(
+        spec["selectors"]
+    )
+    # compare's default seed is the study's
+    assert spec["seed"] == SweepSpec("p", list(DEFAULT_TASKS), ["geoaac"], 1).seed
+    episodes = [
+        e
+        for e in load_episodes(study)
+        if e["task"] in DEFAULT_TASKS
+        and e["method"] in DEFAULT_SELECTORS
+        and e["episode"] < DEFAULT_EPISODES
+    ]
+    assert len(episodes) == len(DEFAULT_TASKS) * len(DEFAULT_SELECTORS) * DEFAULT_EPISODES
+    pooled = {r["method"]: r for r in paired_comparisons(episodes) if r["task"] == POOLED}
+    assert pooled["fixed-2"]["p_value"] < 0.005 and pooled["fixed-4"]["p_value"] < 0.005
+    assert pooled["fixed-2"]["wins"] > pooled["fixed-2"]["losses"]
+    assert pooled["fixed-4"]["wins"] > pooled["fixed-4"]["losses"]
+    cost = method_summaries(episodes)
+    assert cost["fixed-2"]["mean_inferences"] > 4 * cost["geoaac"]["mean_inferences"]
+    assert cost["geoaac"]["rate"] == 1.0 and cost["fixed-2"]["rate"] < 0.5
+    for task in DEFAULT_TASKS:
+        assert task.split("@")[0] in DEFAULT_DESCRIPTION
+    assert "@delay-4" in DEFAULT_DESCRIPTION and ":data:" not in DEFAULT_DESCRIPTION

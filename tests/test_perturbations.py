@@ -542,6 +542,36 @@ def test_parse_invalid_specs_list_the_valid_forms(spec) -> None:
     assert repr(spec) in str(err.value)
 
 
+@pytest.mark.parametrize("spec", ["delay--1", "async-x", "delay", "Delay-4", "async-"])
+def test_a_bad_latency_suffix_lists_the_latency_forms(spec) -> None:
+    import geoaac_gym
+    from geoaac_gym.envs.registry import suite_tasks
+    from geoaac_gym.tasks import LATENCY_FORMS
+
+    calls = {
+        "parse_perturbation": lambda: parse_perturbation(spec),
+        "geoaac_gym.make": lambda: geoaac_gym.make(f"metaworld/reach-v3@{spec}"),
+        "suite_tasks": lambda: suite_tasks(f"mujoco@{spec}"),
+    }
+    for where, call in calls.items():
+        with pytest.raises(ValueError, match=f"invalid latency suffix '{spec}'") as err:
+            call()
+        message = str(err.value)
+        assert "write 'delay-<d>' or 'async-<d>' (lower case) with d an integer >= 0" in message
+        for form in LATENCY_FORMS:
+            assert form in message, where
+
+
+def test_every_bad_suffix_lists_the_latency_forms_too() -> None:
+    from geoaac_gym.tasks import LATENCY_FORMS
+
+    with pytest.raises(ValueError, match="in a task name also one latency suffix") as err:
+        parse_perturbation("wobble-1")
+    assert all(form in str(err.value) for form in (*VALID_FORMS, *LATENCY_FORMS))
+    with pytest.raises(ValueError, match=r"'delay-4': that is a latency suffix, which geoaac_gym"):
+        parse_perturbation("delay-4")  # fine in a task name, not as an env perturbation
+
+
 def test_apply_perturbations_in_order() -> None:
     env = apply_perturbations(gym_env("Reacher-v5"), "shift-0.1+obsnoise-0.01")
     assert isinstance(env, ObservationNoise) and isinstance(env.env, PositionShift)

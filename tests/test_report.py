@@ -13,6 +13,7 @@ import argparse
 import csv
 import json
 import math
+import re
 import subprocess
 import sys
 import warnings
@@ -593,3 +594,185 @@ def test_a_fixed_horizon_of_exactly_equal_cost_is_a_rival() -> None:
         "tie": ("on", "fixed-8"),
         "worse": ("below", "fixed-4"),
     }
+
+
+# ----------------------------------------------------------------------------- terminal table
+
+
+def test_format_table_adds_the_cost_of_each_method() -> None:
+    eps = _episodes()
+    lines = format_table(success_table(eps), method_summaries(eps)).splitlines()
+    assert lines[3].split() == ["overall", "65.0", "(13/20)", "45.0", "(9/20)", "70.0", "(14/20)"]
+    # HORIZONS: fixed-8 decides 5 times per episode, ms 4, geoaac 3
+    assert lines[4].split() == ["inferences", "/", "episode", "5.00", "4.00", "3.00"]
+    assert lines[5].split() == ["mean", "horizon", "8.00", "4.00", "4.67"]
+
+
+def test_format_summary_is_the_report_table_in_report_order() -> None:
+    """sweep/eval/compare print the report's cells (``rate % (k/n)``) in its method order,
+    whatever order the spec names the methods in; ``-`` for what has not run yet."""
+    from geoaac_gym.harness.report import format_summary
+    from geoaac_gym.harness.report.markdown import markdown_report
+
+    eps = [e for e in _episodes() if e["method"] != "ms"]
+    text = format_summary(eps, [PUSH, REACH, "metaworld/door-open-v3"], ["geoaac", "ms", "fixed-8"])
+    lines = text.splitlines()
+    assert lines[0].split() == ["task", "fixed-8", "ms", "geoaac"]
+    assert lines[1].split() == [PUSH, "50.0", "(5/10)", "-", "80.0", "(8/10)"]
+    assert lines[3].split() == ["metaworld/door-open-v3", "-", "-", "-"]
+    assert lines[4].split() == ["overall", "65.0", "(13/20)", "-", "70.0", "(14/20)"]
+    assert lines[5].split()[-3:] == ["5.00", "-", "3.00"]
+    # the very cells of report.md's success table
+    table = success_table(eps)
+    md = markdown_report(Path("e.jsonl"), Path("run"), eps, table, None, None, {}, {}, Path("."))
+    assert "| `metaworld/push-v3` | 50.0 (5/10) | **80.0** (8/10) |" in md
+
+
+# ----------------------------------------------------------------------------- figures
+
+#: Pooled (successes of 500, inferences per episode) of the committed study's hold-4 and
+#: async-4 regimes (results/study/*/report): six methods within 10-12 inferences and
+#: 97-99 %, and (async-4) fixed horizons at the very same point.
+STUDY_POINTS = {
+    "hold-4": {
+        "fixed-1": (358, 77.83), "fixed-2": (411, 43.51), "fixed-4": (456, 21.88),
+        "fixed-8": (490, 10.53), "fixed-12": (485, 7.74), "fixed-16": (484, 5.94),
+        "ms": (491, 10.23), "sa": (484, 9.91), "geoaac": (495, 10.74),
+        "geoaac-nomotion": (495, 11.77), "geoaac-uncorrected": (494, 10.88),
+    },
+    "async-4": {
+        "fixed-1": (460, 23.47), "fixed-2": (460, 23.47), "fixed-4": (460, 23.47),
+        "fixed-8": (432, 17.76), "fixed-12": (382, 16.35), "fixed-16": (382, 16.35),
+        "ms": (419, 18.00), "sa": (453, 15.97), "geoaac": (405, 22.50),
+        "geoaac-nomotion": (405, 23.14), "geoaac-uncorrected": (402, 22.78),
+    },
+    "synthetic": {"fixed-8": (13, 4.5), "ms": (9, 4.0), "geoaac": (14, 3.0)},
+}  # fmt: skip
+
+
+def _study_summaries(name: str) -> dict[str, dict]:
+    from geoaac_gym.harness.stats import wilson_interval
+
+    n = 20 if name == "synthetic" else 500
+    return {
+        m: {"rate": k / n, "ci95": wilson_interval(k, n), "mean_inferences": x,
+            "adaptive": not m.startswith("fixed-")}
+        for m, (k, x) in STUDY_POINTS[name].items()
+    }  # fmt: skip
+
+
+def _drawn(fig, tmp_path: Path):
+    """Save the figure as the report does (the layout it gets there) and return a renderer."""
+    from geoaac_gym.harness.plotting import save_figure
+
+    save_figure(fig, tmp_path / "figure.png")
+    fig.canvas.draw()
+    return fig.canvas.get_renderer()
+
+
+def _inside(inner, outer, slack: float = 0.5) -> bool:
+    return (
+        inner.x0 >= outer.x0 - slack and inner.x1 <= outer.x1 + slack
+        and inner.y0 >= outer.y0 - slack and inner.y1 <= outer.y1 + slack
+    )  # fmt: skip
+
+
+def _percent_ticks(ax) -> list[str]:
+    labels = [t.get_text() for t in ax.get_yticklabels() if t.get_text()]
+    assert labels, "no y tick labels"
+    return labels
+
+
+@pytest.mark.parametrize("name", list(STUDY_POINTS))
+def test_cost_benefit_labels_every_method_readably(name: str, tmp_path: Path) -> None:
+    """Every method's point and label inside the axes, no two labels overlapping (boxes
+    from the renderer), the zoom holding the whole interval of every point it shows, and
+    success ticks in %."""
+    from geoaac_gym.harness.report.plots import cost_benefit_figure, label_box, zoom_region
+
+    summaries = _study_summaries(name)
+    fig = cost_benefit_figure(summaries)
+    renderer = _drawn(fig, tmp_path)
+    labelled: list[str] = []
+    for ax in fig.axes:
+        frame = ax.get_window_extent(renderer)
+        (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+        boxes = []
+        for text in ax.texts:
+            methods = text.get_text().split(", ")
+            labelled += methods
+            box = label_box(text, renderer)
+            assert _inside(box, frame), (text.get_text(), box, frame)
+            for m in methods:  # the labelled point itself is inside the axes too
+                s = summaries[m]
+                assert x0 <= s["mean_inferences"] <= x1 and y0 <= s["rate"] <= y1, m
+            boxes.append((text.get_text(), box))
+        for i, (a, box_a) in enumerate(boxes):
+            for b, box_b in boxes[i + 1 :]:
+                assert not box_a.overlaps(box_b), (a, b)
+        # every point this panel's x-range shows: its point and whole interval in view
+        for m, s in summaries.items():
+            if x0 <= s["mean_inferences"] <= x1:
+                assert y0 <= s["ci95"][0] and s["ci95"][1] <= y1, (m, s["ci95"], (y0, y1))
+        assert all(label.endswith("%") for label in _percent_ticks(ax)), _percent_ticks(ax)
+    assert sorted(labelled) == sorted(summaries)  # each method labelled once
+    zoom = zoom_region(summaries)
+    assert len(fig.axes) == (2 if zoom else 1)
+    if zoom:  # the overview shows every point: the zoom panel is a subset of it
+        full = fig.axes[0]
+        assert full.get_xlim()[0] <= zoom[0][0] and zoom[0][1] <= full.get_xlim()[1]
+
+
+def test_the_zoom_keeps_a_fixed_horizon_just_above_the_adaptive_methods(tmp_path: Path) -> None:
+    """A fixed-h point inside the zoom's x-range but above every adaptive method (the old
+    zoom's y-limit dropped it) stays in view, interval included."""
+    from geoaac_gym.harness.report.plots import cost_benefit_figure, zoom_region
+
+    summaries = _study_summaries("hold-4")
+    summaries["fixed-8"] = {**summaries["fixed-8"], "rate": 1.0, "ci95": (0.992, 1.0)}
+    (x0, x1), (y0, y1) = zoom_region(summaries)
+    assert x0 <= summaries["fixed-8"]["mean_inferences"] <= x1 and y1 >= 1.0
+    zoom = cost_benefit_figure(summaries).axes[1]
+    assert zoom.get_ylim()[1] >= 1.0 and zoom.get_ylim()[0] <= min(
+        s["ci95"][0] for s in summaries.values() if x0 <= s["mean_inferences"] <= x1
+    )
+
+
+def test_success_and_share_axes_are_in_percent(tmp_path: Path) -> None:
+    from geoaac_gym.harness.report.plots import horizon_distribution_figure, success_figure
+
+    summaries = method_summaries(_episodes())
+    for fig in (success_figure(summaries), horizon_distribution_figure(summaries)):
+        _drawn(fig, tmp_path)
+        for ax in fig.axes:
+            if ax.axison:
+                assert all(t.endswith("%") for t in _percent_ticks(ax)), _percent_ticks(ax)
+
+
+def test_horizon_over_time_title_explains_the_episode_and_fits(tmp_path: Path) -> None:
+    from geoaac_gym.harness.report.plots import horizon_over_time_figure
+
+    long_task = "metaworld/peg-insert-side-v3@delay-4@shift-0.3"
+    eps = [{**e, "task": long_task, "seed": 3583105013} for e in _episodes()]
+    fig = horizon_over_time_figure(eps, method_summaries(eps))
+    renderer = _drawn(fig, tmp_path)
+    (ax,) = fig.axes
+    title = ax.title.get_text()
+    assert long_task in title and "median" in title and "averaged over these methods" in title
+    assert _inside(ax.title.get_window_extent(renderer), fig.bbox)
+    assert _inside(ax.get_legend().get_window_extent(renderer), fig.bbox)
+
+
+def test_the_readme_run_directory_layout_lists_every_report_file() -> None:
+    """The README's RUN_DIR/ block names each file write_report can write."""
+    import inspect
+
+    from geoaac_gym.harness.report import plots
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    layout = readme.split("RUN_DIR/\n", 1)[1].split("```", 1)[0]
+    names = ["report.md", "table.csv", "comparisons.csv"]
+    names += re.findall(r'out / "(\w+\.png)"', inspect.getsource(plots.write_plots))
+    assert "horizon_by_primitive.png" in names
+    missing = [n for n in names if n not in layout]
+    assert not missing, f"README's run-directory layout lacks {missing}"

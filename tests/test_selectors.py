@@ -17,6 +17,7 @@ from geoaac_gym.selectors import (
     MultiSample,
     SelfAttention,
     make_selector,
+    parse_selector_name,
 )
 from geoaac_gym.selectors.multisample import bernoulli_entropy, gaussian_entropy, step_entropy
 from geoaac_gym.selectors.self_attention import soft_pointer
@@ -740,3 +741,86 @@ def test_ms_backward_keeps_the_unexecuted_tail_and_refuses_batches():
     np.testing.assert_array_equal(ms._tail, samples[0][first.horizon :])
     with pytest.raises(ValueError, match="one selector per env"):
         ms.select_batch([ChunkPrediction(samples[0], samples=samples)], layout)
+
+
+# --- labels: instances and names agree; committed labels stay ----------------------------------
+
+
+def test_an_instance_label_carries_its_non_default_options():
+    assert GeoAAC(k_min=8, alpha=1.5).label == make_selector("geoaac[k_min=8,alpha=1.5]").label
+    assert GeoAAC(k_min=8, alpha=1.5).label == "geoaac[alpha=1.5,k_min=8]"
+    assert GeoAAC(8, 1.5).label == "geoaac[alpha=1.5,k_min=8]"  # positional: the same
+    assert GeoAAC(k_min=8) != GeoAAC(k_min=2) and GeoAAC(k_min=8).label != GeoAAC(k_min=2).label
+    # Defaults give the bare name, whatever their type; presets keep their names.
+    assert GeoAAC().label == GeoAAC(k_min=4, alpha=3).label == "geoaac"
+    assert GeoAAC(temporal_correction=False).label == "geoaac-uncorrected"
+    assert GeoAAC(motion_bound=False, k_min=2).label == "geoaac-nomotion[k_min=2]"
+    assert Fixed(8).label == Fixed(h=8).label == Fixed().label == "fixed-8"
+    assert MultiSample(move_threshold=2.0).label == make_selector("ms[move_threshold=2.0]").label
+    assert MultiSample(executed_sample="mean").label == "ms[executed_sample=mean]"
+    assert MultiSample(weights=[1, 1, 1]).label == "ms"  # equal to the default tuple
+    assert SelfAttention(attention_step=5).label == make_selector("sa[attention_step=5]").label
+    # kwargs of make_selector count as the constructor's options
+    assert make_selector("ms", move_threshold=1.0).label == "ms[move_threshold=1.0]"
+    assert make_selector("geoaac[k_min=2]", alpha=1.5).label == "geoaac[alpha=1.5,k_min=2]"
+
+
+def test_instance_labels_survive_pickling_and_copies():
+    import copy
+    import pickle
+
+    import cloudpickle
+
+    tuned = GeoAAC(k_min=8, alpha=1.5)
+    for clone in (pickle.loads(pickle.dumps(tuned)), copy.deepcopy(tuned)):
+        assert clone.label == "geoaac[alpha=1.5,k_min=8]"
+    named = make_selector("geoaac[k_min=2,alpha=3.0]")
+    assert cloudpickle.loads(cloudpickle.dumps(named)).label == "geoaac[alpha=3.0,k_min=2]"
+
+
+def _committed_runs():
+    import glob
+    import gzip
+    import json
+    import re
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1] / "results" / "study"
+    for run in sorted(glob.glob(str(root / "*" / "run.json"))):
+        selectors = json.loads(Path(run).read_text())["spec"]["selectors"]
+        with gzip.open(Path(run).parent / "episodes.jsonl.gz", "rt") as lines:
+            methods = set(re.findall(r'"method":\s*"([^"]*)"', lines.read()))
+        yield Path(run).parent.name, selectors, methods
+
+
+def test_the_labels_of_committed_results_are_unchanged():
+    runs = list(_committed_runs())
+    assert len(runs) >= 10  # results/study/*: every regime
+    for regime, selectors, methods in runs:
+        labels = [make_selector(name).label for name in selectors]
+        assert len(set(labels)) == len(labels), regime
+        assert set(labels) == methods, regime  # the recorded methods, name for name
+        for name, label in zip(selectors, labels, strict=True):
+            # An instance built with the same options: the same label, but for options the
+            # name gives at their default value ("geoaac[k_min=4,alpha=1.5]"), which it omits.
+            selector = make_selector(name)
+            again = type(selector)(**selector._constructor_options)
+            options = parse_selector_name(name)[1]
+            if set(again.label_options) == set(options):
+                assert again.label == label, (regime, name)
+            else:
+                assert set(again.label_options) < set(options), (regime, name)
+
+
+def test_an_option_of_the_wrong_type_names_the_option_and_the_type():
+    with pytest.raises(
+        ValueError,
+        match=r"selector 'geoaac\[k_min=abc\]': k_min must be an integer >= 1, got 'abc'",
+    ):
+        make_selector("geoaac[k_min=abc]")
+    with pytest.raises(ValueError, match=r"alpha must be a .*number.*got 'fast'"):
+        make_selector("geoaac[alpha=fast]")
+    with pytest.raises(
+        ValueError, match=r"your own HorizonSelector subclass as 'package\.module:Class'"
+    ):
+        make_selector("pace")

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import gzip
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -137,6 +139,66 @@ def test_run_regime_resumes_extends_and_reports(tmp_path, checkpoint, monkeypatc
     assert len((results / "timings.jsonl").read_text().splitlines()) == 3  # nothing ran: no line
 
 
+def _snapshot(root: Path) -> dict[str, tuple[bytes, int]]:
+    """Every file under ``root``: its bytes and modification time (ns)."""
+    return {
+        p.relative_to(root).as_posix(): (p.read_bytes(), p.stat().st_mtime_ns)
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
+
+
+def test_a_complete_regime_is_left_byte_identical(tmp_path, checkpoint, monkeypatch, capsys):
+    """Issue 13, item 8: rerunning a complete regime runs nothing and rewrites nothing
+    (``run.json`` keeps the commit and commands that produced the episodes)."""
+    results = tmp_path / "results"
+    regime = tiny(checkpoint, selectors=STUDY_METHODS[:1] + ("geoaac",), name="clean")
+    monkeypatch.setitem(REGIMES, "clean", regime)
+    monkeypatch.setattr(study, "STUDY_METHODS", regime.selectors)
+    args = ["study", "clean", "--results", str(results), "--quiet"]
+    assert main(args) == 0
+    assert "clean: 6 episodes (6 run now" in capsys.readouterr().out
+    before = _snapshot(results)
+    assert {"clean/run.json", "clean/episodes.jsonl.gz", "clean/report/report.md"} <= set(before)
+    assert {"summary.md", "summary.json", "timings.jsonl"} <= set(before)
+
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert "clean: complete: 6 episodes, nothing to run" in out and "summary ->" in out
+    assert _snapshot(results) == before  # same files, same bytes, not rewritten
+    again = run_regime(regime, results, command=["another", "command"])
+    assert (again["episodes"], again["ran"], again["complete"]) == (6, 0, True)
+    assert _snapshot(results) == before
+
+    # A missing report is written (and only it); a missing episode is run as before.
+    (results / "clean" / "report" / "report.md").unlink()
+    assert run_regime(regime, results)["complete"]
+    now = _snapshot(results)
+    assert now["clean/run.json"] == before["clean/run.json"]
+    assert now["clean/episodes.jsonl.gz"] == before["clean/episodes.jsonl.gz"]
+    assert (results / "clean" / "report" / "report.md").exists()
+    bigger = dataclasses.replace(regime, episodes=4)
+    monkeypatch.setitem(REGIMES, "clean", bigger)
+    assert study.complete_episodes(results / "clean", bigger.spec()) is None
+    with pytest.raises(ValueError, match="other settings"):  # the sweep says what is wrong
+        run_regime(bigger, results)
+
+
+def test_the_committed_regime_is_left_byte_identical(tmp_path):
+    """``geoaac-gym study clean`` on the committed results (copied): nothing runs, no byte
+    or modification time changes."""
+    if not (RESULTS / "clean" / rundir.PACKED_FILE).exists():
+        pytest.skip("the clean regime is not committed")
+    shutil.copytree(RESULTS / "clean", tmp_path / "clean")
+    before = _snapshot(tmp_path)
+    result = run_regime("clean", tmp_path, command=["geoaac-gym", "study", "clean"])
+    after = _snapshot(tmp_path)
+    assert sorted(after) == sorted(before)
+    assert [name for name in before if after[name] != before[name]] == []
+    assert result["ran"] == 0 and result["complete"]
+    assert result["episodes"] == REGIMES["clean"].spec().total_episodes
+
+
 def test_summary_and_cli(tmp_path, checkpoint, monkeypatch, capsys):
     results = tmp_path / "results"
     regime = tiny(checkpoint, selectors=STUDY_METHODS[:2] + ("geoaac",), name="clean")
@@ -172,7 +234,7 @@ def test_cli_errors_and_list(capsys):
     assert main(["study"]) == 2
     assert "name a REGIME" in capsys.readouterr().err
     assert main(["study", "clean", "nope"]) == 2
-    assert "unknown regime(s) ['nope']" in capsys.readouterr().err
+    assert "REGIME nope: unknown regime" in capsys.readouterr().err
     assert main(["study", "--list"]) == 0
     out = capsys.readouterr().out
     assert "'geoaac[k_min=2,alpha=1.5]'" in out and "--suite metaworld-mt10@shift-0.3" in out

@@ -191,7 +191,7 @@ def test_resume_after_a_kill(tmp_path, checkpoint, reference):
         sys.executable, "-m", "geoaac_gym.cli", "sweep", "--policy", str(checkpoint), "--task", TASK,
         "--selector", SELECTORS[0], "--selector", SELECTORS[1], "--episodes", str(EPISODES),
         "--seed", str(SEED), "--max-episode-steps", str(STEPS), "--block-size", "2",
-        "--out", str(run_dir), "--quiet",
+        "--num-envs", "1", "--out", str(run_dir), "--quiet",
     ]  # fmt: skip
     episodes_file = run_dir / rundir.EPISODES_FILE
     env = {**os.environ, "OMP_NUM_THREADS": "1"}  # see one_torch_thread
@@ -314,19 +314,21 @@ def test_cli_errors_exit_nonzero_with_clear_messages(tmp_path, checkpoint, capsy
         status = cli.main(["sweep", *base, *extra])
         err = capsys.readouterr().err
         assert status == 2 and message in err, (extra, err)
-    assert not (tmp_path / "run" / rundir.EPISODES_FILE).exists()
+    assert not (tmp_path / "run").exists()  # no run directory left behind
 
     empty = tmp_path / "empty-ckpt"
     empty.mkdir()  # a directory that is no checkpoint
     assert cli.main(["sweep", *base, "--policy", str(empty)]) == 2
     assert "config.json" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()  # made for the run, removed again: nothing written
 
     assert cli.main(["sweep", *base, "--quiet"]) == 0
     assert cli.main(["sweep", *base, "--episodes", "2", "--quiet"]) == 2  # another spec in the dir
     assert "--overwrite" in capsys.readouterr().err
     assert cli.main(["sweep", *base, "--episodes", "2", "--overwrite"]) == 0
     out = capsys.readouterr().out
-    assert "task" in out and "fixed-4" in out and "/2 (" in out  # the success table
+    assert "task" in out and "fixed-4" in out and "/2)" in out  # the success table
+    assert "ran 2 episodes in " in out and f"(2/2 done) -> {tmp_path / 'run'}" in out
 
 
 # --- pinning: duplicates, re-emitted keys, the checkpoint, the options ------------------------

@@ -517,6 +517,44 @@ def test_wrong_inputs_raise_clear_errors_without_stepping(selector, action, matc
     assert env.step(good)[4]["executed"] >= 1
 
 
+@pytest.mark.parametrize(
+    ("selector", "action", "message"),
+    [
+        (  # a policy trained for D=7 on this D=2 env: the action dimension is what is wrong
+            "geoaac",
+            {"actions": np.zeros((16, 7)), "velocities": np.ones((8, 16, 7))},
+            "this env's actions have D=2 dims (chunk_size=16): actions must have shape (16, 2), "
+            "got (16, 7)",
+        ),
+        (
+            "ms",
+            {"actions": np.zeros((8, 2)), "samples": np.zeros((20, 8, 2))},
+            "this env's actions have D=2 dims (chunk_size=16): actions must have shape (16, 2), "
+            "got (8, 2)",
+        ),
+        (
+            "geoaac",
+            {"actions": np.zeros((16, 2)), "velocities": np.ones((4, 16, 2))},
+            "this env's actions have D=2 dims (chunk_size=16), denoising_steps=8: velocities "
+            "must have shape (8, 16, 2), got (4, 16, 2)",
+        ),
+        (
+            "ms",
+            {"actions": np.zeros((16, 2)), "samples": np.zeros((5, 16, 2))},
+            "num_samples=20: samples must have shape (20, 16, 2), got (5, 16, 2)",
+        ),
+    ],
+)
+def test_a_wrong_shape_names_what_this_env_expects(selector, action, message):
+    env = ChunkedExecutionWrapper(reacher(), selector, chunk_size=H, denoising_steps=T)
+    env.reset(seed=0)
+    with pytest.raises(ValueError) as err:
+        env.step(action)
+    assert message in str(err.value)
+    if "actions must" in message:  # nothing about the other fields' sizes
+        assert "num_samples" not in str(err.value) and "velocities" not in str(err.value)
+
+
 def test_constructor_errors():
     with pytest.raises(ValueError, match="Box of shape"):
         ChunkedExecutionWrapper(gym.make("CartPole-v1"), "fixed-4")

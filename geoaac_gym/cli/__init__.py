@@ -6,7 +6,8 @@ name's dashes written as underscores (``evaluate-policy``: ``add_evaluate_policy
 ``argparse`` sub-parsers action) and sets ``func`` — a callable taking the parsed
 ``argparse.Namespace`` and returning the exit status — with
 :func:`geoaac_gym.cli.common.set_command`, which also turns a user's ``ValueError`` into a
-usage error (exit status 2). The common options and the options derived from the library's
+usage error (exit status 2) and Ctrl-C into one line on stderr (how far the job got, what
+is saved, "rerun the same command to resume") and exit status 130. The common options and the options derived from the library's
 config dataclasses come from :mod:`geoaac_gym.cli.common`. To add a command, add one line to
 :data:`COMMANDS`.
 
@@ -124,11 +125,14 @@ def command_line(args: argparse.Namespace) -> list[str]:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run ``geoaac-gym`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    parser = build_parser(argv)
     try:
+        parser = build_parser(argv)  # imports the command's module
         args = parser.parse_args(argv)
     except SystemExit as exc:  # --help, --version, usage errors
         return int(exc.code or 0) if not isinstance(exc.code, str) else 2
+    except KeyboardInterrupt:  # Ctrl-C while starting: nothing ran yet (exit status 130)
+        print("interrupted while starting: nothing ran", file=sys.stderr)
+        return 130
     if getattr(args, "func", None) is None:
         parser.print_help()
         return 2

@@ -15,6 +15,7 @@ from geoaac_gym.cli.common import (
     add_task_options,
     check_out,
     config_from_args,
+    resolve_task_options,
     set_command,
 )
 from geoaac_gym.harness.calibration import (
@@ -26,6 +27,7 @@ from geoaac_gym.harness.calibration import (
     run_calibration,
     summary_table,
 )
+from geoaac_gym.utils.progress import plural
 
 _DESCRIPTION = """\
 Rank correlation of the prefix-wise denoising geometry with the leave-one-out prefix variance
@@ -96,15 +98,15 @@ def _add_calibration_parser(analyses: Any) -> argparse.ArgumentParser:
         threads_note=": fastest for this small model on a busy machine",
     )  # fmt: skip
     how.add_argument("--no-plots", dest="plots", action="store_false", help="write no PNGs")
-    return set_command(p, _calibration)
+    return set_command(
+        p, _calibration, saved=f"the traces of finished tasks are cached in {{out}}/{CACHE_DIR}"
+    )
 
 
 def _calibration(args: argparse.Namespace) -> int:
-    from geoaac_gym.envs.collect import resolve_tasks
     from geoaac_gym.policies.pretrained import resolve_checkpoint
 
-    suites = args.suite or ([] if args.task else [DEFAULT_SUITE])
-    tasks = resolve_tasks(suites, args.task)
+    tasks = resolve_task_options(args.suite, args.task, default_suites=[DEFAULT_SUITE])
     config = config_from_args(CalibrationConfig, args, tasks=tasks)
     resolve_checkpoint(args.policy)
     check_out(args.out)
@@ -114,7 +116,7 @@ def _calibration(args: argparse.Namespace) -> int:
     counts, fidelity = result["counts"], result["fidelity"]
     print(summary_table(result))
     print(
-        f"{counts['observations_used']} observations x {config.samples} samples used, "
+        f"{plural(counts['observations_used'], 'observation')} x {config.samples} samples used, "
         f"{counts['observations_refused']} refused by the fidelity gate (max error "
         f"{fidelity['max_error']:.2g}, tol {fidelity['tol']:g}); "
         f"{len(result['cache']['tasks_loaded'])} of {len(config.tasks)} tasks from the cache"

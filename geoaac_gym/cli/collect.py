@@ -15,15 +15,17 @@ from geoaac_gym.cli.common import (
     add_run_options,
     add_task_options,
     config_from_args,
+    resolve_task_options,
     set_command,
 )
 from geoaac_gym.envs.collect import (
     DEMO_STYLES,
     MANIFEST,
+    STAGING,
     CollectConfig,
     collect,
-    resolve_tasks,
 )
+from geoaac_gym.utils.progress import plural
 
 _DESCRIPTION = """\
 Run the expert of each task on seeded episodes and write Minari datasets. Episode i of a task
@@ -80,11 +82,11 @@ def add_collect_parser(subparsers: Any) -> argparse.ArgumentParser:
         run, quiet="no progress output",
         overwrite="discard staged episodes of these tasks in DIR instead of resuming from them",
     )  # fmt: skip
-    return set_command(p, _collect)
+    return set_command(p, _collect, saved=f"finished episodes are staged in {{out}}/{STAGING}")
 
 
 def _collect(args: argparse.Namespace) -> int:
-    tasks = resolve_tasks(args.suite, args.task)
+    tasks = resolve_task_options(args.suite, args.task)
     config = config_from_args(CollectConfig, args)
     manifest = collect(
         args.out,
@@ -99,7 +101,8 @@ def _collect(args: argparse.Namespace) -> int:
         for task in tasks:
             entry = manifest["tasks"][task]
             print(
-                f"{task}: {entry['episodes']} episodes ({entry['successes']}/{entry['attempts']} "
+                f"{task}: {plural(entry['episodes'], 'episode')} "
+                f"({entry['successes']}/{entry['attempts']} "
                 f"attempts successful) -> {Path(args.out) / entry['dataset_path']}"
             )
     if short:

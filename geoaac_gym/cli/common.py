@@ -11,9 +11,15 @@ library's config dataclasses, the one command skeleton, and help text rendered f
   from :func:`dataclasses.fields`; the help text stays here, in the CLI) and
   :func:`config_from_args` builds the config back from the parsed arguments, its errors naming
   the option (``--episodes must be ...``).
+* :func:`resolve_task_options` turns ``--suite``/``--task`` into task names; an unknown name
+  gets the closest known ones ("did you mean").
 * :func:`set_command` makes a function of the parsed arguments the command: the common run
   options are checked, the torch threads set, and a ``ValueError`` (a user's mistake) becomes
-  ``parser.error(...)``: exit status 2 and the message, no traceback.
+  ``parser.error(...)``: exit status 2 and the message, no traceback; a run directory
+  (``--out``) the command created is removed again when it fails before writing anything.
+  Ctrl-C (``KeyboardInterrupt``) ends it with exit status 130 and one line on stderr: how
+  far the job got (:func:`geoaac_gym.utils.progress.current_job`), what is saved, and that
+  rerunning the same command resumes.
 
 Nothing heavy is imported here: ``geoaac-gym --help`` stays fast.
 
@@ -25,11 +31,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import difflib
 import re
+import sys
 import textwrap
 import types
 import typing
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -44,9 +52,13 @@ __all__ = [
     "add_run_options",
     "add_task_options",
     "check_out",
+    "close_matches",
     "config_from_args",
     "describe",
+    "interrupted",
     "plain",
+    "resolve_task_options",
+    "run_command",
     "set_command",
 ]
 
@@ -54,6 +66,10 @@ __all__ = [
 REQUIRED: Any = object()
 #: The bundled policy the evaluation commands use by default.
 DEFAULT_POLICY = "metaworld-mt10"
+#: Envs stepped together (batched inference) by sweep, eval and compare; the same records as 1.
+NUM_ENVS = 10
+#: The exit status of a command ended by Ctrl-C (128 + SIGINT, as a shell reports it).
+INTERRUPTED = 130
 WIDTH = 88  # descriptions are filled to this width
 
 # --- help text ---------------------------------------------------------------------------------
@@ -154,6 +170,60 @@ def add_task_options(
             "(e.g. metaworld-mt10@shift-0.3, metaworld-mt10@delay-4)",
         )  # fmt: skip
     group.add_argument("--task", action="append", default=[], metavar="TASK", help=task_help)
+
+
+def close_matches(name: str, choices: Iterable[str], n: int = 3) -> list[str]:
+    """The names of ``choices`` closest to ``name``: one that ends in ``/name`` first
+    (``push-v3`` -> ``metaworld/push-v3``), then :func:`difflib.get_close_matches`'s, then
+    those that contain ``name`` (or that it contains).
+
+    >>> close_matches("mt10", ["metaworld-mt10", "metaworld-mt50", "fetch"])
+    ['metaworld-mt10']
+    >>> close_matches("push-v3", ["metaworld/coffee-push-v3", "metaworld/push-v3"])[0]
+    'metaworld/push-v3'
+    """
+    choices = list(choices)
+    low = name.lower()
+    tail = [c for c in choices if c.lower().rsplit("/", 1)[-1] == low]
+    close = difflib.get_close_matches(name, choices, n=n)
+    inside = [c for c in choices if low and (low in c.lower() or c.lower() in low)]
+    return list(dict.fromkeys([*tail, *close, *inside]))[:n]
+
+
+def did_you_mean(name: str, choices: Iterable[str]) -> str:
+    """``" Did you mean a or b?"`` (the closest of ``choices``), or ``""``."""
+    close = close_matches(name, choices)
+    return f" Did you mean {' or '.join(close)}?" if close else ""
+
+
+def resolve_task_options(
+    suites: Sequence[str], tasks: Sequence[str], *, default_suites: Sequence[str] = ()
+) -> list[str]:
+    """The task names of ``--suite`` and ``--task`` (``default_suites`` when neither is
+    given), by :func:`geoaac_gym.envs.collect.resolve_tasks`; an unknown suite or task is a
+    ``ValueError`` naming the option and the closest known names
+    (:func:`geoaac_gym.tasks.unknown_task_message` for tasks)."""
+    from geoaac_gym.envs.collect import resolve_tasks
+    from geoaac_gym.tasks import SUITES, TASKS, split_name, unknown_task_message
+
+    if not suites and not tasks:
+        suites = default_suites
+    for suite in suites:
+        base = split_name(suite)[0]
+        if base not in SUITES and base not in TASKS:
+            raise ValueError(
+                f"--suite {suite}: unknown suite {base!r}.{did_you_mean(base, SUITES)} "
+                f"Suites are {', '.join(SUITES)}"
+            )
+    for task in tasks:
+        base = split_name(task)[0]
+        if base not in TASKS and base not in SUITES:
+            message = unknown_task_message(base)
+            if "Did you mean" not in message:  # e.g. a name without its family: push-v3
+                hint = did_you_mean(base, TASKS)
+                message = message.replace(" All: ", f"{hint} All: ", 1) if hint else message
+            raise ValueError(f"--task {task}: {message}")
+    return resolve_tasks(suites, tasks)
 
 
 def add_policy_option(
@@ -376,15 +446,62 @@ def _check_run_options(args: argparse.Namespace) -> None:
             raise ValueError("--backend ray needs Ray: pip install 'geoaac-gym[ray]'") from None
 
 
+def _new_dirs(args: argparse.Namespace) -> list[Path]:
+    """The directories of ``--out`` (and ``--video``) that do not exist yet, deepest first:
+    those a failed command may remove again."""
+    created = []
+    for name in ("out", "video"):
+        value = getattr(args, name, None)
+        if not isinstance(value, str | Path):
+            continue
+        path = Path(value).absolute()
+        while not path.exists() and path != path.parent:
+            created.append(path)
+            path = path.parent
+    return created
+
+
+def _remove_empty(dirs: Sequence[Path]) -> None:
+    """Remove those of ``dirs`` (deepest first) that are empty directories."""
+    for path in dirs:
+        try:
+            path.rmdir()  # only an empty directory
+        except OSError:
+            pass
+
+
+def interrupted(saved: str | None = None) -> int:
+    """Say on stderr that Ctrl-C ended the command: how far the current job got (its
+    :class:`~geoaac_gym.utils.progress.JobCount`, when a job registered one), ``saved`` (what
+    is kept) and that rerunning resumes; returns :data:`INTERRUPTED` (130)."""
+    from geoaac_gym.utils.progress import current_job
+
+    job = current_job()
+    parts = [job.interrupt_line() if job is not None else "interrupted"]
+    if saved:
+        parts.append(saved)
+    parts.append("rerun the same command to resume")
+    print("; ".join(parts), file=sys.stderr, flush=True)
+    return INTERRUPTED
+
+
 def run_command(
     parser: argparse.ArgumentParser,
     body: Callable[[argparse.Namespace], int | None],
     args: argparse.Namespace,
     errors: tuple[type[BaseException], ...] = (ValueError,),
+    saved: str | None = None,
 ) -> int:
     """Check the run options, set the torch threads (``--threads``), run ``body(args)``; one of
     ``errors`` (a bad value, an unknown name, a run directory in use) ends the command with
-    ``parser.error(message)``: exit status 2, no traceback. Returns the exit status."""
+    ``parser.error(message)``: exit status 2, no traceback. A failed command removes the
+    ``--out`` directories it created, if it wrote nothing into them. Ctrl-C ends it with
+    :func:`interrupted` (``saved``, formatted with the arguments: what is kept). Returns the
+    exit status."""
+    from geoaac_gym.utils.progress import track
+
+    track(None)
+    created = _new_dirs(args)
     try:
         _check_run_options(args)
         if getattr(args, "threads", None) is not None:
@@ -392,16 +509,26 @@ def run_command(
 
             torch.set_num_threads(args.threads)
         return int(body(args) or 0)
+    except KeyboardInterrupt:
+        _remove_empty(created)
+        return interrupted(saved.format(**vars(args)) if saved else None)
     except errors as exc:
+        _remove_empty(created)
         parser.error(str(exc))  # raises SystemExit(2)
+    except BaseException:
+        _remove_empty(created)
+        raise
 
 
 def set_command(
     parser: argparse.ArgumentParser,
     body: Callable[[argparse.Namespace], int | None],
     errors: tuple[type[BaseException], ...] = (ValueError,),
+    *,
+    saved: str | None = None,
 ) -> argparse.ArgumentParser:
     """Make ``body`` (parsed arguments -> exit status) the command of ``parser``, run by
-    :func:`run_command`; returns ``parser``."""
-    parser.set_defaults(func=lambda args: run_command(parser, body, args, errors))
+    :func:`run_command`; ``saved`` says what an interrupted run keeps (``str.format``-ed with
+    the parsed arguments: ``"finished episodes are saved in {out}"``); returns ``parser``."""
+    parser.set_defaults(func=lambda args: run_command(parser, body, args, errors, saved))
     return parser

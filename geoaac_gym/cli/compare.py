@@ -9,6 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from geoaac_gym.cli.common import (
+    NUM_ENVS,
     REQUIRED,
     add_command_parser,
     add_dataclass_options,
@@ -16,11 +17,12 @@ from geoaac_gym.cli.common import (
     add_run_options,
     add_task_options,
     config_from_args,
+    resolve_task_options,
     set_command,
 )
-from geoaac_gym.cli.sweep import SPEC_HELP, run_spec
-from geoaac_gym.envs.collect import resolve_tasks
+from geoaac_gym.cli.sweep import SAVED, SPEC_HELP, run_spec
 from geoaac_gym.harness.compare import (
+    DEFAULT_DESCRIPTION,
     DEFAULT_EPISODES,
     DEFAULT_RUN_DIR,
     DEFAULT_SELECTORS,
@@ -30,13 +32,7 @@ from geoaac_gym.harness.compare import (
 from geoaac_gym.harness.sweep import SweepSpec
 from geoaac_gym.utils.validation import check_int
 
-_COMPARE = f"""\
-geoaac-gym compare with no arguments evaluates the bundled MT10 policy with fixed-{{2, 4, 8,
-12, 16}}, MS, SA and GeoAAC on {len(DEFAULT_TASKS)} MT10 tasks x {DEFAULT_EPISODES} paired
-episodes (sized to finish in under 10 minutes on 2 CPU cores), prints the success table and
-writes the report (as geoaac-gym report) into {DEFAULT_RUN_DIR}/report/. --suite
-metaworld-mt10 --episodes 50 gives the full paper-style comparison. It is a sweep underneath,
-so an interrupted run resumes when rerun."""
+_COMPARE = DEFAULT_DESCRIPTION
 
 _EVAL = """\
 geoaac-gym eval --policy NAME --task T --selector S is the everyday single evaluation: the
@@ -46,8 +42,6 @@ records the first episodes of each selector as MP4 files (needs moviepy)."""
 #: ``eval``'s defaults, where they differ from ``compare``'s.
 EVAL_EPISODES = 10
 EVAL_SELECTORS = ("geoaac",)
-#: Envs stepped together (batched inference) by both commands; the same results as 1.
-NUM_ENVS = 10
 
 
 def _add_common(p: argparse.ArgumentParser, *, episodes: int, run_dir: str | None) -> None:
@@ -73,7 +67,10 @@ def add_compare_parser(subparsers: Any) -> argparse.ArgumentParser:
         help=f"methods (repeatable; default {' '.join(DEFAULT_SELECTORS)})",
     )  # fmt: skip
     return set_command(
-        p, lambda args: _run(args, DEFAULT_SELECTORS, DEFAULT_TASKS, report=True), _ERRORS
+        p,
+        lambda args: _run(args, DEFAULT_SELECTORS, DEFAULT_TASKS, report=True),
+        _ERRORS,
+        saved=SAVED,
     )
 
 
@@ -95,7 +92,9 @@ def add_eval_parser(subparsers: Any) -> argparse.ArgumentParser:
         "--video-episodes", type=int, default=3, metavar="N",
         help="with --video: record the first N episodes of each task and selector (default 3)",
     )  # fmt: skip
-    return set_command(p, lambda args: _run(args, EVAL_SELECTORS, (), report=args.report), _ERRORS)
+    return set_command(
+        p, lambda args: _run(args, EVAL_SELECTORS, (), report=args.report), _ERRORS, saved=SAVED
+    )
 
 
 #: What ends compare/eval with a usage error: bad values, a run directory that cannot be used.
@@ -120,16 +119,18 @@ def _run(
     *,
     report: bool,
 ) -> int:
+    started = time.perf_counter()
     video = getattr(args, "video", None)
     if video is not None:
         _check_video(args)
-    tasks = resolve_tasks(args.suite, args.task) if (args.suite or args.task) else default_tasks
+    tasks = (
+        resolve_task_options(args.suite, args.task) if (args.suite or args.task) else default_tasks
+    )
     if not tasks:
         raise ValueError("name the tasks: --task TASK or --suite SUITE")
     selectors = args.selector or list(default_selectors)
     spec = config_from_args(SweepSpec, args, tasks=list(tasks), selectors=selectors)
-    started = time.perf_counter()
-    episodes = run_spec(spec, args)
+    episodes, job = run_spec(spec, args)
     if video is not None:
         try:
             record_videos(spec, episodes, Path(video), args.video_episodes)
@@ -141,5 +142,5 @@ def _run(
         reference = "geoaac" if "geoaac" in spec.methods else None
         paths = write_report(args.out, reference=reference)
         print(f"report: {paths['report']}")
-    print(f"{len(episodes)} episodes in {time.perf_counter() - started:.0f} s -> {Path(args.out)}")
+    print(job.finish_line(time.perf_counter() - started, Path(args.out)))
     return 0

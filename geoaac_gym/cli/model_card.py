@@ -13,6 +13,7 @@ from geoaac_gym.cli.common import (
     add_policy_option,
     add_run_options,
     add_task_options,
+    resolve_task_options,
     set_command,
 )
 from geoaac_gym.harness.model_card import markdown_table, run
@@ -51,13 +52,11 @@ def add_evaluate_policy_parser(subparsers: Any) -> argparse.ArgumentParser:
         p, out=REQUIRED, out_metavar="JSON", quiet=None,
         out_help="the results JSON (a .jsonl log of finished results beside it)",
     )  # fmt: skip
-    return set_command(p, _evaluate_policy)
+    return set_command(p, _evaluate_policy, saved="finished results are logged in {out}.jsonl")
 
 
 def _evaluate_policy(args: argparse.Namespace) -> int:
-    from geoaac_gym.envs.collect import resolve_tasks
-
-    tasks = resolve_tasks(args.suite, args.task)
+    tasks = resolve_task_options(args.suite, args.task)
     check_int(args.episodes, "--episodes", 1)
     check_int(args.num_envs, "--num-envs", 1)
     for horizon in args.horizons:

@@ -10,10 +10,9 @@ from typing import Any
 from geoaac_gym.cli.common import add_command_parser, set_command
 from geoaac_gym.harness import report as report_module
 from geoaac_gym.harness.report import (
-    format_table,
+    format_summary,
     load_episodes,
     method_order,
-    success_table,
     write_report,
 )
 
@@ -58,7 +57,7 @@ def _report(args: argparse.Namespace) -> int:
         for w in load_warnings:
             print(f"warning: {w.message}")
         paths = write_report(source, args.out, reference=args.reference)
-    print(format_table(success_table(episodes)))
+    print(format_summary(episodes))
     print()
     for path in paths.values():
         print(f"wrote {path}")

@@ -8,13 +8,14 @@ from pathlib import Path
 from typing import Any
 
 from geoaac_gym.cli import command_line
-from geoaac_gym.cli.common import add_command_parser, add_run_options, set_command
+from geoaac_gym.cli.common import add_command_parser, add_run_options, did_you_mean, set_command
 from geoaac_gym.harness.study import (
     REGIMES,
     RESULTS_DIR,
     run_regime,
     write_summary,
 )
+from geoaac_gym.utils.progress import plural
 
 
 def add_study_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -34,7 +35,11 @@ def add_study_parser(subparsers: Any) -> argparse.ArgumentParser:
         help=f"the results directory (default {RESULTS_DIR})",
     )  # fmt: skip
     add_run_options(p, backend=True, threads=1)
-    return set_command(p, _study)
+    return set_command(
+        p,
+        _study,
+        saved="finished episodes are saved (packed) in each regime's directory of {results}",
+    )
 
 
 def _study(args: argparse.Namespace) -> int:
@@ -44,9 +49,12 @@ def _study(args: argparse.Namespace) -> int:
             print(f"{name}: {regime.description}\n  {command}")
         return 0
     names = list(REGIMES) if args.all else list(args.regimes)
-    unknown = [n for n in names if n not in REGIMES]
-    if unknown:
-        raise ValueError(f"unknown regime(s) {unknown}; expected some of {', '.join(REGIMES)}")
+    for name in names:
+        if name not in REGIMES:
+            raise ValueError(
+                f"REGIME {name}: unknown regime.{did_you_mean(name, REGIMES)} Regimes are "
+                f"{', '.join(REGIMES)}"
+            )
     if not names and not args.summary:
         raise ValueError("name a REGIME (or --all, --summary, --list)")
     for name in names:
@@ -57,8 +65,11 @@ def _study(args: argparse.Namespace) -> int:
             )  # fmt: skip
         except ValueError as exc:
             raise ValueError(f"regime {name}: {exc}") from exc
+        if result.get("complete"):  # nothing ran: every file of the regime left as it was
+            print(f"{name}: complete: {plural(result['episodes'], 'episode')}, nothing to run")
+            continue
         print(
-            f"{name}: {result['episodes']} episodes ({result['ran']} run now, "
+            f"{name}: {plural(result['episodes'], 'episode')} ({result['ran']} run now, "
             f"{result['seconds']:.0f} s) -> {result['report']}"
         )
     path = write_summary(args.results)

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import argparse
+import time
 from pathlib import Path
 from typing import Any
 
 from geoaac_gym.cli import command_line
 from geoaac_gym.cli.common import (
+    NUM_ENVS,
     REQUIRED,
     add_command_parser,
     add_dataclass_options,
@@ -16,17 +18,20 @@ from geoaac_gym.cli.common import (
     add_task_options,
     check_out,
     config_from_args,
+    resolve_task_options,
     set_command,
 )
-from geoaac_gym.envs.collect import resolve_tasks
 from geoaac_gym.harness.sweep import (
     DEFAULT_BLOCK_SIZE,
     EPISODES_FILE,
+    SweepProgress,
     SweepSpec,
+    check_policy_tasks,
     format_success_counts,
-    run_sweep_with_bar,
+    run_sweep,
 )
 from geoaac_gym.policies.pretrained import resolve_checkpoint
+from geoaac_gym.utils.progress import JobCount, track
 from geoaac_gym.utils.validation import check_int
 
 _DESCRIPTION = """\
@@ -38,8 +43,12 @@ layout: RUN_DIR/run.json (spec, command, versions, git commit, times);
 RUN_DIR/episodes.jsonl (one JSON object per episode: task, method, episode, seed, success,
 episode_return, length, inferences, horizons, seconds).
 Episode i of every selector is reset with the same seed (paired). Rerun the same command to
-resume an interrupted sweep: only the missing episodes run.
+resume an interrupted sweep (Ctrl-C keeps every finished episode): only the missing episodes
+run.
 """
+
+#: What an interrupted sweep (``sweep``, ``eval``, ``compare``) keeps.
+SAVED = "finished episodes are saved in {out}"
 
 #: Help of the options derived from :class:`SweepSpec` (shared with ``eval`` and ``compare``).
 SPEC_HELP = {
@@ -59,7 +68,7 @@ def add_sweep_parser(subparsers: Any) -> argparse.ArgumentParser:
 
     p = add_command_parser(subparsers, "sweep", _DESCRIPTION, epilog=_EPILOG)
     what = p.add_argument_group("what to evaluate")
-    add_policy_option(what, default=None)
+    add_policy_option(what)
     add_task_options(what, task_help="a task (repeatable), e.g. metaworld/push-v3@shift-0.2")
     what.add_argument(
         "--selector", action="append", default=[], required=True, metavar="NAME",
@@ -70,7 +79,9 @@ def add_sweep_parser(subparsers: Any) -> argparse.ArgumentParser:
         only=("episodes", "seed", "max_episode_steps", "stop_on_success"),
     )  # fmt: skip
     how = p.add_argument_group("how to run")
-    add_dataclass_options(how, SweepSpec, help=SPEC_HELP, only=("num_envs",))
+    add_dataclass_options(
+        how, SweepSpec, help=SPEC_HELP, only=("num_envs",), defaults={"num_envs": NUM_ENVS}
+    )
     how.add_argument(
         "--block-size", type=int, default=DEFAULT_BLOCK_SIZE, metavar="N",
         help=f"episodes per work unit (default {DEFAULT_BLOCK_SIZE}, at least --num-envs)",
@@ -81,33 +92,74 @@ def add_sweep_parser(subparsers: Any) -> argparse.ArgumentParser:
         "models on a busy machine",
         overwrite="delete the episodes of an earlier sweep in RUN_DIR instead of resuming",
     )  # fmt: skip
-    return set_command(p, _sweep)
+    return set_command(p, _sweep, saved=SAVED)
 
 
 def _sweep(args: argparse.Namespace) -> int:
-    tasks = resolve_tasks(args.suite, args.task)
+    started = time.perf_counter()
+    tasks = resolve_task_options(args.suite, args.task)
     spec = config_from_args(SweepSpec, args, tasks=tasks, selectors=args.selector)
     check_int(args.block_size, "--block-size", 1)
     resolve_checkpoint(spec.policy)
-    episodes = run_spec(spec, args, block_size=args.block_size)
-    print(f"{len(episodes)} episodes -> {Path(args.out) / EPISODES_FILE}")
+    _, job = run_spec(spec, args, block_size=args.block_size)
+    print(job.finish_line(time.perf_counter() - started, Path(args.out) / EPISODES_FILE))
     return 0
 
 
-def run_spec(spec: SweepSpec, args: argparse.Namespace, **options: Any) -> list[dict[str, Any]]:
+def run_spec(
+    spec: SweepSpec, args: argparse.Namespace, **options: Any
+) -> tuple[list[dict[str, Any]], JobCount]:
     """Run ``spec`` into ``--out`` with the run options of ``args`` (``--quiet``,
     ``--backend``, ``--workers``, ``--overwrite``) and ``options``, record the command line,
-    print the success counts; returns the episodes (as ``sweep``, ``eval`` and ``compare`` do)."""
+    say first how much of it was done already ("resuming: 200/480 episodes already done"),
+    print the success counts; returns the episodes and the :class:`JobCount` of this run
+    (as ``sweep``, ``eval`` and ``compare`` do)."""
+    check_policy_tasks(spec.policy, spec.tasks)  # before --out is made
     check_out(args.out)
-    episodes = run_sweep_with_bar(
-        spec,
-        args.out,
-        quiet=args.quiet,
-        backend=args.backend,
-        workers=args.workers,
-        overwrite=args.overwrite,
-        command=command_line(args),
-        **options,
-    )
+    job = JobCount(spec.total_episodes, done=None)
+    bar = SweepProgress(spec, enabled=not args.quiet)
+    track(job)  # after the bar's own: what an interrupt reports
+
+    def on_start(done: list[dict[str, Any]]) -> None:
+        bar.start(done)
+        job.done = len(done)
+        line = job.resume_line()
+        if line:
+            bar.bar.write(line)
+
+    def progress(episode: dict[str, Any]) -> None:
+        bar(episode)
+        job.update()
+
+    try:
+        episodes = run_sweep(
+            spec,
+            args.out,
+            backend=args.backend,
+            workers=args.workers,
+            overwrite=args.overwrite,
+            command=command_line(args),
+            progress=progress,
+            on_start=on_start,
+            **options,
+        )
+    except KeyboardInterrupt:
+        if (
+            job.done is not None
+        ):  # the file is the truth: Ctrl-C may land between a write and its count
+            job.ran = max(job.ran, _episodes_written(Path(args.out)) - job.done)
+        raise
+    finally:
+        bar.close()
     print(format_success_counts(spec, episodes))
-    return episodes
+    return episodes, job
+
+
+def _episodes_written(run_dir: Path) -> int:
+    """The episodes in ``run_dir``'s ``episodes.jsonl`` (0 when it cannot be read)."""
+    from geoaac_gym.harness.rundir import read_episodes
+
+    try:
+        return len(read_episodes(run_dir / EPISODES_FILE, duplicates="first"))
+    except (OSError, ValueError):
+        return 0

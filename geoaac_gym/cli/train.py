@@ -25,6 +25,7 @@ from geoaac_gym.harness.model_card import (
 from geoaac_gym.policies import train as train_module
 from geoaac_gym.policies.configuration_flow import TIME_SAMPLING
 from geoaac_gym.policies.train import TrainConfig, train
+from geoaac_gym.utils.progress import plural
 
 #: Help of the options derived from :class:`TrainConfig`.
 CONFIG_HELP = {
@@ -83,7 +84,12 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
     )  # fmt: skip
     run = p.add_argument_group("run")
     add_run_options(run, threads=None, overwrite="start over instead of resuming a run in CKPT")
-    return set_command(p, _train)
+    return set_command(
+        p,
+        _train,
+        saved="the checkpoint and training state of the last save (every --save-every "
+        "{save_every} steps) are in {out}",
+    )
 
 
 def _train(args: argparse.Namespace) -> int:
@@ -109,13 +115,13 @@ def _train(args: argparse.Namespace) -> int:
     )
     training = metadata["training"]
     print(
-        f"trained {training['step']} steps in {training.get('seconds')} s; "
+        f"trained {plural(training['step'], 'step')} in {training.get('seconds')} s; "
         f"final loss {training.get('final_loss')}; -> {args.out}"
     )
     if "evaluation" in metadata:
         ev = metadata["evaluation"]
         print(
-            f"{ev['selector']} success over {ev['episodes']} episodes/task: "
+            f"{ev['selector']} success over {plural(ev['episodes'], 'episode')} per task: "
             f"mean {ev['mean_success']:.3f}"
         )
         for task, rate in ev["success"].items():

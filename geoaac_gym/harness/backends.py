@@ -12,12 +12,19 @@ with one of :data:`BACKENDS` and hands each finished episode's dict to ``emit``:
   already; needs ``pip install geoaac-gym[ray]``); as ``"process"``.
 
 Neither the backend, nor the worker, nor the block a unit ran in changes an episode's record.
+
+**Stopping.** An error or Ctrl-C (``KeyboardInterrupt``) in the parent stops the pool at
+once: the worker processes are terminated (Ray: the actors killed), running units are
+abandoned, not waited for; what they had not handed back reruns on resume. Pool workers
+ignore SIGINT (a terminal's Ctrl-C reaches the whole process group): the parent alone
+decides, and no worker prints a traceback.
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
+import signal
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -106,6 +113,7 @@ _WORKER: UnitRunner | None = None  # the process-pool worker's runner (set by th
 
 def _init_pool_worker(policy: str, threads: int) -> None:
     global _WORKER
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C: it stops us
     _WORKER = UnitRunner(policy, threads)
 
 
@@ -142,8 +150,26 @@ def _run_process_pool(spec: Any, units: Sequence[Any], workers: int, emit: Emit)
             finished, pending = wait(pending, return_when=FIRST_COMPLETED)
             for future in finished:
                 emit(future.result())  # a unit's error surfaces here and stops the sweep
-    finally:
-        executor.shutdown(wait=True, cancel_futures=True)
+    except BaseException:  # an error, Ctrl-C: stop now, do not wait for the running units
+        _terminate_pool(executor)
+        raise
+    executor.shutdown(wait=True)
+
+
+def _terminate_pool(executor: Any, timeout: float = 5.0) -> None:
+    """Stop the workers of ``executor`` (a ``ProcessPoolExecutor``) at once: pending units
+    cancelled, the worker processes terminated (killed after ``timeout`` seconds)."""
+    processes = list((getattr(executor, "_processes", None) or {}).values())
+    executor.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        with contextlib.suppress(Exception):
+            process.terminate()
+    for process in processes:
+        with contextlib.suppress(Exception):
+            process.join(timeout)
+            if process.is_alive():
+                process.kill()
+                process.join(timeout)
 
 
 def _run_ray(spec: Any, units: Sequence[Any], workers: int, emit: Emit) -> None:

@@ -1,6 +1,17 @@
-"""The main job's definition (default methods, tasks, episodes) and its videos.
+"""The main job's definition (default methods, tasks, episodes, the text of its help) and
+its videos.
 
 The commands are :mod:`geoaac_gym.cli.compare` (``geoaac-gym compare`` and ``eval``).
+
+The default job is sized to show the trade-off the project is about in minutes: three MT10
+tasks under 4 steps of inference latency (``@delay-4``, the study's ``hold-4`` regime),
+where the horizon decides success, 10 paired episodes per task and method. Measured (seed
+1000, 30 paired episodes per method): fixed-2 succeeds in 43 % of the episodes at 60
+inferences per episode and fixed-4 in 70 % at 29, GeoAAC in 100 % at 11 (exact McNemar
+p = 1.5e-5 and 0.004 against them); fixed-8 to fixed-16, MS and SA reach 90-97 % at 7-12
+inferences, not significantly different from GeoAAC in 30 pairs. ``results/study/hold-4``
+has the same seeded episodes (50 per task, all of MT10; one of these 240 ends otherwise
+there).
 """
 
 from __future__ import annotations
@@ -10,26 +21,46 @@ from pathlib import Path
 from typing import Any
 
 __all__ = [
+    "DEFAULT_DESCRIPTION",
     "DEFAULT_EPISODES",
+    "DEFAULT_RUN_DIR",
     "DEFAULT_SELECTORS",
     "DEFAULT_TASKS",
 ]
 
 #: The methods of ``compare``: the paper's fixed horizons, the two baselines and GeoAAC.
 DEFAULT_SELECTORS = ("fixed-2", "fixed-4", "fixed-8", "fixed-12", "fixed-16", "ms", "sa", "geoaac")
-#: The default subset of MT10 (the full suite: ``--suite metaworld-mt10``): the easiest task,
-#: the three where the bundled policy's long horizons fail (push, pick-place, peg-insert-side)
-#: and two articulated-object tasks.
+#: The default tasks: the three MT10 tasks of the study's ``hold-4`` regime where the
+#: horizon decides success, under ``@delay-4`` (the robot holds still for 4 control steps
+#: while each chunk is computed). Clean MT10: ``--suite metaworld-mt10``.
 DEFAULT_TASKS = (
-    "metaworld/reach-v3",
-    "metaworld/push-v3",
-    "metaworld/pick-place-v3",
-    "metaworld/door-open-v3",
-    "metaworld/window-close-v3",
-    "metaworld/peg-insert-side-v3",
+    "metaworld/push-v3@delay-4",
+    "metaworld/pick-place-v3@delay-4",
+    "metaworld/peg-insert-side-v3@delay-4",
 )
 DEFAULT_EPISODES = 10
 DEFAULT_RUN_DIR = "runs/compare"
+
+#: ``geoaac-gym compare --help``'s description (plain prose: the help rewraps it).
+DEFAULT_DESCRIPTION = " ".join(
+    [
+        "geoaac-gym compare with no arguments evaluates the bundled MT10 policy with",
+        "fixed-{2, 4, 8, 12, 16}, MS, SA and GeoAAC on",
+        ", ".join(t.split("@")[0] for t in DEFAULT_TASKS),
+        "with @delay-4 (the robot holds still for 4 control steps while each chunk is",
+        f"computed), {DEFAULT_EPISODES} paired episodes per task and method, prints each",
+        "method's success per task with its inferences per episode and mean horizon, and",
+        f"writes the report (as geoaac-gym report) into {DEFAULT_RUN_DIR}/report/. What it",
+        "shows: under latency short horizons fail and cost the most (fixed-2: 43% success at",
+        "60 policy inferences per episode, fixed-4: 70% at 29; GeoAAC: 100% at 11, paired",
+        "McNemar p < 0.005 against both); fixed-8 to fixed-16, MS and SA reach 90-97% at 7-12",
+        "inferences. It takes about 5 minutes on 2 CPU cores (measured: 5 min 6 s and",
+        "8 min 34 s on a shared 2-core x86_64 VM with other jobs running).",
+        "--suite metaworld-mt10 --episodes 50 --num-envs 25 is the full comparison on clean",
+        "MT10 (4,000 episodes, about 20 minutes on 2 cores, estimated from the study's",
+        "timings). It is a sweep underneath, so an interrupted run resumes when rerun.",
+    ]
+)
 
 
 def record_videos(spec: Any, episodes: list[dict[str, Any]], folder: Path, count: int) -> None:

@@ -8,7 +8,9 @@ seed 1000; the tuning regime (``tuning-hold-4``) gives GeoAAC's ``k_min``/``alph
 seeds kept apart (run seed 5000).
 
 ``geoaac-gym study hold-4`` runs (or resumes, or extends) one regime into
-``results/study/hold-4/`` and writes its report; ``geoaac-gym study --all`` runs them all;
+``results/study/hold-4/`` and writes its report; a regime that is complete already is left
+byte for byte as it is (nothing runs, ``run.json`` keeps the commit that produced the
+episodes; :func:`complete_episodes`); ``geoaac-gym study --all`` runs them all;
 ``geoaac-gym study --summary`` only rebuilds ``results/study/summary.md`` from what is there.
 Each regime directory holds::
 
@@ -42,13 +44,25 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from geoaac_gym.harness.rundir import EPISODES_FILE, REPORT_DIR, pack_episodes, unpack_episodes
+from geoaac_gym.harness.rundir import (
+    EPISODES_FILE,
+    PACKED_FILE,
+    REPORT_DIR,
+    check_resume,
+    episode_key,
+    pack_episodes,
+    read_episodes,
+    read_run,
+    unpack_episodes,
+)
+from geoaac_gym.utils.io_utils import atomic_write_text
 
 __all__ = [
     "REGIMES",
     "STUDY_METHODS",
     "TUNING_METHODS",
     "Regime",
+    "complete_episodes",
     "pack_episodes",
     "run_regime",
     "unpack_episodes",
@@ -191,16 +205,32 @@ def run_regime(
 ) -> dict[str, Any]:
     """Run (resume, extend) ``regime`` into ``results/<name>/``, pack it and write its report.
 
-    Returns ``{"regime", "episodes", "ran", "seconds", "report"}``. An interrupted run keeps
-    every finished episode (packed on the way out); rerunning continues it.
+    Returns ``{"regime", "episodes", "ran", "seconds", "report", "complete"}``. An
+    interrupted run keeps every finished episode (packed on the way out); rerunning continues
+    it. A regime that was complete already (:func:`complete_episodes`) is left as it is:
+    no file of its directory is rewritten (``run.json`` keeps the commit that produced the
+    episodes), and ``complete`` is ``True``; only a missing ``report/report.md`` is written.
     """
     from geoaac_gym.harness.report import write_report
     from geoaac_gym.harness.sweep import run_sweep_with_bar
 
     regime = _regime(regime)
     run_dir = Path(results) / regime.name
-    run_dir.mkdir(parents=True, exist_ok=True)
     spec = regime.spec()
+    report = run_dir / REPORT_DIR / "report.md"
+    complete = complete_episodes(run_dir, spec)
+    if complete is not None:
+        if not report.exists():
+            write_report(run_dir, run_dir / REPORT_DIR, reference=regime.reference)
+        return {
+            "regime": regime.name,
+            "episodes": complete,
+            "ran": 0,
+            "seconds": 0.0,
+            "report": report,
+            "complete": True,
+        }
+    run_dir.mkdir(parents=True, exist_ok=True)
     unpack_episodes(run_dir)
     before = _count_lines(run_dir / EPISODES_FILE)
     started = time.time()
@@ -225,7 +255,53 @@ def run_regime(
         "ran": ran,
         "seconds": seconds,
         "report": paths["report"],
+        "complete": False,
     }
+
+
+def complete_episodes(run_dir: str | Path, spec: Any) -> int | None:
+    """The number of episodes of ``run_dir`` if it holds the whole sweep ``spec``, packed;
+    ``None`` if anything is left to do (an episode to run, a working copy to pack, a
+    ``run.json`` of another spec or checkpoint: :func:`run_regime` then runs the sweep, which
+    resumes or says what is wrong).
+
+    Complete means: no ``episodes.jsonl``; ``run.json``'s spec is ``spec``, its checkpoint
+    fingerprint the checkpoint's; ``episodes.jsonl.gz`` holds exactly the keys
+    ``(task, method, episode)`` of ``spec``.
+    """
+    from geoaac_gym.policies.pretrained import fingerprint
+
+    run_dir = Path(run_dir)
+    if (run_dir / EPISODES_FILE).exists() or not (run_dir / PACKED_FILE).is_file():
+        return None
+    wanted = spec.to_dict()
+    try:
+        run = read_run(run_dir)
+        if run is None or run.get("spec") != wanted:
+            return None
+        check_resume(run_dir, run, wanted, fingerprint(spec.policy))
+        episodes = read_episodes(run_dir / PACKED_FILE, duplicates="first")
+    except (OSError, ValueError, EOFError):  # the sweep reports these properly
+        return None
+    expected = {
+        (task, method, i)
+        for task in spec.tasks
+        for method in spec.methods
+        for i in range(spec.episodes)
+    }
+    if {episode_key(e) for e in episodes} != expected or len(episodes) != len(expected):
+        return None
+    return len(episodes)
+
+
+def _write_if_changed(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` unless it holds it already (a committed file stays as is)."""
+    try:
+        if path.read_text(encoding="utf-8") == text:
+            return
+    except (OSError, UnicodeDecodeError):
+        pass
+    atomic_write_text(path, text)
 
 
 def _regime(regime: Regime | str) -> Regime:
@@ -324,7 +400,7 @@ def write_summary(results: str | Path = RESULTS_DIR) -> Path:
             summary = regime_summary(run_dir, regime)
             if summary is not None:
                 rows.append(summary)
-    (results / SUMMARY_JSON).write_text(json.dumps(rows, indent=1) + "\n", encoding="utf-8")
+    _write_if_changed(results / SUMMARY_JSON, json.dumps(rows, indent=1) + "\n")
     lines = ["# Study summary", "", _summary_intro(), ""]
     evaluation = [r for r in rows if REGIMES[r["regime"]].selectors == STUDY_METHODS]
     if evaluation:
@@ -368,7 +444,7 @@ def write_summary(results: str | Path = RESULTS_DIR) -> Path:
                 )
     lines += ["", f"Timings: `{TIMINGS_FILE}`. Per-regime detail: `<regime>/report/report.md`."]
     path = results / SUMMARY_FILE
-    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    _write_if_changed(path, "\n".join(lines) + "\n")
     return path
 
 

@@ -248,18 +248,43 @@ def work_units(
 # --- running ---------------------------------------------------------------------------------
 
 
-def check_policy_tasks(policy: Any, tasks: Sequence[str]) -> None:
+def check_policy_tasks(policy: Any, tasks: Sequence[str], name: str | None = None) -> None:
     """Refuse tasks a multi-task policy was not trained on (``policy.tasks``; a single-task
-    policy's is empty: any env with its spaces will do)."""
-    known = tuple(policy.tasks or ())
+    policy's is empty: any env with its spaces will do), naming the bundled policy that knows
+    them. ``policy`` may be a bundled name or a checkpoint directory (its ``config.json`` is
+    read; no weights are loaded); ``name``: the policy's name in the message."""
+    import json
+
+    from geoaac_gym.policies.pretrained import available, resolve_checkpoint
+
+    def trained_on(checkpoint: Any) -> tuple[str, ...]:
+        try:
+            config = json.loads((resolve_checkpoint(checkpoint) / "config.json").read_text())
+            return tuple(config["config"].get("tasks") or ())
+        except (OSError, ValueError, KeyError, TypeError, AttributeError):
+            return ()
+
+    if isinstance(policy, str | os.PathLike):
+        name, known = name or os.fspath(policy), trained_on(policy)
+    else:
+        known = tuple(policy.tasks or ())
     if not known:
         return
     missing = [t for t in tasks if split_name(t)[0] not in known]
-    if missing:
-        raise ValueError(
-            f"tasks: the policy was not trained on {', '.join(missing)}; its tasks are "
-            f"{', '.join(known)}"
-        )
+    if not missing:
+        return
+    message = (
+        f"tasks: {name or 'the policy'} was not trained on {', '.join(missing)} "
+        f"(its tasks: {', '.join(known)})"
+    )
+    bases = list(dict.fromkeys(split_name(t)[0] for t in missing))
+    covered = {n: [b for b in bases if b in trained_on(n)] for n in available() if n != name}
+    best = max(covered, key=lambda n: len(covered[n]), default=None)  # the first of the most
+    if best is not None and covered[best]:
+        them = "it" if len(bases) == 1 else "them"
+        what = them if len(covered[best]) == len(bases) else ", ".join(covered[best])
+        message += f"; the bundled policy `{best}` knows {what}: --policy {best}"
+    raise ValueError(message)
 
 
 def run_sweep(
@@ -408,32 +433,24 @@ def _ordered(spec: SweepSpec, episodes: dict[Key, dict[str, Any]]) -> list[dict[
 
 
 def format_success_counts(spec: SweepSpec, episodes: Sequence[dict[str, Any]]) -> str:
-    """The terminal summary of a sweep: a task × method table of ``k/n (rate)`` per cell,
-    in the spec's order (``-``: not run yet). The report's table is
-    :func:`geoaac_gym.harness.report.success_table`.
+    """The terminal summary of a sweep: the report's success table for the spec's tasks and
+    methods (cells ``rate % (successes/episodes)``, methods in report order, an ``overall``
+    row; ``-``: not run yet) with the cost of each method below it (``inferences / episode``,
+    ``mean horizon``): :func:`geoaac_gym.harness.report.format_summary`.
 
-    >>> spec = SweepSpec("ckpt", ["metaworld/reach-v3"], ["fixed-4", "geoaac"], episodes=2)
-    >>> eps = [{"task": "metaworld/reach-v3", "method": "geoaac", "success": s} for s in (1, 0)]
+    >>> spec = SweepSpec("ckpt", ["metaworld/reach-v3"], ["geoaac", "fixed-4"], episodes=2)
+    >>> eps = [{"task": "metaworld/reach-v3", "method": "geoaac", "episode": i, "success": s,
+    ...         "inferences": 2, "horizons": [8, 4]} for i, s in enumerate((1, 0))]
     >>> print(format_success_counts(spec, eps))
-    task                fixed-4  geoaac
-    metaworld/reach-v3  -        1/2 (50%)
+    task                  fixed-4  geoaac
+    metaworld/reach-v3    -        50.0 (1/2)
+    overall               -        50.0 (1/2)
+    inferences / episode  -        2.00
+    mean horizon          -        6.00
     """
-    counts: dict[tuple[str, str], list[int]] = {}
-    for e in episodes:
-        cell = counts.setdefault((e["task"], e["method"]), [0, 0])
-        cell[0] += bool(e["success"])
-        cell[1] += 1
-    rows = [["task", *spec.methods]]
-    for task in spec.tasks:
-        row = [task]
-        for method in spec.methods:
-            k, n = counts.get((task, method), (0, 0))
-            row.append(f"{k}/{n} ({k / n:.0%})" if n else "-")
-        rows.append(row)
-    widths = [max(len(r[c]) for r in rows) for c in range(len(rows[0]))]
-    return "\n".join(
-        "  ".join(cell.ljust(w) for cell, w in zip(r, widths, strict=True)).rstrip() for r in rows
-    )
+    from geoaac_gym.harness.report.tables import format_summary
+
+    return format_summary(episodes, spec.tasks, spec.methods)
 
 
 class SweepProgress:
@@ -450,7 +467,7 @@ class SweepProgress:
     def start(self, done: list[dict[str, Any]]) -> None:
         for episode in done:
             self._count(episode)
-        self.bar.update(len(done))
+        self.bar.resume(len(done))  # done before this run: not counted as run now
         self._postfix()
 
     def _count(self, episode: dict[str, Any]) -> None:

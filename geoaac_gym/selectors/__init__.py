@@ -19,21 +19,36 @@ tuned configuration: ``"<name>[key=value,...]"``.
 GeoAAC(k_min=2, alpha=1.5, temporal_correction=True, motion_bound=True, eps=1e-08)
 >>> make_selector("geoaac[k_min=2, alpha=1.5]").label
 'geoaac[alpha=1.5,k_min=2]'
+>>> GeoAAC(k_min=2, alpha=1.5).label   # an instance: the options that are not defaults
+'geoaac[alpha=1.5,k_min=2]'
+
+Your own selector (a :class:`HorizonSelector` subclass) is named ``"package.module:Class"``
+(with options: ``"mypkg.rules:Halfway[fraction=0.25]"``), or by the name an installed
+package gives it in the ``geoaac_gym.selectors`` entry-point group::
+
+    # pyproject.toml of the package that holds the selector
+    [project.entry-points."geoaac_gym.selectors"]
+    halfway = "mypkg.rules:Halfway"
 """
 
 from __future__ import annotations
 
+import difflib
+import importlib
+import importlib.metadata
 import inspect
 import re
+from pathlib import Path
 from typing import Any
 
-from geoaac_gym.selectors.base import HorizonSelector
+from geoaac_gym.selectors.base import HorizonSelector, constructor_parameters, format_options
 from geoaac_gym.selectors.fixed import Fixed
 from geoaac_gym.selectors.geoaac import GeoAAC
 from geoaac_gym.selectors.multisample import MultiSample
 from geoaac_gym.selectors.self_attention import SelfAttention
 
 __all__ = [
+    "ENTRY_POINT_GROUP",
     "SELECTOR_NAMES",
     "Fixed",
     "GeoAAC",
@@ -42,10 +57,15 @@ __all__ = [
     "SelfAttention",
     "make_selector",
     "parse_selector_name",
+    "plugin_selectors",
 ]
 
-#: Names :func:`make_selector` understands ("fixed-<h>" for any h >= 1).
+#: Names :func:`make_selector` understands ("fixed-<h>" for any h >= 1), besides
+#: ``"package.module:Class"`` and the installed plugins (:func:`plugin_selectors`).
 SELECTOR_NAMES = ("fixed-<h>", "geoaac", "geoaac-uncorrected", "geoaac-nomotion", "ms", "sa")
+
+#: The entry-point group in which installed packages declare selectors (name -> class).
+ENTRY_POINT_GROUP = "geoaac_gym.selectors"
 
 _NAMED: dict[str, tuple[type[HorizonSelector], dict[str, Any]]] = {
     "geoaac": (GeoAAC, {}),
@@ -91,12 +111,106 @@ def parse_selector_name(name: str) -> tuple[str, dict[str, Any]]:
     return base, options
 
 
+def plugin_selectors() -> dict[str, importlib.metadata.EntryPoint]:
+    """The selectors installed packages declare in the ``geoaac_gym.selectors`` entry-point
+    group, by name (loaded only when :func:`make_selector` is given the name)."""
+    points = importlib.metadata.entry_points(group=ENTRY_POINT_GROUP)
+    return {point.name: point for point in points}
+
+
+def _importable_hint(module: str, exc: ImportError) -> str:
+    top = module.split(".")[0]
+    if getattr(exc, "name", None) == top and (
+        (Path.cwd() / f"{top}.py").is_file() or (Path.cwd() / top).is_dir()
+    ):
+        return (
+            f"; {top!r} is in the current directory, which is not on sys.path: run with "
+            "PYTHONPATH=. (or install the package that holds it)"
+        )
+    return ": install the package that holds it, or put its folder on PYTHONPATH"
+
+
+def _import_class(target: str, name: str) -> type[HorizonSelector]:
+    """The :class:`HorizonSelector` subclass ``"package.module:Class"`` names."""
+    module_name, _, qualname = (part.strip() for part in target.partition(":"))
+    if not module_name or not qualname:
+        raise ValueError(
+            f"selector {name!r}: a selector class is named 'package.module:Class', got {target!r}"
+        )
+    try:
+        obj: Any = importlib.import_module(module_name)
+    except ImportError as exc:
+        raise ValueError(
+            f"selector {name!r}: cannot import module {module_name!r} ({exc}). A selector given "
+            f"as 'package.module:Class' must be importable by that name, in this process and in "
+            f"every worker of the process/Ray backends{_importable_hint(module_name, exc)}"
+        ) from None
+    for part in qualname.split("."):
+        if not hasattr(obj, part):
+            raise ValueError(f"selector {name!r}: module {module_name!r} has no {qualname!r}")
+        obj = getattr(obj, part)
+    if not (isinstance(obj, type) and issubclass(obj, HorizonSelector)):
+        raise ValueError(
+            f"selector {name!r}: {module_name}:{qualname} is not a HorizonSelector subclass "
+            f"(got {obj!r}); see 'Writing a horizon selector' in the README"
+        )
+    if inspect.isabstract(obj):
+        missing = ", ".join(sorted(obj.__abstractmethods__))
+        raise ValueError(
+            f"selector {name!r}: {module_name}:{qualname} does not implement {missing}"
+        )
+    return obj
+
+
+def _unknown_selector(name: str, base: str, plugins: dict[str, Any]) -> ValueError:
+    known = [*SELECTOR_NAMES[1:], *(f"fixed-{h}" for h in (1, 2, 4, 8, 12, 16)), *plugins]
+    close = difflib.get_close_matches(base.lower(), known, n=3)
+    hint = f" Did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
+    installed = ", ".join(sorted(plugins)) if plugins else "none installed"
+    return ValueError(
+        f"unknown selector {name!r}; expected one of {', '.join(SELECTOR_NAMES)}, a plugin of "
+        f"the entry-point group {ENTRY_POINT_GROUP!r} ({installed}) or your own HorizonSelector "
+        f"subclass as 'package.module:Class', each optionally with '[key=value,...]'.{hint}"
+    )
+
+
+def _resolve(name: str, base: str) -> tuple[type[HorizonSelector], dict[str, Any]]:
+    """The class and preset options a name's base means."""
+    if ":" in base:
+        return _import_class(base, name), {}
+    key = base.lower()
+    fixed = re.fullmatch(r"fixed-(\d+)", key)
+    if fixed:
+        return Fixed, {"h": int(fixed.group(1))}
+    if key == "fixed":
+        return Fixed, {}
+    if key in _NAMED:
+        return _NAMED[key]
+    plugins = plugin_selectors()
+    point = plugins.get(base) or next((p for n, p in plugins.items() if n.lower() == key), None)
+    if point is None:
+        raise _unknown_selector(name, base, plugins)
+    try:
+        return _import_class(point.value.split("[")[0].strip(), name), {}
+    except ValueError as exc:  # a broken plugin: say which package declares it
+        dist = getattr(point, "dist", None)
+        where = f" of the package {dist.name!r}" if dist is not None else ""
+        raise ValueError(
+            f"{exc} (the {ENTRY_POINT_GROUP!r} entry point {point.name!r} = {point.value!r}{where})"
+        ) from None
+
+
 def make_selector(name: str | HorizonSelector, **kwargs: Any) -> HorizonSelector:
     """A selector by name; ``kwargs`` go to its constructor. A selector instance passes through.
 
-    ``name`` may carry constructor options, ``"geoaac[k_min=2,alpha=1.5]"``: the selector's
-    :attr:`~HorizonSelector.label` then ends in the options, sorted by key, so that runs of
-    different configurations are told apart in records and reports.
+    ``name`` is a built-in name (:data:`SELECTOR_NAMES`), an installed plugin's name (the
+    ``geoaac_gym.selectors`` entry points, :func:`plugin_selectors`), or
+    ``"package.module:Class"`` for any importable :class:`HorizonSelector` subclass. It may
+    carry constructor options, ``"geoaac[k_min=2,alpha=1.5]"``: the selector's
+    :attr:`~HorizonSelector.label` then ends in the options (and the ``kwargs`` that are not
+    defaults), sorted by key, so that runs of different configurations are told apart in
+    records and reports. Without options in the name the label shows the constructor's
+    options that are not defaults, as for an instance built directly.
     """
     if isinstance(name, HorizonSelector):
         if kwargs:
@@ -110,23 +224,28 @@ def make_selector(name: str | HorizonSelector, **kwargs: Any) -> HorizonSelector
     clash = sorted(set(options) & set(kwargs))
     if clash:
         raise ValueError(f"selector options {clash} given both in the name {name!r} and as kwargs")
-    key = base.lower()
-    fixed = re.fullmatch(r"fixed-(\d+)", key)
-    if fixed:
-        cls, preset = Fixed, {"h": int(fixed.group(1))}
-    elif key == "fixed":
-        cls, preset = Fixed, {}
-    elif key in _NAMED:
-        cls, preset = _NAMED[key]
-    else:
-        raise ValueError(f"unknown selector {name!r}; expected one of {', '.join(SELECTOR_NAMES)}")
-    accepted = [p for p in inspect.signature(cls).parameters if p not in preset]
+    cls, preset = _resolve(name, base)
+    parameters = constructor_parameters(cls)
+    accepted = [p for p, v in parameters.items() if p not in preset and v.kind not in _VARIADIC]
+    takes_any = any(v.kind is inspect.Parameter.VAR_KEYWORD for v in parameters.values())
     unknown = sorted(set(options) - set(accepted))
-    if unknown:
+    if unknown and not takes_any:
         raise ValueError(
             f"selector name {name!r}: unknown option(s) {unknown}; {base} takes {accepted}"
         )
-    selector = cls(**{**preset, **options, **kwargs})
-    if options:
-        selector.options_suffix = "[" + ",".join(f"{k}={options[k]}" for k in sorted(options)) + "]"
+    arguments = {**preset, **options, **kwargs}
+    try:
+        inspect.signature(cls.__init__).bind(None, **arguments)
+    except TypeError as exc:
+        raise ValueError(f"selector {name!r}: {exc} (options: {accepted})") from None
+    try:
+        selector = cls(**arguments)
+    except ValueError as exc:  # a bad option value: "k_min must be an integer >= 1, got 'abc'"
+        raise ValueError(f"selector {name!r}: {exc}") from None
+    if options:  # the name's options as given (defaults too), as labels have always been
+        shown = {k: v for k, v in selector.label_options.items() if k in kwargs}
+        selector.options_suffix = format_options({**options, **shown})
     return selector
+
+
+_VARIADIC = (inspect.Parameter.VAR_POSITIONAL, inspect.Parameter.VAR_KEYWORD)

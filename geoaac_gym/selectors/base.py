@@ -3,12 +3,65 @@
 from __future__ import annotations
 
 import abc
+import functools
+import inspect
 from collections.abc import Mapping, Sequence
 from typing import Any, ClassVar
 
 from geoaac_gym.types import ActionLayout, ChunkBatch, ChunkPrediction, Decision
 
-__all__ = ["HorizonSelector", "as_batch"]
+__all__ = ["HorizonSelector", "as_batch", "constructor_parameters", "format_options"]
+
+
+def format_options(options: Mapping[str, Any]) -> str:
+    """The ``[key=value,...]`` of a label, sorted by key; ``""`` without options.
+
+    >>> format_options({"k_min": 2, "alpha": 1.5})
+    '[alpha=1.5,k_min=2]'
+    """
+    if not options:
+        return ""
+    return "[" + ",".join(f"{key}={options[key]}" for key in sorted(options)) + "]"
+
+
+@functools.cache
+def _signature(cls: type) -> inspect.Signature:
+    return inspect.signature(cls.__init__)
+
+
+def constructor_parameters(cls: type) -> dict[str, inspect.Parameter]:
+    """The parameters of ``cls.__init__`` without ``self``, by name (none without one)."""
+    if cls.__init__ is object.__init__:
+        return {}
+    return dict(list(_signature(cls).parameters.items())[1:])
+
+
+def _given_options(cls: type, args: tuple[Any, ...], kwargs: dict[str, Any]) -> dict[str, Any]:
+    """The arguments a constructor call gave, by parameter name (``**kwargs`` spread out)."""
+    try:
+        bound = _signature(cls).bind(None, *args, **kwargs)
+    except (TypeError, ValueError):  # __init__ raises the proper error
+        return {}
+    parameters = _signature(cls).parameters
+    options: dict[str, Any] = {}
+    for key, value in list(bound.arguments.items())[1:]:  # [0] is self
+        kind = parameters[key].kind
+        if kind is inspect.Parameter.VAR_KEYWORD:
+            options.update(value)
+        elif kind is not inspect.Parameter.VAR_POSITIONAL or value:
+            options[key] = value
+    return options
+
+
+def _is_default(value: Any, default: Any) -> bool:
+    if default is inspect.Parameter.empty:
+        return False
+    if isinstance(value, (list, tuple)) and isinstance(default, (list, tuple)):
+        return len(value) == len(default) and all(map(_is_default, value, default))
+    try:
+        return bool(value == default)
+    except (TypeError, ValueError):  # arrays and the like: shown
+        return False
 
 
 def as_batch(batch: ChunkBatch | Sequence[ChunkPrediction] | Mapping[str, Any]) -> ChunkBatch:
@@ -23,9 +76,49 @@ def as_batch(batch: ChunkBatch | Sequence[ChunkPrediction] | Mapping[str, Any]) 
 class HorizonSelector(abc.ABC):
     """Picks how many actions of a predicted chunk to execute before replanning.
 
-    Subclasses set :attr:`name`, declare :attr:`required_fields` (the
-    :class:`~geoaac_gym.types.ChunkPrediction` fields they read besides ``actions``) and
-    implement :meth:`_select`. They may override :meth:`_select_batch` with a vectorised path.
+    Writing one: subclass it, and
+
+    * set :attr:`name`, the label of its runs in records and reports;
+    * declare :attr:`required_fields`, the :class:`~geoaac_gym.types.ChunkPrediction`
+      fields it reads besides ``actions`` (``"velocities"``, ``"samples"``, ``"attention"``):
+      the wrapper's action space asks the policy for exactly these, and :meth:`select`
+      refuses a prediction without them;
+    * implement :meth:`_select` ``(pred, layout) -> Decision``: ``pred`` is a validated
+      :class:`~geoaac_gym.types.ChunkPrediction` (float64 arrays: ``pred.actions`` (H, D),
+      ``pred.velocities`` (T, H, D), ...), ``layout`` the env's
+      :class:`~geoaac_gym.types.ActionLayout` (which dims are translation, rotation,
+      gripper); return a :class:`~geoaac_gym.types.Decision`: the horizon, in
+      ``[1, pred.horizon]``, and a dict of diagnostics (scalars are recorded per episode).
+
+    Optional: :meth:`reset` to forget per-episode state, :meth:`_select_batch` for a
+    vectorised path (it must give what :meth:`_select` gives one by one). Constructor
+    options are keyword arguments with defaults; the ones a call sets to another value are
+    part of the :attr:`label` (``"halfway[fraction=0.25]"``), so that two configurations
+    never share one.
+
+    Example:
+        >>> import numpy as np
+        >>> from geoaac_gym import ChunkPrediction, Decision
+        >>> class Halfway(HorizonSelector):
+        ...     name = "halfway"
+        ...     required_fields = ()  # reads pred.actions only
+        ...
+        ...     def __init__(self, fraction: float = 0.5):
+        ...         self.fraction = fraction
+        ...
+        ...     def _select(self, pred, layout):
+        ...         horizon = max(1, round(self.fraction * pred.horizon))
+        ...         return Decision(horizon, {"fraction": self.fraction})
+        >>> Halfway().select(ChunkPrediction(np.zeros((16, 4)))).horizon
+        8
+        >>> Halfway().label, Halfway(fraction=0.25).label
+        ('halfway', 'halfway[fraction=0.25]')
+
+    Saved in an importable module (``mypkg/rules.py``), it is a selector name everywhere one
+    is taken: ``make_selector("mypkg.rules:Halfway[fraction=0.25]")``, ``geoaac_gym.make``,
+    ``evaluate``, ``geoaac-gym eval/sweep/compare --selector 'mypkg.rules:Halfway[fraction=0.25]'``
+    (see :func:`~geoaac_gym.selectors.make_selector`; installed packages can also declare it
+    in the ``geoaac_gym.selectors`` entry-point group).
     """
 
     #: Short name used in reports and by :func:`~geoaac_gym.selectors.make_selector`.
@@ -34,16 +127,52 @@ class HorizonSelector(abc.ABC):
     required_fields: ClassVar[tuple[str, ...]] = ()
     #: Prediction fields that are used when present (defaults otherwise).
     optional_fields: ClassVar[tuple[str, ...]] = ()
+    #: Constructor options the base label already shows (Fixed's ``h`` in ``"fixed-8"``),
+    #: left out of the label's ``[...]``.
+    base_label_options: ClassVar[tuple[str, ...]] = ()
     #: Stochastic chunks per decision the policy must draw (MS: N; others: none).
     samples_per_decision: int = 0
 
-    #: Options given in the name, e.g. ``"[alpha=1.5,k_min=2]"`` (set by ``make_selector``).
+    #: The label's options as ``make_selector`` got them in a name, e.g.
+    #: ``"[alpha=1.5,k_min=2]"``; ``""``: the constructor's options that are not defaults.
     options_suffix: str = ""
+
+    def __new__(cls, *args: Any, **kwargs: Any) -> HorizonSelector:
+        # The constructor's arguments, for the label (whatever __init__ stores them as).
+        self = super().__new__(cls)
+        self._constructor_options = _given_options(cls, args, kwargs)
+        return self
+
+    @property
+    def label_options(self) -> dict[str, Any]:
+        """The constructor's options that differ from their defaults, by key, less
+        :attr:`base_label_options`.
+
+        >>> from geoaac_gym.selectors import GeoAAC
+        >>> GeoAAC(k_min=8, alpha=1.5, temporal_correction=False).label_options
+        {'alpha': 1.5, 'k_min': 8}
+        """
+        given = getattr(self, "_constructor_options", {})
+        parameters = _signature(type(self)).parameters
+        options = {}
+        for key in sorted(given):
+            parameter = parameters.get(key)
+            default = inspect.Parameter.empty if parameter is None else parameter.default
+            if key not in self.base_label_options and not _is_default(given[key], default):
+                options[key] = given[key]
+        return options
 
     @property
     def label(self) -> str:
-        """A name that identifies this configuration, e.g. ``"fixed-8"``, ``"ms[move_threshold=2]"``."""
-        return self._base_label() + self.options_suffix
+        """A name that identifies this configuration: ``"fixed-8"``, ``"geoaac"``,
+        ``"geoaac[alpha=1.5,k_min=8]"``: the base label, then :attr:`options_suffix` if set
+        (a name's options), else the :attr:`label_options` (``[key=value,...]``)."""
+        suffix = self.options_suffix
+        if not suffix:
+            suffix = self.__dict__.get("_options_label")
+            if suffix is None:  # the constructor's options do not change: once
+                suffix = self.__dict__["_options_label"] = format_options(self.label_options)
+        return self._base_label() + suffix
 
     def _base_label(self) -> str:
         return self.name

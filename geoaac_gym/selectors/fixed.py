@@ -21,6 +21,7 @@ class Fixed(HorizonSelector):
     """
 
     name = "fixed"
+    base_label_options = ("h",)  # "fixed-8"
 
     def __init__(self, h: int = 8) -> None:
         self.h = check_int(h, "h", low=1)

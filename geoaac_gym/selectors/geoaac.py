@@ -58,6 +58,7 @@ class GeoAAC(HorizonSelector):
     name = "geoaac"
     required_fields = ("velocities",)
     optional_fields = ("times",)
+    base_label_options = ("temporal_correction", "motion_bound")  # "geoaac-uncorrected", ...
 
     def __init__(
         self,

@@ -38,6 +38,7 @@ from geoaac_gym.harness.report.markdown import markdown_report
 from geoaac_gym.harness.report.plots import write_plots
 from geoaac_gym.harness.report.tables import (
     POOLED,
+    format_summary,
     format_table,
     horizon_episode,
     horizon_histogram,
@@ -56,6 +57,7 @@ from geoaac_gym.harness.stats import mcnemar_exact
 
 __all__ = [
     "POOLED",
+    "format_summary",
     "format_table",
     "horizon_episode",
     "horizon_histogram",

@@ -1,5 +1,11 @@
 """The report's figures (Matplotlib without pyplot, via :mod:`geoaac_gym.harness.plotting`;
-imported only when a figure is drawn)."""
+imported only when a figure is drawn).
+
+Rates and shares are drawn on percent axes, as the tables print them. The cost-benefit
+figure names every method next to its point: :func:`place_labels` tries offsets around each
+point, nearest first, and keeps the first whose text stays inside the axes and clear of the
+labels placed before it and of every marker (a leader line joins a label set further out).
+"""
 
 from __future__ import annotations
 
@@ -11,7 +17,25 @@ from typing import Any
 from geoaac_gym.harness.plotting import new_figure, save_figure
 from geoaac_gym.harness.report.tables import horizon_episode, is_fixed
 
-__all__ = ["write_plots"]
+__all__ = [
+    "cost_benefit_figure",
+    "horizon_distribution_figure",
+    "horizon_over_time_figure",
+    "label_box",
+    "method_colors",
+    "place_labels",
+    "success_figure",
+    "write_plots",
+    "zoom_region",
+]
+
+#: Fixed horizons are gray squares; each other method gets its own colour (a circle).
+FIXED_COLOR = "tab:gray"
+_COLORS = (
+    "tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink",
+    "tab:olive", "tab:cyan",
+)  # fmt: skip
+_LABEL_SIZE = 8
 
 
 def write_plots(
@@ -23,23 +47,40 @@ def write_plots(
     """Draw the report's figures into ``out``: ``{name: path}`` (``horizon_by_primitive``
     only when ``by_primitive`` holds something)."""
     plots = {
-        "success": _plot_success(out / "success.png", summaries),
-        "cost_benefit": _plot_cost_benefit(out / "cost_benefit.png", summaries),
-        "horizon_over_time": _plot_horizon_over_time(
-            out / "horizon_over_time.png", episodes, summaries
+        "success": save_figure(success_figure(summaries), out / "success.png"),
+        "cost_benefit": save_figure(cost_benefit_figure(summaries), out / "cost_benefit.png"),
+        "horizon_over_time": save_figure(
+            horizon_over_time_figure(episodes, summaries), out / "horizon_over_time.png"
         ),
-        "horizon_distribution": _plot_horizon_distribution(
-            out / "horizon_distribution.png", summaries
+        "horizon_distribution": save_figure(
+            horizon_distribution_figure(summaries), out / "horizon_distribution.png"
         ),
     }
     if by_primitive:
         plots["horizon_by_primitive"] = _plot_primitive_horizons(
-            out / "horizon_by_primitive.png", by_primitive
+            out / "horizon_by_primitive.png", by_primitive, method_colors(list(summaries))
         )
     return plots
 
 
-def _plot_success(path: Path, summaries: dict[str, dict[str, Any]]) -> Path:
+def _percent_axis(axis: Any) -> None:
+    """Tick labels of a rate axis (values in [0, 1]) in %, with the fewest decimals that
+    write every tick exactly (``95%`` beside ``100%``, ``97.5%`` beside ``98.0%``); ticks
+    beyond [0 %, 100 %] stay unlabelled."""
+    from matplotlib.ticker import FuncFormatter
+
+    def decimals() -> int:
+        ticks = [100 * t for t in axis.get_majorticklocs()]
+        return next((d for d in range(4) if all(abs(t - round(t, d)) < 1e-6 for t in ticks)), 3)
+
+    def label(value: float, _: Any) -> str:  # no ticks past 0 % or 100 % (the labels' room)
+        return f"{100 * value:.{decimals()}f}%" if -1e-9 <= value <= 1 + 1e-9 else ""
+
+    axis.set_major_formatter(FuncFormatter(label))
+
+
+def success_figure(summaries: dict[str, dict[str, Any]]) -> Any:
+    """Success per method, pooled over tasks, with its Wilson 95 % interval."""
     methods = list(summaries)
     rates = [summaries[m]["rate"] for m in methods]
     # max(0, ...): at a rate of exactly 0 or 1 the interval's end can round to just inside it.
@@ -47,87 +88,291 @@ def _plot_success(path: Path, summaries: dict[str, dict[str, Any]]) -> Path:
     high = [max(0.0, summaries[m]["ci95"][1] - r) for m, r in zip(methods, rates, strict=True)]
     fig = new_figure(max(4.0, 0.9 * len(methods) + 2), 4.0)
     ax = fig.add_subplot()
-    colors = ["tab:gray" if is_fixed(m) else "tab:blue" for m in methods]
+    colors = [FIXED_COLOR if is_fixed(m) else "tab:blue" for m in methods]
     ax.bar(range(len(methods)), rates, yerr=[low, high], capsize=4, color=colors)
     ax.set_xticks(range(len(methods)), methods, rotation=30, ha="right")
     ax.set_ylim(0, 1.05)
-    ax.set_ylabel("success rate (Wilson 95% CI)")
+    _percent_axis(ax.yaxis)
+    ax.set_ylabel("success (Wilson 95% CI)")
     ax.set_title("Success per method, pooled over tasks")
     ax.grid(axis="y", alpha=0.3)
-    return save_figure(fig, path)
+    return fig
 
 
-def _plot_cost_benefit(path: Path, summaries: dict[str, dict[str, Any]]) -> Path:
-    fig = new_figure(11.0, 4.2)
-    full, zoom = fig.subplots(1, 2)
-    for ax in (full, zoom):
-        _draw_cost_benefit(ax, summaries)
-    full.set_title("Success against inference cost")
-    adaptive = [s for m, s in summaries.items() if not is_fixed(m)]
-    if adaptive:  # the right panel: around the adaptive methods, where the labels crowd
-        xs = [s["mean_inferences"] for s in adaptive]
-        ys = [s["rate"] for s in adaptive]
-        low, high = min(xs), max(xs)
-        pad = max(0.25 * (high - low), 0.15 * high, 0.5)
-        zoom.set_xlim(low - pad, high + pad)
-        bottom = min(
-            ys
-            + [
-                s["rate"]
-                for m, s in summaries.items()
-                if is_fixed(m) and low - pad <= s["mean_inferences"] <= high + pad
-            ]
-        )
-        zoom.set_ylim(max(bottom - 0.05, -0.02), min(max(ys) + 0.03, 1.05))
-        zoom.set_title("zoom on the adaptive methods")
+# ----------------------------------------------------------------------------- cost-benefit
+
+
+def method_colors(methods: Sequence[str]) -> dict[str, str]:
+    """Gray for the fixed horizons, a colour of its own for each other method (in order):
+    the same in every figure of a report."""
+    others = [m for m in methods if not is_fixed(m)]
+    colors = {m: _COLORS[i % len(_COLORS)] for i, m in enumerate(others)}
+    return {m: FIXED_COLOR if is_fixed(m) else colors[m] for m in methods}
+
+
+def _interval(s: dict[str, Any]) -> tuple[float, float]:
+    return min(s["ci95"][0], s["rate"]), max(s["ci95"][1], s["rate"])
+
+
+def zoom_region(
+    summaries: dict[str, dict[str, Any]],
+) -> tuple[tuple[float, float], tuple[float, float]] | None:
+    """The zoom panel's ``(xlim, ylim)``: around the methods that are not fixed horizons (in
+    inferences per episode, padded for their labels), and high enough for the whole 95 %
+    interval of every method whose point falls in that x-range, fixed horizons included.
+    ``None`` without such methods, or when the region would hold every method anyway."""
+    others = [s for m, s in summaries.items() if not is_fixed(m)]
+    if not others:
+        return None
+    xs = [s["mean_inferences"] for s in others]
+    low, high = min(xs), max(xs)
+    pad = max(0.25 * (high - low), 0.15 * high, 0.5)
+    x0, x1 = max(low - pad, low / 2), high + pad  # x0 > 0: the overview's x-axis is log
+    shown = [s for s in summaries.values() if x0 <= s["mean_inferences"] <= x1]
+    if len(shown) == len(summaries):
+        return None  # the overview is the zoom
+    y0 = min(_interval(s)[0] for s in shown)
+    y1 = max(_interval(s)[1] for s in shown)
+    span = max(y1 - y0, 0.02)
+    return (x0, x1), (y0 - 0.1 * span, y1 + 0.15 * span)
+
+
+def _groups(summaries: dict[str, dict[str, Any]]) -> list[tuple[str, dict[str, Any], str]]:
+    """One ``(label, summary, colour)`` per distinct point: methods with the same cost and
+    success (fixed-1, fixed-2 and fixed-4 when latency bounds them alike) share a label."""
+    colors = method_colors(list(summaries))
+    by_point: dict[tuple[float, float, float, float], list[str]] = {}
+    for m, s in summaries.items():
+        key = (s["mean_inferences"], s["rate"], *_interval(s))
+        by_point.setdefault(key, []).append(m)
+    return [(", ".join(ms), summaries[ms[0]], colors[ms[0]]) for ms in by_point.values()]
+
+
+def cost_benefit_figure(summaries: dict[str, dict[str, Any]]) -> Any:
+    """Success (Wilson 95 % interval) against policy inferences per episode, one labelled
+    point per method, the fixed horizons joined by a gray line. Left: every method (the cost
+    axis logarithmic when it spans a factor of 4 or more); right, when the methods other
+    than fixed horizons crowd a part of it: a zoom on them, the dashed box of the left panel.
+    Every method is labelled in one panel: in the zoom if its point lies in the box, else in
+    the overview; methods at the very same point share a label."""
+    colors = method_colors(list(summaries))
+    zoom = zoom_region(summaries)
+    fig = new_figure(12.0 if zoom else 7.0, 4.6)
+    axes = list(fig.subplots(1, 2)) if zoom else [fig.add_subplot()]
+    full = axes[0]
+    _draw_cost_benefit(full, summaries, colors)
+    xs = [s["mean_inferences"] for s in summaries.values()]
+    x_low, x_high = min(xs), max(xs)
+    y_low = min(_interval(s)[0] for s in summaries.values())
+    y_high = max(_interval(s)[1] for s in summaries.values())
+    if zoom:
+        (x0, x1), (y0, y1) = zoom
+        x_low, x_high = min(x_low, x0), max(x_high, x1)
+        y_low, y_high = min(y_low, y0), max(y_high, y1)
+    span = max(y_high - y_low, 0.05)
+    full.set_ylim(y_low - 0.08 * span, y_high + 0.12 * span)
+    if x_low > 0 and x_high >= 4 * x_low:
+        from matplotlib.ticker import LogLocator, NullFormatter, StrMethodFormatter
+
+        full.set_xscale("log")
+        full.set_xlim(x_low / 1.35, x_high * 1.35)
+        full.xaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
+        full.xaxis.set_major_formatter(StrMethodFormatter("{x:g}"))
+        full.xaxis.set_minor_formatter(NullFormatter())
+        full.set_xlabel("policy inferences per episode (log scale)")
     else:
-        zoom.set_axis_off()
-    return save_figure(fig, path)
+        width = max(x_high - x_low, 0.1 * x_high, 1.0)
+        full.set_xlim(x_low - 0.15 * width, x_high + 0.15 * width)
+        full.set_xlabel("policy inferences per episode")
+    full.set_title("Success against inference cost (gray line: fixed horizons)", fontsize=10)
+    in_zoom: set[str] = set()
+    if zoom:
+        from matplotlib.patches import Rectangle
+
+        (x0, x1), (y0, y1) = zoom
+        right = axes[1]
+        _draw_cost_benefit(right, summaries, colors)
+        right.set_xlim(x0, x1)
+        right.set_ylim(y0, y1)
+        right.set_xlabel("policy inferences per episode")
+        right.set_title("Zoom: the dashed box on the left", fontsize=10)
+        box = Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, linestyle="--", color="0.4")
+        full.add_patch(box)
+        in_zoom = {
+            m for m, s in summaries.items()
+            if x0 <= s["mean_inferences"] <= x1 and y0 <= s["rate"] <= y1
+        }  # fmt: skip
+    fig.tight_layout()  # the final layout first: labels are placed in display coordinates
+    points = [
+        (label, s["mean_inferences"], s["rate"], color, *_interval(s))
+        for label, s, color in _groups(summaries)
+    ]
+    inside = [p[0].split(", ")[0] in in_zoom for p in points]
+    place_labels(
+        full,
+        [p for p, z in zip(points, inside, strict=True) if not z],
+        others=[p for p, z in zip(points, inside, strict=True) if z],
+        avoid=[box.get_window_extent(fig.canvas.get_renderer())] if zoom else (),
+    )
+    if zoom:
+        place_labels(axes[1], [p for p, z in zip(points, inside, strict=True) if z],
+                     others=[p for p, z in zip(points, inside, strict=True) if not z])  # fmt: skip
+    return fig
 
 
-def _draw_cost_benefit(ax: Any, summaries: dict[str, dict[str, Any]]) -> None:
-    fixed = [m for m in summaries if is_fixed(m)]
-    if len(fixed) > 1:  # the fixed-h trade-off curve, against which adaptive points are read
+def _draw_cost_benefit(
+    ax: Any, summaries: dict[str, dict[str, Any]], colors: dict[str, str]
+) -> None:
+    fixed = sorted(
+        (m for m in summaries if is_fixed(m)), key=lambda m: summaries[m]["mean_inferences"]
+    )
+    if len(fixed) > 1:  # the fixed-h trade-off curve, against which the others are read
         ax.plot(
             [summaries[m]["mean_inferences"] for m in fixed],
             [summaries[m]["rate"] for m in fixed],
             "-",
-            color="tab:gray",
-            alpha=0.7,
-            label="fixed-h",
+            color=FIXED_COLOR,
+            alpha=0.6,
+            zorder=1,
         )
     for m, s in summaries.items():
         x, y = s["mean_inferences"], s["rate"]
+        low, high = _interval(s)
         ax.errorbar(
             x,
             y,
-            yerr=[[y - s["ci95"][0]], [s["ci95"][1] - y]],
+            yerr=[[y - low], [high - y]],
             fmt="s" if is_fixed(m) else "o",
-            color="tab:gray" if is_fixed(m) else "tab:blue",
+            color=colors[m],
+            markersize=5,
             capsize=3,
             alpha=0.9,
+            zorder=2,
         )
-        ax.annotate(m, (x, y), textcoords="offset points", xytext=(5, 5), fontsize=8, clip_on=True)
-    ax.set_xlabel("policy inferences per episode")
-    ax.set_ylabel("success rate")
-    ax.set_ylim(-0.02, 1.05)
+    ax.set_ylabel("success (Wilson 95% CI)")
+    _percent_axis(ax.yaxis)
     ax.grid(alpha=0.3)
-    if len(fixed) > 1:
-        ax.legend(loc="best", fontsize=8)
 
 
-def _plot_horizon_over_time(
-    path: Path, episodes: Sequence[dict[str, Any]], summaries: dict[str, dict[str, Any]]
-) -> Path:
+def label_box(text: Any, renderer: Any) -> Any:
+    """The display bounding box of a label's text alone (an annotation's own extent also
+    covers its leader line)."""
+    from matplotlib.text import Text
+
+    if hasattr(text, "update_positions"):  # an annotation: place its text first
+        text.update_positions(renderer)
+    return Text.get_window_extent(text, renderer)
+
+
+def _candidates() -> list[tuple[str, float, float, str, str]]:
+    """Label positions, nearest first: ``(anchor, dx, dy, ha, va)``, offsets in points from
+    the point (``anchor`` ``"point"``) or from the top or bottom end of its interval."""
+    diagonal = ((1, 1), (1, -1), (-1, 1), (-1, -1))
+    out = [("point", 4 * ux, 3 * uy, "left" if ux > 0 else "right", "bottom" if uy > 0 else "top")
+           for ux, uy in diagonal]  # fmt: skip
+    out += [("top", 0, 2, "center", "bottom"), ("bottom", 0, -2, "center", "top")]
+    out += [("point", 6, 0, "left", "center"), ("point", -6, 0, "right", "center")]
+    directions = (*diagonal, (1, 0), (-1, 0), (0, 1), (0, -1))
+    for radius in (12, 20, 30, 42, 56, 72):
+        for ux, uy in directions:
+            ha = "left" if ux > 0 else "right" if ux < 0 else "center"
+            va = "bottom" if uy > 0 else "top" if uy < 0 else "center"
+            out.append(("point", ux * radius, uy * radius * 0.7, ha, va))
+    return out
+
+
+def place_labels(
+    ax: Any,
+    points: Sequence[tuple[str, float, float, str, float, float]],
+    others: Sequence[tuple[Any, ...]] = (),
+    avoid: Sequence[Any] = (),
+) -> list[Any]:
+    """Annotate each ``(label, x, y, colour, low, high)`` of ``ax`` (``low``–``high``: its
+    error bar; limits and layout final) where the text lies inside the axes and overlaps no
+    label placed before it, if possible also clear of every marker and error bar (those of
+    ``others``, points of the same form drawn without a label here, included) and of the
+    display boxes ``avoid``, and nearer its own point than any other; a label set further out
+    gets a leader line. Returns the annotations, in the order of ``points``."""
+    from matplotlib.transforms import Bbox
+
+    renderer = ax.figure.canvas.get_renderer()
+    frame = ax.get_window_extent(renderer)
+    to_display = ax.transData.transform
+    every = [*points, *others]
+    display = [to_display((p[1], p[2])) for p in every]
+    markers = [Bbox.from_bounds(px - 5, py - 5, 10, 10) for px, py in display]
+    bars = [Bbox(to_display([(p[1], p[4]), (p[1], p[5])])).padded(2.0) for p in every]
+    caps = [
+        [
+            Bbox.from_bounds(cx - 4, cy - 1, 8, 2)
+            for cx, cy in to_display([(p[1], p[4]), (p[1], p[5])])
+        ]
+        for p in points
+    ]
+    placed: list[Any] = []
+    labels = []
+    for k, (label, x, y, color, low, high) in enumerate(points):
+        anchors = {"point": (x, y), "top": (x, high), "bottom": (x, low)}
+        best = None
+        for rank, (anchor, dx, dy, ha, va) in enumerate(_candidates()):
+            probe = ax.annotate(label, anchors[anchor], xytext=(dx, dy), textcoords="offset points",
+                                ha=ha, va=va, fontsize=_LABEL_SIZE)  # fmt: skip
+            box = label_box(probe, renderer).padded(1.0)
+            probe.remove()
+            inside = frame.x0 <= box.x0 and box.x1 <= frame.x1
+            inside = inside and frame.y0 <= box.y0 and box.y1 <= frame.y1
+            hard = (not inside) + sum(box.overlaps(b) for b in placed)
+            soft = 10 * sum(box.overlaps(b) for b in markers)
+            soft += sum(box.overlaps(b) for j, b in enumerate(bars) if j != k)
+            soft += 3 * sum(box.overlaps(b) for b in avoid)
+            # a label nearer another method's point than its own reads as that one's
+            own = min(_distance(box, b) for b in (markers[k], *caps[k]))
+            soft += 5 * any(_distance(box, m) < own + 6 for j, m in enumerate(markers) if j != k)
+            cost = (hard, soft, rank)
+            if best is None or cost < best[0]:
+                best = (cost, anchor, dx, dy, ha, va)
+            if hard == 0 and soft == 0:
+                break
+        assert best is not None
+        _, anchor, dx, dy, ha, va = best
+        far = abs(dx) > 8 or abs(dy) > 8
+        text = ax.annotate(
+            label, anchors[anchor], xytext=(dx, dy), textcoords="offset points", ha=ha, va=va,
+            fontsize=_LABEL_SIZE, color=color,
+            arrowprops={"arrowstyle": "-", "color": color, "lw": 0.6, "shrinkA": 1, "shrinkB": 4}
+            if far else None,
+        )  # fmt: skip
+        placed.append(label_box(text, renderer).padded(1.0))
+        labels.append(text)
+    return labels
+
+
+def _distance(box: Any, other: Any) -> float:
+    """The gap between two display boxes (0 when they touch or overlap)."""
+    dx = max(box.x0 - other.x1, 0.0, other.x0 - box.x1)
+    dy = max(box.y0 - other.y1, 0.0, other.y0 - box.y1)
+    return math.hypot(dx, dy)
+
+
+# ----------------------------------------------------------------------------- horizons
+
+
+def horizon_over_time_figure(
+    episodes: Sequence[dict[str, Any]], summaries: dict[str, dict[str, Any]]
+) -> Any:
+    """The horizons each adaptive method chose along one episode that all of them ran: the
+    one whose length, averaged over those methods, is the median (:func:`horizon_episode`)."""
     adaptive = [m for m, s in summaries.items() if s["adaptive"]]
     chosen = horizon_episode(episodes, adaptive) if adaptive else None
-    fig = new_figure(7.0, 4.0)
+    fig = new_figure(8.5, 4.2)
     ax = fig.add_subplot()
     if chosen is None:
         ax.text(0.5, 0.5, "no adaptive method (all horizons constant)", ha="center")
         ax.set_axis_off()
-        return save_figure(fig, path)
+        return fig
     task, i, records = chosen
+    colors = method_colors(list(summaries))
+    seed = next((e["seed"] for e in records.values() if "seed" in e), None)
     for m, e in records.items():
         if not e["horizons"]:
             continue
@@ -136,25 +381,30 @@ def _plot_horizon_over_time(
             steps.append(steps[-1] + h)
         end = steps[-1] + e["horizons"][-1]  # (the episode may cut the last chunk short)
         outcome = "success" if e["success"] else "failure"
-        (line,) = ax.step(
+        ax.step(
             [*steps, end],
             [*e["horizons"], e["horizons"][-1]],
             where="post",
+            color=colors[m],
             label=f"{m} ({outcome})",
         )
-        ax.plot(steps, e["horizons"], "o", markersize=3, color=line.get_color())
+        ax.plot(steps, e["horizons"], "o", markersize=3, color=colors[m])
     ax.set_xlabel("chunk actions executed before the decision (held steps not counted)")
     ax.set_ylabel("chosen horizon")
     ax.set_title(
-        f"{task}, episode {i}" + (f" (seed {e['seed']})" if "seed" in e else "") + ", median length"
+        f"Horizons chosen along {task}, episode {i}"
+        + (f" (seed {seed})" if seed is not None else "")
+        + "\na typical episode: its length, averaged over these methods, is the median",
+        fontsize=10,
     )
     ax.grid(alpha=0.3)
-    ax.legend(loc="best", fontsize=8)
-    return save_figure(fig, path)
+    ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8, title="method")
+    fig.tight_layout()
+    return fig
 
 
 def _plot_primitive_horizons(
-    path: Path, by_primitive: dict[str, dict[str, dict[str, Any]]]
+    path: Path, by_primitive: dict[str, dict[str, dict[str, Any]]], colors: dict[str, str]
 ) -> Path:
     from geoaac_gym.harness.phases import PRIMITIVES
 
@@ -166,8 +416,8 @@ def _plot_primitive_horizons(
         xs = [i + (j - (len(by_primitive) - 1) / 2) * width for i in range(len(names))]
         means = [stats[p]["mean_horizon"] if p in stats else float("nan") for p in names]
         errors = [stats[p]["sem"] if p in stats else float("nan") for p in names]
-        ax.bar(xs, means, width, yerr=errors, capsize=2, label=method)
-    ax.axhline(8, color="tab:gray", linestyle="--", linewidth=1, label="fixed-8")
+        ax.bar(xs, means, width, yerr=errors, capsize=2, label=method, color=colors.get(method))
+    ax.axhline(8, color=FIXED_COLOR, linestyle="--", linewidth=1, label="fixed-8")
     ax.set_xticks(range(len(names)), names)
     ax.set_ylabel("mean chosen horizon")
     ax.set_title("Horizon per motion primitive (± s.e.)")
@@ -176,7 +426,8 @@ def _plot_primitive_horizons(
     return save_figure(fig, path)
 
 
-def _plot_horizon_distribution(path: Path, summaries: dict[str, dict[str, Any]]) -> Path:
+def horizon_distribution_figure(summaries: dict[str, dict[str, Any]]) -> Any:
+    """Per method, the share of its decisions that chose each horizon."""
     from matplotlib.ticker import MaxNLocator
 
     methods = list(summaries)
@@ -194,9 +445,10 @@ def _plot_horizon_distribution(path: Path, summaries: dict[str, dict[str, Any]])
         ax.bar(range(1, len(counts) + 1), [c / total for c in counts], width=0.8)
         ax.set_xlim(0.4, len(counts) + 0.6)
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        _percent_axis(ax.yaxis)
         ax.tick_params(labelbottom=True)  # sharex hides the upper rows' labels otherwise
         ax.set_title(f"{methods[k]} (mean {s['mean_horizon']:.2f})", fontsize=9)
         ax.set_xlabel("horizon")
-        ax.set_ylabel("fraction of decisions")
+        ax.set_ylabel("share of decisions")
     fig.suptitle("Chosen horizons, pooled over tasks")
-    return save_figure(fig, path)
+    return fig

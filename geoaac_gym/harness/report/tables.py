@@ -23,6 +23,7 @@ __all__ = [
     "COMPARISON_FIELDS",
     "POOLED",
     "REQUIRED",
+    "format_summary",
     "format_table",
     "horizon_episode",
     "horizon_histogram",
@@ -167,8 +168,12 @@ def success_table(episodes: Sequence[dict[str, Any]]) -> dict[str, Any]:
     return {"tasks": tasks, "methods": methods, "cells": cells, "overall": overall}
 
 
-def format_table(table: dict[str, Any]) -> str:
-    """A :func:`success_table` as fixed-width text for a terminal (rates in %).
+def format_table(table: dict[str, Any], summaries: dict[str, dict[str, Any]] | None = None) -> str:
+    """A :func:`success_table` as fixed-width text for a terminal: the report's success table
+    (cells ``rate % (successes/episodes)``, methods in report order, an ``overall`` row: the
+    mean of the per-task rates, with the pooled counts), and with ``summaries``
+    (:func:`method_summaries`) two rows of cost per method, pooled over tasks: ``inferences /
+    episode`` and ``mean horizon``, as in the report's cost table. ``-``: not run (yet).
 
     >>> print(format_table(success_table([{"task": "a", "method": "m", "success": True}])))
     task     m
@@ -178,13 +183,55 @@ def format_table(table: dict[str, Any]) -> str:
     methods = table["methods"]
     rows = [["task", *methods]]
     for task in table["tasks"]:
-        row = table["cells"][task]
+        row = table["cells"].get(task, {})
         rows.append([task, *(_pct_count(row[m]) if m in row else "-" for m in methods)])
-    rows.append(["overall", *(_pct_count(table["overall"][m], "mean_rate") for m in methods)])
+    overall = table["overall"]
+    rows.append(
+        [
+            "overall",
+            *(_pct_count(overall[m], "mean_rate") if m in overall else "-" for m in methods),
+        ]
+    )
+    if summaries is not None:
+        for name, key in (
+            ("inferences / episode", "mean_inferences"),
+            ("mean horizon", "mean_horizon"),
+        ):
+            rows.append(
+                [name, *(f"{summaries[m][key]:.2f}" if m in summaries else "-" for m in methods)]
+            )
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     return "\n".join(
         "  ".join(cell.ljust(w) for cell, w in zip(r, widths, strict=True)).rstrip() for r in rows
     )
+
+
+def format_summary(
+    episodes: Sequence[dict[str, Any]],
+    tasks: Sequence[str] | None = None,
+    methods: Sequence[str] | None = None,
+) -> str:
+    """The terminal summary of a run (``sweep``, ``eval``, ``compare``, ``report``):
+    :func:`format_table` of its success table and cost, for ``tasks`` (default: those of
+    ``episodes``, in run order) and ``methods`` (default: those of ``episodes``), methods
+    always in report order (:func:`method_order`); a cell not run yet is ``-``.
+
+    >>> eps = [{"task": "t", "method": m, "episode": 0, "success": m == "geoaac",
+    ...         "inferences": n, "horizons": [h] * n} for m, n, h in (("geoaac", 3, 5), ("fixed-4", 4, 4))]
+    >>> print(format_summary(eps, methods=["geoaac", "fixed-4", "fixed-8"]))
+    task                  fixed-4    fixed-8  geoaac
+    t                     0.0 (0/1)  -        100.0 (1/1)
+    overall               0.0 (0/1)  -        100.0 (1/1)
+    inferences / episode  4.00       -        3.00
+    mean horizon          4.00       -        5.00
+    """
+    records = [_normalise(e) for e in episodes]
+    table = success_table(records) if records else {"tasks": [], "cells": {}, "overall": {}}
+    table["tasks"] = list(tasks) if tasks is not None else table["tasks"]
+    table["methods"] = method_order(
+        methods if methods is not None else (e["method"] for e in records)
+    )
+    return format_table(table, method_summaries(records) if records else {})
 
 
 def percent(rate: float) -> str:
