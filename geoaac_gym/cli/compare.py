@@ -64,7 +64,8 @@ def add_compare_parser(subparsers: Any) -> argparse.ArgumentParser:
     _add_common(p, episodes=DEFAULT_EPISODES, run_dir=DEFAULT_RUN_DIR)
     p.add_argument(
         "--selector", action="append", default=[], metavar="NAME",
-        help=f"methods (repeatable; default {' '.join(DEFAULT_SELECTORS)})",
+        help=f"methods (repeatable; default {' '.join(DEFAULT_SELECTORS)}); any selector name, "
+        "NAME[key=value,...], package.module:Class[...] or an installed plugin",
     )  # fmt: skip
     return set_command(
         p,
@@ -80,7 +81,8 @@ def add_eval_parser(subparsers: Any) -> argparse.ArgumentParser:
     _add_common(p, episodes=EVAL_EPISODES, run_dir=None)
     p.add_argument(
         "--selector", action="append", default=[], metavar="NAME",
-        help=f"horizon selector(s) (repeatable; default {' '.join(EVAL_SELECTORS)})",
+        help=f"horizon selector(s) (repeatable; default {' '.join(EVAL_SELECTORS)}); any "
+        "selector name, NAME[key=value,...], package.module:Class[...] or an installed plugin",
     )  # fmt: skip
     p.add_argument("--report", action="store_true", help="also write the report")
     p.add_argument(

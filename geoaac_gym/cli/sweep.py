@@ -72,7 +72,8 @@ def add_sweep_parser(subparsers: Any) -> argparse.ArgumentParser:
     add_task_options(what, task_help="a task (repeatable), e.g. metaworld/push-v3@shift-0.2")
     what.add_argument(
         "--selector", action="append", default=[], required=True, metavar="NAME",
-        help=f"a horizon selector (repeatable): {', '.join(SELECTOR_NAMES)}",
+        help=f"a horizon selector (repeatable): {', '.join(SELECTOR_NAMES)}, with options "
+        "NAME[key=value,...], package.module:Class[...] or an installed plugin",
     )  # fmt: skip
     add_dataclass_options(
         what, SweepSpec, help=SPEC_HELP, defaults={"episodes": DEFAULT_EPISODES},
