@@ -251,6 +251,13 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             hold[gripper] = self._last_action[gripper]
         return hold
 
+    def _hold_lead(self, delay: int) -> np.ndarray | None:
+        """The d hold actions the planner may lead with; built only when it will use them
+        (hold mode, or the first async chunk of an episode: nothing queued yet)."""
+        if not delay or (self.delay_mode == "async" and self._pending is not None):
+            return None
+        return np.tile(self.hold_action(), (delay, 1))
+
     def _prediction(self, action: ChunkPrediction | Mapping[str, Any]) -> ChunkPrediction:
         if isinstance(action, Mapping):
             if (
@@ -302,7 +309,7 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             delay=delay,
             mode=self.delay_mode,
             pending=self._pending,
-            hold=np.tile(self.hold_action(), (delay, 1)) if delay else None,
+            hold=self._hold_lead(delay),
             low=self._low,
             high=self._high,
             dtype=self._dtype,

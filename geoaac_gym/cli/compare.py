@@ -44,7 +44,9 @@ EVAL_EPISODES = 10
 EVAL_SELECTORS = ("geoaac",)
 
 
-def _add_common(p: argparse.ArgumentParser, *, episodes: int, run_dir: str | None) -> None:
+def _add_common(
+    p: argparse.ArgumentParser, *, episodes: int, run_dir: str | None, selectors: tuple[str, ...]
+) -> None:
     add_policy_option(p)
     add_task_options(p)
     add_dataclass_options(
@@ -56,17 +58,17 @@ def _add_common(p: argparse.ArgumentParser, *, episodes: int, run_dir: str | Non
         threads_note=": fastest for these small models on a busy machine",
         overwrite="start over instead of resuming",
     )  # fmt: skip
+    p.add_argument(
+        "--selector", action="append", default=[], metavar="NAME",
+        help=f"horizon selector(s) (repeatable; default {' '.join(selectors)}); any selector "
+        "name, NAME[key=value,...], package.module:Class[...] or an installed plugin",
+    )  # fmt: skip
 
 
 def add_compare_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Add ``compare`` to the ``geoaac-gym`` sub-parsers."""
     p = add_command_parser(subparsers, "compare", _COMPARE)
-    _add_common(p, episodes=DEFAULT_EPISODES, run_dir=DEFAULT_RUN_DIR)
-    p.add_argument(
-        "--selector", action="append", default=[], metavar="NAME",
-        help=f"methods (repeatable; default {' '.join(DEFAULT_SELECTORS)}); any selector name, "
-        "NAME[key=value,...], package.module:Class[...] or an installed plugin",
-    )  # fmt: skip
+    _add_common(p, episodes=DEFAULT_EPISODES, run_dir=DEFAULT_RUN_DIR, selectors=DEFAULT_SELECTORS)
     return set_command(
         p,
         lambda args: _run(args, DEFAULT_SELECTORS, DEFAULT_TASKS, report=True),
@@ -78,12 +80,7 @@ def add_compare_parser(subparsers: Any) -> argparse.ArgumentParser:
 def add_eval_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Add ``eval`` to the ``geoaac-gym`` sub-parsers."""
     p = add_command_parser(subparsers, "eval", _EVAL)
-    _add_common(p, episodes=EVAL_EPISODES, run_dir=None)
-    p.add_argument(
-        "--selector", action="append", default=[], metavar="NAME",
-        help=f"horizon selector(s) (repeatable; default {' '.join(EVAL_SELECTORS)}); any "
-        "selector name, NAME[key=value,...], package.module:Class[...] or an installed plugin",
-    )  # fmt: skip
+    _add_common(p, episodes=EVAL_EPISODES, run_dir=None, selectors=EVAL_SELECTORS)
     p.add_argument("--report", action="store_true", help="also write the report")
     p.add_argument(
         "--video", default=None, metavar="DIR",
