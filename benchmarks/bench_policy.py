@@ -1,16 +1,19 @@
-"""Policy benchmark: milliseconds per chunk of the reference flow policy.
+"""Policy benchmark: milliseconds per chunk of the reference flow policy, fast vs reference sampler.
 
 Run from the repository root::
 
     .venv/bin/python benchmarks/bench_policy.py                    # the bundled MT10 policy
     .venv/bin/python benchmarks/bench_policy.py --policy CKPT --json out.json --threads 2
 
-For B = 1 and 16 observations and N = 1 and 20 samples per observation, the time of one
-``predict_batch`` call (T = 8 Euler steps, the velocity trace recorded; with and without the
-attention map), the best and the median over ``--repeats`` repeats. "per chunk" divides by B:
-the cost of one decision of one env. Inference only: no env. One torch thread unless
-``--threads N`` (``--threads 0``: torch's default, one per core), as the evaluation commands
-run and as the documented figures (benchmarks/README.md) were measured.
+For B = 1, 16 and 64 observations and N = 1 and 20 samples per observation, the time of one
+``predict_batch`` call (T = 8 Euler steps, the velocity trace recorded; N = 1 also with the
+attention map, as SA asks) with the ``"fast"`` sampler (the default) and the ``"reference"``
+one (``FlowActionHead.forward`` T times: what ``predict_batch`` ran before 0.3.0). The two are
+timed in alternation, call for call, so that a disturbance of the shared machine hits both;
+the best and the median over ``--repeats`` repeats are reported (3 repeats for calls over half
+a second), and the ratio of the best times. "per chunk" divides by B: the cost of one decision
+of one env. Inference only: no env. One torch thread unless ``--threads N`` (``--threads 0``:
+torch's default, one per core), as the evaluation commands run.
 """
 
 from __future__ import annotations
@@ -27,15 +30,21 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_core import machine  # noqa: E402
 
+SAMPLERS = ("fast", "reference")
 
-def time_call(fn, repeats: int) -> tuple[float, float]:
-    fn()  # warm-up
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return min(times), statistics.median(times)
+
+def time_pair(calls: dict, repeats: int) -> dict[str, list[float]]:
+    """Seconds of each call, alternating the samplers (the order swapped every repeat)."""
+    for call in calls.values():
+        call()  # warm-up (the fast sampler builds its precomputed weights here)
+    times: dict[str, list[float]] = {name: [] for name in calls}
+    names = list(calls)
+    for repeat in range(repeats):
+        for name in names if repeat % 2 == 0 else names[::-1]:
+            start = time.perf_counter()
+            calls[name]()
+            times[name].append(time.perf_counter() - start)
+    return times
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -45,56 +54,72 @@ def main(argv: list[str] | None = None) -> int:
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--policy", default="metaworld-mt10", help="bundled name or checkpoint dir")
-    parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument(
         "--threads", type=int, default=1,
         help="torch threads (default 1, as the evaluation commands and the documented figures; "
         "0: torch's default, one per core)",
     )  # fmt: skip
+    parser.add_argument("--batches", default="1,16,64", help="B values, comma-separated")
     parser.add_argument("--json", metavar="PATH")
     args = parser.parse_args(argv)
     if args.threads < 0:
         parser.error(f"--threads must be an integer >= 0, got {args.threads}")
+    if args.repeats < 1:
+        parser.error(f"--repeats must be an integer >= 1, got {args.repeats}")
+    try:
+        batches = [int(b) for b in args.batches.split(",")]
+    except ValueError:
+        parser.error(f"--batches must be comma-separated integers, got {args.batches!r}")
     if args.threads:
         torch.set_num_threads(args.threads)
-    policy = load(args.policy)
-    task = policy.tasks[0] if policy.tasks else None
-    obs = np.random.default_rng(0).normal(size=(16, policy.config.obs_dim))
+    policies = {name: load(args.policy) for name in SAMPLERS}
+    for name, policy in policies.items():
+        policy.sampler = name
+    config = policies["fast"].config
+    task = config.tasks[0] if config.tasks else None
+    obs = np.random.default_rng(0).normal(size=(max(batches), config.obs_dim))
     rows = []
-    for b in (1, 16):
-        for n in (1, 20):
-            for attention in (False, True):
-                rngs = [np.random.default_rng(i) for i in range(b)]
+    print(f"{'B':>3} {'N':>3} attention | {'fast ms/call':>12} {'reference':>10} | "
+          f"{'fast ms/chunk':>13} {'reference':>10} | ratio")  # fmt: skip
+    for b in batches:
+        for n, attention in ((1, False), (1, True), (20, False)):
 
-                def call(b=b, n=n, attention=attention, rngs=rngs):
-                    policy.predict_batch(
-                        obs[:b], tasks=task, num_samples=n, record_attention=attention, rngs=rngs
-                    )
+            def call(policy, b=b, n=n, attention=attention):
+                policy.predict_batch(
+                    obs[:b], tasks=task, num_samples=n, record_attention=attention, rngs=range(b)
+                )
 
-                best, median = time_call(call, args.repeats)
-                rows.append(
-                    {
-                        "B": b,
-                        "N": n,
-                        "attention": attention,
-                        "ms_call_best": 1e3 * best,
-                        "ms_call_median": 1e3 * median,
-                        "ms_per_chunk_best": 1e3 * best / b,
-                    }
-                )
-                print(
-                    f"B={b:2d} N={n:2d} attention={attention!s:5}  {1e3 * best:8.2f} ms/call (median {1e3 * median:8.2f})  {1e3 * best / b:7.2f} ms/chunk"
-                )
+            calls = {name: (lambda p=p: call(p)) for name, p in policies.items()}
+            probe = time.perf_counter()
+            calls["reference"]()
+            repeats = args.repeats if time.perf_counter() - probe < 0.5 else min(args.repeats, 3)
+            times = time_pair(calls, repeats)
+            best = {name: min(t) for name, t in times.items()}
+            row = {"B": b, "N": n, "attention": attention, "repeats": repeats}
+            for name in SAMPLERS:
+                row[f"{name}_ms_call_best"] = 1e3 * best[name]
+                row[f"{name}_ms_call_median"] = 1e3 * statistics.median(times[name])
+                row[f"{name}_ms_per_chunk_best"] = 1e3 * best[name] / b
+            row["speedup"] = best["reference"] / best["fast"]
+            rows.append(row)
+            print(
+                f"{b:3d} {n:3d} {attention!s:9} | {1e3 * best['fast']:12.2f} "
+                f"{1e3 * best['reference']:10.2f} | {1e3 * best['fast'] / b:13.3f} "
+                f"{1e3 * best['reference'] / b:10.3f} | {row['speedup']:5.2f}x",
+                flush=True,
+            )
     info = {
         **machine(),
         "torch": torch.__version__,
         "torch_threads": torch.get_num_threads(),
         "policy": args.policy,
-        "parameters": sum(p.numel() for p in policy.model.parameters()),
-        "config": policy.config.to_dict(),
+        "parameters": sum(p.numel() for p in policies["fast"].model.parameters()),
+        "config": config.to_dict(),
     }
     print(
-        f"\n{info['cpu']}, {info['cores_usable']} usable cores, torch {info['torch']} with {info['torch_threads']} threads"
+        f"\n{info['cpu']}, {info['cores_usable']} usable cores, torch {info['torch']} with "
+        f"{info['torch_threads']} threads; best of the repeats, ratio = reference / fast"
     )
     if args.json:
         Path(args.json).write_text(json.dumps({"machine": info, "rows": rows}, indent=2))

@@ -16,6 +16,22 @@ Sampling integrates T Euler steps ``x ← x + (1/T)·v(x, τ_t)`` with ``τ_t = 
 times and the starting noise (all in action units), and on request N stochastic samples (MS)
 and the attention (SA). Noise comes from NumPy generators, so a prediction is a pure function
 of the observation, the weights and the generator's seed.
+
+Two samplers integrate the same flow (:data:`SAMPLERS`): ``"reference"`` calls
+:meth:`FlowActionHead.forward` T times, the readable definition; ``"fast"`` (the default,
+:class:`FastSampler`) computes what does not change across the T steps once (the conditioning,
+every block's adaLN modulation for all T flow times in one product, the time embeddings), folds
+``1/sqrt(d_head)`` into the query weights and runs each step as ~25 plain tensor operations per
+block: 3-4x fewer milliseconds at B = 1 (``benchmarks/bench_policy.py`` measures both in one run).
+The two agree to float32 rounding, amplified by the flow (``tests/test_fast_sampler.py``).
+
+**Batch invariance.** In the fast sampler every matrix product runs on fixed-size tiles, one
+(H, K) tile of action tokens or one (1, K) conditioning row per generation (a batched matrix
+product), so the BLAS kernel, and with it the rounding, of a generation's products does not
+depend on how many generations share the call. A row of ``predict_batch`` is therefore bit for
+bit ``predict`` of that observation with that generator, for any B, on a given CPU and torch
+build (tested with the bundled policies at B = 1...64). Across CPUs (AVX2 vs AVX-512, AMD vs
+Intel) the kernels differ and the float32 results agree only to rounding.
 """
 
 from __future__ import annotations
@@ -34,10 +50,23 @@ from geoaac_gym.tasks import split_name
 from geoaac_gym.types import ChunkBatch, ChunkPrediction
 from geoaac_gym.utils.validation import check_int
 
-__all__ = ["DEFAULT_ATTENTION_STEP", "FlowActionHead", "FlowMatchingPolicy"]
+__all__ = [
+    "DEFAULT_ATTENTION_STEP",
+    "SAMPLERS",
+    "FastSampler",
+    "FlowActionHead",
+    "FlowMatchingPolicy",
+]
 
 #: The denoising step (1-indexed) whose attention is recorded by default: SA's default.
 DEFAULT_ATTENTION_STEP = 3
+
+#: How :meth:`FlowMatchingPolicy.predict_batch` integrates the flow: :class:`FastSampler`, or
+#: :meth:`FlowActionHead.forward` step by step (the readable definition; the tests' oracle).
+SAMPLERS = ("fast", "reference")
+
+#: sqrt(2/pi), of the tanh approximation of GELU.
+_GELU_C = math.sqrt(2.0 / math.pi)
 
 _NORM_BUFFERS = ("obs_mean", "obs_std", "action_mean", "action_std")
 
@@ -197,6 +226,163 @@ class FlowActionHead(nn.Module):
         return (error * valid).sum() / valid.sum().clamp(min=1)
 
 
+def _tile_weight(layer: nn.Linear) -> tuple[torch.Tensor, torch.Tensor]:
+    """A linear layer's (K, N) weight and (N,) bias, detached, for batched products."""
+    return layer.weight.detach().t().clone(
+        memory_format=torch.contiguous_format
+    ), layer.bias.detach().clone()
+
+
+class FastSampler:
+    """The inference Euler loop of a :class:`FlowActionHead`, with what the T steps share done once.
+
+    Precomputed from the weights: the time embedding at each flow time ``t/T``; the
+    modulation layers of every block and of the final norm stacked into one (d, 6Ld + 2d)
+    product, its scale biases shifted by 1 (``x·(1 + scale)`` becomes ``x·scale'``);
+    ``1/sqrt(d_head)`` folded into the query weights and the GELU's ½ into the second
+    feed-forward weights. Per call: the conditioning once, all T x (L + 1) modulations in one
+    product, then per step and block ~25 tensor operations (the tanh GELU written out: torch's
+    fused one is several times slower on CPU at these sizes).
+
+    Every product is a batched product over fixed tiles, one per generation: the (H, K) action
+    tokens, or the one conditioning row. A generation's rounding then does not depend on the
+    batch it is in (see the module docstring). The model's weights are copied when the sampler
+    is built: :meth:`FlowMatchingPolicy.predict_batch` rebuilds it when a parameter or buffer
+    was updated in place (:meth:`is_current`).
+    Inputs and weights live on the model's device; the loop has no host synchronisation.
+    """
+
+    def __init__(self, model: FlowActionHead) -> None:
+        config = model.config
+        d, steps, layers = config.d_model, config.denoising_steps, config.num_layers
+        self.config = config
+        self.heads, self.head_dim = config.num_heads, d // config.num_heads
+        self.device = model.position.device
+        self._model_id = id(model)
+        with torch.no_grad():
+            tau = torch.arange(steps, dtype=torch.float64) / steps
+            self.time = model.time_mlp(timestep_features(tau, d).to(self.device))  # (T, d)
+            self.obs_mean, self.obs_std = model.obs_mean.clone(), model.obs_std.clone()
+            self.encoder = [_tile_weight(model.obs_encoder[0]), _tile_weight(model.obs_encoder[2])]
+            self.task_embedding = (
+                None
+                if model.task_embedding is None
+                else model.task_embedding.weight.detach().clone()
+            )
+            modulations = [block.modulation for block in model.blocks] + [model.final_modulation]
+            weight = torch.cat([m.weight for m in modulations]).detach()
+            bias = torch.cat([m.bias for m in modulations]).detach().clone()
+            scales = [6 * i + 1 for i in range(layers)] + [6 * i + 4 for i in range(layers)]
+            bias.view(-1, d)[[*scales, 6 * layers + 1]] += 1.0  # 1 + scale
+            self.modulation = (weight.t().contiguous(), bias)
+            self.blocks = []
+            query_scale = 1.0 / math.sqrt(self.head_dim)
+            for block in model.blocks:
+                qkv_w, qkv_b = _tile_weight(block.qkv)
+                qkv_w[:, :d] *= query_scale  # the first d outputs are the queries
+                qkv_b[:d] *= query_scale
+                ff2_w, ff2_b = _tile_weight(block.ff[2])
+                self.blocks.append(
+                    (
+                        (qkv_w, qkv_b),
+                        _tile_weight(block.proj),
+                        _tile_weight(block.ff[0]),
+                        (ff2_w * 0.5, ff2_b),  # GELU's ½
+                    )
+                )
+            in_w, in_b = _tile_weight(model.action_in)
+            self.action_in = (in_w, in_b + model.position.detach())  # (H, d) bias
+            self.action_out = _tile_weight(model.action_out)
+        self._watched = [*model.parameters(), *model.buffers()]
+        self._versions = self.versions()
+
+    def versions(self) -> tuple[int, ...]:
+        """The in-place versions of the model's parameters and buffers, which an optimiser
+        step, ``load_state_dict`` or ``set_normalization`` advance."""
+        return tuple(t._version for t in self._watched)
+
+    def is_current(self, model: FlowActionHead) -> bool:
+        """Whether this sampler still holds ``model``'s weights."""
+        return self._model_id == id(model) and self._versions == self.versions()
+
+    def condition(self, obs: torch.Tensor, task_ids: torch.Tensor | None) -> torch.Tensor:
+        """The observation (+ task) conditioning (R, d) of (R, obs_dim) float32 observations."""
+        rows = ((obs - self.obs_mean) / self.obs_std)[:, None]  # (R, 1, obs_dim): one-row tiles
+        (w1, b1), (w2, b2) = self.encoder
+        hidden = nn.functional.silu(torch.baddbmm(b1, rows, w1.expand(len(rows), *w1.shape)))
+        cond = torch.baddbmm(b2, hidden, w2.expand(len(rows), *w2.shape))[:, 0]
+        if self.task_embedding is not None:
+            cond = cond + self.task_embedding[task_ids]
+        return cond
+
+    def sample(
+        self, cond: torch.Tensor, noise: torch.Tensor, attention_step: int | None
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """Integrate R generations from ``noise`` (R, H, D) float64 (normalised units).
+
+        Returns the end points (R, H, D) float64, the velocities (R, T, H, D) float64 (each
+        evaluated in float32) and, when ``attention_step`` (0-indexed) is given, the (R, H, H)
+        attention at that step, averaged over heads then layers.
+        """
+        config = self.config
+        steps, d, layers = config.denoising_steps, config.d_model, config.num_layers
+        rows, horizon, _ = noise.shape
+        heads, head_dim = self.heads, self.head_dim
+
+        def tiles(weight: torch.Tensor) -> torch.Tensor:  # one (K, N) view per generation
+            return weight.expand(rows, *weight.shape)
+
+        act = nn.functional.silu(cond[:, None, :] + self.time[None])  # (R, T, d)
+        mod_w, mod_b = self.modulation
+        mods = torch.baddbmm(mod_b, act, tiles(mod_w))  # (R, T, (6L + 2)·d)
+        # per step, the (R, 1, d) shift / scale / gate vectors of every block, then the final
+        per_step = [
+            list(m.unbind(2)) for m in mods.view(rows, steps, 1, 6 * layers + 2, d).unbind(1)
+        ]
+        blocks = [
+            tuple((tiles(w), b) for w, b in block) for block in self.blocks
+        ]  # the tile views once per call, not per step
+        in_w, in_b = self.action_in
+        in_w = tiles(in_w)
+        out_w, out_b = self.action_out
+        out_w = tiles(out_w)
+        x = noise
+        dt = 1.0 / steps
+        velocities = []
+        attention = None
+        split = (rows, horizon, 3, heads, head_dim)
+        for t in range(steps):
+            m = per_step[t]
+            h = torch.baddbmm(in_b, x.float(), in_w)
+            maps = []
+            for i, ((qkv_w, qkv_b), (proj_w, proj_b), (ff1_w, ff1_b), (ff2_w, ff2_b)) in enumerate(
+                blocks
+            ):
+                shift1, scale1, gate1, shift2, scale2, gate2 = m[6 * i : 6 * i + 6]
+                a = torch.addcmul(shift1, nn.functional.layer_norm(h, (d,), eps=1e-6), scale1)
+                qkv = torch.baddbmm(qkv_b, a, qkv_w)
+                q, k, v = qkv.view(split).permute(2, 0, 3, 1, 4).unbind(0)  # (R, heads, H, d_h)
+                weights = torch.softmax(q @ k.transpose(-2, -1), dim=-1)
+                if t == attention_step:
+                    maps.append(weights.mean(dim=1))
+                out = (weights @ v).transpose(1, 2).reshape(rows, horizon, d)
+                h = torch.addcmul(h, gate1, torch.baddbmm(proj_b, out, proj_w))
+                a = torch.addcmul(shift2, nn.functional.layer_norm(h, (d,), eps=1e-6), scale2)
+                u = torch.baddbmm(ff1_b, a, ff1_w)
+                # GELU(u) = ½u(1 + tanh(c(u + 0.044715u³))); the ½ is in ff2_w
+                g = torch.addcmul(u, u * u, u, value=0.044715).mul_(_GELU_C).tanh_()
+                g = g.add_(1.0).mul_(u)
+                h = torch.addcmul(h, gate2, torch.baddbmm(ff2_b, g, ff2_w))
+            shift, scale = m[6 * layers], m[6 * layers + 1]
+            a = torch.addcmul(shift, nn.functional.layer_norm(h, (d,), eps=1e-6), scale)
+            velocity = torch.baddbmm(out_b, a, out_w).double()
+            if maps:
+                attention = torch.stack(maps).mean(dim=0)
+            velocities.append(velocity)
+            x = x.add(velocity, alpha=dt)
+        return x, torch.stack(velocities, dim=1), attention
+
+
 def _as_generator(rng: Any, name: str) -> np.random.Generator:
     if isinstance(rng, np.random.Generator):
         return rng
@@ -213,6 +399,9 @@ class FlowMatchingPolicy:
         task: for a multi-task model, the task used when ``predict`` gets none (any name of
             ``config.tasks``; an ``@perturbation`` suffix is ignored). Settable later.
         seed: seeds the policy's own noise generator (used when ``predict`` gets no ``rng``).
+        sampler: how to integrate the flow, one of :data:`SAMPLERS`: ``"fast"`` (default,
+            :class:`FastSampler`) or ``"reference"`` (:meth:`FlowActionHead.forward` T times).
+            Settable later.
 
     Example:
         >>> import numpy as np
@@ -225,8 +414,17 @@ class FlowMatchingPolicy:
         [0.0, 0.125, 0.25, 0.375, 0.5, 0.625, 0.75, 0.875]
     """
 
-    def __init__(self, model: FlowActionHead, *, task: str | None = None, seed: int = 0) -> None:
+    def __init__(
+        self,
+        model: FlowActionHead,
+        *,
+        task: str | None = None,
+        seed: int = 0,
+        sampler: str = "fast",
+    ) -> None:
         self.model = model.eval()
+        self.sampler = sampler
+        self._fast: FastSampler | None = None
         self.config = model.config
         if task is None and len(self.config.tasks) == 1:
             task = self.config.tasks[0]  # a single-task model needs no task argument
@@ -263,6 +461,17 @@ class FlowMatchingPolicy:
     @property
     def task(self) -> str | None:
         return self._task
+
+    @property
+    def sampler(self) -> str:
+        """The sampler ``predict`` / ``predict_batch`` use: one of :data:`SAMPLERS`."""
+        return self._sampler
+
+    @sampler.setter
+    def sampler(self, name: str) -> None:
+        if name not in SAMPLERS:
+            raise ValueError(f"sampler must be one of {list(SAMPLERS)}, got {name!r}")
+        self._sampler = name
 
     @task.setter
     def task(self, name: str | None) -> None:
@@ -343,36 +552,21 @@ class FlowMatchingPolicy:
             generators = [_as_generator(g, f"rngs[{i}]") for i, g in enumerate(rngs)]
         horizon, dim = self.config.chunk_size, self.config.action_dim
         noise = np.stack([g.standard_normal((n, horizon, dim)) for g in generators])  # (B, N, H, D)
-
+        obs_t = torch.as_tensor(obs_array, dtype=torch.float32)
+        noise_t = torch.as_tensor(noise.reshape(batch * n, horizon, dim))
+        attention_index = step_index - 1 if record_attention else None
+        if self.sampler == "fast":
+            x, trace, attention = self._fast_sample(obs_t, task_ids, noise_t, n, attention_index)
+        else:
+            x, trace, attention = self._reference_sample(
+                obs_t, task_ids, noise_t, n, attention_index
+            )
         model = self.model
-        obs_t = _pad_rows(torch.as_tensor(obs_array, dtype=torch.float32))
-        ids = None if task_ids is None else _pad_rows(task_ids)
-        cond = model.condition(obs_t, ids)[:batch].repeat_interleave(n, dim=0)  # (B·N, d)
-        cond = _pad_rows(cond)
-        rows = cond.shape[0]
-        # The integrator state is float64: the returned chunk is then exactly what the
-        # recorded (float32-evaluated) velocities integrate to, to float64 rounding.
-        x = _pad_rows(torch.as_tensor(noise.reshape(batch * n, horizon, dim), dtype=torch.float64))
+        std = model.action_std.detach().cpu().double()
+        mean = model.action_mean.detach().cpu().double()
         steps = self.config.denoising_steps
-        dt = 1.0 / steps
-        velocities = []
-        attention = None
-        for t in range(steps):
-            tau = torch.full((rows,), t / steps)
-            want = record_attention and t == step_index - 1
-            v, weights = model(x.float(), tau, cond, want_attention=want)
-            if want:
-                attention = weights
-            v = v.double()
-            velocities.append(v)
-            x = x + dt * v
-        x = x[: batch * n]
-        velocities = [v[: batch * n] for v in velocities]
-        attention = None if attention is None else attention[: batch * n]
-        std = model.action_std.double()
-        mean = model.action_mean.double()
         chunks = (mean + std * x).reshape(batch, n, horizon, dim).numpy()
-        trace = (torch.stack(velocities, dim=1) * std).reshape(batch, n, steps, horizon, dim)
+        trace = (trace * std).reshape(batch, n, steps, horizon, dim)
         start = (mean + std * torch.as_tensor(noise)).numpy()
         fields: dict[str, Any] = {
             "actions": chunks[:, 0],
@@ -387,6 +581,61 @@ class FlowMatchingPolicy:
                 attention.reshape(batch, n, horizon, horizon)[:, 0].double().numpy()
             )
         return ChunkBatch(**fields)
+
+    # --- the two samplers ----------------------------------------------------------------------
+
+    def _fast_sample(
+        self,
+        obs: torch.Tensor,
+        task_ids: torch.Tensor | None,
+        noise: torch.Tensor,
+        num_samples: int,
+        attention_step: int | None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """:class:`FastSampler` on the model's device; results on the CPU (one copy each)."""
+        sampler = self._fast
+        if sampler is None or not sampler.is_current(self.model):
+            sampler = self._fast = FastSampler(self.model)  # the weights changed (or first use)
+        device = sampler.device
+        ids = None if task_ids is None else task_ids.to(device)
+        cond = sampler.condition(obs.to(device), ids).repeat_interleave(num_samples, dim=0)
+        x, trace, attention = sampler.sample(cond, noise.to(device), attention_step)
+        return x.cpu(), trace.cpu(), None if attention is None else attention.cpu()
+
+    def _reference_sample(
+        self,
+        obs: torch.Tensor,
+        task_ids: torch.Tensor | None,
+        noise: torch.Tensor,
+        num_samples: int,
+        attention_step: int | None,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """T calls of :meth:`FlowActionHead.forward`, as :meth:`_fast_sample` returns them.
+
+        Rows are zero-padded to a multiple of 4, which on some CPUs (not all) makes a row's
+        rounding independent of its batch."""
+        model = self.model
+        batch, rows = len(obs), len(noise)
+        ids = None if task_ids is None else _pad_rows(task_ids)
+        cond = model.condition(_pad_rows(obs), ids)[:batch].repeat_interleave(num_samples, dim=0)
+        cond = _pad_rows(cond)
+        # The integrator state is float64: the returned chunk is then exactly what the
+        # recorded (float32-evaluated) velocities integrate to, to float64 rounding.
+        x = _pad_rows(noise)
+        steps = self.config.denoising_steps
+        dt = 1.0 / steps
+        velocities = []
+        attention = None
+        for t in range(steps):
+            tau = torch.full((len(x),), t / steps)
+            want = t == attention_step
+            v, weights = model(x.float(), tau, cond, want_attention=want)
+            if want:
+                attention = weights[:rows]
+            v = v.double()
+            velocities.append(v[:rows])
+            x = x + dt * v
+        return x[:rows], torch.stack(velocities, dim=1), attention
 
     # --- argument checks ----------------------------------------------------------------------
 
