@@ -1,8 +1,10 @@
 """A paired sweep on Ray: the bundled MT10 policy, two tasks, three selectors, then the report.
 
-Needs the extra: pip install 'geoaac-gym[ray]'. On a cluster, start Ray first (``ray start``
-/ ``ray.init(address="auto")``) and run_sweep uses it; here it starts a local instance with
-two workers. Interrupt it and run it again: it resumes from runs/example-ray/episodes.jsonl.
+Needs the extra: pip install 'geoaac-gym[ray]'. Here it starts a private local Ray of two
+workers on 127.0.0.1; on a cluster (``ray start --head`` on one machine, ``ray start
+--address=HEAD:6379`` on the others) set ``RAY_ADDRESS=HEAD:6379`` (or pass
+``ray_address=...``; ``geoaac-gym sweep --backend ray --ray-address HEAD:6379``): a custom
+checkpoint is shipped to the workers through Ray's object store. Interrupt it and run it again: it resumes from runs/example-ray/episodes.jsonl.
 Run: MUJOCO_GL=egl .venv/bin/python examples/sweep_ray.py
 """
 

@@ -13,7 +13,7 @@ from gymnasium import spaces
 
 from geoaac_gym.planner import DELAY_MODES, StepPlan, plan_step
 from geoaac_gym.selectors import HorizonSelector, make_selector
-from geoaac_gym.types import ActionLayout, ChunkPrediction
+from geoaac_gym.types import ActionLayout, ChunkPrediction, Decision
 from geoaac_gym.utils.validation import check_int
 
 __all__ = ["DELAY_MODES", "ChunkedExecutionWrapper"]
@@ -49,6 +49,10 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     * ``executed_chunk`` — the (H, D) chunk the executed actions come from: the prediction's
       ``actions``, or the sample the selector chose to execute (``ms[executed_sample=mean]``);
     * with ``return_substeps=True``: ``substep_observations`` and ``substep_infos`` (lists).
+
+    :meth:`step_with_decision` runs a chunk with a decision made already (for instance one
+    ``selector.select_batch`` for the chunks of many envs): ``step`` is ``selector.select``
+    followed by it.
 
     **Inference latency** (``inference_delay=d`` control steps; 0, the default, is the
     behaviour above bit for bit). The observation a step returns is the one the next chunk is
@@ -117,6 +121,8 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         * v0.1.0 - Initially added.
         * v0.2.0 - ``inference_delay``, ``delay_mode``, ``hold_action``; ``info["env_steps"]``
           and ``info["executed_chunk"]``; ``layout=None`` uses the env's ``action_layout``.
+        * unreleased - :meth:`step_with_decision`: a chunk with a horizon decided already (one
+          ``select_batch`` for many envs).
     """
 
     def __init__(
@@ -295,12 +301,69 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self, action: ChunkPrediction | Mapping[str, Any]
     ) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         """Runs the selector's horizon of the chunk; see the class docstring for ``info``."""
+        self._check_open("step")
+        pred = self._prediction(action)
+        return self._execute(pred, self.selector.select(pred, self.layout))
+
+    def step_with_decision(
+        self, action: ChunkPrediction | Mapping[str, Any], decision: Decision
+    ) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        """Runs a chunk with a horizon decided already, without asking the selector.
+
+        :meth:`step` is ``selector.select(action, env.layout)`` followed by this: the same
+        validation of ``action``, the same sub-steps and the same ``info`` (whose
+        ``selector`` is still this wrapper's label, and whose ``diagnostics`` are the
+        decision's). It is the second half for callers that decide for many envs at once:
+        one :meth:`~geoaac_gym.selectors.HorizonSelector.select_batch` on the B predictions
+        of a round (what :func:`~geoaac_gym.harness.evaluation.evaluate` does with several
+        envs and a selector that keeps no per-episode state), then one call per env. The
+        decision must come from a selector configured as this wrapper's (and, for the
+        records to be :meth:`step`'s, from ``layout=env.layout``); a selector that keeps
+        per-episode state (``keeps_state``) must decide through :meth:`step`.
+
+        Example:
+            >>> import gymnasium as gym, numpy as np
+            >>> from geoaac_gym import ChunkBatch, ChunkedExecutionWrapper
+            >>> envs = [ChunkedExecutionWrapper(gym.make("Reacher-v5"), "fixed-4") for _ in range(2)]
+            >>> for seed, env in enumerate(envs):
+            ...     _ = env.reset(seed=seed)
+            >>> batch = ChunkBatch(np.zeros((2, 16, 2)))  # one chunk per env
+            >>> decisions = envs[0].selector.select_batch(batch, envs[0].layout)
+            >>> steps = [env.step_with_decision(batch[i], decisions[i]) for i, env in enumerate(envs)]
+            >>> [info["horizon"] for *_, info in steps]
+            [4, 4]
+
+        Raises:
+            ValueError: ``decision`` is no :class:`~geoaac_gym.types.Decision`, its horizon
+                is outside ``[1, chunk_size]``, or its ``actions`` are not (H, D); ``action``
+                as for :meth:`step`.
+        """
+        self._check_open("step_with_decision")
+        pred = self._prediction(action)
+        if not isinstance(decision, Decision):
+            raise ValueError(f"decision must be a Decision, got {type(decision).__name__}")
+        if not 1 <= decision.horizon <= self.chunk_size:
+            raise ValueError(
+                f"decision.horizon must be in [1, chunk_size={self.chunk_size}], "
+                f"got {decision.horizon}"
+            )
+        if decision.actions is not None and np.shape(decision.actions) != self._expected["actions"]:
+            raise ValueError(
+                f"decision.actions must be None or have shape {self._expected['actions']}, "
+                f"got {np.shape(decision.actions)}"
+            )
+        return self._execute(pred, decision)
+
+    def _check_open(self, method: str) -> None:
         if self._episode_over:
             raise RuntimeError(
-                "step() called after the episode terminated or truncated; call reset() first"
+                f"{method}() called after the episode terminated or truncated; call reset() first"
             )
-        pred = self._prediction(action)
-        decision = self.selector.select(pred, self.layout)
+
+    def _execute(
+        self, pred: ChunkPrediction, decision: Decision
+    ) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        """Run ``decision`` on the validated ``pred``: plan the sub-steps, step, build ``info``."""
         chunk = pred.actions if decision.actions is None else decision.actions
         delay = self.inference_delay
         plan = plan_step(

@@ -293,6 +293,19 @@ class FastSampler:
             in_w, in_b = _tile_weight(model.action_in)
             self.action_in = (in_w, in_b + model.position.detach())  # (H, d) bias
             self.action_out = _tile_weight(model.action_out)
+        # Rows of zeros pad a call to a multiple of row_multiple rows, so that every
+        # element-wise operation over whole tensors (per generation: obs_hidden, T·d, H·d,
+        # H·ff·d or H·D numbers) covers a multiple of 64 numbers: torch's vectorised loops
+        # finish a remainder with scalar code, which rounds transcendentals (and fused
+        # multiply-adds) differently, and which rows fell into it would depend on the batch.
+        sizes = (
+            config.obs_hidden,
+            steps * d,
+            config.chunk_size * d,
+            config.chunk_size * config.ff_mult * d,
+            config.chunk_size * config.action_dim,
+        )
+        self.row_multiple = math.lcm(*(64 // math.gcd(size, 64) for size in sizes))
         self._watched = [*model.parameters(), *model.buffers()]
         self._versions = self.versions()
 
@@ -596,11 +609,16 @@ class FlowMatchingPolicy:
         sampler = self._fast
         if sampler is None or not sampler.is_current(self.model):
             sampler = self._fast = FastSampler(self.model)  # the weights changed (or first use)
-        device = sampler.device
-        ids = None if task_ids is None else task_ids.to(device)
-        cond = sampler.condition(obs.to(device), ids).repeat_interleave(num_samples, dim=0)
-        x, trace, attention = sampler.sample(cond, noise.to(device), attention_step)
-        return x.cpu(), trace.cpu(), None if attention is None else attention.cpu()
+        device, multiple = sampler.device, sampler.row_multiple
+        batch, rows = len(obs), len(noise)
+        ids = None if task_ids is None else _pad_rows(task_ids, multiple).to(device)
+        cond = sampler.condition(_pad_rows(obs, multiple).to(device), ids)[:batch]
+        cond = _pad_rows(cond.repeat_interleave(num_samples, dim=0), multiple)
+        x, trace, attention = sampler.sample(
+            cond, _pad_rows(noise, multiple).to(device), attention_step
+        )
+        attention = None if attention is None else attention[:rows].cpu()
+        return x[:rows].cpu(), trace[:rows].cpu(), attention
 
     def _reference_sample(
         self,
@@ -716,15 +734,15 @@ class FlowMatchingPolicy:
         return torch.as_tensor(ids, dtype=torch.long)
 
 
-def _pad_rows(tensor: torch.Tensor) -> torch.Tensor:
-    """Pad the leading axis with zero rows up to a multiple of 4.
+def _pad_rows(tensor: torch.Tensor, multiple: int = 4) -> torch.Tensor:
+    """Pad the leading axis with zero rows up to a multiple of ``multiple``.
 
-    CPU matrix products of fewer than 12 rows take kernels (matrix-vector and small-M paths)
-    whose rounding differs from the batched ones unless the row count is a multiple of 4;
-    padding makes a row's result independent of the batch it is in, so a batched prediction
-    equals the one-by-one predictions bit for bit (tested).
+    The reference sampler pads to 4: on some CPUs matrix products of fewer than 12 rows take
+    kernels whose rounding differs from the batched ones unless the row count is a multiple
+    of 4 (not on all: an AVX-512 Xeon differs from B = 9 on). The fast sampler pads to its
+    :attr:`FastSampler.row_multiple`.
     """
-    extra = -tensor.shape[0] % 4
+    extra = -tensor.shape[0] % multiple
     if not extra:
         return tensor
     return torch.cat([tensor, tensor.new_zeros((extra, *tensor.shape[1:]))])

@@ -85,6 +85,7 @@ COMMON = [
     ("--num-envs", ("sweep", "eval", "compare"), 10),
     ("--backend", ("sweep", "eval", "compare", "study"), "inprocess"),
     ("--workers", ("sweep", "eval", "compare", "study"), 1),
+    ("--ray-address", ("sweep", "eval", "compare", "study"), None),
     ("--threads", ("sweep", "eval", "compare", "study", "train-sac-expert"), 1),
     ("--threads", ("train",), None),
     ("--quiet", ("sweep", "eval", "compare", "study", "collect", "train"), False),

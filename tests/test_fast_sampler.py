@@ -7,8 +7,8 @@ import pytest
 import torch
 from tiny_policies import random_policy
 
-from geoaac_gym.policies import load
-from geoaac_gym.policies.modeling_flow import FastSampler
+from geoaac_gym.policies import FlowMatchingPolicy, FlowPolicyConfig, load
+from geoaac_gym.policies.modeling_flow import FastSampler, FlowActionHead
 
 FIELDS = ("actions", "velocities", "samples", "attention", "noise")
 
@@ -78,6 +78,34 @@ def test_a_row_does_not_depend_on_its_batch(name):
                     getattr(batch[i], field), getattr(singles[i], field),
                     err_msg=f"{field} of row {i} in a batch of {size}",
                 )  # fmt: skip
+
+
+def test_a_row_does_not_depend_on_its_batch_for_awkward_sizes():
+    """Widths that are no multiple of a vector register (H = 10, d = 24, obs_hidden = 20,
+    D = 3): the fast sampler pads a call with zero rows (``row_multiple``) so that no row
+    falls into a vectorised loop's scalar remainder, whatever the batch."""
+    config = FlowPolicyConfig(
+        obs_dim=7, action_dim=3, chunk_size=10, denoising_steps=5, d_model=24, num_heads=2,
+        ff_mult=3, num_layers=2, obs_hidden=20,
+    )  # fmt: skip
+    torch.manual_seed(0)
+    model = FlowActionHead(config)
+    with torch.no_grad():
+        for parameter in model.parameters():
+            parameter.normal_(0.0, 0.3)
+    policy = FlowMatchingPolicy(model)
+    obs = _obs(policy, 24, seed=3)
+    kwargs = {"num_samples": 3, "record_attention": True}
+    singles = [policy.predict(obs[i], rng=i, **kwargs) for i in range(24)]
+    for size in range(1, 25):
+        batch = policy.predict_batch(obs[:size], rngs=range(size), **kwargs)
+        for i in range(size):
+            for field in FIELDS:
+                np.testing.assert_array_equal(
+                    getattr(batch[i], field), getattr(singles[i], field),
+                    err_msg=f"{field} of row {i} in a batch of {size}",
+                )  # fmt: skip
+    assert FastSampler(model).row_multiple == 32  # H·D = 30 numbers per generation: 64/gcd(30, 64)
 
 
 def test_sampler_follows_weights_updated_in_place():

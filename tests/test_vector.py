@@ -192,3 +192,33 @@ def test_async_with_substeps_and_same_step_autoreset():
     assert ends == [(2, 0), (4, 1), (5, 0)]
     sync.close()
     asynchronous.close()
+
+
+@pytest.mark.parametrize("selector", SELECTORS)
+def test_one_select_batch_and_step_with_decision_match_the_vector_env(selector):
+    """A list of wrappers stepped with one ``select_batch`` per round (what in-process
+    ``evaluate`` does with several envs) gives what the vector env's sub-envs give, each
+    deciding in its own ``step``."""
+    out, actions = run(SyncVectorEnv(env_fns(selector)), selector)
+    envs = [make_env(selector, limit) for limit in LIMITS]
+    done, resets = [False] * len(envs), 0
+    for i, env in enumerate(envs):
+        env.reset(seed=SEEDS[i])
+    for step, action in enumerate(actions):
+        decisions = envs[0].selector.select_batch(action, envs[0].layout)
+        obs, reward, terminated, truncated, info = out[step + 1]
+        for i, env in enumerate(envs):
+            if done[i]:  # the vector env's next-step autoreset: no chunk runs
+                np.testing.assert_array_equal(env.reset()[0], obs[i])
+                done[i], resets = False, resets + 1
+                continue
+            row = {k: v[i] for k, v in action.items()}
+            r_obs, r_reward, r_term, r_trunc, r_info = env.step_with_decision(row, decisions[i])
+            np.testing.assert_array_equal(obs[i], r_obs)
+            assert (reward[i], terminated[i], truncated[i]) == (r_reward, r_term, r_trunc)
+            assert info["horizon"][i] == r_info["horizon"] == decisions[i].horizon
+            assert info["substep_rewards"][i] == r_info["substep_rewards"]
+            for key, value in r_info["diagnostics"].items():
+                np.testing.assert_array_equal(info["diagnostics"][key][i], value)
+            done[i] = r_term or r_trunc
+    assert resets >= 1  # an episode ended inside the run and the next one went on

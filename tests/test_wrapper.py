@@ -19,9 +19,11 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import geoaac_gym
-from geoaac_gym import ActionLayout, ChunkedExecutionWrapper, ChunkPrediction
+from geoaac_gym import ActionLayout, ChunkedExecutionWrapper, ChunkPrediction, Decision
 from geoaac_gym.selectors import Fixed, GeoAAC, HorizonSelector, MultiSample, make_selector
 
 H, T, N = 16, 8, 20
@@ -847,3 +849,106 @@ def test_info_reports_the_chunk_it_executed_from():
     chosen = info["diagnostics"]["executed_sample"]
     assert chosen != 0  # the mean-nearest sample is not sample 0 here
     np.testing.assert_array_equal(info["executed_chunk"], samples[chosen])
+
+
+# --- step_with_decision: the second half of step ------------------------------------------------
+
+
+def same_step(out_a, out_b) -> None:
+    """Two steps' (obs, reward, terminated, truncated, info) are equal, diagnostics included."""
+    np.testing.assert_array_equal(out_a[0], out_b[0])
+    assert out_a[1:4] == out_b[1:4]
+    info_a, info_b = out_a[4], out_b[4]
+    assert set(info_a) == set(info_b)
+    for key in info_a:
+        if key == "diagnostics":
+            assert set(info_a[key]) == set(info_b[key])
+            for name in info_a[key]:
+                np.testing.assert_array_equal(info_a[key][name], info_b[key][name])
+        else:
+            np.testing.assert_array_equal(info_a[key], info_b[key])
+
+
+@settings(max_examples=12, deadline=None)
+@given(
+    selector=st.sampled_from(SELECTORS + ("ms[executed_sample=mean]",)),
+    delay=st.integers(0, 3),
+    mode=st.sampled_from(["hold", "async"]),
+    seed=st.integers(0, 2**16),
+)
+def test_step_is_select_then_step_with_decision(selector, delay, mode, seed):
+    """Property: ``step(pred)`` == ``step_with_decision(pred, selector.select(pred, layout))``
+    step by step (obs, rewards, flags, the whole info), with or without inference latency."""
+    kwargs = dict(chunk_size=H, inference_delay=delay, delay_mode=mode, return_substeps=True)
+    env_a = ChunkedExecutionWrapper(reacher(max_episode_steps=60), selector, **kwargs)
+    env_b = ChunkedExecutionWrapper(reacher(max_episode_steps=60), selector, **kwargs)
+    env_a.reset(seed=seed)
+    env_b.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    fields = NEEDED[selector.split("[")[0]]
+    done = False
+    while not done:
+        pred = prediction(rng, fields, REACHER_D)
+        decision = env_b.selector.select(ChunkPrediction(**pred), env_b.layout)
+        out_a, out_b = env_a.step(pred), env_b.step_with_decision(pred, decision)
+        same_step(out_a, out_b)
+        done = out_a[2] or out_a[3]
+
+
+def test_step_with_decision_runs_the_given_decision_not_the_selectors():
+    recorder = StepRecorder(reacher())
+    env = ChunkedExecutionWrapper(recorder, "fixed-4", chunk_size=H)
+    env.reset(seed=0)
+    rng = np.random.default_rng(0)
+    pred = prediction(rng, (), REACHER_D)
+    chosen = rng.uniform(-1, 1, (H, REACHER_D))
+    *_, info = env.step_with_decision(pred, Decision(7, {"why": "given"}, actions=chosen))
+    assert (info["horizon"], info["executed"], recorder.steps) == (7, 7, 7)
+    assert info["selector"] == "fixed-4" and info["diagnostics"] == {"why": "given"}
+    np.testing.assert_array_equal(info["executed_chunk"], chosen)
+    np.testing.assert_array_equal(
+        np.stack(recorder.actions), expected_actions(chosen, 7, env.env.action_space)
+    )
+
+
+@pytest.mark.parametrize(
+    ("decision", "match"),
+    [
+        (Decision(H + 1), r"decision.horizon must be in \[1, chunk_size=16\], got 17"),
+        (8, r"decision must be a Decision, got int"),
+        ({"horizon": 8}, r"decision must be a Decision, got dict"),
+        (
+            Decision(8, actions=np.zeros((H, 3))),
+            r"decision.actions must be None or have shape \(16, 2\), got \(16, 3\)",
+        ),
+    ],
+)
+def test_step_with_decision_rejects_a_bad_decision_without_stepping(decision, match):
+    env = ChunkedExecutionWrapper(reacher(), "fixed-8", chunk_size=H)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=match):
+        env.step_with_decision({"actions": np.zeros((H, REACHER_D))}, decision)
+    assert elapsed(env) == 0
+    assert (
+        env.step_with_decision({"actions": np.zeros((H, REACHER_D))}, Decision(H))[4]["executed"]
+        == H
+    )
+
+
+def test_step_with_decision_validates_the_action_as_step_does():
+    env = ChunkedExecutionWrapper(reacher(), "geoaac", chunk_size=H, denoising_steps=T)
+    env.reset(seed=0)
+    bad = {"actions": np.zeros((H, REACHER_D)), "velocities": np.ones((7, H, REACHER_D))}
+    with pytest.raises(ValueError, match=r"velocities must have shape \(8, 16, 2\)"):
+        env.step_with_decision(bad, Decision(4))
+    with pytest.raises(ValueError, match=r"needs ChunkPrediction field\(s\) \['velocities'\]"):
+        env.step({"actions": np.zeros((H, REACHER_D))})
+    assert elapsed(env) == 0
+
+
+def test_step_with_decision_after_the_episode_ended_raises():
+    env = ChunkedExecutionWrapper(reacher(max_episode_steps=4), "fixed-8", chunk_size=8)
+    env.reset(seed=0)
+    assert env.step_with_decision({"actions": np.zeros((8, 2))}, Decision(8))[3]
+    with pytest.raises(RuntimeError, match=r"step_with_decision\(\) called after the episode"):
+        env.step_with_decision({"actions": np.zeros((8, 2))}, Decision(8))

@@ -5,8 +5,8 @@ library's config dataclasses, the one command skeleton, and help text rendered f
   description and epilog shown as written).
 * :func:`add_task_options` (``--suite``/``--task``), :func:`add_policy_option` (``--policy``),
   :func:`add_episode_options` (``--episodes``/``--seed``) and :func:`add_run_options`
-  (``--out``/``--overwrite``/``--backend``/``--workers``/``--threads``/``--quiet``) define each
-  common option once.
+  (``--out``/``--overwrite``/``--backend``/``--workers``/``--ray-address``/``--threads``/
+  ``--quiet``) define each common option once.
 * :func:`add_dataclass_options` derives options from a config dataclass (name, type and default
   from :func:`dataclasses.fields`; the help text stays here, in the CLI) and
   :func:`config_from_args` builds the config back from the parsed arguments, its errors naming
@@ -30,14 +30,16 @@ Nothing heavy is imported here: ``geoaac-gym --help`` stays fast.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import difflib
+import os
 import re
 import sys
 import textwrap
 import types
 import typing
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -278,7 +280,8 @@ def add_run_options(
 
     * ``--out`` when ``out`` is :data:`REQUIRED` or a default (not None);
     * ``--overwrite`` when ``overwrite`` is its help text;
-    * ``--backend inprocess|process|ray`` and ``--workers N`` when ``backend``;
+    * ``--backend inprocess|process|ray``, ``--workers N`` and ``--ray-address ADDRESS``
+      when ``backend``;
     * ``--threads N`` when ``threads`` is its default (an int, or None: torch's choice),
       ``threads_note`` said after the default;
     * ``--quiet`` when ``quiet`` is its help text.
@@ -302,6 +305,13 @@ def add_run_options(
         group.add_argument(
             "--workers", type=int, default=1, metavar="N",
             help="worker processes for --backend process/ray (default 1)",
+        )  # fmt: skip
+        group.add_argument(
+            "--ray-address", metavar="ADDRESS",
+            help="the Ray cluster --backend ray joins (it is RAY_ADDRESS for the run): its "
+            "head's host:port, 'auto' (the cluster `ray start` runs on this machine) or "
+            "ray://host:port (Ray Client); each worker takes one of its CPUs (default: "
+            "RAY_ADDRESS if set, else a private local Ray of --workers CPUs)",
         )  # fmt: skip
     if threads is not False:
         shown = "torch's choice" if threads is None else threads
@@ -429,7 +439,8 @@ def config_from_args(cls: type, args: argparse.Namespace, **values: Any) -> Any:
 
 
 def _check_run_options(args: argparse.Namespace) -> None:
-    """The options of :func:`add_run_options`: numbers in range, a backend that can run."""
+    """The options of :func:`add_run_options`: numbers in range, a backend that can run, a
+    Ray address (``--ray-address``, else ``RAY_ADDRESS``) that answers."""
     threads = getattr(args, "threads", None)
     if threads is not None:
         check_int(threads, "--threads", 1)
@@ -439,11 +450,38 @@ def _check_run_options(args: argparse.Namespace) -> None:
     check_int(args.workers, "--workers", 1)
     if backend == "inprocess" and args.workers != 1:
         raise ValueError("--workers > 1 needs --backend process or ray")
+    address = getattr(args, "ray_address", None)
+    if address is not None and backend != "ray":
+        raise ValueError(f"--ray-address {address} needs --backend ray")
+    if address is not None and not address.strip():
+        raise ValueError("--ray-address must be an address, got ''")
     if backend == "ray":
         try:
             import ray  # noqa: F401
         except ImportError:
             raise ValueError("--backend ray needs Ray: pip install 'geoaac-gym[ray]'") from None
+        from geoaac_gym.harness.backends import check_ray_address, ray_address
+
+        check_ray_address(ray_address(address))  # before anything runs: fail fast
+
+
+@contextlib.contextmanager
+def _ray_address(address: str | None) -> Iterator[None]:
+    """``RAY_ADDRESS`` set to ``address`` (``--ray-address``) while the command runs, then
+    restored: Ray's own variable, read by the ray backend wherever a command's sweeps run
+    (:func:`geoaac_gym.harness.backends.ray_address`)."""
+    if address is None:
+        yield
+        return
+    saved = os.environ.get("RAY_ADDRESS")
+    os.environ["RAY_ADDRESS"] = address.strip()
+    try:
+        yield
+    finally:
+        if saved is None:
+            os.environ.pop("RAY_ADDRESS", None)
+        else:
+            os.environ["RAY_ADDRESS"] = saved
 
 
 def _new_dirs(args: argparse.Namespace) -> list[Path]:
@@ -508,7 +546,8 @@ def run_command(
             import torch
 
             torch.set_num_threads(args.threads)
-        return int(body(args) or 0)
+        with _ray_address(getattr(args, "ray_address", None)):
+            return int(body(args) or 0)
     except KeyboardInterrupt:
         _remove_empty(created)
         return interrupted(saved.format(**vars(args)) if saved else None)

@@ -8,30 +8,61 @@ with one of :data:`BACKENDS` and hands each finished episode's dict to ``emit``:
   episode as it ends.
 * ``"process"``: a spawn ``ProcessPoolExecutor`` of ``workers`` processes, each loading the
   policy once; ``emit`` gets a unit's episodes when the unit finishes.
-* ``"ray"``: ``workers`` Ray actors (``ray.init(num_cpus=workers)`` unless Ray is running
-  already; needs ``pip install geoaac-gym[ray]``); as ``"process"``.
+* ``"ray"``: ``workers`` Ray actors of one CPU each (needs ``pip install geoaac-gym[ray]``);
+  as ``"process"``. Where they run (:func:`ray_address`): the Ray this process has joined
+  already, if any; else the cluster at ``ray_address`` (``--ray-address``), else at
+  ``RAY_ADDRESS`` (Ray's own variable): ``host:port`` of its head, ``auto`` (the cluster
+  ``ray start`` runs on this machine) or ``ray://host:port`` (Ray Client); else a private
+  local Ray of ``workers`` CPUs that listens on 127.0.0.1 only. Every node needs geoaac-gym
+  installed (the same version: a bundled policy is loaded by name and its fingerprint
+  checked), not the checkpoint: a checkpoint directory is read once here and shipped through
+  Ray's object store (:class:`PolicySource`).
 
 Neither the backend, nor the worker, nor the block a unit ran in changes an episode's record.
 
 **Stopping.** An error or Ctrl-C (``KeyboardInterrupt``) in the parent stops the pool at
-once: the worker processes are terminated (Ray: the actors killed), running units are
-abandoned, not waited for; what they had not handed back reruns on resume. Pool workers
-ignore SIGINT (a terminal's Ctrl-C reaches the whole process group): the parent alone
-decides, and no worker prints a traceback.
+once: the worker processes are terminated (Ray: our actors killed and this process
+disconnected; a cluster it joined keeps running, a local Ray it started is shut down),
+running units are abandoned, not waited for; what they had not handed back reruns on
+resume. Pool workers ignore SIGINT (a terminal's Ctrl-C reaches the whole process group):
+the parent alone decides, and no worker prints a traceback.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
+import hashlib
 import os
 import signal
-from collections.abc import Callable, Sequence
+import socket
+import tempfile
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
-__all__ = ["BACKENDS", "UnitRunner", "run_unit", "run_units"]
+__all__ = [
+    "BACKENDS",
+    "RAY_CONNECT_TIMEOUT",
+    "PolicySource",
+    "UnitRunner",
+    "check_ray_address",
+    "policy_source",
+    "ray_address",
+    "run_unit",
+    "run_units",
+]
 
 #: Where the units run: this process, a ``ProcessPoolExecutor``, or Ray.
 BACKENDS = ("inprocess", "process", "ray")
+#: Seconds a Ray cluster's address has to accept a connection before it is reported as
+#: unreachable (``ray.init`` itself retries a dead address for many minutes).
+RAY_CONNECT_TIMEOUT = 5.0
+#: What ``--ray-address`` / ``RAY_ADDRESS`` accept, for the messages.
+_ADDRESS_FORMS = (
+    "the head's host:port (as `ray start --head` prints it), 'auto' (the cluster `ray start` "
+    "runs on this machine) or ray://host:port (Ray Client)"
+)
 
 Emit = Callable[[Sequence[dict[str, Any]]], None]
 
@@ -73,11 +104,19 @@ def run_unit(
 
 
 def run_units(
-    backend: str, policy: Any, spec: Any, units: Sequence[Any], workers: int, emit: Emit
+    backend: str,
+    policy: Any,
+    spec: Any,
+    units: Sequence[Any],
+    workers: int,
+    emit: Emit,
+    *,
+    ray_address: str | None = None,
 ) -> None:
     """Run ``units`` of ``spec`` with ``backend`` (see the module); ``policy`` is the loaded
-    policy of the in-process backend (workers load ``spec.policy`` themselves). The first
-    error of a unit stops the run."""
+    policy of the in-process backend (workers load ``spec.policy``'s
+    :func:`policy_source`). ``ray_address``: the Ray cluster to join (see
+    :func:`ray_address`). The first error of a unit stops the run."""
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
     if backend == "inprocess" or not units:
@@ -86,23 +125,88 @@ def run_units(
     elif backend == "process":
         _run_process_pool(spec, units, workers, emit)
     else:
-        _run_ray(spec, units, workers, emit)
+        _run_ray(spec, units, workers, emit, ray_address)
+
+
+# --- the policy the workers load -------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class PolicySource:
+    """What a worker loads the sweep's policy from, wherever it runs: a bundled policy's name
+    (``files`` None: every node has the package) or a checkpoint's files, read on the driver
+    (the directory exists only there). ``sha256`` is the driver's
+    :func:`~geoaac_gym.policies.pretrained.fingerprint` of it: the policy a worker loads is
+    checked against the one ``run.json`` records."""
+
+    name: str  # the bundled name, or the checkpoint directory the files were read from
+    sha256: str
+    files: Mapping[str, bytes] | None = None
+
+    def load(self) -> Any:
+        """The policy: the bundled one by name, or the files written to a temporary
+        directory and loaded from there (with every check of a checkpoint on disk); a
+        ``ValueError`` when its fingerprint is not ``sha256``."""
+        from geoaac_gym.policies.checkpoint import CONFIG_FILE
+        from geoaac_gym.policies.pretrained import fingerprint, load, load_policy
+
+        if self.files is None:
+            found = fingerprint(self.name)
+            if found != self.sha256:
+                raise ValueError(
+                    f"policy {self.name}: this worker's bundled checkpoint (sha256 "
+                    f"{found[:12]}...) is not the driver's ({self.sha256[:12]}...): install the "
+                    "same geoaac-gym version on every node"
+                )
+            return load(self.name)
+        found = hashlib.sha256(self.files.get(CONFIG_FILE, b"")).hexdigest()
+        if found != self.sha256:  # a corrupt transfer, or files of another checkpoint
+            raise ValueError(
+                f"policy {self.name}: the shipped {CONFIG_FILE} has sha256 {found[:12]}..., "
+                f"not {self.sha256[:12]}..."
+            )
+        with tempfile.TemporaryDirectory(prefix="geoaac-policy-") as directory:
+            for name, data in self.files.items():
+                (Path(directory) / name).write_bytes(data)
+            return load_policy(directory)  # all in memory: the directory can go
+
+
+def policy_source(policy: str | os.PathLike) -> PolicySource:
+    """The :class:`PolicySource` of a policy argument (a bundled name or a checkpoint
+    directory, resolved as :func:`~geoaac_gym.policies.pretrained.load` does): a bundled
+    name stays a name; a directory's ``config.json`` and ``model.safetensors`` are read."""
+    from geoaac_gym.policies.checkpoint import CONFIG_FILE, WEIGHTS_FILE
+    from geoaac_gym.policies.pretrained import available, resolve_checkpoint
+
+    directory = resolve_checkpoint(policy)
+    name = os.fspath(policy)
+    if name in available():  # a name wins over a directory: as resolve_checkpoint has it
+        config = (directory / CONFIG_FILE).read_bytes()
+        return PolicySource(name, hashlib.sha256(config).hexdigest())
+    files = {}
+    for file in (CONFIG_FILE, WEIGHTS_FILE):
+        try:
+            files[file] = (directory / file).read_bytes()
+        except OSError as exc:
+            raise ValueError(f"policy {name}: cannot read {directory / file}: {exc}") from None
+    sha = hashlib.sha256(files[CONFIG_FILE]).hexdigest()
+    return PolicySource(str(directory.resolve()), sha, files)
 
 
 # --- workers ---------------------------------------------------------------------------------
 
 
 class UnitRunner:
-    """Loads the policy once, then runs units: the state of one pool or Ray worker."""
+    """Loads the policy once, then runs units: the state of one pool or Ray worker.
+    ``policy``: a :class:`PolicySource`, or a bundled name or checkpoint directory."""
 
-    def __init__(self, policy: str, threads: int) -> None:
+    def __init__(self, policy: PolicySource | str, threads: int) -> None:
         import torch
 
         # Without this every worker would start one torch thread per core: oversubscription.
         torch.set_num_threads(max(1, threads))
-        from geoaac_gym.policies.pretrained import load
-
-        self.policy = load(policy)
+        source = policy if isinstance(policy, PolicySource) else policy_source(policy)
+        self.policy = source.load()
 
     def run(self, spec: Any, unit: Any) -> list[dict[str, Any]]:
         return run_unit(self.policy, spec, unit)
@@ -111,7 +215,7 @@ class UnitRunner:
 _WORKER: UnitRunner | None = None  # the process-pool worker's runner (set by the initializer)
 
 
-def _init_pool_worker(policy: str, threads: int) -> None:
+def _init_pool_worker(policy: PolicySource, threads: int) -> None:
     global _WORKER
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C: it stops us
     _WORKER = UnitRunner(policy, threads)
@@ -120,13 +224,6 @@ def _init_pool_worker(policy: str, threads: int) -> None:
 def _run_pool_unit(spec: Any, unit: Any) -> list[dict[str, Any]]:
     assert _WORKER is not None, "the pool's initializer did not run"
     return _WORKER.run(spec, unit)
-
-
-def _worker_policy(spec: Any) -> str:
-    # An absolute checkpoint path: a worker's working directory may not be ours.
-    from geoaac_gym.policies.pretrained import resolve_checkpoint
-
-    return str(resolve_checkpoint(spec.policy).resolve())
 
 
 def _threads_per_worker(workers: int) -> int:
@@ -142,7 +239,8 @@ def _run_process_pool(spec: Any, units: Sequence[Any], workers: int, emit: Emit)
         max_workers=workers,
         mp_context=multiprocessing.get_context("spawn"),
         initializer=_init_pool_worker,
-        initargs=(_worker_policy(spec), _threads_per_worker(workers)),
+        # The files, not the path: the workers load what the driver fingerprinted.
+        initargs=(policy_source(spec.policy), _threads_per_worker(workers)),
     )
     try:
         pending = {executor.submit(_run_pool_unit, spec, unit) for unit in units}
@@ -172,23 +270,153 @@ def _terminate_pool(executor: Any, timeout: float = 5.0) -> None:
                 process.join(timeout)
 
 
-def _run_ray(spec: Any, units: Sequence[Any], workers: int, emit: Emit) -> None:
+# --- Ray ---------------------------------------------------------------------------------------
+
+
+def ray_address(address: str | None = None) -> str | None:
+    """The Ray cluster the ray backend joins: ``address`` if given, else ``RAY_ADDRESS``
+    (Ray's variable); ``None`` (neither, or ``"local"``): start a private local Ray.
+
+    >>> ray_address("10.0.0.5:6379"), ray_address("local")
+    ('10.0.0.5:6379', None)
+    """
+    address = (address or os.environ.get("RAY_ADDRESS") or "").strip()
+    return None if address in ("", "local") else address
+
+
+def _address_error(address: str, problem: str) -> ValueError:
+    return ValueError(
+        f"--ray-address/RAY_ADDRESS {address}: {problem}; give {_ADDRESS_FORMS}, or neither "
+        "(or 'local') for a private local Ray"
+    )
+
+
+def _endpoint(address: str) -> tuple[str, int] | None:
+    """``(host, port)`` of a ``host:port`` or ``ray://host:port`` address; ``None`` for
+    ``auto`` (Ray finds it); a ``ValueError`` for anything else."""
+    if address == "auto":
+        return None
+    host, _, port = address.split("://", 1)[-1].rpartition(":")
+    host = host.strip("[]")  # [::1]:6379
+    if not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise _address_error(address, "not an address")
+    return host, int(port)
+
+
+def check_ray_address(address: str | None, timeout: float = RAY_CONNECT_TIMEOUT) -> None:
+    """A ``ValueError`` naming ``address`` (a :func:`ray_address`) unless it is ``None``,
+    ``auto`` or an address whose host accepts a TCP connection on its port within
+    ``timeout`` seconds: ``ray.init`` would retry a dead address for many minutes."""
+    endpoint = None if address is None else _endpoint(address)
+    if endpoint is None:
+        return
+    try:
+        socket.create_connection(endpoint, timeout=timeout).close()
+    except OSError as exc:
+        reason = "timed out" if isinstance(exc, TimeoutError) else exc.strerror or str(exc)
+        raise _address_error(
+            address, f"nothing answers at {endpoint[0]}:{endpoint[1]} ({reason})"
+        ) from None
+
+
+@contextlib.contextmanager
+def _loopback_only(ray: Any) -> Iterator[None]:
+    """Keep a private local Ray on 127.0.0.1 while it starts. Ray replaces a node address
+    of 127.0.0.1 by this machine's reachable one (so that other nodes could join) unless its
+    multi-node support is off (``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``, read once, at import,
+    into ``ray_constants.ENABLE_RAY_CLUSTER``); with the node address 127.0.0.1 every server
+    of the node listens there only (tested)."""
+    constants = getattr(getattr(ray, "_private", None), "ray_constants", None)
+    if not hasattr(constants, "ENABLE_RAY_CLUSTER"):  # another Ray: its defaults
+        yield
+        return
+    saved = constants.ENABLE_RAY_CLUSTER
+    constants.ENABLE_RAY_CLUSTER = False
+    try:
+        yield
+    finally:
+        constants.ENABLE_RAY_CLUSTER = saved
+
+
+@contextlib.contextmanager
+def _ray_connection(ray: Any, workers: int, address: str | None) -> Iterator[bool]:
+    """Ray for one run; yields whether it is a private local one. A Ray this process has
+    joined already is used as it is and left connected; otherwise this process joins the
+    cluster at ``address`` (never passing ``num_cpus``: Ray refuses it for a cluster) or
+    starts a local Ray of ``workers`` CPUs, and disconnects at the end: ``ray.shutdown()``
+    stops only a local Ray this run started, never a cluster it joined."""
+    if ray.is_initialized():
+        yield False
+        return
+    if address is None:
+        with _loopback_only(ray):
+            ray.init(
+                address="local",  # not a cluster that ``ray start`` left on this machine
+                num_cpus=workers,
+                include_dashboard=False,
+                log_to_driver=False,
+                _node_ip_address="127.0.0.1",
+            )
+    else:
+        check_ray_address(address)
+        try:
+            ray.init(address=address, log_to_driver=False)
+        except Exception as exc:  # ConnectionError, ValueError, RuntimeError of Ray
+            with contextlib.suppress(Exception):
+                ray.shutdown()  # whatever the failed ray.init had set up
+            raise _address_error(
+                address, f"cannot join that Ray cluster (ray.init(address={address!r}): {exc})"
+            ) from None
+    try:
+        yield address is None
+    finally:
+        ray.shutdown()
+
+
+def _check_cluster_cpus(ray: Any, workers: int) -> None:
+    """A ``ValueError`` when the cluster has fewer CPUs than ``workers``: each actor holds
+    one for its life, and the units given to one that never starts would wait forever."""
+    cpus = ray.cluster_resources().get("CPU", 0)
+    if workers > cpus:
+        raise ValueError(
+            f"--workers {workers}: the Ray cluster has {cpus:g} CPUs, and each worker holds "
+            "one; use --workers <= the cluster's CPUs"
+        )
+
+
+def _run_ray(
+    spec: Any, units: Sequence[Any], workers: int, emit: Emit, address: str | None = None
+) -> None:
     try:
         import ray
     except ImportError:
         raise ImportError(
             "the ray backend needs Ray: pip install 'geoaac-gym[ray]' (or pip install ray)"
         ) from None
-    started = not ray.is_initialized()
-    if started:
-        ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+    source = policy_source(spec.policy)  # read before Ray starts: a bad path fails fast
+    with _ray_connection(ray, workers, ray_address(address)) as local:
+        _check_cluster_cpus(ray, workers)
+        # A local Ray shares this machine's cores; on a cluster each actor has its one CPU.
+        threads = _threads_per_worker(workers) if local else 1
+        _run_actors(ray, ray.put(source), threads, spec, units, workers, emit)
+
+
+def _run_actors(
+    ray: Any,
+    source: Any,
+    threads: int,
+    spec: Any,
+    units: Sequence[Any],
+    workers: int,
+    emit: Emit,
+) -> None:
+    """Run ``units`` on ``workers`` actors that load the policy from the object ``source``
+    (an ``ObjectRef``: put once, fetched once per node); our actors are killed at the end,
+    also on an error or Ctrl-C."""
     actors: list[Any] = []
     try:
         runner = ray.remote(num_cpus=1)(UnitRunner)
-        threads = _threads_per_worker(workers)
-        actors = [
-            runner.remote(_worker_policy(spec), threads) for _ in range(min(workers, len(units)))
-        ]
+        actors = [runner.remote(source, threads) for _ in range(min(workers, len(units)))]
         queue = iter(units)
         running: dict[Any, Any] = {}  # object ref -> actor
 
@@ -208,5 +436,3 @@ def _run_ray(spec: Any, units: Sequence[Any], workers: int, emit: Emit) -> None:
         for actor in actors:
             with contextlib.suppress(Exception):
                 ray.kill(actor)
-        if started:  # shut down only a Ray this sweep started
-            ray.shutdown()

@@ -3,6 +3,10 @@
 
 The data path, in one place: ``obs -> policy.predict_batch -> ChunkBatch -> one
 ChunkedExecutionWrapper.step per env (selector picks h, h sub-steps run) -> next obs``.
+In-process with several envs and a selector that keeps no per-episode state, the round's
+horizons come from one ``selector.select_batch`` on the ChunkBatch (the vectorised path,
+equal to ``select`` one by one) and each env runs its own with
+``ChunkedExecutionWrapper.step_with_decision``: the same records, fewer selector calls.
 
 Episode ``i`` of a run seeded ``seed`` resets its env with ``episode_seed(seed, i)`` and
 draws the policy's noise from its own generator, ``policy_rng`` of that episode seed alone
@@ -273,7 +277,10 @@ def evaluate(
             ``[observation, desired_goal]``, what ``geoaac-gym collect --flat-obs`` records.
         selector: a name for :func:`~geoaac_gym.selectors.make_selector`, or a factory (a
             stateful selector needs one instance per env); an instance is used as is when
-            ``num_envs == 1``. With ``vector="async"`` the selector (or factory) is pickled
+            ``num_envs == 1``. In-process with several envs, one instance decides each
+            round's chunks with one ``select_batch`` unless the selector declares
+            ``keeps_state = True`` (then each env's own instance decides in its ``step``):
+            a selector that remembers anything between decisions must declare it. With ``vector="async"`` the selector (or factory) is pickled
             into the worker processes (with cloudpickle).
         episodes: how many episodes; episode ``i`` is reset with ``episode_seed(seed, i)``.
         seed: the run seed. Keep evaluation seeds apart from the demonstration seed (0)
@@ -440,14 +447,20 @@ def _run_inprocess(run: _Episodes, envs: list[Any], recorders: list[Any], record
             policy.reset()  # batched envs share the policy: it must keep no per-episode state
         return True
 
+    shared = _shared_selector(envs)
     active = [s for s in slots if start(s)]
     try:
         while active:
             obs = np.stack([np.asarray(s.obs, dtype=np.float64) for s in active])
             batch = run.predict(obs, active)
+            decisions = _decide_round(shared, batch, envs[0]) if len(active) > 1 else None
             still = []
             for i, slot in enumerate(active):
-                slot.obs, reward, terminated, truncated, info = slot.env.step(batch[i])
+                if decisions is None:
+                    step = slot.env.step(batch[i])
+                else:
+                    step = slot.env.step_with_decision(batch[i], decisions[i])
+                slot.obs, reward, terminated, truncated, info = step
                 ended = run.add_step(slot, obs[i], reward, terminated, truncated, info)
                 if not ended or start(slot):
                     still.append(slot)
@@ -455,6 +468,41 @@ def _run_inprocess(run: _Episodes, envs: list[Any], recorders: list[Any], record
     finally:
         for slot in slots:
             slot.env.close()  # also writes a video still being recorded
+
+
+def _shared_selector(envs: list[Any]) -> HorizonSelector | None:
+    """The selector that may decide a whole round with one ``select_batch``: ``envs[0]``'s,
+    when there are several envs, it keeps no per-episode state (a stateful one must see its
+    own env's chunks, through the env's ``step``), every env holds the same configuration
+    (type and label; a factory could return different ones) and no env has flow times of its
+    own (what its ``step`` would add to a prediction before ``select``); else ``None``. The
+    envs are built from one task with the same arguments: one layout."""
+    probe = envs[0].selector
+    if len(envs) < 2 or probe.keeps_state:
+        return None
+    same = all(
+        type(env.selector) is type(probe)
+        and env.selector.label == probe.label
+        and env.times is None
+        for env in envs
+    )
+    return probe if same else None
+
+
+def _decide_round(selector: HorizonSelector | None, batch: Any, env: Any) -> list[Any] | None:
+    """One ``select_batch`` for the round's predictions, with the envs' own layout (bounds
+    included), as each env's ``step`` would call ``select``: the same decisions, one call.
+
+    ``None`` (each env decides in its ``step``) without a shared selector, or when a field
+    of the batch does not have the shape the env's action space asks for: then the env's
+    ``step`` raises its own error, which names the env's H, D and T."""
+    if selector is None:
+        return None
+    for name, space in env.action_space.items():
+        value = getattr(batch, name, None)
+        if value is None or np.shape(value)[1:] != space.shape:
+            return None
+    return selector.select_batch(batch, env.layout)
 
 
 # --- gymnasium.vector ------------------------------------------------------------------------

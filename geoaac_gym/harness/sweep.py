@@ -293,6 +293,7 @@ def run_sweep(
     *,
     backend: str = "inprocess",
     workers: int = 1,
+    ray_address: str | None = None,
     overwrite: bool = False,
     progress: Callable[[dict[str, Any]], None] | None = None,
     block_size: int = DEFAULT_BLOCK_SIZE,
@@ -305,9 +306,12 @@ def run_sweep(
         spec: what to evaluate.
         run_dir: the run directory (created; see the module docstring for its layout).
         backend: ``"inprocess"``, ``"process"`` (a spawn ``ProcessPoolExecutor``) or
-            ``"ray"`` (``ray.init(num_cpus=workers)`` unless Ray is running already).
+            ``"ray"`` (actors on the Ray this process joined, on the cluster at
+            ``ray_address`` or ``RAY_ADDRESS``, else on a local Ray of ``workers`` CPUs).
         workers: worker processes of the pool backends (each loads the policy once); must
             be 1 in-process.
+        ray_address: the Ray cluster of ``backend="ray"``: see
+            :func:`geoaac_gym.harness.backends.ray_address`.
         overwrite: delete the episodes of an earlier run in ``run_dir`` first.
         progress: called with each new episode's dict, after it is written.
         block_size: episodes per work unit (at least ``spec.num_envs``).
@@ -348,7 +352,8 @@ def run_sweep(
                     progress(episode)
 
         try:
-            run_units(backend, policy, spec, work_units(spec, set(done), block_size), workers, emit)
+            units = work_units(spec, set(done), block_size)
+            run_units(backend, policy, spec, units, workers, emit, ray_address=ray_address)
         finally:
             log.close()
             run["updated"], run["episodes_done"] = _now(), len(done)
