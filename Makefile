@@ -2,7 +2,7 @@
 #   make compare - the main job: geoaac-gym compare (bundled MT10 policy, fixed/MS/SA/GeoAAC, report)
 #   make demo   - every horizon selector on a chunked Reacher-v5 env with an analytic flow
 #   make test   - the fast test suite (what CI runs);  make test-all  - slow tests too
-#   make lint   - ruff;  make bench  - the core benchmarks
+#   make lint   - ruff;  make bench  - the benchmarks of benchmarks/README.md (~8 min)
 PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
@@ -40,6 +40,7 @@ lint: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_core.py
 	$(BIN)/python benchmarks/bench_policy.py --threads 1  # as the documented figures
+	$(BIN)/python benchmarks/bench_eval.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .hypothesis .ruff_cache *.egg-info

@@ -10,9 +10,11 @@ What is measured (see benchmarks/README.md):
 
 1. Decision cost of each selector (fixed-8, geoaac, geoaac-uncorrected, ms, sa) at H=16,
    T=8, D=7, N=20 with ``ActionLayout(translation=(0,1,2), rotation=(3,4,5), gripper=6)``
-   and bounds [-1, 1]: ``select`` on a pre-built ChunkPrediction (one decision), and
-   ``select_batch`` on a pre-built ChunkBatch of 64, divided by 64 (per env). Each number is
-   the median over ``--repeats`` timeit repeats, each repeat long enough (``autorange``).
+   and bounds [-1, 1]: ``select`` on a pre-built ChunkPrediction (one decision); the loop
+   of ``select`` over 64 pre-built predictions and ``select_batch`` on the pre-built
+   ChunkBatch of the same 64, each divided by 64 (per env), timed side by side in the same
+   run, and their ratio (batch / loop; the two give the same decisions bit for bit). Each
+   number is the best (and median) of ``--repeats`` timeit repeats, each long enough.
 2. Wrapper overhead on Reacher-v5 with Fixed(16) and chunks of 16: ``wrapper.step(chunk)``
    against a hand-written loop of ``env.step`` over the same 16 actions (reward summed,
    termination checked), on two envs reset with the same seed that therefore run the same
@@ -133,10 +135,15 @@ def bench_selectors(repeats: int, min_time: float) -> dict[str, dict[str, Any]]:
         fields = ("actions", *selector.required_fields)
         pred = ChunkPrediction(**{k: single[k] for k in fields})
         chunks = ChunkBatch(**{k: batch[k] for k in fields})
+        preds = [chunks[i] for i in range(BATCH)]  # built once: the loop times select alone
         horizon = selector.select(pred, layout).horizon
         horizons = [d.horizon for d in selector.select_batch(chunks, layout)]
+        same = horizons == [selector.select(p, layout).horizon for p in preds]
         one, one_median = time_call(
             lambda s=selector, p=pred: s.select(p, layout), repeats, min_time
+        )
+        loop, loop_median = time_call(
+            lambda s=selector, ps=preds: [s.select(p, layout) for p in ps], repeats, min_time
         )
         many, many_median = time_call(
             lambda s=selector, b=chunks: s.select_batch(b, layout), repeats, min_time
@@ -144,11 +151,16 @@ def bench_selectors(repeats: int, min_time: float) -> dict[str, dict[str, Any]]:
         results[name] = {
             "single_us": one * 1e6,
             "single_us_median": one_median * 1e6,
+            "loop_us_per_env": loop * 1e6 / BATCH,
+            "loop_us_per_env_median": loop_median * 1e6 / BATCH,
             "batch_us_per_env": many * 1e6 / BATCH,
             "batch_us_per_env_median": many_median * 1e6 / BATCH,
             "batch_us_total": many * 1e6,
+            "batch_vs_loop": many / loop,
+            "batch_vs_loop_median": many_median / loop_median,
             "horizon_single": horizon,
             "horizon_batch_mean": float(np.mean(horizons)),
+            "batch_horizons_equal_loop": same,
         }
     return results
 
@@ -324,11 +336,21 @@ def main(argv: list[str] | None = None) -> int:
     info["numpy_call_us"] = round(numpy_call_us, 3)
     print(f"  (machine speed reference: one small NumPy ufunc call = {numpy_call_us:.2f} µs)")
     selectors = bench_selectors(args.repeats, args.min_time)
-    print(f"  {'selector':<20}{'µs / decision':>18}{'µs / env (B=64)':>20}{'horizon':>9}")
+    print(
+        f"  {'selector':<20}{'µs / decision':>16}{'loop µs / env':>16}{'batch µs / env':>17}"
+        f"{'batch / loop':>15}{'horizon':>9}"
+    )
     for name, row in selectors.items():
         single = f"{row['single_us']:.1f} / {row['single_us_median']:.1f}"
+        loop = f"{row['loop_us_per_env']:.1f} / {row['loop_us_per_env_median']:.1f}"
         batched = f"{row['batch_us_per_env']:.2f} / {row['batch_us_per_env_median']:.2f}"
-        print(f"  {name:<20}{single:>18}{batched:>20}{row['horizon_single']:>9d}")
+        ratio = f"{row['batch_vs_loop']:.2f} / {row['batch_vs_loop_median']:.2f}"
+        print(
+            f"  {name:<20}{single:>16}{loop:>16}{batched:>17}{ratio:>15}{row['horizon_single']:>9d}"
+        )
+        if not row["batch_horizons_equal_loop"]:
+            print(f"  WARNING: {name}: select_batch and the loop of select chose other horizons")
+    print(f"  (loop and batch: the same {BATCH} envs, side by side in this run; best / median)")
 
     print(
         f"\nWrapper overhead on Reacher-v5, Fixed(16), chunks of 16 "

@@ -16,6 +16,14 @@ Example — the whole rule on a trace whose later actions vary more across denoi
 >>> k50, k_hat = k50_boundary(profile)
 >>> k50
 6
+
+Numerics. Every reduction runs in one fixed order whatever the leading axes (sums of
+squares in the order of ``np.einsum``'s float64 kernel, prefix sums and products in index
+order), so one trace gives bit for bit what it gives inside a batch. Squares never overflow
+or underflow silently: a trace (or a vector of actions) whose squares would leave float64's
+normal range is scaled by a power of two first, which is exact, so the result is what the
+equations give at any magnitude of the input (see :func:`prefix_geometry` for what that
+means for Ũ's scale invariance). NaN or infinity in an input is a :class:`ValueError`.
 """
 
 from __future__ import annotations
@@ -98,9 +106,74 @@ def _abs_time_steps(times: Any, velocities: np.ndarray) -> np.ndarray:
     return np.abs(np.diff(times, axis=-1))
 
 
-def _prefix_norms(x: np.ndarray) -> np.ndarray:
-    """``‖x_{1:k}‖_F`` over the last two axes (..., H, D) -> (..., H)."""
-    return np.sqrt(np.cumsum(np.einsum("...hd,...hd->...h", x, x), axis=-1))
+# --- prefix norms, exact at any scale -----------------------------------------------------
+
+#: Where S = Σ_t ‖v^(t)‖ of a chunk lies in this range, no square of the trace's larger
+#: entries overflows (above ~1.3e154) or loses digits (below ~1.5e-154): each step's
+#: ‖v^(t)‖² is at most S², the largest at least (S/T)². Outside it the trace is scaled
+#: by a power of two first (exact).
+_TOTAL_LOW, _TOTAL_HIGH = 2.0**-250, 2.0**300
+
+
+def _trace_norms(velocities: np.ndarray) -> np.ndarray:
+    """(..., T, H, D) -> (..., 2T-1, H): ``‖x_{1:k}‖`` of x = Δv^(t) (rows t < T-1) and
+    x = v^(t) (rows T-1+t), k = 1..H: the squares summed over d by einsum (its inner loop
+    runs along d, the same for a trace alone and in a batch), then over k by cumsum."""
+    steps = velocities.shape[-3]
+    if velocities.ndim == 3:  # one trace: [Δv; v] stacked, one einsum (fewer calls)
+        stacked = np.empty((2 * steps - 1, *velocities.shape[-2:]))
+        np.subtract(velocities[1:], velocities[:-1], out=stacked[: steps - 1])
+        stacked[steps - 1 :] = velocities
+        squares = np.einsum("...hd,...hd->...h", stacked, stacked)
+    else:  # a batch: one einsum each, without copying the traces into a stack
+        squares = np.empty((*velocities.shape[:-3], 2 * steps - 1, velocities.shape[-2]))
+        change = np.subtract(velocities[..., 1:, :, :], velocities[..., :-1, :, :])
+        np.einsum("...hd,...hd->...h", change, change, out=squares[..., : steps - 1, :])
+        np.einsum("...hd,...hd->...h", velocities, velocities, out=squares[..., steps - 1 :, :])
+    return np.sqrt(squares.cumsum(axis=-1, out=squares), out=squares)
+
+
+def _trace_exponents(velocities: np.ndarray) -> np.ndarray | None:
+    """Per trace, the power of two e with ``max|v| / 2^e`` in [0.5, 1) (0 for an all-zero
+    trace); ``None`` when every e is 0. A ValueError for NaN or infinity."""
+    largest = np.max(np.abs(velocities).reshape(velocities.shape[0], -1), axis=1)
+    if not np.isfinite(largest).all():
+        row = int(np.flatnonzero(~np.isfinite(largest))[0])
+        raise ValueError(f"velocities must be finite, but trace {row} holds NaN or infinity")
+    exponents = np.frexp(largest)[1]
+    return exponents if exponents.any() else None
+
+
+def _in_range(values: np.ndarray) -> bool:
+    """Whether every Σ_t ‖v^(t)‖ lies where no square of the trace under- or overflowed
+    (False for NaN)."""
+    if values.size == 1:
+        return _TOTAL_LOW <= float(values.reshape(())) <= _TOTAL_HIGH
+    return bool(values.min() >= _TOTAL_LOW and values.max() <= _TOTAL_HIGH)
+
+
+def _safe_trace_norms(velocities: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """:func:`_trace_norms` of the traces, scaled by 2^-e first (exact) where their squares
+    would leave float64's normal range; and e (``None``: no trace was scaled). A trace that
+    did not need the scaling gets the same bits either way."""
+    norms = _trace_norms(velocities)
+    totals = norms[:, velocities.shape[1] - 1 :, -1].sum(axis=1)  # Σ_t ‖v^(t)‖ per trace
+    if velocities.shape[0] and not _in_range(totals):
+        exponents = _trace_exponents(velocities)
+        if exponents is not None:
+            return _trace_norms(np.ldexp(velocities, -exponents[:, None, None, None])), exponents
+    return norms, None
+
+
+def _as_traces(velocities: Any) -> np.ndarray:
+    velocities = np.asarray(velocities, dtype=np.float64)
+    if velocities.ndim < 3:
+        raise ValueError(f"velocities must have shape (..., T, H, D), got {velocities.shape}")
+    return velocities
+
+
+def _unscaled(norms: np.ndarray, exponents: np.ndarray | None) -> np.ndarray:
+    return norms if exponents is None else np.ldexp(norms, exponents[:, None, None])
 
 
 def local_variation(velocities: np.ndarray, times: Any = None, eps: float = EPS) -> np.ndarray:
@@ -113,15 +186,20 @@ def local_variation(velocities: np.ndarray, times: Any = None, eps: float = EPS)
     >>> local_variation(v, times=[0.0, 1.0], eps=0.0)   # prefixes: |3|, ‖(3, 4)‖
     array([[3., 5.]])
     """
-    velocities = np.asarray(velocities, dtype=np.float64)
+    velocities = _as_traces(velocities)
+    lead, (steps, horizon, dim) = velocities.shape[:-3], velocities.shape[-3:]
     dtau = _abs_time_steps(times, velocities)
-    change = _prefix_norms(velocities[..., 1:, :, :] - velocities[..., :-1, :, :])
+    norms, exponents = _safe_trace_norms(velocities.reshape(-1, steps, horizon, dim))
+    change = _unscaled(norms[:, : steps - 1], exponents).reshape(*lead, steps - 1, horizon)
     return change / (dtau + eps)[..., None]
 
 
 def prefix_velocity_norms(velocities: np.ndarray) -> np.ndarray:
     """``‖v^(t)_{1:k}‖_F`` for every step t and prefix k: (..., T, H)."""
-    return _prefix_norms(np.asarray(velocities, dtype=np.float64))
+    velocities = _as_traces(velocities)
+    lead, (steps, horizon, dim) = velocities.shape[:-3], velocities.shape[-3:]
+    norms, exponents = _safe_trace_norms(velocities.reshape(-1, steps, horizon, dim))
+    return _unscaled(norms[:, steps - 1 :], exponents).reshape(*lead, steps, horizon)
 
 
 def prefix_geometry(
@@ -136,14 +214,26 @@ def prefix_geometry(
     transition and the profile is all zeros (no geometry). The per-transition factors
     ``T · w_t / (|Δτ_t| + ε)`` are applied to the (..., T-1, H) prefix norms, not to the trace.
 
+    Scale: numerator and denominator are both proportional to the velocities, so
+    ``Ũ(c·v) = N / (S + ε/c)`` with N, S those of v: scale-free up to the ε of the
+    denominator, which matters only where S is within a few orders of magnitude of ε (a
+    trace at ~1e-6 and below, in the velocity's units, is dominated by it, as the equation
+    says). The value is computed as written at any magnitude: a trace whose squares would
+    overflow (|v| above ~1e154) or underflow is scaled by a power of two 2^-e first,
+    exactly, and ε/2^e takes ε's place, so ``c·v`` for any c up to 1e300 gives v's profile
+    within rounding and ε, and every other trace keeps its bits.
+
     >>> v = np.zeros((2, 1, 1)); v[1] = 1.0      # T=2, dτ=1/2: b = 2, Σ‖v‖ = 1
     >>> prefix_geometry(v, eps=0.0)              # 2 · 2 / 1
     array([4.])
+    >>> big = np.ones((3, 4, 2)) * np.arange(1, 4)[:, None, None]  # squares overflow at 1e200
+    >>> with np.errstate(over="ignore", invalid="ignore"):  # NumPy would warn about them
+    ...     huge = prefix_geometry(1e200 * big)
+    >>> bool(np.allclose(huge, prefix_geometry(big), rtol=1e-7))
+    True
     """
-    velocities = np.asarray(velocities, dtype=np.float64)
-    if velocities.ndim < 3:
-        raise ValueError(f"velocities must have shape (..., T, H, D), got {velocities.shape}")
-    steps = velocities.shape[-3]
+    velocities = _as_traces(velocities)
+    lead, (steps, horizon, dim) = velocities.shape[:-3], velocities.shape[-3:]
     if weights is not None:
         weights = np.asarray(weights, dtype=np.float64)
         if weights.shape != (steps - 1,):
@@ -155,15 +245,25 @@ def prefix_geometry(
     else:
         factor = steps / (_abs_time_steps(times, velocities) + eps)  # (T-1,) or (..., T-1)
         reducer = _reducer(factor if weights is None else factor * weights)
-    # One pass of prefix norms over [Δv; v]: rows 0..T-2 are ‖Δv_{1:k}‖, rows T-1.. ‖v_{1:k}‖;
-    # one product with the (2, 2T-1) reducer gives numerator and denominator of Eq. 5.
-    stacked = np.empty((*velocities.shape[:-3], 2 * steps - 1, *velocities.shape[-2:]))
-    np.subtract(
-        velocities[..., 1:, :, :], velocities[..., :-1, :, :], out=stacked[..., : steps - 1, :, :]
-    )
-    stacked[..., steps - 1 :, :, :] = velocities
-    sums = reducer @ _prefix_norms(stacked)
-    return sums[..., 0, :] / (sums[..., 1, :] + eps)
+        if reducer.ndim > 2:  # one per trace: line them up with the flattened traces
+            reducer = np.broadcast_to(reducer, (*lead, 2, 2 * steps - 1)).reshape(
+                -1, 2, 2 * steps - 1
+            )
+    # Prefix norms of [Δv; v] (rows 0..T-2 ‖Δv_{1:k}‖, rows T-1.. ‖v_{1:k}‖); one product
+    # with the (2, 2T-1) reducer per trace gives numerator and denominator of Eq. 5.
+    if velocities.ndim == 3:  # one trace, the common case: no reshapes
+        sums = reducer @ _trace_norms(velocities)
+        if _TOTAL_LOW <= sums[1, -1] <= _TOTAL_HIGH:  # no square under- or overflowed
+            return sums[0] / (sums[1] + eps)
+    traces = velocities.reshape(-1, steps, horizon, dim)
+    sums = reducer @ _trace_norms(traces)
+    exponents = None
+    if traces.shape[0] and not _in_range(sums[:, 1, -1]):  # rare: squares under-/overflowed
+        exponents = _trace_exponents(traces)
+        if exponents is not None:
+            sums = reducer @ _trace_norms(np.ldexp(traces, -exponents[:, None, None, None]))
+    eps_term = eps if exponents is None else np.ldexp(eps, -exponents)[:, None]  # ε / 2^e
+    return (sums[:, 0] / (sums[:, 1] + eps_term)).reshape(*lead, horizon)
 
 
 def _reducer(factor: np.ndarray) -> np.ndarray:
@@ -210,7 +310,9 @@ def cumulative_evidence(evidence: np.ndarray) -> np.ndarray:
     running = np.cumsum(np.asarray(evidence, dtype=np.float64), axis=-1)
     total = running[..., -1:] if running.shape[-1] else np.zeros((*running.shape[:-1], 1))
     if not np.isfinite(total).all():
-        raise ValueError("the profile's relative growth overflowed; check the velocity scale")
+        raise ValueError(
+            "the profile's relative growth overflowed (eps = 0 with a zero profile value?)"
+        )
     cdf = np.zeros((*running.shape[:-1], running.shape[-1] + 1))
     np.divide(running, total, out=cdf[..., 1:], where=total > 0.0)
     return cdf
@@ -230,7 +332,9 @@ def _boundary_1d(profile: np.ndarray, eps: float) -> tuple[int, float, np.ndarra
         running.append(total)
         prev = cur
     if not math.isfinite(total):
-        raise ValueError("the profile's relative growth overflowed; check the velocity scale")
+        raise ValueError(
+            "the profile's relative growth overflowed (eps = 0 with a zero profile value?)"
+        )
     if total <= 0.0:
         return horizon, float(horizon), np.zeros(horizon)
     cdf = [c / total for c in running]
@@ -251,16 +355,53 @@ def boundary(profile: np.ndarray, eps: float = EPS) -> tuple[Any, Any, np.ndarra
     profile = np.asarray(profile, dtype=np.float64)
     if profile.ndim == 1 and eps > 0:  # eps = 0 can divide by zero: the NumPy path handles it
         return _boundary_1d(profile, eps)
-    horizon = profile.shape[-1]
-    cdf = cumulative_evidence(positive_growth(relative_growth(profile, eps)))
-    has_evidence = cdf[..., -1] > 0.0
-    first = np.argmax(cdf >= 0.5, axis=-1)
-    f_k = np.take_along_axis(cdf, first[..., None], axis=-1)[..., 0]
-    f_prev = np.take_along_axis(cdf, np.maximum(first - 1, 0)[..., None], axis=-1)[..., 0]
-    k_hat = np.full(first.shape, float(horizon))
-    np.divide(0.5 - f_prev, f_k - f_prev, out=k_hat, where=has_evidence)
-    k_hat = np.where(has_evidence, np.where(f_k == 0.5, first + 1.0, first + k_hat), k_hat)
+    lead, horizon = profile.shape[:-1], profile.shape[-1]
+    k50, k_hat, cdf = _boundary_rows(profile.reshape(-1, horizon), eps)
+    return k50.reshape(lead), k_hat.reshape(lead), cdf.reshape(*lead, horizon)
+
+
+def _boundary_rows(profile: np.ndarray, eps: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`boundary` for profiles (B, H): the IEEE operations of :func:`_boundary_1d`, in
+    its order, one vectorised call per step for all rows."""
+    batch, horizon = profile.shape
+    previous = profile[:, :-1]
+    scale = np.abs(previous)
+    scale += eps
+    growth = np.subtract(profile[:, 1:], previous)  # Eq. 7
+    growth /= scale
+    np.maximum(growth, 0.0, out=growth)  # Eq. 8
+    running = growth.cumsum(axis=1, out=growth)  # the running Σ e, in index order
+    cdf = np.zeros((batch, horizon))
+    if horizon > 1:
+        total = running[:, -1:]
+        if not total.max() < math.inf:  # NaN fails too
+            raise ValueError(
+                "the profile's relative growth overflowed (eps = 0 with a zero profile value?)"
+            )
+        # Eq. 9; where Σ e = 0 the running sums are 0 too, and 0 / (the smallest float) = 0
+        np.divide(running, np.maximum(total, _TINY), out=cdf[:, 1:])
+    evidence = cdf[:, -1] > 0.0  # F_H = 1 exactly where Σ e > 0
+    first = np.argmax(cdf >= 0.5, axis=1)  # >= 1 where there is evidence (F_1 = 0)
+    at = first + _row_offsets(batch, horizon)
+    flat = cdf.reshape(-1)
+    f_k, f_prev = flat.take(at), flat.take(at - 1)
+    k_hat = np.full(batch, float(horizon))
+    np.divide(0.5 - f_prev, f_k - f_prev, out=k_hat, where=evidence)  # Eq. 10
+    k_hat += first
+    k_hat = np.where(f_k == 0.5, first + 1.0, k_hat)
+    k_hat = np.where(evidence, k_hat, float(horizon))
     return np.floor(k_hat + 0.5).astype(np.int64), k_hat, cdf
+
+
+#: The smallest positive float64: max(Σ e, _TINY) is Σ e itself wherever Σ e > 0.
+_TINY = float(np.nextafter(0.0, 1.0))
+
+
+@lru_cache(maxsize=64)
+def _row_offsets(batch: int, horizon: int) -> np.ndarray:
+    offsets = np.arange(batch) * horizon
+    offsets.setflags(write=False)
+    return offsets
 
 
 def k50_boundary(profile: np.ndarray, eps: float = EPS) -> tuple[Any, Any]:
@@ -282,18 +423,42 @@ def k50_boundary(profile: np.ndarray, eps: float = EPS) -> tuple[Any, Any]:
 # --- Motion (Eqs. 11-13) ------------------------------------------------------------------
 
 
-def axis_angle_to_quaternion(rotvec: np.ndarray) -> np.ndarray:
-    """Axis-angle vectors (..., 3) to unit quaternions (..., 4) as (w, x, y, z).
+def _squared_norms(x: np.ndarray) -> np.ndarray:
+    """``Σ_i x_i²`` over the last axis: np.einsum's fixed order for a last axis of unit
+    stride (every caller passes one), so a vector alone and in a batch sum alike."""
+    return np.einsum("...i,...i->...", x, x)
 
-    ``(cos(θ/2), sin(θ/2)·r/θ)``; at θ = 0 the vector r is 0, so any finite scale gives the
-    identity.
-    """
-    rotvec = np.asarray(rotvec, dtype=np.float64)
-    angle = np.sqrt(np.einsum("...i,...i->...", rotvec, rotvec))
+
+def _norms(x: np.ndarray, safe: bool = False) -> np.ndarray:
+    """``‖x‖`` over the last axis. ``safe``: every vector scaled by a power of two first
+    (exact), so that no square overflows or underflows: the bits of the plain route where
+    that one is exact, the right norm where it is not (the rare slow path)."""
+    if not safe:
+        return np.sqrt(_squared_norms(x))
+    largest = np.max(np.abs(x), axis=-1, keepdims=True)
+    exponent = np.where(np.isfinite(largest), np.frexp(largest)[1], 0)
+    return np.ldexp(np.sqrt(_squared_norms(np.ldexp(x, -exponent))), exponent[..., 0])
+
+
+def _quaternions(rotvec: np.ndarray, safe: bool = False) -> np.ndarray:
+    angle = _norms(rotvec, safe)
     half = 0.5 * angle
     quats = np.empty((*rotvec.shape[:-1], 4))
     np.cos(half, out=quats[..., 0])
     np.multiply(rotvec, (np.sin(half) / np.maximum(angle, 1e-300))[..., None], out=quats[..., 1:])
+    return quats
+
+
+def axis_angle_to_quaternion(rotvec: np.ndarray) -> np.ndarray:
+    """Axis-angle vectors (..., 3) to unit quaternions (..., 4) as (w, x, y, z).
+
+    ``(cos(θ/2), sin(θ/2)·r/θ)``; at θ = 0 the vector r is 0, so any finite scale gives the
+    identity. θ is exact for any finite r (its square is never left to overflow).
+    """
+    rotvec = np.asarray(rotvec, dtype=np.float64)
+    quats = _quaternions(rotvec)
+    if not np.isfinite(quats).all():  # θ² overflowed: the rare slow path
+        quats = _quaternions(rotvec, safe=True)
     return quats
 
 
@@ -305,10 +470,13 @@ def quaternion_multiply(p: np.ndarray, q: np.ndarray) -> np.ndarray:
     )[..., 0]
 
 
+def _angle(q: np.ndarray, safe: bool = False) -> np.ndarray:
+    return 2.0 * np.arctan2(_norms(q[..., 1:], safe), np.abs(q[..., 0]))
+
+
 def quaternion_angle(q: np.ndarray) -> np.ndarray:
     """Rotation angle in [0, π] of (..., 4) quaternions: ``2·atan2(‖v‖, |w|)``."""
-    vector = q[..., 1:]
-    return 2.0 * np.arctan2(np.sqrt(np.einsum("...i,...i->...", vector, vector)), np.abs(q[..., 0]))
+    return _angle(np.asarray(q, dtype=np.float64))
 
 
 # p ⊗ q = L(p) q with L(p) linear in p: L(p) = Σ_i p_i · _LEFT[i] (4 x 4 each).
@@ -328,13 +496,10 @@ def quaternion_left_matrix(q: np.ndarray) -> np.ndarray:
     return (q @ _LEFT).reshape(*q.shape[:-1], 4, 4)
 
 
-def _rotation_matrices(rotvec: np.ndarray) -> np.ndarray:
-    """L(q) of the quaternions of axis-angle vectors (..., H, 3): (..., H, 4, 4)."""
-    return quaternion_left_matrix(axis_angle_to_quaternion(rotvec))
-
-
 def compose_left_matrices(left: np.ndarray) -> np.ndarray:
-    """``L_H ⋯ L_1`` of (..., H, 4, 4) by pairwise products (log2 H batched matmuls)."""
+    """``L_H ⋯ L_1`` of (..., H, 4, 4) by pairwise products (log2 H batched matmuls).
+
+    One 4 x 4 product per matrix pair, the same call for a chunk alone and in a batch."""
     count = left.shape[-3]
     padded = 1 << (count - 1).bit_length()
     if padded != count:  # identities on the left (later) change nothing
@@ -364,8 +529,35 @@ def _dims(actions: np.ndarray, indices: tuple[int, ...]) -> np.ndarray:
     return np.ascontiguousarray(actions[..., index])
 
 
-def _translation_norm(translation: np.ndarray) -> np.ndarray:
-    return np.sqrt(np.einsum("...i,...i->...", translation, translation))
+#: A motion outside this range may have lost digits to an overflowing or underflowing
+#: square (or be infinite): it is recomputed with every norm scaled first (exact).
+_MOTION_LOW, _MOTION_HIGH = 2.0**-300, 2.0**300
+
+
+def _motion_in_range(motion: np.ndarray) -> bool:
+    if motion.ndim == 0:
+        return _MOTION_LOW <= float(motion) <= _MOTION_HIGH
+    return motion.size == 0 or (motion.min() >= _MOTION_LOW and motion.max() <= _MOTION_HIGH)
+
+
+def _net(deltas: np.ndarray) -> np.ndarray:
+    """``Σ_k deltas[..., k, :]`` over the H axis of (..., H, n). For n >= 2 NumPy adds along
+    H one k at a time, as the last row of a cumsum does (that is faster for a batch, the
+    same bits); a single dim (n = 1) is summed pairwise, alone and in a batch alike."""
+    if deltas.shape[-1] == 1:
+        return deltas.sum(axis=-2)
+    return np.cumsum(deltas, axis=-2)[..., -1, :]
+
+
+def _chunk_motion(actions: np.ndarray, layout: Any, safe: bool) -> np.ndarray:
+    motion: Any = 0.0
+    if layout.translation:
+        motion = _norms(_net(_dims(actions, layout.translation)), safe)
+    if layout.rotation:
+        left = quaternion_left_matrix(_quaternions(_dims(actions, layout.rotation), safe))
+        composed = compose_left_matrices(left)
+        motion = motion + _angle(composed[..., :, 0], safe)  # L(q) e_0 = q
+    return motion
 
 
 def chunk_motion(actions: np.ndarray, layout: Any) -> np.ndarray | float:
@@ -374,6 +566,12 @@ def chunk_motion(actions: np.ndarray, layout: Any) -> np.ndarray | float:
     ``M = ‖Σ_k a_k[trans]‖ + angle(R(a_H[rot]) ⋯ R(a_1[rot]))``; the gripper never counts.
     ``actions`` (..., H, D); ``layout`` an :class:`~geoaac_gym.types.ActionLayout`.
 
+    Scale: M is in the actions' own units (Eq. 12 compares it with α), so it is not
+    scale-free, nor meant to be: doubling the actions doubles the translation, and the
+    rotation angle is proportional to nothing. It is exact at any magnitude, though: no
+    norm overflows or underflows (the net translation of actions at 1e300 is ~1e300, not
+    infinity).
+
     >>> from geoaac_gym.types import ActionLayout
     >>> a = np.zeros((2, 7)); a[:, 0] = [3.0, 1.0]; a[:, 1] = [0.0, 3.0]   # net (4, 3, 0)
     >>> a[:, 5] = [0.5, 0.25]                                               # about z: 0.75 rad
@@ -381,22 +579,39 @@ def chunk_motion(actions: np.ndarray, layout: Any) -> np.ndarray | float:
     5.75
     """
     actions = np.asarray(actions, dtype=np.float64)
-    motion = 0.0
-    if layout.translation:
-        motion = _translation_norm(_dims(actions, layout.translation).sum(axis=-2))
-    if layout.rotation:
-        composed = compose_left_matrices(_rotation_matrices(_dims(actions, layout.rotation)))
-        motion = motion + quaternion_angle(composed[..., :, 0])  # L(q) e_0 = q
     if not layout.translation and not layout.rotation:
         motion = np.zeros(actions.shape[:-2])
+        return float(motion) if motion.ndim == 0 else motion
+    motion = _chunk_motion(actions, layout, safe=False)
+    if not _motion_in_range(motion):
+        motion = _chunk_motion(actions, layout, safe=True)  # rare: the same bits elsewhere
+        if np.isnan(motion).any():
+            raise ValueError("the chunk's motion is not a number (rotation deltas beyond ~1e308?)")
     return float(motion) if motion.ndim == 0 else motion
+
+
+def _prefix_motion(actions: np.ndarray, layout: Any, safe: bool) -> np.ndarray:
+    motion = np.zeros(actions.shape[:-1])
+    if layout.translation:
+        motion = motion + _norms(np.cumsum(_dims(actions, layout.translation), axis=-2), safe)
+    if layout.rotation:
+        left = quaternion_left_matrix(_quaternions(_dims(actions, layout.rotation), safe))
+        running = np.empty(left.shape[:-2] + (4,))  # quaternion of each prefix product
+        product = left[..., 0, :, :]
+        running[..., 0, :] = product[..., :, 0]
+        for k in range(1, left.shape[-3]):
+            product = left[..., k, :, :] @ product
+            running[..., k, :] = product[..., :, 0]
+        motion = motion + _angle(running, safe)
+    return motion
 
 
 def prefix_motion(actions: np.ndarray, layout: Any, toggle_weight: float = 0.2) -> np.ndarray:
     """MS's movement of every prefix (``docs/method.md``, MS step 4): (..., H), entry k-1 for prefix k.
 
     ``m_k = ‖Σ_{i≤k} a_i[trans]‖ + angle(R(a_k) ⋯ R(a_1)) + toggle_weight · (number of
-    gripper toggles, binarised at 0, within a_1..a_k)``.
+    gripper toggles, binarised at 0, within a_1..a_k)``. In action units, like
+    :func:`chunk_motion` (MS compares it with a threshold), and exact at any magnitude.
 
     >>> from geoaac_gym.types import ActionLayout
     >>> a = np.array([[1.0, 0, 0, 1], [1.0, 0, 0, -1], [0.0, 0, 0, 1]])
@@ -404,18 +619,13 @@ def prefix_motion(actions: np.ndarray, layout: Any, toggle_weight: float = 0.2) 
     array([1. , 2.2, 2.4])
     """
     actions = np.asarray(actions, dtype=np.float64)
-    motion = np.zeros(actions.shape[:-1])
-    if layout.translation:
-        motion = motion + _translation_norm(np.cumsum(_dims(actions, layout.translation), axis=-2))
-    if layout.rotation:
-        left = _rotation_matrices(_dims(actions, layout.rotation))
-        running = np.empty(left.shape[:-2] + (4,))  # quaternion of each prefix product
-        product = left[..., 0, :, :]
-        running[..., 0, :] = product[..., :, 0]
-        for k in range(1, left.shape[-3]):
-            product = left[..., k, :, :] @ product
-            running[..., k, :] = product[..., :, 0]
-        motion = motion + quaternion_angle(running)
+    motion = _prefix_motion(actions, layout, safe=False)
+    if (layout.translation or layout.rotation) and not _motion_in_range(motion):
+        motion = _prefix_motion(actions, layout, safe=True)  # rare: the same bits elsewhere
+        if np.isnan(motion).any():
+            raise ValueError(
+                "the chunk's movement is not a number (rotation deltas beyond ~1e308?)"
+            )
     if layout.gripper is not None and toggle_weight:
         closed = actions[..., layout.gripper] > 0
         toggles = np.cumsum(closed[..., 1:] != closed[..., :-1], axis=-1)

@@ -440,3 +440,104 @@ def test_motion_lower_bound_batch():
     np.testing.assert_array_equal(
         motion_lower_bound(np.array([0.0, 1.5, 3.0]), 16, 4, 3.0), [16, 10, 4]
     )
+
+
+# --- numerics at any scale (issue 14) -------------------------------------------------------
+
+
+def _exact_profile(v, c, weights):
+    """Ũ(c·v) = N(v) / (S(v) + ε/c), with N and S computed at scale 1: what the equations
+    give in exact arithmetic for the scaled trace, up to rounding."""
+    steps = v.shape[0]
+    w = np.ones(steps - 1) if weights is None else weights
+    numerator = steps * (w[:, None] * local_variation(v)).sum(axis=0)
+    denominator = prefix_velocity_norms(v).sum(axis=0)
+    return numerator / (denominator + geometry.EPS / c)
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")  # the first pass's overflow, recovered
+@pytest.mark.parametrize("c", [1e-300, 1e-200, 1e-160, 1e-8, 1.0, 1e160, 1e200, 1e300, 2.0**1000])
+def test_profile_is_the_equation_at_any_scale(c):
+    # Squares overflow from ~1e154 and lose digits below ~1e-154: the trace is scaled by a
+    # power of two first, so the profile is Eq. 5 for c·v, not inf, nan or 0.
+    w = temporal_weights(4)
+    for weights in (None, w):
+        profile = prefix_geometry(c * TRACE, weights=weights)
+        assert np.isfinite(profile).all()
+        np.testing.assert_allclose(profile, _exact_profile(TRACE, c, weights), rtol=1e-13, atol=0)
+    if c >= 1e-8:  # where ε no longer dominates: the same boundary as at scale 1
+        assert k50_boundary(prefix_geometry(c * TRACE, weights=w))[0] == 2
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_a_huge_trace_leaves_the_others_of_a_batch_bit_for_bit():
+    rng = np.random.default_rng(5)
+    v = rng.normal(size=(6, 4, 5, 3))
+    alone = [prefix_geometry(v[i]) for i in range(6)]
+    mixed = v.copy()
+    mixed[2] *= 1e250  # this row is rescaled; the others must not change by a bit
+    mixed[4] *= 1e-250
+    batch = prefix_geometry(mixed)
+    for i in (0, 1, 3, 5):
+        np.testing.assert_array_equal(batch[i], alone[i])
+    np.testing.assert_array_equal(batch[2], prefix_geometry(mixed[2]))
+    np.testing.assert_allclose(batch[2], alone[2], rtol=1e-7)  # ε/1e250: scale-free
+    np.testing.assert_array_equal(batch[4], prefix_geometry(mixed[4]))
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_velocities_are_a_value_error(bad):
+    v = np.ones((4, 5, 3))
+    v[2, 3, 1] = bad
+    for fn in (prefix_geometry, local_variation, prefix_velocity_norms):
+        with (
+            pytest.raises(ValueError, match="velocities must be finite"),
+            np.errstate(invalid="ignore", over="ignore"),
+        ):
+            fn(v)
+        with (
+            pytest.raises(ValueError, match="velocities must be finite, but trace 1"),
+            np.errstate(invalid="ignore", over="ignore"),
+        ):
+            fn(np.stack([np.ones((4, 5, 3)), v]))
+
+
+@pytest.mark.filterwarnings("ignore::RuntimeWarning")
+def test_motion_is_exact_at_any_scale_but_not_scale_free():
+    rng = np.random.default_rng(2)
+    a = rng.normal(size=(8, 7)) * 0.1
+    trans = ActionLayout()
+    full = ActionLayout(rotation=(3, 4, 5), gripper=6)
+    base = chunk_motion(a, trans)
+    for c in (1e-200, 1e-160, 1e160, 1e200, 1e300):
+        # translation: the norm of the net translation, exactly c times (no 0, no inf)
+        assert chunk_motion(c * a, trans) == pytest.approx(c * base, rel=1e-14)
+        np.testing.assert_allclose(
+            prefix_motion(c * a, trans), c * prefix_motion(a, trans), rtol=1e-14
+        )
+        # rotation: an angle in [0, π] for any finite rotation vector, never nan
+        m = chunk_motion(c * a, full)
+        assert np.isfinite(m) and m >= 0.0
+        assert np.isfinite(prefix_motion(c * a, full)).all()
+    q = geometry.axis_angle_to_quaternion(np.array([[1e200, 0.0, 0.0], [0.0, 3e300, 4e300]]))
+    np.testing.assert_allclose(np.linalg.norm(q, axis=-1), 1.0, rtol=1e-12)
+    # the motion term is in action units on purpose: doubling the actions changes k_motion
+    assert motion_lower_bound(chunk_motion(a * 20, trans), 16, 4, 3.0) < motion_lower_bound(
+        chunk_motion(a, trans), 16, 4, 3.0
+    )
+
+
+def test_batched_motion_with_an_extreme_chunk_leaves_the_others_bit_for_bit():
+    rng = np.random.default_rng(4)
+    a = rng.normal(size=(5, 9, 7))
+    layout = ActionLayout(rotation=(3, 4, 5), gripper=6)
+    alone = [chunk_motion(a[i], layout) for i in range(5)]
+    prefixes = [prefix_motion(a[i], layout) for i in range(5)]
+    a[1] = 0.0  # a zero chunk takes the careful route
+    a[3] *= 1e200
+    with np.errstate(over="ignore", invalid="ignore"):
+        batch, batch_prefix = chunk_motion(a, layout), prefix_motion(a, layout)
+    for i in (0, 2, 4):
+        assert batch[i] == alone[i]
+        np.testing.assert_array_equal(batch_prefix[i], prefixes[i])
+    assert batch[1] == 0.0

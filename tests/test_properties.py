@@ -193,6 +193,66 @@ def test_geoaac_scale_invariance(trace, log_c, corrected):
     )
 
 
+@settings(max_examples=100, deadline=None)
+@given(trace=continuous_traces(), log_c=st.floats(0, 300), corrected=st.booleans())
+def test_geoaac_scale_invariance_up_to_1e300(trace, log_c, corrected):
+    # Scaling up only shrinks ε's share (Ũ(c·v) = N / (S + ε/c)): the horizon is v's,
+    # outside the ε-bands _scale_safe rules out, for every c up to 1e300 — squares of
+    # velocities beyond ~1e154 overflow float64, so the trace must be scaled before squaring.
+    actions, v = trace
+    c = 10.0**log_c
+    weights = geometry.temporal_weights(len(v)) if corrected else None
+    assume(_scale_safe(v, weights, c))
+    selector = GeoAAC(temporal_correction=corrected)
+    base = selector.select(ChunkPrediction(actions[:, :3], velocities=v))
+    with np.errstate(over="ignore", invalid="ignore"):  # the first pass's overflow, recovered
+        scaled = selector.select(ChunkPrediction(actions[:, :3], velocities=c * v))
+    assert scaled.horizon == base.horizon
+    assert scaled.diagnostics["k50"] == base.diagnostics["k50"]
+    np.testing.assert_allclose(
+        scaled.diagnostics["profile"], base.diagnostics["profile"], rtol=2e-5, atol=1e-300
+    )
+
+
+@settings(max_examples=100, deadline=None)
+@given(trace=continuous_traces(), log_c=st.floats(-300, 300), corrected=st.booleans())
+def test_geoaac_profile_is_the_equation_at_any_scale(trace, log_c, corrected):
+    # Below scale 1 the ε of Eq. 5 takes over, as the equation says (not a numerical
+    # error): at every c in 1e-300..1e300 the profile of c·v is N(v) / (S(v) + ε/c), with N and
+    # S computed at scale 1, within rounding: nothing overflows, underflows or turns to NaN.
+    _, v = trace
+    c = 10.0**log_c
+    weights = geometry.temporal_weights(len(v)) if corrected else None
+    w = np.ones(len(v) - 1) if weights is None else weights
+    numerator = len(v) * (w[:, None] * geometry.local_variation(v)).sum(axis=0)
+    denominator = geometry.prefix_velocity_norms(v).sum(axis=0)
+    with np.errstate(over="ignore", invalid="ignore"):
+        profile = geometry.prefix_geometry(c * v, weights=weights)
+    expected = numerator / (denominator + geometry.EPS / c)
+    np.testing.assert_allclose(profile, expected, rtol=1e-12, atol=1e-300)
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    shape=st.tuples(st.integers(1, 12), st.integers(1, 6), st.integers(1, 17), st.integers(1, 18)),
+    seed=st.integers(0, 2**32 - 1),
+    corrected=st.booleans(),
+)
+def test_every_row_of_a_batch_is_the_trace_alone(shape, seed, corrected):
+    # Larger batches and action dims than test_geometry_on_one_trace_equals_on_a_batch (from
+    # D = 8 on, einsum's sum over D runs in blocks of 8), through the three public functions.
+    rng = np.random.default_rng(seed)
+    v = rng.normal(size=shape) * rng.uniform(0.1, 10)
+    weights = geometry.temporal_weights(shape[1]) if corrected else None
+    batch = geometry.prefix_geometry(v, weights=weights)
+    norms = geometry.prefix_velocity_norms(v)
+    variation = geometry.local_variation(v)
+    for i in range(shape[0]):
+        np.testing.assert_array_equal(batch[i], geometry.prefix_geometry(v[i], weights=weights))
+        np.testing.assert_array_equal(norms[i], geometry.prefix_velocity_norms(v[i]))
+        np.testing.assert_array_equal(variation[i], geometry.local_variation(v[i]))
+
+
 @FAST
 @given(
     data=predictions(samples=2),
@@ -266,6 +326,25 @@ def test_select_batch_equals_select_one_by_one(data, selector):
     for one, listed, batched in zip(singles, as_list, as_batch, strict=True):
         _same_decision(one, listed)
         _same_decision(one, batched)
+
+
+@FAST
+@given(
+    data=batches(),
+    selector=st.builds(GeoAAC, temporal_correction=st.booleans(), motion_bound=st.booleans()),
+    exponents=st.lists(st.sampled_from([0, 0, 0, -250, -160, 160, 250]), min_size=4, max_size=4),
+)
+def test_select_batch_equals_select_with_traces_at_extreme_scales(data, selector, exponents):
+    # A row that must be rescaled (its squares would overflow or underflow) makes the batch
+    # take the careful route; every row still gets exactly what it gets alone.
+    preds, layout = data
+    for fields, exponent in zip(preds, exponents, strict=False):
+        fields["velocities"] = fields["velocities"] * 10.0**exponent
+    with np.errstate(over="ignore", invalid="ignore"):
+        singles = [selector.select(ChunkPrediction(**f), layout) for f in preds]
+        batched = selector.select_batch([ChunkPrediction(**f) for f in preds], layout)
+    for one, row in zip(singles, batched, strict=True):
+        _same_decision(one, row)
 
 
 @FAST

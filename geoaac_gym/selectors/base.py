@@ -10,7 +10,7 @@ from typing import Any, ClassVar
 
 from geoaac_gym.types import ActionLayout, ChunkBatch, ChunkPrediction, Decision
 
-__all__ = ["HorizonSelector", "as_batch", "constructor_parameters", "format_options"]
+__all__ = ["HorizonSelector", "as_batch", "constructor_parameters", "decisions", "format_options"]
 
 
 def format_options(options: Mapping[str, Any]) -> str:
@@ -73,6 +73,26 @@ def as_batch(batch: ChunkBatch | Sequence[ChunkPrediction] | Mapping[str, Any]) 
     return ChunkBatch.from_predictions(list(batch))
 
 
+def decisions(
+    horizons: Sequence[int],
+    diagnostics: Sequence[dict[str, Any]],
+    actions: Sequence[Any] | None = None,
+) -> list[Decision]:
+    """One :class:`Decision` per env from a batched path that has already checked its
+    horizons (Python ints in [1, H]): without the dataclass's ``__init__``, which would
+    cost about a fifth of a vectorised selector's budget per env."""
+    new = object.__new__
+    out = []
+    for i, (horizon, diag) in enumerate(zip(horizons, diagnostics, strict=True)):
+        decision = new(Decision)
+        fields = decision.__dict__
+        fields["horizon"] = horizon
+        fields["diagnostics"] = diag
+        fields["actions"] = None if actions is None else actions[i]
+        out.append(decision)
+    return out
+
+
 class HorizonSelector(abc.ABC):
     """Picks how many actions of a predicted chunk to execute before replanning.
 
@@ -91,7 +111,10 @@ class HorizonSelector(abc.ABC):
       ``[1, pred.horizon]``, and a dict of diagnostics (scalars are recorded per episode).
 
     Optional: :meth:`reset` to forget per-episode state, :meth:`_select_batch` for a
-    vectorised path (it must give what :meth:`_select` gives one by one). Constructor
+    vectorised path (it must give what :meth:`_select` gives one by one, bit for bit), and
+    :attr:`keeps_state` = ``True`` when a decision depends on earlier decisions of the
+    episode: such a selector is one instance per env, and callers never decide for several
+    envs with one :meth:`select_batch` (its :meth:`_select_batch` should refuse). Constructor
     options are keyword arguments with defaults; the ones a call sets to another value are
     part of the :attr:`label` (``"halfway[fraction=0.25]"``), so that two configurations
     never share one.
@@ -132,6 +155,10 @@ class HorizonSelector(abc.ABC):
     base_label_options: ClassVar[tuple[str, ...]] = ()
     #: Stochastic chunks per decision the policy must draw (MS: N; others: none).
     samples_per_decision: int = 0
+    #: ``True`` when a decision depends on earlier decisions of the episode (MS with
+    #: ``executed_sample="backward"``): one instance per env, and no batched decision across
+    #: envs (an evaluation round then lets each env's own instance decide).
+    keeps_state: bool = False
 
     #: The label's options as ``make_selector`` got them in a name, e.g.
     #: ``"[alpha=1.5,k_min=2]"``; ``""``: the constructor's options that are not defaults.

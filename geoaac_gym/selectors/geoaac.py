@@ -7,7 +7,7 @@ import math
 import numpy as np
 
 from geoaac_gym import geometry
-from geoaac_gym.selectors.base import HorizonSelector
+from geoaac_gym.selectors.base import HorizonSelector, decisions
 from geoaac_gym.types import ActionLayout, ChunkBatch, ChunkPrediction, Decision
 from geoaac_gym.utils.validation import check_int, check_number
 
@@ -112,28 +112,29 @@ class GeoAAC(HorizonSelector):
         return Decision(min(max(chosen, 1), horizon), diagnostics)
 
     def _select_batch(self, batch: ChunkBatch, layout: ActionLayout) -> list[Decision]:
-        # The same arithmetic as _select, vectorised over the batch (tests hold them equal).
+        # The same arithmetic as _select, vectorised over the batch (tests hold them equal):
+        # every step is one call for all envs; then one Decision per env, built cheaply.
         horizon = batch.horizon
         if batch.velocities.shape[1] == 1:
             return [self._no_geometry(horizon) for _ in range(len(batch))]
         profile = self._profile(batch.velocities, batch.times)
         k50, k_hat, cdf = geometry.boundary(profile, self.eps)
-        nan = [math.nan] * len(batch)
-        columns = {
-            "profile": list(profile),
-            "F": list(cdf),
-            "k_hat": k_hat.tolist(),
-            "k50": k50.tolist(),
-            **dict.fromkeys(_NO_MOTION, nan),
-        }
-        chosen = k50
         if self.motion_bound:
             motion = geometry.chunk_motion(batch.actions, layout)
             q = geometry.motion_level(motion, self.alpha)
             k_motion = geometry.level_lower_bound(q, horizon, self.k_min)
-            columns.update(k_motion=k_motion.tolist(), motion=motion.tolist(), q=q.tolist())
             chosen = np.maximum(k50, k_motion)
-        return Decision._batch(np.clip(chosen, 1, horizon).tolist(), columns)
+            rows = zip(profile, cdf, k_hat.tolist(), k50.tolist(), k_motion.tolist(),
+                       motion.tolist(), q.tolist(), strict=True)  # fmt: skip
+        else:
+            chosen = k50
+            nan = [math.nan] * len(batch)
+            rows = zip(profile, cdf, k_hat.tolist(), k50.tolist(), nan, nan, nan, strict=True)
+        diagnostics = [
+            {"profile": p, "F": f, "k_hat": h, "k50": k, "k_motion": km, "motion": m, "q": lq}
+            for p, f, h, k, km, m, lq in rows
+        ]
+        return decisions(np.clip(chosen, 1, horizon).tolist(), diagnostics)
 
     def _repr_args(self) -> str:
         return (

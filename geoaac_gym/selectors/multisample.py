@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from geoaac_gym import geometry
-from geoaac_gym.selectors.base import HorizonSelector
+from geoaac_gym.selectors.base import HorizonSelector, decisions
 from geoaac_gym.types import ActionLayout, ChunkBatch, ChunkPrediction, Decision
 from geoaac_gym.utils.validation import check_int, check_number
 
@@ -15,30 +15,39 @@ _LOG_2PI_E = float(np.log(2.0 * np.pi * np.e))
 
 
 def gaussian_entropy(values: np.ndarray, ridge: float = 1e-6) -> np.ndarray:
-    """Differential entropy of a Gaussian fitted per step: values (N, H, d) -> (H,).
+    """Differential entropy of a Gaussian fitted per step: values (..., N, H, d) -> (..., H).
 
     ``½[d·ln(2πe) + ln det(Σ + ridge·I)]`` with Σ the sample covariance (ddof = 1);
-    a non-positive determinant gives -inf.
+    a non-positive determinant gives -inf. Leading axes are a batch: one row gives bit for
+    bit what it gives alone (every step is element by element or one LAPACK call per
+    matrix).
 
     >>> x = np.array([[[0.0]], [[2.0]]])          # N=2, H=1, d=1: variance 2
     >>> gaussian_entropy(x, ridge=0.0).round(6)   # ½(ln 2πe + ln 2)
     array([1.765512])
     """
-    count, _, dim = values.shape
-    centred = values - values.mean(axis=0)
-    cov = np.einsum("nhi,nhj->hij", centred, centred) / (count - 1) + ridge * np.eye(dim)
+    count, dim = values.shape[-3], values.shape[-1]
+    centred = values - values.mean(axis=-3, keepdims=True)
+    cov = np.einsum("...nhi,...nhj->...hij", centred, centred) / (count - 1)
+    cov += ridge * np.eye(dim)
     sign, logdet = np.linalg.slogdet(cov)
     return np.where(sign > 0, 0.5 * (dim * _LOG_2PI_E + logdet), -np.inf)
 
 
 def bernoulli_entropy(gripper: np.ndarray) -> np.ndarray:
-    """Entropy in nats of p = fraction of samples with gripper > 0: (N, H) -> (H,).
+    """Entropy in nats of p = fraction of samples with gripper > 0: (..., N, H) -> (..., H).
 
     >>> bernoulli_entropy(np.array([[1.0], [-1.0]])).round(6)   # p = ½: ln 2
     array([0.693147])
     """
-    p = np.clip((gripper > 0).mean(axis=0), 1e-9, 1.0 - 1e-9)
+    p = np.clip((gripper > 0).mean(axis=-2), 1e-9, 1.0 - 1e-9)
     return -(p * np.log(p) + (1.0 - p) * np.log(1.0 - p))
+
+
+def _group(samples: np.ndarray, indices: tuple[int, ...]) -> np.ndarray:
+    """``samples[..., indices]`` as a C-contiguous array: the layout of a fancy index depends
+    on the leading axes, and the covariance's sums must not (a row alone = a row in a batch)."""
+    return np.ascontiguousarray(samples[..., list(indices)])
 
 
 def step_entropy(
@@ -46,14 +55,14 @@ def step_entropy(
 ) -> np.ndarray:
     """MS step 2: ``H_t = w_pos·G(trans) + w_rot·G(rot) + w_grip·B(gripper)`` for t = 1..H.
 
-    ``samples`` (N, H, D), already normalised. Groups absent from the layout contribute 0.
+    ``samples`` (..., N, H, D), already normalised. Groups absent from the layout contribute 0.
     """
-    entropy = np.zeros(samples.shape[1])
+    entropy = np.zeros(samples.shape[:-3] + samples.shape[-2:-1])
     w_pos, w_rot, w_grip = weights
     if layout.translation:
-        entropy = entropy + w_pos * gaussian_entropy(samples[..., list(layout.translation)])
+        entropy = entropy + w_pos * gaussian_entropy(_group(samples, layout.translation))
     if layout.rotation:
-        entropy = entropy + w_rot * gaussian_entropy(samples[..., list(layout.rotation)])
+        entropy = entropy + w_rot * gaussian_entropy(_group(samples, layout.rotation))
     if layout.gripper is not None:
         entropy = entropy + w_grip * bernoulli_entropy(samples[..., layout.gripper])
     return entropy
@@ -72,6 +81,21 @@ def _normalise(samples: np.ndarray, layout: ActionLayout) -> np.ndarray:
         2.0 * (samples[..., finite] - low[finite]) / (high[finite] - low[finite]) - 1.0
     )
     return out
+
+
+def _nearest_to_mean(samples: np.ndarray) -> np.ndarray:
+    """(..., N, H, D) -> (...): the sample nearest (L2 over the chunk) to the mean chunk."""
+    count = samples.shape[-3]
+    gaps = samples - samples.mean(axis=-3, keepdims=True)
+    return np.argmin(np.linalg.norm(gaps.reshape(*samples.shape[:-3], count, -1), axis=-1), axis=-1)
+
+
+def _first_true(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Along the last axis of (..., K): (index of the first True, whether there is one);
+    K may be 0."""
+    if mask.shape[-1] == 0:
+        return np.zeros(mask.shape[:-1], dtype=np.int64), np.zeros(mask.shape[:-1], dtype=bool)
+    return np.argmax(mask, axis=-1), mask.any(axis=-1)
 
 
 class MultiSample(HorizonSelector):
@@ -143,6 +167,8 @@ class MultiSample(HorizonSelector):
         self.weights = tuple(float(w) for w in weights)
         self.toggle_weight = float(toggle_weight)
         self._tail: np.ndarray | None = None  # "backward": the previous chunk's unexecuted rest
+        # "backward" decides from the previous chunk's tail: one instance per env, no batches.
+        self.keeps_state = executed_sample == "backward"
 
     def reset(self) -> None:
         """Forget the previous chunk (``executed_sample="backward"`` keeps it between decisions)."""
@@ -160,38 +186,70 @@ class MultiSample(HorizonSelector):
             )
 
     def _select(self, pred: ChunkPrediction, layout: ActionLayout) -> Decision:
-        horizon = pred.horizon
-        samples = pred.samples
-        diag: dict = {}
-        executed = pred.actions
-        chosen_actions = None
-        if self.executed_sample == "mean":
-            distances = np.linalg.norm(
-                (samples - samples.mean(axis=0)).reshape(len(samples), -1), axis=1
-            )
-            index = int(np.argmin(distances))
-            executed = chosen_actions = samples[index]
-            diag["executed_sample"] = index
-        elif self.executed_sample == "backward":
-            index = self._nearest_to_tail(samples)
-            executed = chosen_actions = samples[index]
-            diag["executed_sample"] = index
-        entropy = step_entropy(_normalise(samples, layout), layout, self.weights)
-        prefix = np.cumsum(entropy) / np.arange(1, horizon + 1)
-        with np.errstate(invalid="ignore"):
-            rise = np.diff(prefix)
-        rise = np.where(np.isnan(rise), -np.inf, rise)
-        k_ent = min(max(int(np.argmax(rise)) + 1, 2), horizon) if horizon > 1 else 1
-        movement = geometry.prefix_motion(executed, layout, self.toggle_weight)
-        over = np.flatnonzero(movement[1:] > self.move_threshold)
-        k_move = int(over[0]) + 2 if over.size else horizon
-        diag.update(
-            entropy=entropy, prefix_entropy=prefix, movement=movement, k_ent=k_ent, k_move=k_move
-        )
-        chosen = min(max(k_move, k_ent), horizon)
+        # The batched rule on one row: every step works on the trailing axes alone, so a
+        # decision has the same bits alone and inside a batch (tests hold them equal).
+        samples, index, executed = pred.samples, None, pred.actions
         if self.executed_sample == "backward":
-            self._tail = executed[chosen:].copy()
-        return Decision(chosen, diag, chosen_actions)
+            index = self._nearest_to_tail(samples)
+        elif self.executed_sample == "mean":
+            index = int(_nearest_to_mean(samples))
+        if index is not None:
+            executed = samples[index]
+        entropy, prefix, movement, k_ent, k_move, chosen = self._rule(samples, executed, layout)
+        diag = {} if index is None else {"executed_sample": index}
+        diag.update(
+            entropy=entropy, prefix_entropy=prefix, movement=movement, k_ent=int(k_ent),
+            k_move=int(k_move),
+        )  # fmt: skip
+        if self.executed_sample == "backward":
+            self._tail = executed[int(chosen) :].copy()
+        return Decision(int(chosen), diag, None if index is None else executed)
+
+    def _select_batch(self, batch: ChunkBatch, layout: ActionLayout) -> list[Decision]:
+        if self.keeps_state:
+            raise ValueError(
+                "MultiSample(executed_sample='backward') keeps one previous chunk, so it cannot "
+                "decide for a batch of envs; use one selector per env (one wrapper each)"
+            )
+        samples, executed, indices = batch.samples, batch.actions, None
+        if self.executed_sample == "mean":
+            indices = _nearest_to_mean(samples)
+            executed = samples[np.arange(len(batch)), indices]
+        entropy, prefix, movement, k_ent, k_move, chosen = self._rule(samples, executed, layout)
+        rows = zip(entropy, prefix, movement, k_ent.tolist(), k_move.tolist(), strict=True)
+        if indices is None:
+            diagnostics = [
+                {"entropy": e, "prefix_entropy": p, "movement": m, "k_ent": ke, "k_move": km}
+                for e, p, m, ke, km in rows
+            ]
+            return decisions(chosen.tolist(), diagnostics)
+        diagnostics = [
+            {"executed_sample": i, "entropy": e, "prefix_entropy": p, "movement": m,
+             "k_ent": ke, "k_move": km}
+            for i, (e, p, m, ke, km) in zip(indices.tolist(), rows, strict=True)
+        ]  # fmt: skip
+        return decisions(chosen.tolist(), diagnostics, list(executed))
+
+    def _rule(
+        self, samples: np.ndarray, executed: np.ndarray, layout: ActionLayout
+    ) -> tuple[np.ndarray, ...]:
+        """Steps 1-5 on samples (..., N, H, D) and the executed chunks (..., H, D): entropy,
+        prefix entropy and movement (..., H); k_ent, k_move and the horizon (...)."""
+        horizon = samples.shape[-2]
+        entropy = step_entropy(_normalise(samples, layout), layout, self.weights)
+        prefix = np.cumsum(entropy, axis=-1) / np.arange(1, horizon + 1)
+        with np.errstate(invalid="ignore"):  # inf - inf where a covariance degenerated
+            rise = np.diff(prefix, axis=-1)
+        rise[np.isnan(rise)] = -np.inf  # never the argmax
+        if horizon > 1:
+            k_ent = np.minimum(np.maximum(np.argmax(rise, axis=-1) + 1, 2), horizon)
+        else:
+            k_ent = np.ones(samples.shape[:-3], dtype=np.int64)
+        movement = geometry.prefix_motion(executed, layout, self.toggle_weight)
+        first, moved = _first_true(movement[..., 1:] > self.move_threshold)
+        k_move = np.where(moved, first + 2, horizon)
+        chosen = np.minimum(np.maximum(k_move, k_ent), horizon)
+        return entropy, prefix, movement, k_ent, k_move, chosen
 
     def _nearest_to_tail(self, samples: np.ndarray) -> int:
         """The sample whose first actions are nearest the previous chunk's unexecuted tail:
@@ -201,14 +259,6 @@ class MultiSample(HorizonSelector):
         overlap = min(len(self._tail), samples.shape[1])
         gaps = np.linalg.norm(samples[:, :overlap] - self._tail[:overlap], axis=-1)  # (N, k)
         return int(np.argmin(gaps @ (0.99 ** np.arange(overlap))))
-
-    def _select_batch(self, batch: ChunkBatch, layout: ActionLayout) -> list[Decision]:
-        if self.executed_sample == "backward":
-            raise ValueError(
-                "MultiSample(executed_sample='backward') keeps one previous chunk, so it cannot "
-                "decide for a batch of envs; use one selector per env (one wrapper each)"
-            )
-        return super()._select_batch(batch, layout)
 
     def _repr_args(self) -> str:
         return (

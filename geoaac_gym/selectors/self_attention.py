@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-from geoaac_gym.selectors.base import HorizonSelector
-from geoaac_gym.types import ActionLayout, ChunkPrediction, Decision
+from geoaac_gym.selectors.base import HorizonSelector, decisions
+from geoaac_gym.types import ActionLayout, ChunkBatch, ChunkPrediction, Decision
 from geoaac_gym.utils.validation import check_int
 
-__all__ = ["SelfAttention", "soft_pointer"]
+__all__ = ["SelfAttention", "soft_pointer", "soft_pointers"]
 
 
 def soft_pointer(
@@ -32,22 +34,57 @@ def soft_pointer(
     >>> soft_pointer(np.tile([1.0, 0, 0, 0], (4, 1)))   # all rows attend key 0: hold from row 0
     (array([0., 0., 0., 0.]), 0)
     """
-    size = attention.shape[0]
-    rows = attention / (attention.sum(axis=1, keepdims=True) + 1e-12)
-    mu = np.maximum.accumulate(rows @ np.arange(size, dtype=np.float64))
+    mu, stop = soft_pointers(
+        np.asarray(attention)[None], hold_threshold, run_length, entropy_quantile
+    )
+    return mu[0], int(stop[0])
+
+
+def _row_quantiles(values: np.ndarray, q: float) -> np.ndarray:
+    """``np.quantile(values, q, axis=-1)`` (linear interpolation) of (B, n), with NumPy's
+    arithmetic step by step (the same bits), at a fraction of its call overhead: index
+    ``(n - 1)·q``; a + (b - a)·t below t = ½, b - (b - a)·(1 - t) from there on."""
+    count = values.shape[-1]
+    index = (count - 1) * q
+    if index >= count - 1:
+        return values.max(axis=-1)
+    low = math.floor(index)
+    weight = index - low
+    ordered = np.sort(values, axis=-1)
+    below, above = ordered[:, low], ordered[:, low + 1]
+    gap = above - below
+    if weight >= 0.5:
+        return above - gap * (1 - weight)
+    return below + gap * weight
+
+
+def soft_pointers(
+    attention: np.ndarray,
+    hold_threshold: float = 0.3,
+    run_length: int = 1,
+    entropy_quantile: float = 0.9,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`soft_pointer` of B maps at once: attention (B, H, H) -> μ (B, H), stop rows (B,).
+
+    Every step is per row (a row-wise reduction, one vector-matrix product per map, the
+    quantile along a row), so a map gives the same bits alone and in a batch."""
+    batch, size = attention.shape[0], attention.shape[-1]
+    rows = attention / (attention.sum(axis=-1, keepdims=True) + 1e-12)
+    mu = np.maximum.accumulate(rows @ np.arange(size, dtype=np.float64), axis=-1)
     clipped = np.maximum(rows, 1e-12)
-    entropy = -(rows * np.log(clipped)).sum(axis=1) / np.log(size)
-    reliable = entropy <= np.quantile(entropy, min(entropy_quantile, 0.999))
-    step = np.diff(mu, prepend=0.0)
+    entropy = -(rows * np.log(clipped)).sum(axis=-1) / np.log(size)
+    reliable = entropy <= _row_quantiles(entropy, min(entropy_quantile, 0.999))[:, None]
+    step = np.empty_like(mu)  # Δμ_0 = μ_0, Δμ_i = μ_i - μ_{i-1}
+    step[:, 0] = mu[:, 0]
+    np.subtract(mu[:, 1:], mu[:, :-1], out=step[:, 1:])
     holding = reliable & (step < hold_threshold)
     if run_length > size:  # no run of run_length rows fits in H rows: none, stop = H - 1
-        windows = np.zeros(0, dtype=bool)
-    elif run_length > 1:  # rows i..i+run_length-1 all holding
-        windows = np.lib.stride_tricks.sliding_window_view(holding, run_length).all(axis=1)
-    else:
-        windows = holding
-    hits = np.flatnonzero(windows)
-    return mu, int(hits[0]) if hits.size else size - 1
+        return mu, np.full(batch, size - 1)
+    if run_length > 1:  # rows i..i+run_length-1 all holding
+        holding = np.lib.stride_tricks.sliding_window_view(holding, run_length, axis=-1).all(
+            axis=-1
+        )
+    return mu, np.where(holding.any(axis=-1), np.argmax(holding, axis=-1), size - 1)
 
 
 class SelfAttention(HorizonSelector):
@@ -104,29 +141,40 @@ class SelfAttention(HorizonSelector):
         )
 
     def _select(self, pred: ChunkPrediction, layout: ActionLayout) -> Decision:
-        size = pred.horizon
-        if size == 1:
-            return Decision(1, {"reason": "H=1: a single action"})
-        attention = pred.attention
+        # One decision is a batch of one through the batched rule: the same bits by design.
+        if pred.horizon == 1:
+            return self._single_action()
+        return self._decide(pred.attention[None])[0]
+
+    def _select_batch(self, batch: ChunkBatch, layout: ActionLayout) -> list[Decision]:
+        if batch.horizon == 1:
+            return [self._single_action() for _ in range(len(batch))]
+        return self._decide(batch.attention)
+
+    @staticmethod
+    def _single_action() -> Decision:
+        return Decision(1, {"reason": "H=1: a single action"})
+
+    def _decide(self, attention: np.ndarray) -> list[Decision]:
+        """The rule for B maps (B, H, H) at once, H >= 2."""
+        size = attention.shape[-1]
         args = (self.hold_threshold, self.run_length, self.entropy_quantile)
-        mu_f, stop_f = soft_pointer(attention, *args)
-        n_f = min(max(int(np.floor(mu_f[stop_f])) + 1, 1), size)
-        mu_rev, stop_rev = soft_pointer(attention[::-1, ::-1], *args)
-        mu_b = (size - 1 - mu_rev)[::-1]
-        n_b = min(max(int(np.floor(mu_b[max(size - 1 - stop_rev, 0)])) + 1, 1), size)
-        meet = bool(np.any(mu_b - mu_f <= 1.0))
-        horizon = size if (n_f + n_b >= size and meet) else n_f
-        return Decision(
-            horizon,
-            {
-                "mu_f": mu_f,
-                "mu_b": mu_b,
-                "N_f": n_f,
-                "N_b": n_b,
-                "stop_f": stop_f,
-                "stop_b": stop_rev,
-            },
+        mu_f, stop_f = soft_pointers(attention, *args)
+        n_f = np.clip(np.floor(mu_f[np.arange(len(mu_f)), stop_f]).astype(np.int64) + 1, 1, size)
+        mu_rev, stop_rev = soft_pointers(attention[:, ::-1, ::-1], *args)
+        mu_b = (size - 1 - mu_rev)[:, ::-1]
+        at = np.maximum(size - 1 - stop_rev, 0)
+        n_b = np.clip(np.floor(mu_b[np.arange(len(mu_b)), at]).astype(np.int64) + 1, 1, size)
+        meet = np.any(mu_b - mu_f <= 1.0, axis=-1)
+        horizon = np.where((n_f + n_b >= size) & meet, size, n_f)
+        rows = zip(
+            mu_f, mu_b, n_f.tolist(), n_b.tolist(), stop_f.tolist(), stop_rev.tolist(), strict=True
         )
+        diagnostics = [
+            {"mu_f": f, "mu_b": b, "N_f": nf, "N_b": nb, "stop_f": sf, "stop_b": sb}
+            for f, b, nf, nb, sf, sb in rows
+        ]
+        return decisions(horizon.tolist(), diagnostics)
 
     def _repr_args(self) -> str:
         return (
