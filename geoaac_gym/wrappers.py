@@ -121,7 +121,7 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         * v0.1.0 - Initially added.
         * v0.2.0 - ``inference_delay``, ``delay_mode``, ``hold_action``; ``info["env_steps"]``
           and ``info["executed_chunk"]``; ``layout=None`` uses the env's ``action_layout``.
-        * unreleased - :meth:`step_with_decision`: a chunk with a horizon decided already (one
+        * v0.3.0 - :meth:`step_with_decision`: a chunk with a horizon decided already (one
           ``select_batch`` for many envs).
     """
 
