@@ -280,8 +280,9 @@ def evaluate(
             ``num_envs == 1``. In-process with several envs, one instance decides each
             round's chunks with one ``select_batch`` unless the selector declares
             ``keeps_state = True`` (then each env's own instance decides in its ``step``):
-            a selector that remembers anything between decisions must declare it. With ``vector="async"`` the selector (or factory) is pickled
-            into the worker processes (with cloudpickle).
+            a selector that remembers anything between decisions must declare it. With
+            ``vector="async"`` the selector (or factory) is pickled into the worker
+            processes (with cloudpickle).
         episodes: how many episodes; episode ``i`` is reset with ``episode_seed(seed, i)``.
         seed: the run seed. Keep evaluation seeds apart from the demonstration seed (0)
             and from any seeds used to tune.
