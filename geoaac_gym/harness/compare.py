@@ -6,12 +6,12 @@ The commands are :mod:`geoaac_gym.cli.compare` (``geoaac-gym compare`` and ``eva
 The default job is sized to show the trade-off the project is about in minutes: three MT10
 tasks under 4 steps of inference latency (``@delay-4``, the study's ``hold-4`` regime),
 where the horizon decides success, 10 paired episodes per task and method. Measured (seed
-1000, 30 paired episodes per method): fixed-2 succeeds in 43 % of the episodes at 60
-inferences per episode and fixed-4 in 70 % at 29, GeoAAC in 100 % at 11 (exact McNemar
-p = 1.5e-5 and 0.004 against them); fixed-8 to fixed-16, MS and SA reach 90-97 % at 7-12
-inferences, not significantly different from GeoAAC in 30 pairs. ``results/study/hold-4``
-has the same seeded episodes (50 per task, all of MT10; one of these 240 ends otherwise
-there).
+1000, 30 paired episodes per method, 0.3.0 on an Intel Xeon): fixed-2 succeeds in 47 % of the
+episodes at 58 inferences per episode and fixed-4 in 70 % at 29, GeoAAC in 100 % at 11
+(exact McNemar p = 3.1e-5 and 0.004 against them); fixed-8 to fixed-16, MS and SA reach
+90-97 % at 7-12 inferences, not significantly different from GeoAAC in 30 pairs.
+``results/study/hold-4`` has the same seeded episodes (50 per task, all of MT10; recorded on
+an AMD EPYC with 0.2.0, two of these 240 end otherwise there: fixed-2 43 % at 60).
 """
 
 from __future__ import annotations
@@ -51,11 +51,11 @@ DEFAULT_DESCRIPTION = " ".join(
         f"computed), {DEFAULT_EPISODES} paired episodes per task and method, prints each",
         "method's success per task with its inferences per episode and mean horizon, and",
         f"writes the report (as geoaac-gym report) into {DEFAULT_RUN_DIR}/report/. What it",
-        "shows: under latency short horizons fail and cost the most (fixed-2: 43% success at",
-        "60 policy inferences per episode, fixed-4: 70% at 29; GeoAAC: 100% at 11, paired",
+        "shows: under latency short horizons fail and cost the most (fixed-2: 43-47% success",
+        "at 58-60 policy inferences per episode, by CPU; fixed-4: 70% at 29; GeoAAC: 100% at 11, paired",
         "McNemar p < 0.005 against both); fixed-8 to fixed-16, MS and SA reach 90-97% at 7-12",
-        "inferences. It takes 4-5 minutes on 2 CPU cores (measured on a 2-core x86_64 VM:",
-        "3 min 54 s idle; 5 min 6 s and 8 min 34 s with other jobs running).",
+        "inferences. It takes about 3 minutes on one CPU core (measured 2 min 59 s on a 2-core",
+        "Intel Xeon VM); --backend process --workers 2 uses two: 95 s, the same records.",
         "--suite metaworld-mt10 --episodes 50 --num-envs 25 is the full comparison on clean",
         "MT10 (4,000 episodes, about 20 minutes on 2 cores, estimated from the study's",
         "timings). It is a sweep underneath, so an interrupted run resumes when rerun.",
