@@ -466,18 +466,3 @@ class Decision:
         if not valid:
             raise ValueError(f"horizon must be an integer >= 1, got {horizon!r}")
         object.__setattr__(self, "horizon", int(horizon))
-
-    @classmethod
-    def _batch(cls, horizons: list[int], columns: dict[str, Any]) -> list[Decision]:
-        """One decision per row of ``columns`` (each a sequence of B values): a selector's
-        batched path, which has already validated its horizons. Bypassing the frozen
-        dataclass's ``__init__`` saves ~1 µs per env, a fifth of the batched budget."""
-        names = list(columns)
-        out = []
-        for horizon, *row in zip(horizons, *columns.values(), strict=True):
-            decision = object.__new__(cls)
-            decision.__dict__.update(
-                horizon=horizon, diagnostics=dict(zip(names, row, strict=True)), actions=None
-            )
-            out.append(decision)
-        return out
