@@ -255,13 +255,8 @@ def prefix_geometry(
         sums = reducer @ _trace_norms(velocities)
         if _TOTAL_LOW <= sums[1, -1] <= _TOTAL_HIGH:  # no square under- or overflowed
             return sums[0] / (sums[1] + eps)
-    traces = velocities.reshape(-1, steps, horizon, dim)
-    sums = reducer @ _trace_norms(traces)
-    exponents = None
-    if traces.shape[0] and not _in_range(sums[:, 1, -1]):  # rare: squares under-/overflowed
-        exponents = _trace_exponents(traces)
-        if exponents is not None:
-            sums = reducer @ _trace_norms(np.ldexp(traces, -exponents[:, None, None, None]))
+    norms, exponents = _safe_trace_norms(velocities.reshape(-1, steps, horizon, dim))
+    sums = reducer @ norms
     eps_term = eps if exponents is None else np.ldexp(eps, -exponents)[:, None]  # ε / 2^e
     return (sums[:, 0] / (sums[:, 1] + eps_term)).reshape(*lead, horizon)
 
