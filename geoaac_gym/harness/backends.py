@@ -176,13 +176,12 @@ def policy_source(policy: str | os.PathLike) -> PolicySource:
     directory, resolved as :func:`~geoaac_gym.policies.pretrained.load` does): a bundled
     name stays a name; a directory's ``config.json`` and ``model.safetensors`` are read."""
     from geoaac_gym.policies.checkpoint import CONFIG_FILE, WEIGHTS_FILE
-    from geoaac_gym.policies.pretrained import available, resolve_checkpoint
+    from geoaac_gym.policies.pretrained import available, fingerprint, resolve_checkpoint
 
     directory = resolve_checkpoint(policy)
     name = os.fspath(policy)
     if name in available():  # a name wins over a directory: as resolve_checkpoint has it
-        config = (directory / CONFIG_FILE).read_bytes()
-        return PolicySource(name, hashlib.sha256(config).hexdigest())
+        return PolicySource(name, fingerprint(name))
     files = {}
     for file in (CONFIG_FILE, WEIGHTS_FILE):
         try:
