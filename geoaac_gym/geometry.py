@@ -604,14 +604,15 @@ def _prefix_motion(actions: np.ndarray, layout: Any, safe: bool) -> np.ndarray:
 def prefix_motion(actions: np.ndarray, layout: Any, toggle_weight: float = 0.2) -> np.ndarray:
     """MS's movement of every prefix (``docs/method.md``, MS step 4): (..., H), entry k-1 for prefix k.
 
-    ``m_k = ‖Σ_{i≤k} a_i[trans]‖ + angle(R(a_k) ⋯ R(a_1)) + toggle_weight · (number of
-    gripper toggles, binarised at 0, within a_1..a_k)``. In action units, like
-    :func:`chunk_motion` (MS compares it with a threshold), and exact at any magnitude.
+    ``m_k = ‖Σ_{i≤k} a_i[trans]‖ + angle(R(a_k) ⋯ R(a_1)) + toggle_weight · 1[the gripper,
+    binarised at 0, toggles at least once within a_1..a_k]``: an indicator, as the authors'
+    ``0.2 * int(any(diff(g[:k])))``, so two toggles add ``toggle_weight`` once. In action
+    units, like :func:`chunk_motion` (MS compares it with a threshold), exact at any magnitude.
 
     >>> from geoaac_gym.types import ActionLayout
     >>> a = np.array([[1.0, 0, 0, 1], [1.0, 0, 0, -1], [0.0, 0, 0, 1]])
-    >>> prefix_motion(a, ActionLayout(gripper=3))     # 1, 2 + 0.2, 2 + 0.4
-    array([1. , 2.2, 2.4])
+    >>> prefix_motion(a, ActionLayout(gripper=3))     # 1, 2 + 0.2, 2 + 0.2 (toggled: once)
+    array([1. , 2.2, 2.2])
     """
     actions = np.asarray(actions, dtype=np.float64)
     motion = _prefix_motion(actions, layout, safe=False)
@@ -623,8 +624,8 @@ def prefix_motion(actions: np.ndarray, layout: Any, toggle_weight: float = 0.2) 
             )
     if layout.gripper is not None and toggle_weight:
         closed = actions[..., layout.gripper] > 0
-        toggles = np.cumsum(closed[..., 1:] != closed[..., :-1], axis=-1)
-        motion[..., 1:] += toggle_weight * toggles
+        toggled = np.logical_or.accumulate(closed[..., 1:] != closed[..., :-1], axis=-1)
+        motion[..., 1:] += toggle_weight * toggled
     return motion
 
 

@@ -254,14 +254,14 @@ def bernoulli_entropy_reference(values):
 
 
 def prefix_motion_reference(actions, translation=(0, 1, 2), rotation=(), gripper=None):
-    """m_k for k = 1..H (MS step 5): prefix translation + prefix angle + 0.2 per toggle."""
+    """m_k for k = 1..H (MS step 5): prefix translation + prefix angle + 0.2 once toggled."""
     actions = _tolist(actions)
     out = []
     for k in range(1, len(actions) + 1):
         m = motion_reference(actions[:k], translation, rotation)
         if gripper is not None:
             closed = [a[gripper] > 0 for a in actions[:k]]
-            m += 0.2 * sum(1 for i in range(1, k) if closed[i] != closed[i - 1])
+            m += 0.2 * int(any(closed[i] != closed[i - 1] for i in range(1, k)))
         out.append(m)
     return out
 

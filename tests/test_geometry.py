@@ -391,10 +391,11 @@ def test_small_rotations_are_smooth_at_zero():
 
 
 def test_prefix_motion_translation_and_toggles():
-    # translation x: 1, 1, 0 -> m = 1, 2, 2; gripper 1, -1, 1 toggles twice: +0.2 each
+    # translation x: 1, 1, 0 -> m = 1, 2, 2; gripper 1, -1, 1 toggles twice, but the term is
+    # an indicator (the authors' 0.2 * int(any(diff(g[:k])))): +0.2 once, from k = 2 on
     a = np.array([[1.0, 0, 0, 1], [1.0, 0, 0, -1], [0.0, 0, 0, 1]])
     np.testing.assert_allclose(
-        prefix_motion(a, ActionLayout(gripper=3)), [1.0, 2.2, 2.4], rtol=1e-15
+        prefix_motion(a, ActionLayout(gripper=3)), [1.0, 2.2, 2.2], rtol=1e-15
     )
     # binarised at 0: 0.0 is "open" like -1, 0.3 and 0.5 are both "closed"
     g = np.zeros((4, 4))

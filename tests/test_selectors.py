@@ -386,16 +386,25 @@ def test_ms_k_move_starts_at_2():
     assert d.diagnostics["k_move"] == 2
 
 
-def test_ms_gripper_toggles_add_02_each():
+def test_ms_gripper_toggle_term_is_an_indicator():
+    # Hand-computed: x moves 0.1 per step, the gripper toggles at k = 2 and again at k = 4.
+    # The authors' term is 0.2 * int(any(diff(g[:k]))): 0.2 once toggled, never 0.4, so
+    # m_k = 0.1 k + 0.2 [k >= 2] = 0.1, 0.4, 0.5, 0.6, 0.7, 0.8, so with move_threshold 0.65
+    # k_move = 5. A count of toggles (0.1 k + 0.2 · #toggles = 0.1, 0.4, 0.5, 0.8, ...) would
+    # stop at k = 4.
     layout = ActionLayout(translation=(0,), gripper=1)
     a = np.zeros((6, 2))
-    a[:, 1] = [1, -1, 1, -1, 1, -1]
+    a[:, 0] = 0.1
+    a[:, 1] = [-1, 1, 1, -1, -1, -1]
     s = spread_samples([1.0] * 6)
-    d = MultiSample(move_threshold=0.5, weights=(1.0, 1.0, 0.0)).select(
+    d = MultiSample(move_threshold=0.65, weights=(1.0, 1.0, 0.0)).select(
         ChunkPrediction(a, samples=s), layout
     )
-    np.testing.assert_allclose(d.diagnostics["movement"], [0, 0.2, 0.4, 0.6, 0.8, 1.0], rtol=1e-14)
-    assert d.diagnostics["k_move"] == 4  # 0.6 > 0.5
+    np.testing.assert_allclose(
+        d.diagnostics["movement"], [0.1, 0.4, 0.5, 0.6, 0.7, 0.8], rtol=1e-14
+    )
+    assert d.diagnostics["k_move"] == 5
+    assert d.horizon == 5  # k_ent = 2: the entropy is flat
 
 
 def test_ms_rotation_counts_in_movement():

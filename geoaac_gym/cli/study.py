@@ -31,6 +31,11 @@ def add_study_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--summary", action="store_true", help="only rewrite the summary")
     p.add_argument("--list", action="store_true", help="list the regimes and their sweeps")
     p.add_argument(
+        "--rerun", action="append", default=[], metavar="METHOD",
+        help="run METHOD's episodes again (a label, or a base name for all its "
+        "configurations: 'ms'); an interrupted rerun resumes with the same command",
+    )  # fmt: skip
+    p.add_argument(
         "--results", default=str(RESULTS_DIR), metavar="DIR",
         help=f"the results directory (default {RESULTS_DIR})",
     )  # fmt: skip
@@ -61,7 +66,7 @@ def _study(args: argparse.Namespace) -> int:
         try:
             result = run_regime(
                 name, args.results, quiet=args.quiet, backend=args.backend,
-                workers=args.workers, command=command_line(args),
+                workers=args.workers, command=command_line(args), rerun=args.rerun,
             )  # fmt: skip
         except ValueError as exc:
             raise ValueError(f"regime {name}: {exc}") from exc

@@ -11,6 +11,9 @@ Layout of ``RUN_DIR``::
       episodes.jsonl.gz   (PACKED_FILE) the packed form committed results take: the same
                           lines in canonical order, gzip without a timestamp
       .lock               (LOCK_FILE) held (``flock``) while a sweep writes (:func:`locked`)
+      rerun.json          (RERUN_FILE) while methods dropped by :func:`drop_methods` are
+                          being run again: which, how many episodes, when, at which commit
+      reruns.jsonl        (RERUNS_FILE) one line per finished rerun (:func:`finish_rerun`)
       report/             (REPORT_DIR) the report (:mod:`geoaac_gym.harness.report`)
 
 **Keys and duplicates.** An episode is keyed by ``(task, method, episode)``. The sweep never
@@ -42,6 +45,7 @@ import io
 import json
 import os
 import shutil
+import time
 import warnings
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
@@ -59,14 +63,18 @@ __all__ = [
     "LOCK_FILE",
     "PACKED_FILE",
     "REPORT_DIR",
+    "RERUNS_FILE",
+    "RERUN_FILE",
     "RUN_FILE",
     "EpisodeLog",
     "canonical_key",
     "canonical_order",
     "check_resume",
     "check_writable",
+    "drop_methods",
     "episode_key",
     "episodes_path",
+    "finish_rerun",
     "locked",
     "pack_episodes",
     "read_episodes",
@@ -82,6 +90,8 @@ RUN_FILE = "run.json"
 EPISODES_FILE = "episodes.jsonl"
 PACKED_FILE = EPISODES_FILE + ".gz"
 LOCK_FILE = ".lock"
+RERUN_FILE = "rerun.json"
+RERUNS_FILE = "reruns.jsonl"
 REPORT_DIR = "report"
 #: The fields of an episode's key.
 KEY_FIELDS = ("task", "method", "episode")
@@ -401,3 +411,60 @@ def unpack_episodes(run_dir: str | os.PathLike) -> None:
         return
     with gzip.open(packed, "rb") as src:
         atomic_write(plain, lambda dst: shutil.copyfileobj(src, dst), "wb")
+
+
+# --- reruns ----------------------------------------------------------------------------------
+
+
+def drop_methods(run_dir: str | os.PathLike, methods: Sequence[str]) -> dict[str, Any]:
+    """Start running ``methods`` (labels) of ``run_dir`` again: their episodes are removed
+    (the rest packed in canonical order), so that resuming the sweep runs them afresh, and
+    :data:`RERUN_FILE` says so. Interrupted, the rerun resumes: while that file names the same
+    methods, nothing more is dropped (the episodes already rerun are kept). Returns the
+    marker (``{"methods", "dropped", "started", "git"}``); :func:`finish_rerun` logs it when
+    the run is complete.
+    """
+    from geoaac_gym.utils.io_utils import write_json
+    from geoaac_gym.utils.provenance import git_commit
+
+    run_dir = Path(run_dir)
+    methods = sorted(set(methods))
+    marker_path = run_dir / RERUN_FILE
+    if marker_path.exists():
+        marker = json.loads(marker_path.read_text())
+        if marker.get("methods") == methods:
+            return marker  # an interrupted rerun: resume it
+        raise ValueError(
+            f"{run_dir} is still rerunning {marker.get('methods')} ({RERUN_FILE}); finish that "
+            f"rerun (run the same command again) before rerunning {methods}"
+        )
+    unpack_episodes(run_dir)
+    plain = run_dir / EPISODES_FILE
+    episodes = read_episodes(plain, duplicates="first", repair=True)
+    kept = [e for e in episodes if e["method"] not in methods]
+    marker = {
+        "methods": methods,
+        "dropped": len(episodes) - len(kept),
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        "git": git_commit(),
+    }
+    write_json(marker_path, marker)  # first: a kill after it resumes, never drops twice
+    text = "".join(json.dumps(e) + "\n" for e in kept)
+    atomic_write(plain, lambda f: f.write(text.encode()), "wb")
+    pack_episodes(run_dir)
+    return marker
+
+
+def finish_rerun(run_dir: str | os.PathLike) -> dict[str, Any] | None:
+    """Log the rerun of :data:`RERUN_FILE` in :data:`RERUNS_FILE` (with ``finished``) and
+    remove the marker; ``None`` when no rerun is under way. Call it when the run is complete."""
+    run_dir = Path(run_dir)
+    marker_path = run_dir / RERUN_FILE
+    if not marker_path.exists():
+        return None
+    marker = json.loads(marker_path.read_text())
+    marker["finished"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    with open(run_dir / RERUNS_FILE, "a", encoding="utf-8") as f:
+        f.write(json.dumps(marker) + "\n")
+    marker_path.unlink()
+    return marker

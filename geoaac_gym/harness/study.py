@@ -49,7 +49,9 @@ from geoaac_gym.harness.rundir import (
     PACKED_FILE,
     REPORT_DIR,
     check_resume,
+    drop_methods,
     episode_key,
+    finish_rerun,
     pack_episodes,
     read_episodes,
     read_run,
@@ -202,8 +204,15 @@ def run_regime(
     backend: str = "inprocess",
     workers: int = 1,
     command: Sequence[str] | None = None,
+    rerun: Sequence[str] = (),
 ) -> dict[str, Any]:
     """Run (resume, extend) ``regime`` into ``results/<name>/``, pack it and write its report.
+
+    ``rerun`` names methods to run again (after a fix to their rule): a label, or a base name
+    for every configuration of it (``"ms"``: ``ms`` and ``ms[move_threshold=2.0]``). Their
+    episodes are dropped once (:func:`~geoaac_gym.harness.rundir.drop_methods`); rerunning the
+    same command after an interruption resumes the rerun, and ``reruns.jsonl`` logs it when
+    the regime is complete.
 
     Returns ``{"regime", "episodes", "ran", "seconds", "report", "complete"}``. An
     interrupted run keeps every finished episode (packed on the way out); rerunning continues
@@ -218,8 +227,11 @@ def run_regime(
     run_dir = Path(results) / regime.name
     spec = regime.spec()
     report = run_dir / REPORT_DIR / "report.md"
+    if rerun:
+        drop_methods(run_dir, rerun_labels(spec.methods, rerun, regime.name))
     complete = complete_episodes(run_dir, spec)
     if complete is not None:
+        finish_rerun(run_dir)
         if not report.exists():
             write_report(run_dir, run_dir / REPORT_DIR, reference=regime.reference)
         return {
@@ -246,6 +258,8 @@ def run_regime(
         pack_episodes(run_dir)
         if ran:  # a rerun that only rewrites the report is no timing
             _log_timing(Path(results), regime.name, ran, seconds, backend, workers)
+    if complete_episodes(run_dir, spec) is not None:
+        finish_rerun(run_dir)
     present = {e["method"] for e in episodes}
     reference = regime.reference if regime.reference in present else None  # not run yet
     paths = write_report(run_dir, run_dir / REPORT_DIR, reference=reference)
@@ -257,6 +271,25 @@ def run_regime(
         "report": paths["report"],
         "complete": False,
     }
+
+
+def rerun_labels(methods: Sequence[str], names: Sequence[str], regime: str) -> list[str]:
+    """The labels of ``methods`` that ``names`` ask to rerun: a label itself, or a base name
+    for all its configurations.
+
+    >>> rerun_labels(["fixed-8", "ms", "ms[move_threshold=2.0]", "sa"], ["ms"], "r")
+    ['ms', 'ms[move_threshold=2.0]']
+    """
+    chosen: list[str] = []
+    for name in names:
+        matched = [m for m in methods if m == name or m.startswith(name + "[")]
+        if not matched:
+            raise ValueError(
+                f"--rerun {name}: regime {regime} has no method {name!r}; its methods are "
+                f"{', '.join(methods)}"
+            )
+        chosen += [m for m in matched if m not in chosen]
+    return chosen
 
 
 def complete_episodes(run_dir: str | Path, spec: Any) -> int | None:

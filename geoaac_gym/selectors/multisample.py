@@ -108,7 +108,8 @@ class MultiSample(HorizonSelector):
        Bernoulli entropy of the gripper; 3. prefix means Ē_k;
     4. ``k_ent = max(argmax_{k=1..H-1}(Ē_{k+1} - Ē_k), 2)`` — just before the largest rise;
     5. ``k_move`` = first k >= 2 whose executed prefix has moved more than
-       ``move_threshold`` (translation + rotation angle + ``toggle_weight`` per gripper toggle),
+       ``move_threshold`` (translation + rotation angle + ``toggle_weight`` once the gripper
+       has toggled within the prefix),
        else H; 6. ``horizon = max(k_move, k_ent)``, within [1, H].
 
     Args:
@@ -121,8 +122,9 @@ class MultiSample(HorizonSelector):
             the previous chunk (sample 0 at an episode's first decision; stateful, so one
             selector per env). The chosen sample is returned in :attr:`Decision.actions`.
         weights: (w_pos, w_rot, w_grip) of step 2.
-        toggle_weight: movement added per gripper toggle in step 5 (the authors' 0.2; we
-            read their bracket as a count of toggles).
+        toggle_weight: movement added in step 5 to a prefix in which the binarised gripper
+            toggles at least once (the authors' ``0.2 * int(any(diff(g[:k])))``: an
+            indicator, so two toggles add it once).
 
     Non-finite entropy rises (only possible if a covariance degenerates despite the ridge)
     are never the argmax. With H = 1 the horizon is 1. N < 2 is an error (no covariance).
