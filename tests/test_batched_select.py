@@ -22,7 +22,7 @@ import pytest
 from tiny_policies import random_policy
 
 from geoaac_gym import ChunkedExecutionWrapper, Decision
-from geoaac_gym.harness.evaluation import evaluate
+from geoaac_gym.harness.evaluation import TIMING_FIELDS, evaluate
 from geoaac_gym.policies import FlowMatchingPolicy
 from geoaac_gym.selectors import Fixed, HorizonSelector
 
@@ -52,7 +52,9 @@ def calls(monkeypatch) -> dict[str, int]:
 
 
 def strip(records) -> list[dict[str, Any]]:
-    return [{k: v for k, v in dataclasses.asdict(r).items() if k != "seconds"} for r in records]
+    return [
+        {k: v for k, v in dataclasses.asdict(r).items() if k not in TIMING_FIELDS} for r in records
+    ]
 
 
 class ByMotion(HorizonSelector):

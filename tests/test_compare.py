@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from geoaac_gym import cli
+from geoaac_gym.harness.evaluation import TIMING_FIELDS
 
 TASK = "metaworld/reach-v3"
 
@@ -104,7 +105,10 @@ def test_eval_is_seeded_and_records_videos(tmp_path, capsys):
 
     def strip(run: str) -> list[dict]:
         return sorted(
-            ({k: v for k, v in e.items() if k != "seconds"} for e in episodes_of(tmp_path / run)),
+            (
+                {k: v for k, v in e.items() if k not in TIMING_FIELDS}
+                for e in episodes_of(tmp_path / run)
+            ),
             key=lambda e: e["episode"],
         )
 

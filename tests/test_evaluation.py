@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from tiny_policies import random_policy
 
-from geoaac_gym.harness.evaluation import evaluate
+from geoaac_gym.harness.evaluation import TIMING_FIELDS, evaluate
 from geoaac_gym.harness.stats import wilson_interval
 from geoaac_gym.policies import FlowMatchingPolicy
 
@@ -22,7 +22,9 @@ def policy() -> FlowMatchingPolicy:
 
 
 def strip(records):
-    return [{k: v for k, v in dataclasses.asdict(r).items() if k != "seconds"} for r in records]
+    return [
+        {k: v for k, v in dataclasses.asdict(r).items() if k not in TIMING_FIELDS} for r in records
+    ]
 
 
 def test_wilson_interval_known_values():

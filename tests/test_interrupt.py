@@ -16,6 +16,7 @@ import pytest
 from tiny_policies import saved_random_policy
 
 from geoaac_gym.harness import rundir
+from geoaac_gym.harness.evaluation import TIMING_FIELDS
 from geoaac_gym.harness.sweep import SweepSpec, run_sweep
 
 TASK = "metaworld/reach-v3"
@@ -44,7 +45,7 @@ def uninterrupted(checkpoint: Path, tmp_path_factory: pytest.TempPathFactory) ->
 def strip(episodes: list[dict]) -> list[dict]:
     order = {m: i for i, m in enumerate(SELECTORS)}
     episodes = sorted(episodes, key=lambda e: (e["task"], order[e["method"]], e["episode"]))
-    return [{k: v for k, v in e.items() if k != "seconds"} for e in episodes]
+    return [{k: v for k, v in e.items() if k not in TIMING_FIELDS} for e in episodes]
 
 
 def command(name: str, checkpoint: Path, run_dir: Path, *extra: str) -> list[str]:

@@ -22,6 +22,7 @@ lerobot = pytest.importorskip("lerobot")
 from lerobot_smolvla import tiny_smolvla  # noqa: E402
 
 from geoaac_gym.cli import main  # noqa: E402
+from geoaac_gym.harness.evaluation import TIMING_FIELDS  # noqa: E402
 
 H = 8  # the tiny SmolVLA's chunk
 TASK, SELECTORS = "metaworld/push-v3", ("geoaac", "ms", "sa")
@@ -37,11 +38,12 @@ def _selector_args(selectors=SELECTORS):
 
 
 def _records(run_dir: Path) -> list[dict]:
-    """The run's episode records, in a fixed order, without their wall-clock ``seconds``."""
+    """The run's episode records, in a fixed order, without their measured times."""
     lines = (run_dir / "episodes.jsonl").read_text().splitlines()
     records = [json.loads(line) for line in lines if line.strip()]
     for record in records:
-        record.pop("seconds")
+        for field in TIMING_FIELDS:
+            record.pop(field)
     return sorted(records, key=lambda r: (r["method"], r["episode"]))
 
 

@@ -7,7 +7,7 @@ import pytest
 
 from geoaac_gym import ChunkBatch
 from geoaac_gym.envs.pixels import PixelObservation
-from geoaac_gym.harness.evaluation import env_kwargs, evaluate, rollout
+from geoaac_gym.harness.evaluation import TIMING_FIELDS, env_kwargs, evaluate, rollout
 from geoaac_gym.utils.observations import (
     assign_rows,
     observation_row,
@@ -120,7 +120,7 @@ class PixelPolicy:
 
 
 def strip(records):
-    return [{k: v for k, v in r.to_dict().items() if k != "seconds"} for r in records]
+    return [{k: v for k, v in r.to_dict().items() if k not in TIMING_FIELDS} for r in records]
 
 
 def test_env_kwargs_merge_the_policys_make_kwargs():

@@ -36,7 +36,7 @@ from tiny_policies import random_policy, saved_random_policy
 import geoaac_gym
 from geoaac_gym.envs.collect import CollectConfig, collect
 from geoaac_gym.harness import evaluation
-from geoaac_gym.harness.evaluation import evaluate
+from geoaac_gym.harness.evaluation import TIMING_FIELDS, evaluate
 from geoaac_gym.harness.report import pareto_positions
 from geoaac_gym.harness.study import pack_episodes, unpack_episodes, write_summary
 from geoaac_gym.harness.sweep import SweepSpec, run_sweep
@@ -68,7 +68,7 @@ def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def strip(records: list[Any]) -> list[dict[str, Any]]:
     """Records (or episode dicts) without the wall time."""
     dicts = [r if isinstance(r, dict) else r.to_dict() for r in records]
-    return [{k: v for k, v in d.items() if k != "seconds"} for d in dicts]
+    return [{k: v for k, v in d.items() if k not in TIMING_FIELDS} for d in dicts]
 
 
 # --- a stub env that succeeds at one step mid-episode ----------------------------------------

@@ -27,6 +27,7 @@ from tiny_policies import saved_random_policy
 
 from geoaac_gym import cli
 from geoaac_gym.harness import backends, rundir
+from geoaac_gym.harness.evaluation import TIMING_FIELDS
 from geoaac_gym.harness.sweep import SweepSpec, run_sweep, work_units
 from geoaac_gym.policies import load
 from geoaac_gym.policies.pretrained import fingerprint
@@ -53,7 +54,7 @@ def make_spec(checkpoint: Path) -> SweepSpec:
 
 
 def strip(episodes: list[dict]) -> list[dict]:
-    return [{k: v for k, v in e.items() if k != "seconds"} for e in episodes]
+    return [{k: v for k, v in e.items() if k not in TIMING_FIELDS} for e in episodes]
 
 
 def listening_addresses() -> set[str]:

@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 
 from geoaac_gym import ChunkedExecutionWrapper, make
 from geoaac_gym.guidance import RTCOptions, guidance_weight, prefix_weights
+from geoaac_gym.harness.evaluation import TIMING_FIELDS
 from geoaac_gym.policies import load
 from geoaac_gym.policies.adapters import reintegrate
 from geoaac_gym.tasks import split_latency, split_name
@@ -264,7 +265,8 @@ def test_rtc_evaluation_guides_and_zero_weight_is_async(mt10, vector):
     guided, again = run("rtc-4", 5.0), run("rtc-4", 5.0)
     for records in (plain, zero, guided, again):
         for record in records:
-            record.pop("seconds")  # the only field that is not a function of the seeds
+            for field in TIMING_FIELDS:  # the only fields that are not functions of the seeds
+                record.pop(field)
     assert zero == plain  # weight 0: plain async, bit for bit
     assert guided == again  # seeded and reproducible
     assert [r["episode_return"] for r in guided] != [r["episode_return"] for r in plain]

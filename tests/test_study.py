@@ -14,6 +14,7 @@ from tiny_policies import saved_random_policy
 
 from geoaac_gym.cli import main
 from geoaac_gym.harness import rundir, study
+from geoaac_gym.harness.evaluation import TIMING_FIELDS
 from geoaac_gym.harness.rundir import spec_extends
 from geoaac_gym.harness.study import (
     REGIMES,
@@ -264,7 +265,7 @@ def test_committed_episodes_reproduce(name):
         again = evaluate(
             policy, saved["task"], selector, episode_ids=[saved["episode"]], seed=regime.seed
         ).records[0]
-        fresh = {k: v for k, v in again.to_dict().items() if k != "seconds"}
+        fresh = {k: v for k, v in again.to_dict().items() if k not in TIMING_FIELDS}
         # The committed runs were measured on an AMD EPYC; torch's CPU kernels differ in the
         # last bits between CPUs (on an Intel Xeon the returns differ by up to 2.5e-6
         # relative, with every horizon, length and success the same), so the return is

@@ -17,7 +17,7 @@ from tiny_policies import saved_random_policy
 from geoaac_gym import cli
 from geoaac_gym.envs.registry import episode_seed
 from geoaac_gym.harness import backends, rundir, sweep
-from geoaac_gym.harness.evaluation import evaluate
+from geoaac_gym.harness.evaluation import TIMING_FIELDS, evaluate
 from geoaac_gym.harness.rundir import read_episodes
 from geoaac_gym.harness.sweep import SweepSpec, run_sweep, work_units
 from geoaac_gym.policies import load
@@ -44,7 +44,7 @@ def make_spec(checkpoint: Path, **kwargs) -> SweepSpec:
 
 
 def strip(episodes: list[dict]) -> list[dict]:
-    return [{k: v for k, v in e.items() if k != "seconds"} for e in episodes]
+    return [{k: v for k, v in e.items() if k not in TIMING_FIELDS} for e in episodes]
 
 
 @pytest.fixture(scope="module")

@@ -67,6 +67,7 @@ __all__ = [
     "EpisodeRecord",
     "EvaluationResult",
     "OWN_MAKE_KWARGS",
+    "TIMING_FIELDS",
     "Observer",
     "env_kwargs",
     "evaluate",
@@ -81,6 +82,11 @@ VECTOR_MODES = ("none", "sync", "async")
 #: index, the state (float64) the decision was made on (``agent_pos`` of a dict observation
 #: with camera images) and the wrapper's info.
 Observer = Callable[[int, np.ndarray, dict[str, Any]], None]
+
+
+#: The fields of an :class:`EpisodeRecord` that are measured times, not functions of the
+#: seeds: the only ones two runs of the same episode may disagree on.
+TIMING_FIELDS = ("seconds", "policy_seconds")
 
 
 @dataclasses.dataclass
@@ -101,6 +107,9 @@ class EpisodeRecord:
     #: The motion primitive at every decision (:mod:`geoaac_gym.harness.phases`); empty for tasks
     #: whose actions have no gripper or no translation (torque control).
     phases: list[str] = dataclasses.field(default_factory=list)
+    #: Wall seconds of the policy's inference for this episode: each batched
+    #: ``predict_batch`` call's time shared equally among the episodes in its batch.
+    policy_seconds: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -162,6 +171,7 @@ class _Slot:
     phases: list[str] = dataclasses.field(default_factory=list)
     start_gripper: float = 0.0  # the mean gripper command of the episode's first chunk
     started: float = 0.0
+    policy_seconds: float = 0.0
 
 
 @dataclasses.dataclass
@@ -222,7 +232,7 @@ class _Episodes:
         slot.rng = policy_rng(slot.seed)
         slot.total, slot.length, slot.success, slot.horizons = 0.0, 0, False, []
         slot.diagnostics, slot.phases, slot.start_gripper = {}, [], 0.0
-        slot.started = time.perf_counter()
+        slot.started, slot.policy_seconds = time.perf_counter(), 0.0
         return True
 
     def predict(
@@ -232,7 +242,8 @@ class _Episodes:
         array or a dict of arrays: :mod:`geoaac_gym.utils.observations`); ``prefixes``: the
         envs' :attr:`~geoaac_gym.ChunkedExecutionWrapper.prefix` when guided (``@rtc``)."""
         guidance = {} if prefixes is None else {"prefixes": list(prefixes)}
-        return self.policy.predict_batch(
+        started = time.perf_counter()
+        batch = self.policy.predict_batch(
             obs,
             tasks=self.task_arg,
             num_samples=self.num_samples,
@@ -241,6 +252,10 @@ class _Episodes:
             rngs=[s.rng for s in slots],
             **guidance,
         )
+        share = (time.perf_counter() - started) / len(slots)
+        for slot in slots:
+            slot.policy_seconds += share
+        return batch
 
     def add_step(
         self, slot: _Slot, obs: Any, reward: Any, terminated: bool, truncated: bool,
@@ -275,6 +290,7 @@ class _Episodes:
             seconds=time.perf_counter() - slot.started,
             diagnostics=slot.diagnostics,
             phases=slot.phases,
+            policy_seconds=slot.policy_seconds,
         )
         self.records[slot.episode] = record
         if self.settings.progress is not None:
