@@ -131,6 +131,8 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
           ``select_batch`` for many envs).
         * v0.4.0 - ``delay_mode="rtc"`` and :attr:`prefix`: real-time chunking's guided
           generation.
+        * v0.5.0 - The selector is attached (``HorizonSelector.attach``: it may read the
+          latency, the episode's seed, the simulator); :attr:`episode_seed`.
     """
 
     def __init__(
@@ -196,6 +198,8 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             raise ValueError(f"delay_mode must be one of {list(DELAY_MODES)}, got {delay_mode!r}")
         self.inference_delay = int(inference_delay)
         self.delay_mode = delay_mode
+        #: The ``seed`` of the latest :meth:`reset` (``None`` before one, or without a seed).
+        self.episode_seed: int | None = None
         if delay_mode != "hold" and 2 * self.inference_delay + 1 > horizon:
             raise ValueError(
                 f"delay_mode={delay_mode!r} with inference_delay={inference_delay} needs chunk_size >= "
@@ -208,6 +212,7 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._episode_over = False
         #: Entry points that build this wrapper themselves (set by ``make_chunked_env``).
         self._root_entry_points: tuple[Any, ...] = ()
+        self.selector.attach(self)  # last: the selector may read any of the above
 
     def _chunk_action_space(self, inner: spaces.Box) -> spaces.Dict:
         """The ``Dict`` of exactly the fields the selector reads, shaped (H, D), (T, H, D), ..."""
@@ -252,6 +257,7 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[Any, dict[str, Any]]:
         """Resets the inner env and the selector's per-episode state."""
+        self.episode_seed = None if seed is None else int(seed)
         self.selector.reset()
         self._episode_over = False
         self._last_action = None

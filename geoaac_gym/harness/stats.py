@@ -1,5 +1,5 @@
-"""The statistics of the reports and analyses: binomial intervals and exact paired tests;
-Spearman's rank correlation, column by column and in bootstrap resamples, and percentile
+"""The statistics of the reports and analyses: binomial intervals, exact paired tests and
+Holm's adjustment of a family of them; Spearman's rank correlation, column by column and in bootstrap resamples, and percentile
 intervals (:mod:`geoaac_gym.harness.calibration`).
 
 Small pure functions; NumPy-free where exact integers matter.
@@ -10,13 +10,13 @@ from __future__ import annotations
 import contextlib
 import math
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from fractions import Fraction
 from typing import Any
 
 import numpy as np
 
-__all__ = ["mcnemar_exact", "wilson_interval"]
+__all__ = ["holm", "mcnemar_exact", "wilson_interval"]
 
 
 def wilson_interval(
@@ -54,6 +54,41 @@ def mcnemar_exact(b: int, c: int) -> float:
         return 1.0
     tail = sum(math.comb(n, k) for k in range(min(b, c) + 1))
     return float(min(Fraction(1), Fraction(2 * tail, 2**n)))
+
+
+def holm(p_values: Sequence[float | None]) -> list[float | None]:
+    """Holm–Bonferroni step-down adjusted p-values of one family of tests, in input order.
+
+    With the m valid p-values sorted, ``p_(1) <= ... <= p_(m)``, the i-th adjusted value is
+    ``min(1, max_{j <= i} (m - j + 1) p_(j))``: monotone in the raw p-value, never below it,
+    and rejecting ``adjusted <= alpha`` controls the family-wise error rate at alpha under any
+    dependence between the tests. ``None`` and NaN (a test that could not be run) pass
+    through and do not count towards m.
+
+    >>> [round(p, 6) for p in holm([0.01, 0.04, 0.03, 0.005])]
+    [0.03, 0.06, 0.06, 0.02]
+    >>> holm([0.5, None, float("nan")])[:2]
+    [0.5, None]
+
+    Raises:
+        ValueError: a p-value outside [0, 1].
+    """
+    valid = []
+    for i, p in enumerate(p_values):
+        if p is None or (isinstance(p, float) and math.isnan(p)):
+            continue
+        if isinstance(p, bool) or not 0.0 <= float(p) <= 1.0:
+            raise ValueError(f"p_values[{i}] must be a p-value in [0, 1] or None/NaN, got {p!r}")
+        valid.append((float(p), i))
+    out: list[float | None] = [
+        None if p is None else float(p) for p in p_values
+    ]  # the invalid ones as they came
+    running = 0.0
+    m = len(valid)
+    for rank, (p, i) in enumerate(sorted(valid)):  # stable: ties keep their order
+        running = max(running, min(1.0, (m - rank) * p))
+        out[i] = running
+    return out
 
 
 # --- rank correlation and the bootstrap (shared by the report and the calibration) -----------

@@ -87,6 +87,21 @@ TUNING_METHODS = (
     *(f"sa[attention_step={s}]" for s in range(1, 9)),
 )
 
+#: The second round's tuning budget (issue 16), on seeds apart from the evaluation (5000) in a
+#: regime off the ceiling: 6 configurations each for GeoAAC (its motion scale alpha now on
+#: the scale of the chunk motion M, median ~15 action units), MS, SA and the privileged
+#: phase reference, each grid holding the method's default; fixed-4/8/12 as yardsticks.
+SECOND_TUNING_METHODS = (
+    "fixed-4", "fixed-8", "fixed-12",
+    *(f"geoaac[k_min={k},alpha={a}]" for k in (4, 8) for a in (3.0, 8.0, 16.0)),
+    *(f"ms[move_threshold={m}]" for m in (1.0, 2.0, 3.0, 4.0, 6.0, 8.0)),
+    *(f"sa[attention_step={s}]" for s in (1, 2, 3, 4, 6, 8)),
+    *(
+        f"phase-reference[near={n},far={f}]"
+        for n, f in ((4, 8), (4, 12), (8, 4), (8, 12), (12, 4), (12, 8))
+    ),
+)  # fmt: skip
+
 RESULTS_DIR = Path("results/study")
 TIMINGS_FILE = "timings.jsonl"
 SUMMARY_FILE = "summary.md"
@@ -189,6 +204,39 @@ REGIMES: dict[str, Regime] = _regimes(
         episodes=10,
         seed=5000,
         reference="geoaac[alpha=3.0,k_min=4]",
+    ),  # fmt: skip
+    Regime(
+        "tuning-async-shift",
+        MT10,
+        "metaworld-mt10@async-4,metaworld-mt10@shift-0.3",
+        "second round's tuning, off the ceiling: MT10 with async latency and with shift-0.3, "
+        "equal budgets, seeds apart from the evaluation",
+        selectors=SECOND_TUNING_METHODS,
+        episodes=5,
+        seed=5000,
+        reference="geoaac[alpha=3.0,k_min=4]",
+    ),  # fmt: skip
+    *(
+        Regime(
+            f"scale-{name}",
+            policy,
+            suite,
+            f"GeoAAC's chunk motion M with the {name} policy on tuning seeds (the motion "
+            "scale of geoaac-scaled)",
+            selectors=("geoaac",),
+            episodes=5,
+            seed=5000,
+        )
+        for name, policy, suite in (
+            ("multimodal", MULTIMODAL, "metaworld-mt10"),
+            (
+                "fetch",
+                "fetch",
+                ",".join(
+                    f"robotics/{t}-v4" for t in ("FetchReach", "FetchPush", "FetchPickAndPlace")
+                ),
+            ),
+        )
     ),  # fmt: skip
 )
 

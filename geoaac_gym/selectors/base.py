@@ -156,8 +156,9 @@ class HorizonSelector(abc.ABC):
     #: Stochastic chunks per decision the policy must draw (MS: N; others: none).
     samples_per_decision: int = 0
     #: ``True`` when a decision depends on earlier decisions of the episode (MS with
-    #: ``executed_sample="backward"``): one instance per env, and no batched decision across
-    #: envs (an evaluation round then lets each env's own instance decide).
+    #: ``executed_sample="backward"``) or on its own env (:meth:`attach`): one instance per
+    #: env, and no batched decision across envs (an evaluation round then lets each env's own
+    #: instance decide).
     keeps_state: bool = False
 
     #: The label's options as ``make_selector`` got them in a name, e.g.
@@ -206,6 +207,13 @@ class HorizonSelector(abc.ABC):
 
     def reset(self) -> None:  # noqa: B027 - optional hook, a no-op for stateless selectors
         """Forget any per-episode state (none by default)."""
+
+    def attach(self, env: Any) -> None:  # noqa: B027 - optional hook
+        """Called once by the :class:`~geoaac_gym.ChunkedExecutionWrapper` that takes this
+        selector, with the wrapper itself, so that a rule may read how the chunk is executed
+        (``env.inference_delay``, ``env.delay_mode``), the seed of the episode
+        (``env.episode_seed``, set by each ``reset``) or, for a privileged reference, the
+        simulator (``env.unwrapped``). Nothing by default."""
 
     def check(self, pred: ChunkPrediction | ChunkBatch) -> None:
         """Raise a :class:`ValueError` naming what is missing for this selector."""

@@ -184,7 +184,14 @@ def generation_rngs(seed: int, observation: int, samples: int) -> list[np.random
 
 
 def rollout_observations(
-    policy: Any, task: str, count: int, config: CalibrationConfig
+    policy: Any,
+    task: str,
+    count: int,
+    config: CalibrationConfig,
+    *,
+    failed_only: bool = False,
+    failed_episodes: int = 2,
+    max_episodes: int = 12,
 ) -> tuple[np.ndarray, list[dict[str, Any]], list[dict[str, Any]]]:
     """Seeded fixed-horizon rollouts of ``task``; ``count`` of their decision observations.
 
@@ -193,13 +200,26 @@ def rollout_observations(
     decision's observation): at least ``config.episodes``, more while they hold fewer than
     ``count`` decisions. Returns (obs (count, obs_dim), one dict per chosen decision, one
     dict per episode).
+
+    With ``failed_only`` (the calibration check, :mod:`~geoaac_gym.harness.calibration.check`)
+    only the decisions of episodes that did not succeed are kept: after the first
+    ``config.episodes``, episodes run while fewer than ``failed_episodes`` have failed or
+    the failed ones hold fewer than ``count`` decisions, ``max_episodes`` at most; fewer
+    than ``count`` observations (none, if no episode failed) come back when they run out.
     """
     from geoaac_gym.harness.evaluation import rollout
 
+    check_int(failed_episodes, "failed_episodes", 1)
+    check_int(max_episodes, "max_episodes", 1)
     seen: dict[int, list[np.ndarray]] = {}
+    failed: dict[int, int] = {}  # failed episode -> its decisions
 
     def observe(episode: int, obs: np.ndarray, info: dict[str, Any]) -> None:
         seen.setdefault(episode, []).append(obs)
+
+    def finished(record: Any) -> None:  # called as each episode ends, before the next is drawn
+        if not record.success:
+            failed[record.episode] = record.inferences
 
     def episodes() -> Iterator[int]:  # drawn after the previous episode ended
         index = 0
@@ -207,28 +227,42 @@ def rollout_observations(
             yield index
             index += 1
 
+    def failed_first() -> Iterator[int]:
+        index = 0
+        while index < max_episodes and (
+            index < config.episodes or len(failed) < failed_episodes or sum(failed.values()) < count
+        ):
+            yield index
+            index += 1
+
     result = rollout(
-        policy, task, f"fixed-{config.rollout_horizon}", episodes(), seed=config.seed,
-        max_episode_steps=config.max_episode_steps, observer=observe,
+        policy, task, f"fixed-{config.rollout_horizon}",
+        failed_first() if failed_only else episodes(), seed=config.seed,
+        max_episode_steps=config.max_episode_steps, observer=observe, progress=finished,
     )  # fmt: skip
-    observations = [seen[r.episode] for r in result.records]
     rows = [
         {"episode": r.episode, "seed": r.seed, "decisions": r.inferences, "length": r.length,
          "success": r.success}
         for r in result.records
     ]  # fmt: skip
-    chosen = select_decisions([len(o) for o in observations], count)
+    used = [row for row in rows if not (failed_only and row["success"])]
+    observations = [seen[row["episode"]] for row in used]
+    lengths = [len(o) for o in observations]
+    chosen = select_decisions(lengths, min(count, sum(lengths)) if failed_only else count)
     records = [
         {
-            "episode": e,
-            "episode_seed": rows[e]["seed"],
+            "episode": used[e]["episode"],
+            "episode_seed": used[e]["seed"],
             "decision": d,
-            "decisions_in_episode": rows[e]["decisions"],
-            "phase": d / max(1, rows[e]["decisions"] - 1),
+            "decisions_in_episode": used[e]["decisions"],
+            "phase": d / max(1, used[e]["decisions"] - 1),
         }
         for e, d in chosen
     ]
-    return np.stack([observations[e][d] for e, d in chosen]), records, rows
+    obs = [observations[e][d] for e, d in chosen]
+    if not obs:  # failed_only and no episode failed
+        return np.empty((0, *np.shape(seen[rows[0]["episode"]][0]))), records, rows
+    return np.stack(obs), records, rows
 
 
 def generate(

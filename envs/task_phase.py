@@ -1,0 +1,109 @@
+"""The privileged phase reference: a horizon schedule keyed on the simulator's task phase.
+
+Not a deployable rule and not the paper's: it reads the simulator's ground truth (where the
+gripper, the object and the goal are), which no policy-side rule can see, so that the study
+can say how much *any* phase-aware timing could gain in a regime. The phase is binary:
+
+* **contact** — the gripper is within ``radius`` (default 0.06 m, fixed before any run) of
+  the task's object: MetaWorld's first object (``_get_pos_objects()[:3]``: the puck, handle,
+  button, peg, ...), Fetch's ``object0``; for the reach tasks, which have no object to
+  handle, of the goal;
+* **free** — otherwise (approach, retreat, free-space motion).
+
+:class:`PhaseReference` runs ``near`` actions in contact and ``far`` otherwise; the study
+tunes the two values on its tuning seeds only. The distance is read at decision time, from
+the state the policy's observation came from; the chunk is never looked at.
+
+Registered as ``phase-reference`` in the ``geoaac_gym.selectors`` entry-point group, so
+``make_selector("phase-reference[near=4,far=12]")`` builds it although the core may not import
+this package.
+
+>>> import geoaac_gym
+>>> env = geoaac_gym.make("metaworld/reach-v3", selector="phase-reference[near=4,far=12]")
+>>> _ = env.reset(seed=0)
+>>> round(contact_distance(env), 3) > 0.06     # the hand starts away from the goal
+True
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from geoaac_gym.selectors.base import HorizonSelector
+from geoaac_gym.types import ActionLayout, ChunkPrediction, Decision
+from geoaac_gym.utils.validation import check_int, check_number
+
+__all__ = ["PhaseReference", "contact_distance"]
+
+
+def contact_distance(env: Any) -> float:
+    """Metres from the gripper to the task's object (the goal for reach tasks), read from the
+    simulator of ``env`` (any wrapper of a MetaWorld or Gymnasium-Robotics Fetch env)."""
+    sim = env.unwrapped
+    if hasattr(sim, "tcp_center") and hasattr(sim, "_get_pos_objects"):  # MetaWorld
+        gripper = np.asarray(sim.tcp_center, dtype=np.float64)
+        if "Reach" in type(sim).__name__:
+            target = sim._target_pos
+        else:
+            target = sim._get_pos_objects()[:3]
+    elif hasattr(sim, "_utils") and hasattr(sim, "goal"):  # Gymnasium-Robotics Fetch
+        gripper = sim._utils.get_site_xpos(sim.model, sim.data, "robot0:grip")
+        if getattr(sim, "has_object", False):
+            target = sim._utils.get_site_xpos(sim.model, sim.data, "object0")
+        else:
+            target = sim.goal
+    else:
+        raise ValueError(
+            f"phase-reference reads the gripper and the object from a MetaWorld or Fetch "
+            f"simulator; {type(sim).__name__} is neither"
+        )
+    return float(np.linalg.norm(np.asarray(target, dtype=np.float64)[:3] - gripper[:3]))
+
+
+class PhaseReference(HorizonSelector):
+    """Privileged reference: ``near`` actions while the gripper is in contact range of the
+    object, ``far`` otherwise (the phase from the simulator, see the module docstring).
+
+    Args:
+        near: the horizon in the contact phase.
+        far: the horizon in the free phase.
+        radius: the contact range in metres (default 0.06, fixed a priori, not tuned).
+
+    Diagnostics: ``contact_distance`` (m) and ``contact`` (0/1).
+    """
+
+    name = "phase-reference"
+    keeps_state = True  # reads its own env: one instance per env, no batched decision
+
+    def __init__(self, near: int = 4, far: int = 12, radius: float = 0.06) -> None:
+        self.near = check_int(near, "near", low=1)
+        self.far = check_int(far, "far", low=1)
+        self.radius = check_number(radius, "radius", 0.0, strict=True)
+        self._env: Any = None
+
+    def attach(self, env: Any) -> None:
+        if self._env is not None and self._env is not env:
+            raise ValueError(
+                "a phase-reference selector reads one env's simulator; give each "
+                "ChunkedExecutionWrapper its own (a name or a factory, not one instance)"
+            )
+        contact_distance(env)  # a clear error now for an env without the simulator it reads
+        self._env = env
+
+    def _select(self, pred: ChunkPrediction, layout: ActionLayout) -> Decision:
+        if self._env is None:
+            raise ValueError(
+                "phase-reference needs its env: use it through a ChunkedExecutionWrapper "
+                "(geoaac_gym.make(task, selector='phase-reference'))"
+            )
+        distance = contact_distance(self._env)
+        contact = distance < self.radius
+        horizon = self.near if contact else self.far
+        return Decision(
+            min(horizon, pred.horizon), {"contact_distance": distance, "contact": int(contact)}
+        )
+
+    def _repr_args(self) -> str:
+        return f"near={self.near}, far={self.far}, radius={self.radius}"
