@@ -35,30 +35,39 @@ from geoaac_gym.selectors.base import HorizonSelector
 from geoaac_gym.types import ActionLayout, ChunkPrediction, Decision
 from geoaac_gym.utils.validation import check_int, check_number
 
-__all__ = ["PhaseReference", "contact_distance"]
+__all__ = ["PhaseReference", "contact_distance", "simulator_kind"]
+
+
+def simulator_kind(env: Any) -> str:
+    """``"metaworld"`` or ``"fetch"``: the simulators :func:`contact_distance` reads."""
+    sim = env.unwrapped
+    if hasattr(sim, "tcp_center") and hasattr(sim, "_get_pos_objects"):
+        return "metaworld"
+    if hasattr(sim, "_utils") and hasattr(sim, "goal"):  # Gymnasium-Robotics Fetch
+        return "fetch"
+    raise ValueError(
+        f"phase-reference reads the gripper and the object from a MetaWorld or Fetch "
+        f"simulator; {type(sim).__name__} is neither"
+    )
 
 
 def contact_distance(env: Any) -> float:
     """Metres from the gripper to the task's object (the goal for reach tasks), read from the
-    simulator of ``env`` (any wrapper of a MetaWorld or Gymnasium-Robotics Fetch env)."""
+    simulator of ``env`` (any wrapper of a MetaWorld or Gymnasium-Robotics Fetch env) after
+    its ``reset``."""
     sim = env.unwrapped
-    if hasattr(sim, "tcp_center") and hasattr(sim, "_get_pos_objects"):  # MetaWorld
+    if simulator_kind(env) == "metaworld":
         gripper = np.asarray(sim.tcp_center, dtype=np.float64)
         if "Reach" in type(sim).__name__:
             target = sim._target_pos
         else:
             target = sim._get_pos_objects()[:3]
-    elif hasattr(sim, "_utils") and hasattr(sim, "goal"):  # Gymnasium-Robotics Fetch
+    else:
         gripper = sim._utils.get_site_xpos(sim.model, sim.data, "robot0:grip")
         if getattr(sim, "has_object", False):
             target = sim._utils.get_site_xpos(sim.model, sim.data, "object0")
         else:
             target = sim.goal
-    else:
-        raise ValueError(
-            f"phase-reference reads the gripper and the object from a MetaWorld or Fetch "
-            f"simulator; {type(sim).__name__} is neither"
-        )
     return float(np.linalg.norm(np.asarray(target, dtype=np.float64)[:3] - gripper[:3]))
 
 
@@ -89,7 +98,7 @@ class PhaseReference(HorizonSelector):
                 "a phase-reference selector reads one env's simulator; give each "
                 "ChunkedExecutionWrapper its own (a name or a factory, not one instance)"
             )
-        contact_distance(env)  # a clear error now for an env without the simulator it reads
+        simulator_kind(env)  # a clear error now for an env without the simulator it reads
         self._env = env
 
     def _select(self, pred: ChunkPrediction, layout: ActionLayout) -> Decision:
