@@ -27,6 +27,7 @@ from geoaac_gym.harness.calibration import (
     run_calibration,
     summary_table,
 )
+from geoaac_gym.harness.calibration import check as calibration_check
 from geoaac_gym.utils.progress import plural
 
 _DESCRIPTION = """\
@@ -69,6 +70,7 @@ def add_analyze_parser(subparsers: Any) -> argparse.ArgumentParser:
         dest="analysis", metavar="ANALYSIS", title="analyses", required=True
     )
     _add_calibration_parser(analyses)
+    _add_check_parser(analyses)
     return analyze
 
 
@@ -122,4 +124,74 @@ def _calibration(args: argparse.Namespace) -> int:
         f"{len(result['cache']['tasks_loaded'])} of {len(config.tasks)} tasks from the cache"
     )
     print(f"{result['timings']['total_s']:.0f} s -> {Path(args.out) / RESULT_FILE}")
+    return 0
+
+
+#: Help of the options derived from :class:`~geoaac_gym.harness.calibration.check.CheckConfig`.
+CHECK_HELP = {
+    "observations_per_task": "observations per task and setting (fewer where a failed-only "
+    "setting runs out of failed decisions)",
+    "samples": CONFIG_HELP["samples"],
+    "episodes": CONFIG_HELP["episodes"],
+    "failed_episodes": "failed-only setting: run episodes until this many failed ...",
+    "max_episodes": "... or this many ran, per task",
+    "rollout_horizon": CONFIG_HELP["rollout_horizon"],
+    "max_episode_steps": CONFIG_HELP["max_episode_steps"],
+    "seed": CONFIG_HELP["seed"],
+    "bootstrap": CONFIG_HELP["bootstrap"],
+    "fidelity_tol": CONFIG_HELP["fidelity_tol"],
+}
+
+
+def _add_check_parser(analyses: Any) -> argparse.ArgumentParser:
+    settings = calibration_check.SETTINGS
+    p = add_command_parser(
+        analyses,
+        "calibration-check",
+        "Per setting (policy, tasks, T, episodes), from N generations of each observation: "
+        "the share of the variance of GeoAAC's boundary k50 that lies between observations "
+        "(vs noise redraws), and the Spearman rho of one generation's k50 with the k50 of the "
+        "N-sample reference profile R_k, against a pre-registered criterion (issue 16).",
+        epilog=f"settings: {'; '.join(f'{n}: {s.description}' for n, s in settings.items())}. "
+        f"outputs: OUT/{calibration_check.RESULT_FILE}, OUT/{calibration_check.TABLE_FILE}. "
+        "Formulas and the criterion: docs/calibration.md.",
+        help="between-observation share of k50's variance and rho(k50, reference k50), per "
+        "setting (issue 16)",
+    )
+    what = p.add_argument_group("what to measure")
+    what.add_argument(
+        "--setting", action="append", default=[], choices=tuple(settings), metavar="NAME",
+        help=f"a setting (repeatable; default all: {', '.join(settings)})",
+    )  # fmt: skip
+    add_task_options(
+        what, suites=False, task_help=f"an unperturbed task (repeatable; default {DEFAULT_SUITE})"
+    )
+    add_dataclass_options(
+        what, calibration_check.CheckConfig, help=CHECK_HELP,
+        exclude=("tasks", "settings", *_STATISTICS),
+        metavar=_METAVARS,
+    )  # fmt: skip
+    stats = p.add_argument_group("statistics")
+    add_dataclass_options(
+        stats, calibration_check.CheckConfig, help=CHECK_HELP, only=_STATISTICS,
+        metavar=_METAVARS,
+    )  # fmt: skip
+    how = p.add_argument_group("how to run")
+    add_run_options(
+        how, out=calibration_check.DEFAULT_OUT, out_metavar="DIR", out_help="output directory",
+        threads=1, threads_note=": fastest for this small model on a busy machine",
+    )  # fmt: skip
+    return set_command(p, _calibration_check)
+
+
+def _calibration_check(args: argparse.Namespace) -> int:
+    tasks = resolve_task_options([], args.task, default_suites=[DEFAULT_SUITE])
+    settings = tuple(args.setting) or tuple(calibration_check.SETTINGS)
+    config = config_from_args(calibration_check.CheckConfig, args, tasks=tasks, settings=settings)
+    check_out(args.out)
+    result = calibration_check.run_check(
+        config, args.out, quiet=args.quiet, command=command_line(args)
+    )
+    print(calibration_check.check_table(result), end="")
+    print(f"-> {Path(args.out) / calibration_check.RESULT_FILE}")
     return 0

@@ -420,10 +420,16 @@ def _log_timing(
 
 
 def regime_summary(run_dir: Path, regime: Regime) -> dict[str, Any] | None:
-    """Per method: mean success over tasks, pooled paired test against the reference, cost."""
+    """Per method: mean success over tasks, pooled paired test against the reference, cost
+    (inferences, policy samples and measured policy seconds per episode), kind; per regime:
+    its best fixed horizon and the Holm-adjusted tests of every adaptive method against it,
+    fixed-8 and its own shuffled control (:func:`~geoaac_gym.harness.report.baseline_comparisons`).
+    """
     from geoaac_gym.harness.report import (
         POOLED,
+        baseline_comparisons,
         load_episodes,
+        method_kind,
         method_summaries,
         paired_comparisons,
         pareto_positions,
@@ -448,10 +454,15 @@ def regime_summary(run_dir: Path, regime: Regime) -> dict[str, Any] | None:
     for method, s in summaries.items():
         overall = table["overall"][method]
         methods[method] = {
+            "kind": method_kind(method),
             "mean_success": overall["rate"],
             "episodes": s["episodes"],
             "complete": s["episodes"] >= expected,
             "inferences_per_episode": s["mean_inferences"],
+            "samples_per_decision": s["samples_per_decision"],
+            "samples_per_episode": s["mean_samples"],
+            "policy_seconds_per_episode": s["mean_policy_seconds"],
+            "policy_seconds_episodes": s["policy_seconds_episodes"],
             "mean_horizon": s["mean_horizon"],
             "position": positions.get(method, {}).get("position"),
             "rival": positions.get(method, {}).get("rival"),
@@ -463,12 +474,28 @@ def regime_summary(run_dir: Path, regime: Regime) -> dict[str, Any] | None:
         method: {phase: v["mean_horizon"] for phase, v in stats.items()}
         for method, stats in primitive_horizons(episodes).items()
     }
+    baselines = baseline_comparisons(episodes, summaries)
     return {
         "regime": regime.name,
         "description": regime.description,
         "methods": methods,
+        "best_fixed": baselines["best_fixed"],
+        "baseline_tests": [_json_safe(r) for r in baselines["rows"]],
         "horizon_by_primitive": by_primitive,
     }
+
+
+def _json_safe(row: dict[str, Any]) -> dict[str, Any]:
+    """A row with NaN (a test without pairs) as ``None``: ``summary.json`` stays strict JSON."""
+    return {k: None if isinstance(v, float) and v != v else v for k, v in row.items()}
+
+
+def _is_evaluation(regime: Regime) -> bool:
+    """Whether ``regime`` is one of the study's evaluation regimes (the cross-regime tables of
+    the summary) rather than a tuning or calibration run (a section of its own): today, those
+    that run :data:`STUDY_METHODS`. The summary's columns come from the episodes themselves,
+    so this is the only place that knows how regimes declare their methods."""
+    return regime.selectors == STUDY_METHODS
 
 
 def write_summary(results: str | Path = RESULTS_DIR) -> Path:
@@ -483,16 +510,42 @@ def write_summary(results: str | Path = RESULTS_DIR) -> Path:
                 rows.append(summary)
     _write_if_changed(results / SUMMARY_JSON, json.dumps(rows, indent=1) + "\n")
     lines = ["# Study summary", "", _summary_intro(), ""]
-    evaluation = [r for r in rows if REGIMES[r["regime"]].selectors == STUDY_METHODS]
+    evaluation = [r for r in rows if _is_evaluation(REGIMES[r["regime"]])]
     if evaluation:
-        lines += ["## Mean success over tasks (%), 50 paired episodes per task and method", ""]
-        lines += _table(evaluation, STUDY_METHODS, _success_cell)
+        from geoaac_gym.harness.report import is_fixed, method_order
+
+        methods = method_order(m for r in evaluation for m in r["methods"])
+        per_task = sorted({REGIMES[r["regime"]].episodes for r in evaluation})
+        lines += [
+            "## Mean success over tasks (%), "
+            f"{' or '.join(map(str, per_task))} paired episodes per task and method",
+            "",
+        ]
+        lines += _table(evaluation, methods, _success_cell)
+        lines += [
+            "",
+            "## Against the best fixed horizon, fixed-8 and the method's own shuffled control",
+            "",
+        ]
+        lines += _baseline_lines(evaluation)
         lines += ["", "## GeoAAC against each method: wins / losses (pooled), exact McNemar p", ""]
-        others = [m for m in STUDY_METHODS if m != "geoaac"]
+        others = [m for m in methods if m != "geoaac"]
         lines += _table(evaluation, others, _test_cell)
         lines += ["", "## Policy inferences per episode", ""]
-        lines += _table(evaluation, STUDY_METHODS, _cost_cell)
-        adaptive = [m for m in STUDY_METHODS if not m.startswith("fixed-")]
+        lines += _table(evaluation, methods, _cost_cell)
+        lines += [
+            "",
+            "## Policy samples per episode (inferences × chunks drawn per decision: MS's N)",
+            "",
+        ]
+        lines += _table(evaluation, methods, _samples_cell)
+        lines += [
+            "",
+            "## Measured policy seconds per episode (—: not recorded; †: in some episodes only)",
+            "",
+        ]
+        lines += _table(evaluation, methods, _seconds_cell)
+        adaptive = [m for m in methods if not is_fixed(m)]
         lines += [
             "",
             "## Against the fixed-horizon front (rival: best fixed-h at most as costly)",
@@ -515,14 +568,9 @@ def write_summary(results: str | Path = RESULTS_DIR) -> Path:
             cells = [f"{mine[p]:.2f}" if p in mine else "—" for p in PRIMITIVES]
             lines.append(f"| `{row['regime']}` | " + " | ".join(cells) + " |")
     for row in rows:
-        if REGIMES[row["regime"]].selectors != STUDY_METHODS:
+        if not _is_evaluation(REGIMES[row["regime"]]):
             lines += ["", f"## `{row['regime']}`: {row['description']}", ""]
-            lines += ["| method | success % | inferences / episode | mean horizon |", "|---|---|---|---|"]  # fmt: skip
-            for method, m in row["methods"].items():
-                lines.append(
-                    f"| `{method}` | {_success_cell(m)} | {m['inferences_per_episode']:.1f} "
-                    f"| {m['mean_horizon']:.2f} |"
-                )
+            lines += _regime_lines(row)
     lines += ["", f"Timings: `{TIMINGS_FILE}`. Per-regime detail: `<regime>/report/report.md`."]
     path = results / SUMMARY_FILE
     _write_if_changed(path, "\n".join(lines) + "\n")
@@ -532,12 +580,92 @@ def write_summary(results: str | Path = RESULTS_DIR) -> Path:
 def _summary_intro() -> str:
     return (
         "Written by `geoaac-gym study --summary` from the regimes' `episodes.jsonl.gz`. "
-        "Cells marked * hold fewer episodes than the regime asks for (a run still in progress)."
+        "Cells marked * hold fewer episodes than the regime asks for (a run still in progress). "
+        "Every adaptive method is tested, paired per episode and pooled over tasks (exact "
+        "McNemar), against the regime's **best fixed horizon** (the highest pooled success "
+        "among its fixed horizons, a tie going to fewer inferences; chosen on the same "
+        "episodes, which favours it), against fixed-8 and against its own shuffled control "
+        "`shuffled[of=<method>]` (its own horizon distribution at random: a win says its "
+        "timing carries information); the privileged phase reference against the best fixed "
+        "horizon. **Holm**: p-values Holm–Bonferroni adjusted over all such tests of the "
+        "regime (one family per regime). Cost is given in policy inferences, in policy "
+        "samples (MS draws N chunks per inference) and in measured policy seconds per "
+        "episode. (ours): this project's variants, not the paper's rules; (control): a null "
+        "control; (privileged): reads the simulator's true task phase."
     )
 
 
+def _baseline_lines(rows: list[dict[str, Any]]) -> list[str]:
+    """One line per adaptive method (and privileged reference) and regime: wins / losses
+    against the best fixed horizon, fixed-8 and its own control, p and Holm-adjusted p."""
+    from geoaac_gym.harness.report import display_name
+
+    lines = [
+        "| regime | method | success % | vs best fixed | vs fixed-8 | vs own control |",
+        "|---|---|---|---|---|---|",
+    ]
+    for row in rows:
+        tests: dict[str, dict[str, dict[str, Any]]] = {}
+        for t in row.get("baseline_tests", []):
+            for role in t["roles"]:
+                tests.setdefault(t["method"], {})[role] = t
+        for method, mine in tests.items():
+            best = mine.get("best fixed")
+            eight = mine.get("fixed-8")
+            cells = [
+                _vs_cell(best, named=True),
+                "= best fixed" if eight is not None and eight is best else _vs_cell(eight),
+                _vs_cell(mine.get("own control")),
+            ]
+            success = _success_cell(row["methods"][method])
+            lines.append(
+                f"| `{row['regime']}` | {display_name(method)} | {success} | "
+                + " | ".join(cells)
+                + " |"
+            )
+    return lines + [
+        "",
+        "Cells: wins / losses of the method against the other (pooled over tasks), exact "
+        "McNemar p, Holm-adjusted p; best fixed: which horizon it was. — : not run.",
+    ]
+
+
+def _vs_cell(test: dict[str, Any] | None, named: bool = False) -> str:
+    if test is None:
+        return "—"
+    name = f"{test['baseline']}: " if named else ""
+    if test["p_value"] is None:
+        return f"{name}no pairs"
+    return (
+        f"{name}{test['wins']}/{test['losses']} "
+        f"(p={test['p_value']:.2g}, Holm {test['p_holm']:.2g})"
+    )
+
+
+def _regime_lines(row: dict[str, Any]) -> list[str]:
+    """The per-method table of a regime outside the evaluation (tuning, calibration)."""
+    from geoaac_gym.harness.report import display_name
+
+    tests = {t["method"]: t for t in row.get("baseline_tests", []) if "best fixed" in t["roles"]}
+    lines = [
+        "| method | success % | inferences / episode | samples / episode | policy s / episode "
+        f"| mean horizon | vs best fixed ({row.get('best_fixed') or '—'}) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for method, m in row["methods"].items():
+        lines.append(
+            f"| `{display_name(method)}` | {_success_cell(m)} | {_cost_cell(m)} "
+            f"| {_samples_cell(m)} | {_seconds_cell(m)} | {m['mean_horizon']:.2f} "
+            f"| {_vs_cell(tests.get(method))} |"
+        )
+    return lines
+
+
 def _table(rows: list[dict[str, Any]], methods: Sequence[str], cell: Any) -> list[str]:
-    lines = ["| regime | " + " | ".join(methods) + " |", "|---" * (len(methods) + 1) + "|"]
+    from geoaac_gym.harness.report import display_name
+
+    header = " | ".join(map(display_name, methods))
+    lines = [f"| regime | {header} |", "|---" * (len(methods) + 1) + "|"]
     for row in rows:
         cells = [cell(row["methods"][m]) if m in row["methods"] else "—" for m in methods]
         lines.append(f"| `{row['regime']}` | " + " | ".join(cells) + " |")
@@ -562,6 +690,18 @@ def _position_cell(m: dict[str, Any]) -> str:
 
 def _cost_cell(m: dict[str, Any]) -> str:
     return f"{m['inferences_per_episode']:.1f}"
+
+
+def _samples_cell(m: dict[str, Any]) -> str:
+    return f"{m['samples_per_episode']:.1f}"
+
+
+def _seconds_cell(m: dict[str, Any]) -> str:
+    """Measured policy seconds per episode; — unrecorded, † recorded in only some episodes."""
+    seconds = m.get("policy_seconds_per_episode")
+    if seconds is None:
+        return "—"
+    return f"{seconds:.3f}" + ("†" if m["policy_seconds_episodes"] < m["episodes"] else "")
 
 
 # --- CLI -------------------------------------------------------------------------------------

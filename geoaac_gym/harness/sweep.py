@@ -25,6 +25,12 @@ episode, nor the block it ran in, nor ``num_envs`` change its record.
 by block (block 0 of every task and selector, then block 1, ...), so that an interrupted
 sweep holds about as many episodes of every method.
 
+**Null controls.** A selector ``shuffled[of=<method>]`` (:class:`~geoaac_gym.selectors.Shuffled`)
+given without its ``horizons=`` runs, on each task, with ``<method>``'s horizon counts on
+that task in this run directory (:func:`control_selectors`): ``<method>`` must be a selector
+of the same sweep. A task's control units run once ``<method>`` is complete on the task (the
+sweep runs the other units first, then those).
+
 **Writes and resume.** Each line is appended, flushed and ``fsync``-ed: in-process as each
 episode ends, with the pool backends by the parent when a unit finishes. A rerun with the same
 spec reads ``episodes.jsonl`` (a key written twice: the first line is its record), drops a
@@ -117,6 +123,17 @@ def _selector_label(name: Any) -> str:
         raise ValueError(f"selectors: {exc}") from None
 
 
+def _control_of(name: str) -> str | None:
+    """The ``of`` of a ``shuffled[of=...]`` selector name that the sweep fills (no
+    ``horizons=``); ``None`` for any other name."""
+    from geoaac_gym.selectors import parse_selector_name
+
+    base, options = parse_selector_name(name)
+    if base.strip().lower() != "shuffled" or "horizons" in options:
+        return None
+    return str(options.get("of"))
+
+
 @dataclasses.dataclass(frozen=True)
 class SweepSpec:
     """What a sweep evaluates; everything an episode's record depends on, besides the code.
@@ -168,6 +185,13 @@ class SweepSpec:
         for task in self.tasks:
             _check_task(task)
         labels = [_selector_label(s) for s in self.selectors]
+        for selector in self.selectors:
+            of = _control_of(selector)
+            if of is not None and of not in labels:
+                raise ValueError(
+                    f"selectors: {selector!r} draws the horizons of {of!r}, which is not a "
+                    f"selector of this sweep (add it: {labels})"
+                )
         if len(set(labels)) != len(labels):
             raise ValueError(
                 f"selectors {list(self.selectors)!r} name the same selector twice (labels {labels})"
@@ -219,12 +243,15 @@ def work_units(
     spec: SweepSpec,
     done: set[Key] | frozenset[Key] = frozenset(),
     block_size: int = DEFAULT_BLOCK_SIZE,
+    resolved: dict[tuple[str, str], str | None] | None = None,
 ) -> list[WorkUnit]:
     """The units that run the episodes of ``spec`` not in ``done``, block by block.
 
     Each (task, selector)'s missing episode indices are cut into blocks of
     ``max(spec.num_envs, block_size)``; the units are ordered block index first, then task,
-    then selector, so that every method advances at the same pace.
+    then selector, so that every method advances at the same pace. ``resolved`` maps a
+    (task, selector) to the selector name its units run (a control's, from
+    :func:`control_selectors`); ``None`` there leaves that pair out for now.
 
     >>> spec = SweepSpec("ckpt", ["metaworld/reach-v3"], ["fixed-4", "geoaac"], episodes=3)
     >>> [(u.method, u.episode_ids) for u in work_units(spec, {("metaworld/reach-v3", "geoaac", 0)}, 2)]
@@ -232,17 +259,50 @@ def work_units(
     """
     size = max(spec.num_envs, check_int(block_size, "block_size", 1))
     per_pair: list[list[WorkUnit]] = []
+    resolved = resolved or {}
     for task in spec.tasks:
         for selector, method in zip(spec.selectors, spec.methods, strict=True):
+            runs = resolved.get((task, selector), selector)
+            if runs is None:
+                continue
             missing = [i for i in range(spec.episodes) if (task, method, i) not in done]
             per_pair.append(
                 [
-                    WorkUnit(task, selector, method, tuple(missing[j : j + size]))
+                    WorkUnit(task, runs, method, tuple(missing[j : j + size]))
                     for j in range(0, len(missing), size)
                 ]
             )
     longest = max((len(u) for u in per_pair), default=0)
     return [units[b] for b in range(longest) for units in per_pair if b < len(units)]
+
+
+def control_selectors(
+    spec: SweepSpec, done: dict[Key, dict[str, Any]]
+) -> dict[tuple[str, str], str | None]:
+    """For each task and ``shuffled[of=<method>]`` selector of ``spec`` (without its own
+    ``horizons=``): the name it runs with, ``<method>``'s horizon counts on that task in
+    ``done`` (the run's episodes), or ``None`` while ``<method>`` is not complete on the task.
+
+    >>> spec = SweepSpec("ckpt", ["metaworld/reach-v3"], ["fixed-4", "shuffled[of=fixed-4]"], 1)
+    >>> done = {("metaworld/reach-v3", "fixed-4", 0): {"horizons": [4, 4, 4]}}
+    >>> control_selectors(spec, done)
+    {('metaworld/reach-v3', 'shuffled[of=fixed-4]'): 'shuffled[of=fixed-4,horizons=4:3]'}
+    """
+    from geoaac_gym.selectors.controls import format_horizon_counts
+
+    out: dict[tuple[str, str], str | None] = {}
+    for selector in spec.selectors:
+        of = _control_of(selector)
+        if of is None:
+            continue
+        for task in spec.tasks:
+            episodes = [done.get((task, of, i)) for i in range(spec.episodes)]
+            if any(e is None for e in episodes):
+                out[task, selector] = None
+                continue
+            counts = format_horizon_counts(h for e in episodes for h in e["horizons"])
+            out[task, selector] = f"shuffled[of={of},horizons={counts}]"
+    return out
 
 
 # --- running ---------------------------------------------------------------------------------
@@ -352,8 +412,13 @@ def run_sweep(
                     progress(episode)
 
         try:
-            units = work_units(spec, set(done), block_size)
-            run_units(backend, policy, spec, units, workers, emit, ray_address=ray_address)
+            # Controls wait for the method whose horizons they draw: a second pass runs them.
+            for _ in range(2):
+                resolved = control_selectors(spec, done)
+                units = work_units(spec, set(done), block_size, resolved)
+                run_units(backend, policy, spec, units, workers, emit, ray_address=ray_address)
+                if None not in resolved.values():
+                    break
         finally:
             log.close()
             run["updated"], run["episodes_done"] = _now(), len(done)

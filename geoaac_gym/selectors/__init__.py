@@ -5,7 +5,15 @@ One file per selector, all of the same shape (:class:`HorizonSelector`):
 * :class:`Fixed` — ``min(h, H)``, the usual fixed ``n_action_steps``;
 * :class:`GeoAAC` — the geometry of the denoising trajectory (the paper);
 * :class:`MultiSample` — MS, entropy of N stochastic chunks;
-* :class:`SelfAttention` — SA, the action self-attention soft pointer.
+* :class:`SelfAttention` — SA, the action self-attention soft pointer;
+* :class:`GeoAACLatency`, :class:`GeoAACScaled` — variants of ours (not the paper's): GeoAAC
+  on the executable part of the chunk under async latency; GeoAAC with its motion scale on
+  the suite's scale;
+* :class:`Shuffled` — the null control ``shuffled[of=<method>]``: a method's horizons at
+  random times.
+
+The privileged ``phase-reference`` (keyed on the simulator's contact phase) lives in
+:mod:`geoaac_gym.envs.task_phase` and is registered as an entry point.
 
 >>> make_selector("fixed-8")
 Fixed(h=8)
@@ -42,8 +50,9 @@ from pathlib import Path
 from typing import Any
 
 from geoaac_gym.selectors.base import HorizonSelector, constructor_parameters, format_options
+from geoaac_gym.selectors.controls import Shuffled
 from geoaac_gym.selectors.fixed import Fixed
-from geoaac_gym.selectors.geoaac import GeoAAC
+from geoaac_gym.selectors.geoaac import GeoAAC, GeoAACLatency, GeoAACScaled
 from geoaac_gym.selectors.multisample import MultiSample
 from geoaac_gym.selectors.self_attention import SelfAttention
 
@@ -52,9 +61,12 @@ __all__ = [
     "SELECTOR_NAMES",
     "Fixed",
     "GeoAAC",
+    "GeoAACLatency",
+    "GeoAACScaled",
     "HorizonSelector",
     "MultiSample",
     "SelfAttention",
+    "Shuffled",
     "make_selector",
     "parse_selector_name",
     "plugin_selectors",
@@ -62,7 +74,10 @@ __all__ = [
 
 #: Names :func:`make_selector` understands ("fixed-<h>" for any h >= 1), besides
 #: ``"package.module:Class"`` and the installed plugins (:func:`plugin_selectors`).
-SELECTOR_NAMES = ("fixed-<h>", "geoaac", "geoaac-uncorrected", "geoaac-nomotion", "ms", "sa")
+SELECTOR_NAMES = (
+    "fixed-<h>", "geoaac", "geoaac-uncorrected", "geoaac-nomotion", "ms", "sa",
+    "geoaac-latency", "geoaac-scaled[alpha=<M scale>]", "shuffled[of=<method>]",
+)  # fmt: skip
 
 #: The entry-point group in which installed packages declare selectors (name -> class).
 ENTRY_POINT_GROUP = "geoaac_gym.selectors"
@@ -73,6 +88,9 @@ _NAMED: dict[str, tuple[type[HorizonSelector], dict[str, Any]]] = {
     "geoaac-nomotion": (GeoAAC, {"motion_bound": False}),
     "ms": (MultiSample, {}),
     "sa": (SelfAttention, {}),
+    "geoaac-latency": (GeoAACLatency, {}),
+    "geoaac-scaled": (GeoAACScaled, {}),
+    "shuffled": (Shuffled, {}),
 }
 
 
@@ -163,7 +181,11 @@ def _import_class(target: str, name: str) -> type[HorizonSelector]:
 
 
 def _unknown_selector(name: str, base: str, plugins: dict[str, Any]) -> ValueError:
-    known = [*SELECTOR_NAMES[1:], *(f"fixed-{h}" for h in (1, 2, 4, 8, 12, 16)), *plugins]
+    known = [
+        *(n.split("[")[0] for n in SELECTOR_NAMES[1:]),
+        *(f"fixed-{h}" for h in (1, 2, 4, 8, 12, 16)),
+        *plugins,
+    ]
     close = difflib.get_close_matches(base.lower(), known, n=3)
     hint = f" Did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
     installed = ", ".join(sorted(plugins)) if plugins else "none installed"

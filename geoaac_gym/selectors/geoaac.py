@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
@@ -11,7 +12,7 @@ from geoaac_gym.selectors.base import HorizonSelector, decisions
 from geoaac_gym.types import ActionLayout, ChunkBatch, ChunkPrediction, Decision
 from geoaac_gym.utils.validation import check_int, check_number
 
-__all__ = ["GeoAAC"]
+__all__ = ["GeoAAC", "GeoAACLatency", "GeoAACScaled"]
 
 # Without the motion bound the keys stay (NaN), so every decision has the same diagnostics.
 _NO_MOTION = {"k_motion": math.nan, "motion": math.nan, "q": math.nan}
@@ -141,3 +142,85 @@ class GeoAAC(HorizonSelector):
             f"k_min={self.k_min}, alpha={self.alpha}, temporal_correction={self.temporal_correction}, "
             f"motion_bound={self.motion_bound}, eps={self.eps}"
         )
+
+
+class GeoAACLatency(GeoAAC):
+    """Ours, not the paper's: GeoAAC that knows the inference latency.
+
+    Under async execution (``delay_mode`` ``"async"`` or ``"rtc"`` with a delay of d control
+    steps) the chunk's first d actions are never executed (they belong to time spent
+    computing it), and a horizon h runs actions d .. h + d - 1: the d after h are queued and
+    run while the next chunk is computed. The paper's rule reads the whole chunk and cuts at
+    its boundary k, so execution runs d actions past it. This variant computes the profile,
+    the boundary and the motion bound on the executable part a_{d+1..H} alone (H - d
+    actions) and returns its boundary k' as the horizon: execution then ends at action
+    d + k', the boundary of that part (the wrapper's clamp d + 1 <= h <= H - d still holds).
+    With no delay, or ``delay_mode="hold"`` (every action runs), it is :class:`GeoAAC`
+    exactly. The delay comes from the wrapper (:meth:`attach`); options as for GeoAAC.
+
+    Diagnostics: GeoAAC's, over the executable part, and ``execution_start`` (d).
+    """
+
+    name = "geoaac-latency"
+
+    def __init__(
+        self,
+        k_min: int = 4,
+        alpha: float = 3.0,
+        temporal_correction: bool = True,
+        motion_bound: bool = True,
+        eps: float = geometry.EPS,
+    ) -> None:
+        super().__init__(k_min, alpha, temporal_correction, motion_bound, eps)
+        self.execution_start: int | None = None  # d, from the wrapper
+
+    def attach(self, env: Any) -> None:
+        start = int(env.inference_delay) if env.delay_mode in ("async", "rtc") else 0
+        if self.execution_start is not None and self.execution_start != start:
+            raise ValueError(
+                f"geoaac-latency is attached to wrappers that execute from action "
+                f"{self.execution_start} and {start}; give each wrapper its own selector"
+            )
+        self.execution_start = start
+
+    def _select(self, pred: ChunkPrediction, layout: ActionLayout) -> Decision:
+        start = self.execution_start or 0
+        if not start:
+            return super()._select(pred, layout)
+        part = ChunkPrediction(
+            pred.actions[start:], velocities=pred.velocities[:, start:], times=pred.times
+        )
+        decision = super()._select(part, layout)
+        decision.diagnostics["execution_start"] = start
+        return decision
+
+    def _select_batch(self, batch: ChunkBatch, layout: ActionLayout) -> list[Decision]:
+        start = self.execution_start or 0
+        if not start:
+            return super()._select_batch(batch, layout)
+        part = ChunkBatch(
+            batch.actions[:, start:], velocities=batch.velocities[:, :, start:], times=batch.times
+        )
+        decided = super()._select_batch(part, layout)
+        for decision in decided:
+            decision.diagnostics["execution_start"] = start
+        return decided
+
+
+class GeoAACScaled(GeoAAC):
+    """Ours, not the paper's: GeoAAC with the motion scale alpha of Eq. 12 set on the suite's
+    own scale, the median chunk motion M that the paper's rule sees on tuning seeds
+    (``geoaac_gym.harness.study.motion_scale``), rather than a constant. ``alpha`` has no
+    default: the value is part of the label (``geoaac-scaled[alpha=14.9]``) and of the run."""
+
+    name = "geoaac-scaled"
+
+    def __init__(
+        self,
+        alpha: float,
+        k_min: int = 4,
+        temporal_correction: bool = True,
+        motion_bound: bool = True,
+        eps: float = geometry.EPS,
+    ) -> None:
+        super().__init__(k_min, alpha, temporal_correction, motion_bound, eps)

@@ -10,8 +10,12 @@ episode with McNemar's exact test rather than as two independent proportions.
 ``geoaac-gym report RUN_DIR`` writes into ``RUN_DIR/report/``:
 
 * ``report.md`` — the tasks × methods success table (the paper's Table III; best per row in
-  bold), the paired comparisons of the reference (default ``geoaac``) against every other
-  method, the per-method cost table and the plots;
+  bold), every adaptive method against the run's best fixed horizon, fixed-8 and its own
+  shuffled control (Holm-adjusted p-values, :func:`baseline_comparisons`), the paired
+  comparisons of the reference (default ``geoaac``) against every other method, the
+  per-method cost table (inferences, policy samples and measured policy seconds per
+  episode) and the plots; methods are marked by kind: (ours), (control), (privileged)
+  (:func:`method_kind`);
 * ``table.csv`` (success rates), ``comparisons.csv`` (paired counts and p-values);
 * ``success.png``, ``cost_benefit.png``, ``horizon_over_time.png``,
   ``horizon_distribution.png`` and, when the records carry motion primitives
@@ -38,11 +42,18 @@ from geoaac_gym.harness.report.markdown import markdown_report
 from geoaac_gym.harness.report.plots import write_plots
 from geoaac_gym.harness.report.tables import (
     POOLED,
+    baseline_comparisons,
+    best_fixed,
+    control_of,
+    display_name,
     format_summary,
     format_table,
     horizon_episode,
     horizon_histogram,
+    is_adaptive,
+    is_fixed,
     load_episodes,
+    method_kind,
     method_order,
     method_summaries,
     paired_comparisons,
@@ -53,16 +64,24 @@ from geoaac_gym.harness.report.tables import (
     write_table_csv,
 )
 from geoaac_gym.harness.rundir import REPORT_DIR, episodes_path
-from geoaac_gym.harness.stats import mcnemar_exact
+from geoaac_gym.harness.stats import holm, mcnemar_exact
 
 __all__ = [
     "POOLED",
+    "baseline_comparisons",
+    "best_fixed",
+    "control_of",
+    "display_name",
     "format_summary",
     "format_table",
+    "holm",
     "horizon_episode",
     "horizon_histogram",
+    "is_adaptive",
+    "is_fixed",
     "load_episodes",
     "mcnemar_exact",
+    "method_kind",
     "method_order",
     "method_summaries",
     "paired_comparisons",

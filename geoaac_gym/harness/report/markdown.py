@@ -8,7 +8,15 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
-from geoaac_gym.harness.report.tables import POOLED, pareto_positions, percent, primitive_horizons
+from geoaac_gym.harness.report.tables import (
+    BEST_FIXED,
+    POOLED,
+    baseline_comparisons,
+    display_name,
+    pareto_positions,
+    percent,
+    primitive_horizons,
+)
 from geoaac_gym.harness.rundir import RUN_FILE
 
 __all__ = ["markdown_report"]
@@ -25,11 +33,13 @@ def markdown_report(
     plots: dict[str, Path],
     out_dir: Path,
 ) -> str:
-    """``report.md`` of a run: header, success table, paired comparisons (unless
-    ``comparisons`` is ``None``), cost, trade-off position, horizon per primitive, plots
-    (their paths relative to ``out_dir``)."""
+    """``report.md`` of a run: header, success table, every adaptive method against the best
+    fixed horizon, fixed-8 and its own control (Holm-adjusted), paired comparisons against
+    the reference (unless ``comparisons`` is ``None``), cost, trade-off position, horizon per
+    primitive, plots (their paths relative to ``out_dir``)."""
     lines = _header(source, run_dir, episodes, table)
     lines += _success_section(table)
+    lines += _baselines_section(baseline_comparisons(episodes, summaries), summaries)
     if comparisons is not None:
         lines += _comparisons_section(comparisons, reference)
     lines += _cost_section(summaries)
@@ -56,7 +66,7 @@ def _header(
 def _success_section(table: dict[str, Any]) -> list[str]:
     methods = table["methods"]
     lines = ["", "## Success rate (%)", ""]
-    lines += _markdown_table(["task", *methods], _md_success_rows(table))
+    lines += _markdown_table(["task", *map(display_name, methods)], _md_success_rows(table))
     lines += [
         "",
         "Cells: success rate in % (successes/episodes); the best method of each row in bold "
@@ -67,7 +77,7 @@ def _success_section(table: dict[str, Any]) -> list[str]:
     if partial:
         lines += [
             "",
-            f"† {', '.join(partial)}: the mean of fewer tasks than the others (not ranked).",
+            f"† {', '.join(map(display_name, partial))}: the mean of fewer tasks than the others (not ranked).",
         ]
     unequal = [t for t in table["tasks"] if len({c["n"] for c in table["cells"][t].values()}) > 1]
     missing = [t for t in table["tasks"] if len(table["cells"][t]) < len(methods)]
@@ -99,7 +109,7 @@ def _comparisons_section(comparisons: list[dict[str, Any]], reference: str | Non
         header,
         (
             [
-                r["method"],
+                display_name(r["method"]),
                 "**pooled**" if r["task"] == POOLED else f"`{r['task']}`",
                 str(r["pairs"]),
                 str(r["wins"]),
@@ -113,6 +123,67 @@ def _comparisons_section(comparisons: list[dict[str, Any]], reference: str | Non
     )
 
 
+def _baselines_section(baselines: dict[str, Any], summaries: dict[str, Any]) -> list[str]:
+    rows, best = baselines["rows"], baselines["best_fixed"]
+    if not rows:
+        return []
+    lines = ["", "## Adaptive methods against the best fixed horizon, fixed-8 and their own control", ""]  # fmt: skip
+    if best is not None:
+        s = summaries[best]
+        lines += [
+            f"Best fixed horizon of this run: **{best}** ({percent(s['rate'])} % pooled success, "
+            f"{s['mean_inferences']:.2f} inferences per episode): the highest pooled success of "
+            "the fixed horizons, a tie going to the fewer inferences. It is chosen on these same "
+            "episodes, which favours it.",
+            "",
+        ]
+    tests = sum(not math.isnan(r["p_value"]) for r in rows)
+    lines += _markdown_table(
+        ["method", "against", "pairs", "success % (method)", "success % (against)",
+         "wins / losses", "p", "p (Holm)"],
+        (
+            [
+                display_name(r["method"]),
+                _against(r),
+                str(r["pairs"]),
+                _rate(r["method_rate"]),
+                _rate(r["baseline_rate"]),
+                f"{r['wins']} / {r['losses']}",
+                _fmt_p(r["p_value"]),
+                _fmt_p(r["p_holm"]),
+            ]
+            for r in rows
+        ),
+    )  # fmt: skip
+    return lines + [
+        "",
+        "Episodes paired on (task, episode), pooled over tasks. **wins**: the method succeeded "
+        "and the one it is tested against failed; **losses**: the reverse. p: exact two-sided "
+        "McNemar test on the discordant pairs; **p (Holm)**: Holm–Bonferroni adjusted over the "
+        f"{tests} test(s) of this table (one family), so p (Holm) ≤ 0.05 keeps the chance of "
+        "any false positive among them at 5 %. **own control**: `shuffled[of=<method>]`, the "
+        "method's own horizon distribution drawn at random (paired): a win says its *timing* "
+        "carries information. (ours): this project's variants, not the paper's rules; "
+        "(control): a null control; (privileged): reads the simulator's true task phase, a "
+        "reference no deployable rule has.",
+    ]
+
+
+def _against(row: dict[str, Any]) -> str:
+    roles = row["roles"]
+    if roles == [BEST_FIXED]:
+        return f"best fixed: {row['baseline']}"
+    if BEST_FIXED in roles:  # the best fixed horizon is also a named one (fixed-8)
+        return f"best fixed = {row['baseline']}"
+    if row["baseline"] in roles:
+        return row["baseline"]
+    return f"{', '.join(roles)}: {display_name(row['baseline'])}"
+
+
+def _rate(rate: float) -> str:
+    return "—" if math.isnan(rate) else percent(rate)
+
+
 def _cost_section(summaries: dict[str, dict[str, Any]]) -> list[str]:
     lines = ["", "## Cost per method (pooled over tasks)", ""]
     lines += _markdown_table(
@@ -120,15 +191,21 @@ def _cost_section(summaries: dict[str, dict[str, Any]]) -> list[str]:
             "method",
             "success % [95% CI]",
             "inferences / episode",
+            "samples / decision",
+            "policy samples / episode",
+            "policy s / episode",
             "env steps / episode",
             "mean horizon",
             "median horizon",
         ],
         (
             [
-                m,
+                display_name(m),
                 f"{percent(s['rate'])} [{percent(s['ci95'][0])}, {percent(s['ci95'][1])}]",
                 f"{s['mean_inferences']:.2f}",
+                str(s["samples_per_decision"]),
+                f"{s['mean_samples']:.2f}",
+                _policy_seconds(s),
                 f"{s['mean_length']:.1f}",
                 f"{s['mean_horizon']:.2f}",
                 f"{s['median_horizon']:g}",
@@ -138,9 +215,22 @@ def _cost_section(summaries: dict[str, dict[str, Any]]) -> list[str]:
     )
     return lines + [
         "",
+        "**policy samples / episode**: inferences × the chunks each decision draws (MS draws N "
+        "per decision, every other method one). **policy s / episode**: the measured wall time "
+        "of the policy's inference per episode (a batched call's time shared equally among its "
+        "episodes); — where the records do not carry it, † where only some do (mean of those). "
         "Episodes end at their first success, so a method that succeeds more also runs "
         "shorter episodes: compare inferences per env step (1 / mean horizon) as well.",
     ]
+
+
+def _policy_seconds(summary: dict[str, Any]) -> str:
+    """Measured policy seconds per episode: — unrecorded, † recorded in only some episodes."""
+    seconds = summary.get("mean_policy_seconds")
+    if seconds is None:
+        return "—"
+    partial = summary["policy_seconds_episodes"] < summary["episodes"]
+    return f"{seconds:.3f}" + (" †" if partial else "")
 
 
 def _pareto_section(summaries: dict[str, dict[str, Any]]) -> list[str]:
@@ -152,7 +242,7 @@ def _pareto_section(summaries: dict[str, dict[str, Any]]) -> list[str]:
         ["method", "success %", "inferences / episode", "position", "rival fixed-h"],
         (
             [
-                m,
+                display_name(m),
                 percent(summaries[m]["rate"]),
                 f"{summaries[m]['mean_inferences']:.2f}",
                 p["position"],
@@ -184,7 +274,7 @@ def _primitive_section(episodes: Sequence[dict[str, Any]]) -> list[str]:
         ["method", *names],
         (
             [
-                m,
+                display_name(m),
                 *(
                     f"{v[p]['mean_horizon']:.2f} ({v[p]['share']:.0%})" if p in v else "—"
                     for p in names
@@ -250,7 +340,9 @@ def _md_cell(cell: dict[str, Any] | None, key: str, bold: bool) -> str:
     return f"{f'**{rate}**' if bold else rate} ({cell['successes']}/{cell['n']})"
 
 
-def _fmt_p(p: float) -> str:
+def _fmt_p(p: float | None) -> str:
+    if p is None or math.isnan(p):
+        return "—"
     return f"{p:.3g}" if p >= 1e-3 else f"{p:.2e}"
 
 

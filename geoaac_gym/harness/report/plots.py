@@ -5,6 +5,12 @@ Rates and shares are drawn on percent axes, as the tables print them. The cost-b
 figure names every method next to its point: :func:`place_labels` tries offsets around each
 point, nearest first, and keeps the first whose text stays inside the axes and clear of the
 labels placed before it and of every marker (a leader line joins a label set further out).
+Where names cannot all be set so — more than :data:`NAMED_POINTS` points, or a name that
+would overlap another or sit far from its point — every point gets a number instead, placed
+the same way, and a key beside the panels names them. The marker says the method's kind
+(:func:`~geoaac_gym.harness.report.tables.method_kind`): fixed horizons gray squares, adaptive
+rules circles, our variants diamonds, shuffled controls crosses in the colour of the method
+they shuffle, the privileged reference a star.
 """
 
 from __future__ import annotations
@@ -15,7 +21,13 @@ from pathlib import Path
 from typing import Any
 
 from geoaac_gym.harness.plotting import new_figure, save_figure
-from geoaac_gym.harness.report.tables import horizon_episode, is_fixed
+from geoaac_gym.harness.report.tables import (
+    control_of,
+    display_name,
+    horizon_episode,
+    is_fixed,
+    method_kind,
+)
 
 __all__ = [
     "cost_benefit_figure",
@@ -23,6 +35,7 @@ __all__ = [
     "horizon_over_time_figure",
     "label_box",
     "method_colors",
+    "method_marker",
     "place_labels",
     "success_figure",
     "write_plots",
@@ -36,6 +49,14 @@ _COLORS = (
     "tab:olive", "tab:cyan",
 )  # fmt: skip
 _LABEL_SIZE = 8
+#: The marker of each method kind in the cost-benefit figure.
+MARKERS = {"fixed": "s", "adaptive": "o", "ours": "D", "control": "X", "privileged": "*"}
+#: At most this many points are named in place; more get numbers and a key.
+NAMED_POINTS = 12
+#: A name set further than this from its point (in points) reads as another's: numbers then.
+_FAR_LABEL = 42.0
+#: Entries of a one-column key (the figure's height holds about 30 at the key's size).
+_KEY_ROWS = 28
 
 
 def write_plots(
@@ -103,11 +124,20 @@ def success_figure(summaries: dict[str, dict[str, Any]]) -> Any:
 
 
 def method_colors(methods: Sequence[str]) -> dict[str, str]:
-    """Gray for the fixed horizons, a colour of its own for each other method (in order):
+    """Gray for the fixed horizons, a colour of its own for each other method (in order),
+    a shuffled control the colour of the method it shuffles (when that one is drawn too):
     the same in every figure of a report."""
-    others = [m for m in methods if not is_fixed(m)]
-    colors = {m: _COLORS[i % len(_COLORS)] for i, m in enumerate(others)}
-    return {m: FIXED_COLOR if is_fixed(m) else colors[m] for m in methods}
+    own = [m for m in methods if not is_fixed(m) and control_of(m) not in methods]
+    colors = {m: _COLORS[i % len(_COLORS)] for i, m in enumerate(own)}
+    return {
+        m: FIXED_COLOR if is_fixed(m) else colors.get(m) or colors[control_of(m)]  # type: ignore[index]
+        for m in methods
+    }
+
+
+def method_marker(method: str) -> str:
+    """The cost-benefit marker of a method: its kind's (:data:`MARKERS`)."""
+    return MARKERS[method_kind(method)]
 
 
 def _interval(s: dict[str, Any]) -> tuple[float, float]:
@@ -137,15 +167,15 @@ def zoom_region(
     return (x0, x1), (y0 - 0.1 * span, y1 + 0.15 * span)
 
 
-def _groups(summaries: dict[str, dict[str, Any]]) -> list[tuple[str, dict[str, Any], str]]:
-    """One ``(label, summary, colour)`` per distinct point: methods with the same cost and
+def _groups(summaries: dict[str, dict[str, Any]]) -> list[tuple[list[str], dict[str, Any], str]]:
+    """One ``(methods, summary, colour)`` per distinct point: methods with the same cost and
     success (fixed-1, fixed-2 and fixed-4 when latency bounds them alike) share a label."""
     colors = method_colors(list(summaries))
     by_point: dict[tuple[float, float, float, float], list[str]] = {}
     for m, s in summaries.items():
         key = (s["mean_inferences"], s["rate"], *_interval(s))
         by_point.setdefault(key, []).append(m)
-    return [(", ".join(ms), summaries[ms[0]], colors[ms[0]]) for ms in by_point.values()]
+    return [(ms, summaries[ms[0]], colors[ms[0]]) for ms in by_point.values()]
 
 
 def cost_benefit_figure(summaries: dict[str, dict[str, Any]]) -> Any:
@@ -154,11 +184,36 @@ def cost_benefit_figure(summaries: dict[str, dict[str, Any]]) -> Any:
     axis logarithmic when it spans a factor of 4 or more); right, when the methods other
     than fixed horizons crowd a part of it: a zoom on them, the dashed box of the left panel.
     Every method is labelled in one panel: in the zoom if its point lies in the box, else in
-    the overview; methods at the very same point share a label."""
+    the overview; methods at the very same point share a label. The labels are the methods'
+    names where every name finds a place of its own near its point (at most
+    :data:`NAMED_POINTS` points), else numbers, named by a key at the right."""
+    groups = _groups(summaries)
+    if len(groups) <= NAMED_POINTS:
+        fig, clean = _cost_benefit(summaries, groups, numbered=False)
+        if clean:
+            return fig
+    return _cost_benefit(summaries, groups, numbered=True)[0]
+
+
+def _cost_benefit(
+    summaries: dict[str, dict[str, Any]],
+    groups: list[tuple[list[str], dict[str, Any], str]],
+    numbered: bool,
+) -> tuple[Any, bool]:
+    """The figure of :func:`cost_benefit_figure`, named or numbered, and whether every
+    label found a place clear of the others and near its point."""
     colors = method_colors(list(summaries))
     zoom = zoom_region(summaries)
-    fig = new_figure(12.0 if zoom else 7.0, 4.6)
-    axes = list(fig.subplots(1, 2)) if zoom else [fig.add_subplot()]
+    panels = 2 if zoom else 1
+    names = [", ".join(map(display_name, ms)) for ms, _, _ in groups]
+    key_width = _key_width(names) if numbered else 0.0
+    fig = new_figure((12.0 if zoom else 7.0) + key_width, 4.6)
+    if numbered:
+        ratios = [*([6.0 if zoom else 7.0] * panels), key_width]
+        axes = list(fig.subplots(1, panels + 1, gridspec_kw={"width_ratios": ratios}))
+        key_ax = axes.pop()
+    else:
+        axes = list(fig.subplots(1, 2)) if zoom else [fig.add_subplot()]
     full = axes[0]
     _draw_cost_benefit(full, summaries, colors)
     xs = [s["mean_inferences"] for s in summaries.values()]
@@ -202,22 +257,49 @@ def cost_benefit_figure(summaries: dict[str, dict[str, Any]]) -> Any:
             m for m, s in summaries.items()
             if x0 <= s["mean_inferences"] <= x1 and y0 <= s["rate"] <= y1
         }  # fmt: skip
+    if numbered:
+        _draw_key(key_ax, groups, names)
     fig.tight_layout()  # the final layout first: labels are placed in display coordinates
     points = [
-        (label, s["mean_inferences"], s["rate"], color, *_interval(s))
-        for label, s, color in _groups(summaries)
+        (str(k + 1) if numbered else name, s["mean_inferences"], s["rate"], color, *_interval(s))
+        for k, (name, (_, s, color)) in enumerate(zip(names, groups, strict=True))
     ]
-    inside = [p[0].split(", ")[0] in in_zoom for p in points]
-    place_labels(
-        full,
-        [p for p, z in zip(points, inside, strict=True) if not z],
-        others=[p for p, z in zip(points, inside, strict=True) if z],
-        avoid=[box.get_window_extent(fig.canvas.get_renderer())] if zoom else (),
-    )
+    inside = [ms[0] in in_zoom for ms, _, _ in groups]
+    outside_points = [p for p, z in zip(points, inside, strict=True) if not z]
+    zoom_points = [p for p, z in zip(points, inside, strict=True) if z]
+    avoid = [box.get_window_extent(fig.canvas.get_renderer())] if zoom else []
+    _, clean = _place(full, outside_points, zoom_points, avoid)
     if zoom:
-        place_labels(axes[1], [p for p, z in zip(points, inside, strict=True) if z],
-                     others=[p for p, z in zip(points, inside, strict=True) if not z])  # fmt: skip
-    return fig
+        _, clean_zoom = _place(axes[1], zoom_points, outside_points, [])
+        clean = clean and clean_zoom
+    return fig, clean
+
+
+def _key_width(names: Sequence[str]) -> float:
+    """Inches for the key of numbered points: one column, or two past :data:`_KEY_ROWS`
+    entries (about 0.055 in per character at the key's 7.5 pt, and the marker)."""
+    longest = max((len(n) for n in names), default=0) + 4  # "12  " before the name
+    columns = 1 if len(names) <= _KEY_ROWS else 2
+    return columns * (0.055 * longest + 0.4)
+
+
+def _draw_key(ax: Any, groups: list[tuple[list[str], Any, str]], names: Sequence[str]) -> None:
+    """The key of numbered points: marker, number and name(s) of each, in report order."""
+    from matplotlib.lines import Line2D
+
+    handles = [
+        Line2D([], [], linestyle="none", marker=method_marker(ms[0]), color=color,
+               markersize=9 if method_marker(ms[0]) == "*" else 6,
+               label=f"{k + 1}  {name}")
+        for k, ((ms, _, color), name) in enumerate(zip(groups, names, strict=True))
+    ]  # fmt: skip
+    ax.set_axis_off()
+    ax.legend(
+        handles=handles, loc="center left", bbox_to_anchor=(0.0, 0.5), frameon=False,
+        fontsize=_LABEL_SIZE - 0.5, ncol=1 if len(handles) <= _KEY_ROWS else 2,
+        handletextpad=0.3, labelspacing=0.35, borderaxespad=0.0, title="key",
+        title_fontsize=_LABEL_SIZE,
+    )  # fmt: skip
 
 
 def _draw_cost_benefit(
@@ -242,9 +324,9 @@ def _draw_cost_benefit(
             x,
             y,
             yerr=[[y - low], [high - y]],
-            fmt="s" if is_fixed(m) else "o",
+            fmt=method_marker(m),
             color=colors[m],
-            markersize=5,
+            markersize=8 if method_marker(m) == "*" else 5,
             capsize=3,
             alpha=0.9,
             zorder=2,
@@ -293,6 +375,17 @@ def place_labels(
     ``others``, points of the same form drawn without a label here, included) and of the
     display boxes ``avoid``, and nearer its own point than any other; a label set further out
     gets a leader line. Returns the annotations, in the order of ``points``."""
+    return _place(ax, points, others, avoid)[0]
+
+
+def _place(
+    ax: Any,
+    points: Sequence[tuple[str, float, float, str, float, float]],
+    others: Sequence[tuple[Any, ...]],
+    avoid: Sequence[Any],
+) -> tuple[list[Any], bool]:
+    """:func:`place_labels`, and whether every label is *clean*: inside the axes, clear of
+    the labels before it and at most :data:`_FAR_LABEL` points from its point."""
     from matplotlib.transforms import Bbox
 
     renderer = ax.figure.canvas.get_renderer()
@@ -311,6 +404,7 @@ def place_labels(
     ]
     placed: list[Any] = []
     labels = []
+    clean = True
     for k, (label, x, y, color, low, high) in enumerate(points):
         anchors = {"point": (x, y), "top": (x, high), "bottom": (x, low)}
         best = None
@@ -334,7 +428,8 @@ def place_labels(
             if hard == 0 and soft == 0:
                 break
         assert best is not None
-        _, anchor, dx, dy, ha, va = best
+        (hard, _, _), anchor, dx, dy, ha, va = best
+        clean = clean and hard == 0 and max(abs(dx), abs(dy)) <= _FAR_LABEL
         far = abs(dx) > 8 or abs(dy) > 8
         text = ax.annotate(
             label, anchors[anchor], xytext=(dx, dy), textcoords="offset points", ha=ha, va=va,
@@ -344,7 +439,7 @@ def place_labels(
         )  # fmt: skip
         placed.append(label_box(text, renderer).padded(1.0))
         labels.append(text)
-    return labels
+    return labels, clean
 
 
 def _distance(box: Any, other: Any) -> float:

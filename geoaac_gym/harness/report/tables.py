@@ -1,6 +1,8 @@
-"""The numbers of a run's report: the episodes it reads, success tables, paired McNemar
-comparisons, per-method cost, positions against the fixed-horizon front, horizons per motion
-primitive, and the CSV files of the tables.
+"""The numbers of a run's report: the episodes it reads, the kind of each method, success
+tables, paired McNemar comparisons (against a reference, and of every adaptive method against
+the best fixed horizon, fixed-8 and its own shuffled control, Holm-adjusted), per-method cost,
+positions against the fixed-horizon front, horizons per motion primitive, and the CSV files of
+the tables.
 
 Pure Python on the episode dicts of :func:`load_episodes` (no NumPy, no plotting).
 """
@@ -8,27 +10,39 @@ Pure Python on the episode dicts of :func:`load_episodes` (no NumPy, no plotting
 from __future__ import annotations
 
 import csv
+import functools
 import math
 import re
 import statistics
 import warnings
 from collections.abc import Iterable, Sequence
+from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
 from geoaac_gym.harness.rundir import episodes_path, read_episodes
-from geoaac_gym.harness.stats import mcnemar_exact, wilson_interval
+from geoaac_gym.harness.stats import holm, mcnemar_exact, wilson_interval
 
 __all__ = [
     "COMPARISON_FIELDS",
+    "BEST_FIXED",
+    "FIXED_8",
+    "KINDS",
+    "OWN_CONTROL",
     "POOLED",
     "REQUIRED",
+    "baseline_comparisons",
+    "best_fixed",
+    "control_of",
+    "display_name",
     "format_summary",
     "format_table",
     "horizon_episode",
     "horizon_histogram",
+    "is_adaptive",
     "is_fixed",
     "load_episodes",
+    "method_kind",
     "method_order",
     "method_summaries",
     "paired_comparisons",
@@ -36,6 +50,7 @@ __all__ = [
     "percent",
     "primitive_horizons",
     "run_tasks",
+    "samples_per_decision",
     "success_table",
     "write_comparisons_csv",
     "write_table_csv",
@@ -48,6 +63,18 @@ REQUIRED = ("task", "method", "episode", "success")
 _FIXED = re.compile(r"fixed-(\d+)")
 #: Adaptive selectors in the order the paper lists them; others follow alphabetically.
 _NAMED_ORDER = ("ms", "sa", "geoaac")
+#: The fixed horizon of the paper's comparisons, tested against beside the best one.
+FIXED_8 = "fixed-8"
+#: Method kinds (:func:`method_kind`) and the mark tables put after their labels.
+KINDS = {
+    "fixed": "",
+    "adaptive": "",
+    "ours": "(ours)",
+    "control": "(control)",
+    "privileged": "(privileged)",
+}
+#: Label prefixes of the project's own variants (not the paper's rules).
+_OURS = ("geoaac-latency", "geoaac-scaled")
 
 
 # ----------------------------------------------------------------------------- loading
@@ -119,6 +146,88 @@ def run_tasks(episodes: Sequence[dict[str, Any]]) -> list[str]:
 
 def is_fixed(method: str) -> bool:
     return _FIXED.fullmatch(method) is not None
+
+
+# ----------------------------------------------------------------------------- kinds
+
+
+def method_kind(method: str) -> str:
+    """What a method label is (one of :data:`KINDS`): ``"fixed"`` (``fixed-<h>``),
+    ``"control"`` (the null ``shuffled[of=<method>]``), ``"privileged"``
+    (``phase-reference[...]``, keyed on the simulator's task phase), ``"ours"`` (this
+    project's variants: labels starting ``geoaac-latency`` or ``geoaac-scaled``) or
+    ``"adaptive"`` (any other horizon rule: the paper's and a user's).
+
+    >>> [method_kind(m) for m in ("fixed-8", "shuffled[of=ms]", "phase-reference[early=4]",
+    ...                           "geoaac-scaled[alpha=15.0]", "geoaac[k_min=6]")]
+    ['fixed', 'control', 'privileged', 'ours', 'adaptive']
+    """
+    base = method.split("[", 1)[0]
+    if is_fixed(method):
+        return "fixed"
+    if base == "shuffled":
+        return "control"
+    if base == "phase-reference":
+        return "privileged"
+    if method.startswith(_OURS):
+        return "ours"
+    return "adaptive"
+
+
+def is_adaptive(method: str) -> bool:
+    """A horizon rule under test: not a fixed horizon, a control or the privileged reference."""
+    return method_kind(method) in ("adaptive", "ours")
+
+
+def display_name(method: str) -> str:
+    """The label as tables print it: with its kind's mark (:data:`KINDS`).
+
+    >>> display_name("geoaac-latency"), display_name("shuffled[of=sa]"), display_name("sa")
+    ('geoaac-latency (ours)', 'shuffled[of=sa] (control)', 'sa')
+    """
+    mark = KINDS[method_kind(method)]
+    return f"{method} {mark}" if mark else method
+
+
+def control_of(method: str) -> str | None:
+    """The method whose horizons a shuffled control draws from (its ``of`` option, brackets
+    of a configured label kept); ``None`` for any other label.
+
+    >>> control_of("shuffled[of=geoaac[alpha=8.0,k_min=6]]"), control_of("ms")
+    ('geoaac[alpha=8.0,k_min=6]', None)
+    """
+    if method_kind(method) != "control" or not method.endswith("]"):
+        return None
+    options: dict[str, str] = {}
+    depth, item = 0, ""
+    for char in method[len("shuffled[") : -1] + ",":
+        if char == "," and depth == 0:  # an option ends (commas inside brackets do not)
+            key, _, value = item.partition("=")
+            options[key.strip()] = value.strip()
+            item = ""
+            continue
+        depth += {"[": 1, "]": -1}.get(char, 0)
+        item += char
+    return options.get("of") or None
+
+
+@functools.cache
+def samples_per_decision(method: str) -> int:
+    """Policy samples (chunks) one decision of ``method`` draws: the selector's
+    ``samples_per_decision`` (MS: its N), at least 1, as the evaluation draws them; a label
+    that does not build here (an uninstalled plugin, a control needing its source's
+    distribution) counts 1.
+
+    >>> samples_per_decision("ms"), samples_per_decision("fixed-8"), samples_per_decision("nope")
+    (20, 1, 1)
+    """
+    from geoaac_gym.selectors import make_selector
+
+    try:
+        selector = make_selector(method)
+    except (ValueError, TypeError, ImportError):
+        return 1
+    return max(1, int(getattr(selector, "samples_per_decision", 0) or 0))
 
 
 # ----------------------------------------------------------------------------- success
@@ -289,7 +398,7 @@ def paired_comparisons(
             f"reference method {reference!r} is not in the run; methods present: "
             f"{', '.join(methods)}"
         )
-    by_key = {(e["task"], e["method"], e["episode"]): e for e in episodes}
+    index = _index(episodes)
     tasks = run_tasks(episodes)
     rows = []
     mismatched = 0
@@ -298,30 +407,144 @@ def paired_comparisons(
             continue
         pooled: list[tuple[bool, bool]] = []
         for task in tasks:
-            pairs = []
-            for (t, m, i), ref in by_key.items():
-                other = by_key.get((task, method, i))
-                if t != task or m != reference or other is None:
-                    continue
-                if _seed_mismatch(ref, other):
-                    mismatched += 1
-                    continue
-                pairs.append((ref["success"], other["success"]))
+            pairs, skipped = _pairs(index, task, reference, method)
+            mismatched += skipped
             if pairs:
                 rows.append(_pair_row(reference, method, task, pairs))
                 pooled.extend(pairs)
         rows.append(_pair_row(reference, method, POOLED, pooled))
+    _warn_mismatched(mismatched)
+    return rows
+
+
+def _index(episodes: Sequence[dict[str, Any]]) -> dict[tuple[str, str], dict[int, dict[str, Any]]]:
+    """``{(task, method): {episode: record}}`` (a key written twice: its last record)."""
+    out: dict[tuple[str, str], dict[int, dict[str, Any]]] = {}
+    for e in episodes:
+        out.setdefault((e["task"], e["method"]), {})[e["episode"]] = e
+    return out
+
+
+def _pairs(
+    index: dict[tuple[str, str], dict[int, dict[str, Any]]], task: str, first: str, second: str
+) -> tuple[list[tuple[bool, bool]], int]:
+    """The ``(first succeeded, second succeeded)`` of every episode of ``task`` both ran from
+    the same reset seed, and how many common episodes were left out for different seeds."""
+    pairs, mismatched = [], 0
+    theirs = index.get((task, second), {})
+    for i, mine in index.get((task, first), {}).items():
+        other = theirs.get(i)
+        if other is None:
+            continue
+        if _seed_mismatch(mine, other):
+            mismatched += 1
+            continue
+        pairs.append((mine["success"], other["success"]))
+    return pairs, mismatched
+
+
+def _warn_mismatched(mismatched: int) -> None:
     if mismatched:
         warnings.warn(
             f"{mismatched} episode pair(s) have different reset seeds for the same (task, "
             "episode) and were left out: were the methods run with different --seed?",
-            stacklevel=2,
+            stacklevel=3,
         )
-    return rows
 
 
 def _seed_mismatch(a: dict[str, Any], b: dict[str, Any]) -> bool:
     return a.get("seed") is not None and b.get("seed") is not None and a["seed"] != b["seed"]
+
+
+def best_fixed(summaries: dict[str, dict[str, Any]]) -> str | None:
+    """The regime's best fixed horizon: the ``fixed-<h>`` of highest pooled success (exact
+    ``successes / episodes``), on a tie the one with fewer inferences per episode, then the
+    longer horizon (under latency the short ones that the delay clamps alike run the same
+    episodes: the longest of them is the horizon that ran as named); ``None`` without fixed
+    horizons. It is chosen on the same episodes it is then tested on, which favours it: an
+    adaptive method that beats it has beaten every fixed horizon of the regime.
+
+    >>> best_fixed({"fixed-4": {"successes": 9, "episodes": 10, "mean_inferences": 20.0},
+    ...             "fixed-8": {"successes": 9, "episodes": 10, "mean_inferences": 10.0},
+    ...             "geoaac": {"successes": 10, "episodes": 10, "mean_inferences": 12.0}})
+    'fixed-8'
+    """
+
+    def key(method: str) -> tuple[Fraction, float, int]:
+        s = summaries[method]
+        h = int(_FIXED.fullmatch(method).group(1))  # type: ignore[union-attr]
+        return Fraction(s["successes"], s["episodes"]), -s["mean_inferences"], h
+
+    fixed = [m for m in summaries if is_fixed(m) and summaries[m]["episodes"]]
+    return max(fixed, key=key, default=None)
+
+
+#: The roles a baseline plays in :func:`baseline_comparisons`.
+BEST_FIXED, OWN_CONTROL = "best fixed", "own control"
+
+
+def baseline_comparisons(
+    episodes: Sequence[dict[str, Any]], summaries: dict[str, dict[str, Any]] | None = None
+) -> dict[str, Any]:
+    """Every adaptive method (:func:`is_adaptive`) against the regime's best fixed horizon
+    (:func:`best_fixed`), against fixed-8 and against its own shuffled control
+    ``shuffled[of=<method>]`` (when run); the privileged reference against the best fixed
+    horizon. Each test is the exact McNemar test of the pairs pooled over tasks (as the
+    pooled rows of :func:`paired_comparisons`), and all tests together are one Holm family
+    (:func:`~geoaac_gym.harness.stats.holm`).
+
+    Returns ``{"best_fixed": label or None, "rows": [...]}``; a row: ``method``, ``kind``
+    (:func:`method_kind`), ``baseline``, ``roles`` (``["best fixed"]``, ``["fixed-8"]``,
+    both when the best fixed horizon is fixed-8 — one test then, not two — or
+    ``["own control"]``), ``pairs``, ``method_rate`` and ``baseline_rate`` (over the
+    pairs), ``wins`` (the method succeeded, the baseline failed), ``losses``, ``p_value``
+    and ``p_holm``. Rows come method by method in report order. Without pairs a test has
+    ``p_value`` NaN (rates NaN) and stays out of the family.
+    """
+    summaries = method_summaries(episodes) if summaries is None else summaries
+    best = best_fixed(summaries)
+    index = _index(episodes)
+    tasks = run_tasks(episodes)
+    rows: list[dict[str, Any]] = []
+    mismatched = 0
+    for method in method_order(summaries):
+        kind = method_kind(method)
+        if kind not in ("adaptive", "ours", "privileged"):
+            continue
+        against: dict[str, list[str]] = {}
+        if best is not None:
+            against.setdefault(best, []).append(BEST_FIXED)
+        if kind != "privileged" and FIXED_8 in summaries:
+            against.setdefault(FIXED_8, []).append(FIXED_8)
+        control = f"shuffled[of={method}]"
+        if kind != "privileged" and control in summaries:
+            against.setdefault(control, []).append(OWN_CONTROL)
+        for baseline, roles in against.items():
+            pooled: list[tuple[bool, bool]] = []
+            for task in tasks:
+                pairs, skipped = _pairs(index, task, method, baseline)
+                pooled += pairs
+                mismatched += skipped
+            row = _pair_row(method, baseline, POOLED, pooled)
+            n = row["pairs"]
+            rows.append(
+                {
+                    "method": method,
+                    "kind": kind,
+                    "baseline": baseline,
+                    "roles": roles,
+                    "pairs": n,
+                    "method_rate": row["reference_rate"],
+                    "baseline_rate": row["method_rate"],
+                    "wins": row["wins"],
+                    "losses": row["losses"],
+                    "p_value": row["p_value"] if n else float("nan"),
+                }
+            )
+    _warn_mismatched(mismatched)
+    for row, adjusted in zip(rows, holm([r["p_value"] for r in rows]), strict=True):
+        row["p_holm"] = adjusted
+    return {"best_fixed": best, "rows": rows}
 
 
 # ----------------------------------------------------------------------------- cost
@@ -351,10 +574,14 @@ def method_summaries(
     """Per method, pooled over tasks: success and what it cost.
 
     Each value: ``episodes``, ``successes``, ``rate``, ``ci95``, ``mean_inferences`` (policy
-    calls per episode), ``mean_length`` (env steps per episode; NaN if not recorded),
-    ``decisions``, ``mean_horizon`` and ``median_horizon`` (over all decisions), ``adaptive``
-    (whether its horizons vary) and ``horizon_histogram`` (counts of ``1..max_horizon``;
-    default the largest horizon in ``episodes``, so all methods share one axis).
+    calls per episode), ``samples_per_decision`` (:func:`samples_per_decision`),
+    ``mean_samples`` (policy samples per episode: inferences × samples per decision; MS's N
+    chunks per call show here), ``mean_policy_seconds`` (the measured ``policy_seconds`` per
+    episode, over the ``policy_seconds_episodes`` records that carry it; ``None`` when none
+    does), ``mean_length`` (env steps per episode; NaN if not recorded), ``decisions``,
+    ``mean_horizon`` and ``median_horizon`` (over all decisions), ``adaptive`` (whether its
+    horizons vary) and ``horizon_histogram`` (counts of ``1..max_horizon``; default the
+    largest horizon in ``episodes``, so all methods share one axis).
     """
     max_horizon = _max_horizon(episodes) if max_horizon is None else max_horizon
     out = {}
@@ -363,10 +590,17 @@ def method_summaries(
         horizons = [h for e in mine for h in e["horizons"]]
         lengths = [e["length"] for e in mine if "length" in e]
         successes = sum(e["success"] for e in mine)
+        timed = [float(e["policy_seconds"]) for e in mine if e.get("policy_seconds") is not None]
+        mean_inferences = statistics.fmean(e["inferences"] for e in mine)
+        samples = samples_per_decision(method)
         out[method] = {
             **_cell(successes, len(mine)),
             "episodes": len(mine),
-            "mean_inferences": statistics.fmean(e["inferences"] for e in mine),
+            "mean_inferences": mean_inferences,
+            "samples_per_decision": samples,
+            "mean_samples": samples * mean_inferences,
+            "mean_policy_seconds": statistics.fmean(timed) if timed else None,
+            "policy_seconds_episodes": len(timed),
             "mean_length": statistics.fmean(lengths) if lengths else float("nan"),
             "decisions": len(horizons),
             "mean_horizon": statistics.fmean(horizons) if horizons else float("nan"),
