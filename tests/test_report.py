@@ -255,6 +255,84 @@ def test_method_summaries() -> None:
     assert s["fixed-8"]["horizon_histogram"] == [0] * 7 + [100]
     assert [s[m]["adaptive"] for m in s] == [False, True, True]
     assert (s["ms"]["successes"], s["ms"]["episodes"]) == (9, 20)
+    # MS draws 20 chunks per decision: 4 inferences are 80 policy samples per episode
+    assert [s[m]["samples_per_decision"] for m in s] == [1, 20, 1]
+    assert [s[m]["mean_samples"] for m in s] == [5.0, 80.0, 3.0]
+    assert [s[m]["mean_policy_seconds"] for m in s] == [None, None, None]
+    assert [s[m]["policy_seconds_episodes"] for m in s] == [0, 0, 0]
+
+
+def test_policy_seconds_per_episode_where_recorded() -> None:
+    """The mean over the records that carry ``policy_seconds`` (older records lack it); the
+    report marks a mean of only some episodes with † and an unrecorded one with —."""
+    from geoaac_gym.harness.report.markdown import markdown_report
+
+    eps = _episodes()
+    for e in eps:
+        if e["method"] == "geoaac" and e["task"] == PUSH:
+            e["policy_seconds"] = 0.1 * (e["episode"] + 1)  # 0.1 .. 1.0, mean 0.55
+        if e["method"] == "fixed-8":
+            e["policy_seconds"] = 2.0 if e["task"] == PUSH else 1.0
+    s = method_summaries(eps)
+    assert s["geoaac"]["mean_policy_seconds"] == pytest.approx(0.55)
+    assert s["geoaac"]["policy_seconds_episodes"] == 10
+    assert (s["fixed-8"]["mean_policy_seconds"], s["fixed-8"]["policy_seconds_episodes"]) == (
+        1.5,
+        20,
+    )
+    assert s["ms"]["mean_policy_seconds"] is None
+    md = markdown_report(
+        Path("e.jsonl"), Path("run"), eps, success_table(eps), None, None, s, {}, Path(".")
+    )
+    assert "| fixed-8 | 65.0 [43.3, 81.9] | 5.00 | 1 | 5.00 | 1.500 | 40.0 | 8.00 | 8 |" in md
+    assert "| geoaac | 70.0 [48.1, 85.5] | 3.00 | 1 | 3.00 | 0.550 † | 14.0 | 4.67 | 4 |" in md
+    assert "| ms | 45.0 [25.8, 65.8] | 4.00 | 20 | 80.00 | — | 16.0 | 4.00 | 4 |" in md
+
+
+def test_samples_per_decision_of_labels() -> None:
+    from geoaac_gym.harness.report.tables import samples_per_decision
+
+    assert samples_per_decision("ms") == 20
+    assert samples_per_decision("ms[num_samples=8]") == 8
+    assert samples_per_decision("fixed-4") == samples_per_decision("geoaac[k_min=6]") == 1
+    # a label that does not build here counts one sample per decision
+    assert samples_per_decision("no-such-rule[x=1]") == 1
+    assert samples_per_decision("no_such_package.rules:Rule") == 1
+
+
+# ----------------------------------------------------------------------------- kinds
+
+
+@pytest.mark.parametrize(
+    ("method", "kind", "shown"),
+    [
+        ("fixed-8", "fixed", "fixed-8"),
+        ("ms", "adaptive", "ms"),
+        ("geoaac[alpha=8.0,k_min=6]", "adaptive", "geoaac[alpha=8.0,k_min=6]"),
+        ("geoaac-uncorrected", "adaptive", "geoaac-uncorrected"),
+        ("geoaac-latency", "ours", "geoaac-latency (ours)"),
+        ("geoaac-scaled[alpha=15.0]", "ours", "geoaac-scaled[alpha=15.0] (ours)"),
+        ("shuffled[of=geoaac-latency]", "control", "shuffled[of=geoaac-latency] (control)"),
+        ("phase-reference[far=12,near=4]", "privileged", "phase-reference[far=12,near=4] (privileged)"),
+        ("mypkg.rules:Halfway[fraction=0.25]", "adaptive", "mypkg.rules:Halfway[fraction=0.25]"),
+    ],
+)  # fmt: skip
+def test_method_kinds(method: str, kind: str, shown: str) -> None:
+    from geoaac_gym.harness.report import display_name, is_adaptive, method_kind
+
+    assert method_kind(method) == kind
+    assert display_name(method) == shown
+    assert is_adaptive(method) == (kind in ("adaptive", "ours"))
+
+
+def test_control_of_reads_the_of_option_brackets_and_all() -> None:
+    from geoaac_gym.harness.report import control_of
+
+    assert control_of("shuffled[of=ms]") == "ms"
+    assert control_of("shuffled[of=geoaac[alpha=8.0,k_min=6]]") == "geoaac[alpha=8.0,k_min=6]"
+    assert control_of("shuffled[bins=3,of=sa[attention_step=1],seed=2]") == "sa[attention_step=1]"
+    assert control_of("shuffled") is None and control_of("ms") is None
+    assert control_of("geoaac[of=ms]") is None  # not a control
 
 
 # ----------------------------------------------------------------------------- paired tests
@@ -320,6 +398,233 @@ def test_missing_reference_names_the_methods() -> None:
         paired_comparisons(_episodes(), reference="sa")
     eps = [e for e in _episodes() if e["method"] == "geoaac"]
     assert _rows_by_key(paired_comparisons(eps)) == {}
+
+
+# ----------------------------------------------------------------------------- baselines
+
+#: One task, 10 paired episodes: which episodes each method succeeds in and its inferences
+#: per episode. fixed-4 and fixed-16 tie on success (8/10); fixed-16 is cheaper: the best
+#: fixed horizon. geoaac has its shuffled control, ms has none.
+BASELINE_RUN = {
+    "fixed-4": (set(range(8)), 20),
+    "fixed-8": (set(range(6)), 10),
+    "fixed-16": (set(range(2, 10)), 5),
+    "ms": (set(range(8)), 9),
+    "geoaac": (set(range(10)), 9),
+    "shuffled[of=geoaac]": ({0}, 9),
+    "phase-reference[near=4]": (set(range(10)) - {5}, 9),
+}
+
+
+def _baseline_episodes(run: dict = BASELINE_RUN, task: str = PUSH) -> list[dict]:
+    return [
+        {"task": task, "method": m, "episode": i, "seed": 7 + i, "success": i in won,
+         "inferences": n, "horizons": [4] * n}
+        for m, (won, n) in run.items()
+        for i in range(10)
+    ]  # fmt: skip
+
+
+def _summary_of(successes: int, episodes: int, inferences: float) -> dict:
+    return {"successes": successes, "episodes": episodes, "mean_inferences": inferences}
+
+
+def test_best_fixed_prefers_success_then_fewer_inferences_then_the_longer_horizon() -> None:
+    from geoaac_gym.harness.report import best_fixed
+
+    s = method_summaries(_baseline_episodes())
+    assert best_fixed(s) == "fixed-16"  # 8/10 like fixed-4, at 5 inferences instead of 20
+    assert (
+        best_fixed({"fixed-4": _summary_of(9, 10, 20.0), "fixed-8": _summary_of(8, 10, 10.0)})
+        == "fixed-4"
+    )
+    # the exact rate decides, not the count: 9/10 > 17/20 although 17 > 9
+    assert (
+        best_fixed({"fixed-4": _summary_of(9, 10, 20.0), "fixed-8": _summary_of(17, 20, 1.0)})
+        == "fixed-4"
+    )
+    # a full tie (latency clamps fixed-1, -2, -4 alike): the longest of them
+    tie = {f"fixed-{h}": _summary_of(46, 50, 23.47) for h in (1, 2, 4)}
+    assert best_fixed(tie) == "fixed-4"
+    assert best_fixed({"geoaac": _summary_of(10, 10, 3.0)}) is None
+    assert best_fixed({"fixed-8": _summary_of(0, 0, 0.0)}) is None  # no episodes: no rate
+
+
+def test_baseline_comparisons_by_hand() -> None:
+    """Rows by hand. geoaac (all 10) vs fixed-16 (2-9): 2 wins, p = 2/4; vs fixed-8 (0-5):
+    4 wins, p = 2/16; vs its control (only 0): 9 wins, p = 2/512. ms (0-7) vs fixed-16:
+    2 wins, 2 losses, p = 1; vs fixed-8: 2 wins, p = 0.5. phase-reference (all but 5) vs
+    fixed-16: 2 wins, 1 loss, p = 1. Holm over the six: 2/512 * 6 = 0.0234375,
+    0.125 * 5 = 0.625, the rest 1."""
+    from geoaac_gym.harness.report import baseline_comparisons
+
+    out = baseline_comparisons(_baseline_episodes())
+    assert out["best_fixed"] == "fixed-16"
+    got = [
+        (r["method"], r["kind"], r["baseline"], r["roles"], r["pairs"], r["wins"], r["losses"],
+         r["p_value"], r["p_holm"])
+        for r in out["rows"]
+    ]  # fmt: skip
+    assert got == [
+        ("ms", "adaptive", "fixed-16", ["best fixed"], 10, 2, 2, 1.0, 1.0),
+        ("ms", "adaptive", "fixed-8", ["fixed-8"], 10, 2, 0, 0.5, 1.0),
+        ("geoaac", "adaptive", "fixed-16", ["best fixed"], 10, 2, 0, 0.5, 1.0),
+        ("geoaac", "adaptive", "fixed-8", ["fixed-8"], 10, 4, 0, 0.125, 0.625),
+        ("geoaac", "adaptive", "shuffled[of=geoaac]", ["own control"], 10, 9, 0, 2 / 512, 6 * 2 / 512),
+        ("phase-reference[near=4]", "privileged", "fixed-16", ["best fixed"], 10, 2, 1, 1.0, 1.0),
+    ]  # fmt: skip
+    control = out["rows"][4]
+    assert (control["method_rate"], control["baseline_rate"]) == (1.0, 0.1)
+
+
+def test_baseline_comparisons_when_fixed_8_is_best_and_for_our_variants() -> None:
+    """fixed-8 the best: one test, not two (the Holm family does not count it twice); our
+    variant is tested with its own control; a control of a method not run pairs with none."""
+    from geoaac_gym.harness.report import baseline_comparisons
+
+    run = {
+        "fixed-4": (set(range(5)), 20),
+        "fixed-8": (set(range(6)), 10),
+        "geoaac-latency": (set(range(9)), 9),
+        "shuffled[of=geoaac-latency]": (set(range(3)), 9),
+        "shuffled[of=sa]": (set(range(3)), 9),
+    }
+    out = baseline_comparisons(_baseline_episodes(run) + _baseline_episodes(run, REACH))
+    assert out["best_fixed"] == "fixed-8"
+    # pooled over both tasks: 2 x (3 wins) against fixed-8 (p = 2/64), 2 x 6 against the control
+    got = [(r["method"], r["kind"], r["baseline"], r["roles"], r["pairs"], r["wins"], r["losses"],
+            r["p_value"], r["p_holm"]) for r in out["rows"]]  # fmt: skip
+    assert got == [
+        ("geoaac-latency", "ours", "fixed-8", ["best fixed", "fixed-8"], 20, 6, 0, 2 / 64, 2 / 64),
+        ("geoaac-latency", "ours", "shuffled[of=geoaac-latency]", ["own control"], 20, 12, 0,
+         2 / 4096, 2 * 2 / 4096),
+    ]  # fmt: skip
+
+
+def test_baseline_comparisons_pair_only_common_episodes_and_skip_empty_tests() -> None:
+    from geoaac_gym.harness.report import baseline_comparisons
+
+    eps = [e for e in _baseline_episodes() if not (e["method"] == "geoaac" and e["episode"] < 4)]
+    # a method that shares no episode with the others: its tests have no p and stay out
+    eps += [dict(e, method="sa", episode=e["episode"] + 100) for e in eps if e["method"] == "ms"]
+    rows = {(r["method"], r["baseline"]): r for r in baseline_comparisons(eps)["rows"]}
+    # geoaac's episodes 4-9 only: against fixed-8 (0-5) 4 wins; against its control none
+    assert (rows[("geoaac", "fixed-8")]["pairs"], rows[("geoaac", "fixed-8")]["wins"]) == (6, 4)
+    assert rows[("geoaac", "shuffled[of=geoaac]")]["losses"] == 0
+    empty = rows[("sa", "fixed-16")]
+    assert empty["pairs"] == 0 and math.isnan(empty["p_value"]) and empty["p_holm"] is not None
+    assert math.isnan(empty["p_holm"]) and math.isnan(empty["method_rate"])
+    # the family: the 6 tests with pairs (sa's two are left out of m)
+    assert rows[("geoaac", "fixed-8")]["p_holm"] == pytest.approx(
+        5 * rows[("geoaac", "fixed-8")]["p_value"]
+    )
+
+
+def test_report_section_against_the_best_fixed_horizon() -> None:
+    from geoaac_gym.harness.report.markdown import markdown_report
+
+    eps = _baseline_episodes() + _baseline_episodes(
+        {"geoaac-scaled[alpha=15.0]": (set(range(7)), 9)}
+    )
+    s = method_summaries(eps)
+    md = markdown_report(
+        Path("e.jsonl"), Path("run"), eps, success_table(eps), None, None, s, {}, Path(".")
+    )
+    lines = md.splitlines()
+    assert (
+        "Best fixed horizon of this run: **fixed-16** (80.0 % pooled success, 5.00 inferences per episode)"
+        in md
+    )
+    header = "| method | against | pairs | success % (method) | success % (against) | wins / losses | p | p (Holm) |"
+    assert header in lines
+    assert "| geoaac | best fixed: fixed-16 | 10 | 100.0 | 80.0 | 2 / 0 | 0.5 | 1 |" in lines
+    assert "| geoaac | fixed-8 | 10 | 100.0 | 60.0 | 4 / 0 | 0.125 | 0.875 |" in lines
+    assert (
+        "| geoaac | own control: shuffled[of=geoaac] (control) | 10 | 100.0 | 10.0 | 9 / 0 | 0.00391 | 0.0312 |"
+        in lines
+    )
+    assert (
+        "| phase-reference[near=4] (privileged) | best fixed: fixed-16 | 10 | 90.0 | 80.0 | 2 / 1 | 1 | 1 |"
+        in lines
+    )
+    assert (
+        "| geoaac-scaled[alpha=15.0] (ours) | best fixed: fixed-16 | 10 | 70.0 | 80.0 | 2 / 3 | 1 | 1 |"
+        in lines
+    )
+    assert "over the 8 test(s) of this table" in md
+    # kinds marked in the other tables too
+    assert (
+        "| task | fixed-4 | fixed-8 | fixed-16 | ms | geoaac | geoaac-scaled[alpha=15.0] (ours) |"
+        in md
+    )
+    assert "| shuffled[of=geoaac] (control) | 10.0 [" in md
+
+
+def test_study_summary_tests_against_baselines_and_shows_the_cost(tmp_path, monkeypatch) -> None:
+    """``write_summary``: per regime and adaptive method the lines against the best fixed
+    horizon (named), fixed-8 and its own control with raw and Holm p (numbers of
+    test_baseline_comparisons_by_hand), the methods the episodes hold (in report order, kinds
+    marked), policy samples (MS: 9 inferences x 20) and measured policy seconds per episode."""
+    import dataclasses
+
+    from geoaac_gym.harness import study
+
+    evaluation = [dict(e) for e in _baseline_episodes()]
+    for e in evaluation:
+        if e["method"] == "ms":
+            e["policy_seconds"] = 0.25
+        if e["method"] == "geoaac" and e["episode"] < 5:
+            e["policy_seconds"] = 0.5  # only half of its records carry it
+    _write(tmp_path / "clean" / "episodes.jsonl", evaluation)
+    tuning = _baseline_episodes(
+        {"fixed-8": (set(range(6)), 10), "geoaac[alpha=8.0,k_min=6]": (set(range(9)), 9)}
+    )
+    _write(tmp_path / "tuning-hold-4" / "episodes.jsonl", tuning)
+    regimes = {
+        "clean": dataclasses.replace(study.REGIMES["clean"], episodes=10),
+        "tuning-hold-4": dataclasses.replace(study.REGIMES["tuning-hold-4"], episodes=10),
+    }
+    monkeypatch.setattr(study, "REGIMES", regimes)
+    text = study.write_summary(tmp_path).read_text()
+    lines = text.splitlines()
+    assert (
+        "| regime | fixed-4 | fixed-8 | fixed-16 | ms | geoaac | phase-reference[near=4] (privileged) | shuffled[of=geoaac] (control) |"
+        in lines
+    )
+    assert "| `clean` | 80.0 | 60.0 | 80.0 | 80.0 | 100.0 | 90.0 | 10.0 |" in lines
+    assert (
+        "| `clean` | ms | 80.0 | fixed-16: 2/2 (p=1, Holm 1) | 2/0 (p=0.5, Holm 1) | — |" in lines
+    )
+    assert (
+        "| `clean` | geoaac | 100.0 | fixed-16: 2/0 (p=0.5, Holm 1) | 4/0 (p=0.12, Holm 0.62) | 9/0 (p=0.0039, Holm 0.023) |"
+        in lines
+    )
+    assert (
+        "| `clean` | phase-reference[near=4] (privileged) | 90.0 | fixed-16: 2/1 (p=1, Holm 1) | — | — |"
+        in lines
+    )
+    assert "| `clean` | 20.0 | 10.0 | 5.0 | 180.0 | 9.0 | 9.0 | 9.0 |" in lines  # samples
+    assert "| `clean` | — | — | — | 0.250 | 0.500† | — | — |" in lines  # policy seconds
+    # the tuning regime: its own table, tested against its best (only) fixed horizon
+    assert (
+        "| method | success % | inferences / episode | samples / episode | policy s / episode | mean horizon | vs best fixed (fixed-8) |"
+        in lines
+    )
+    assert (
+        "| `geoaac[alpha=8.0,k_min=6]` | 90.0 | 9.0 | 9.0 | — | 4.00 | 3/0 (p=0.25, Holm 0.25) |"
+        in lines
+    )
+    rows = json.loads(
+        (tmp_path / "summary.json").read_text(),
+        parse_constant=lambda c: pytest.fail(f"{c} in JSON"),
+    )
+    clean = rows[0]
+    assert clean["best_fixed"] == "fixed-16"
+    assert clean["methods"]["ms"]["samples_per_episode"] == 180.0
+    assert clean["methods"]["shuffled[of=geoaac]"]["kind"] == "control"
+    assert [t["p_holm"] for t in clean["baseline_tests"]] == pytest.approx(
+        [1, 1, 1, 0.625, 6 * 2 / 512, 1]
+    )
 
 
 # ----------------------------------------------------------------------------- files
@@ -396,9 +701,18 @@ def test_report_markdown(written: dict[str, Path]) -> None:
     assert "| ms | **pooled** | 20 | 5 | 0 | 9 | 6 | 0.0625 |" in lines
     assert f"| fixed-8 | `{REACH}` | 10 | 2 | 4 | 4 | 0 | 0.688 |" in lines
     assert f"| ms | `{PUSH}` | 10 | 0 | 0 | 8 | 2 | 1 |" in lines
-    # cost table
-    assert "| geoaac | 70.0 [48.1, 85.5] | 3.00 | 14.0 | 4.67 | 4 |" in lines
-    assert "| fixed-8 | 65.0 [43.3, 81.9] | 5.00 | 40.0 | 8.00 | 8 |" in lines
+    # cost table: inferences, samples per decision (MS's 20), samples and policy seconds per
+    # episode (not recorded in these records), env steps, horizons
+    assert "| geoaac | 70.0 [48.1, 85.5] | 3.00 | 1 | 3.00 | — | 14.0 | 4.67 | 4 |" in lines
+    assert "| fixed-8 | 65.0 [43.3, 81.9] | 5.00 | 1 | 5.00 | — | 40.0 | 8.00 | 8 |" in lines
+    assert "| ms | 45.0 [25.8, 65.8] | 4.00 | 20 | 80.00 | — | 16.0 | 4.00 | 4 |" in lines
+    # against the best fixed horizon (the only one, fixed-8: one test per method, not two).
+    # ms vs fixed-8 pooled: push 3 wins (5-7), 0 losses; reach 1 win (0), 8 losses (2-9):
+    # p = 2 (1 + 12 + 66 + 220 + 495) / 2^12 = 0.3877; Holm over 2 tests: 0.775 and 1.
+    assert "Best fixed horizon of this run: **fixed-8** (65.0 % pooled success" in text
+    assert "| ms | best fixed = fixed-8 | 20 | 45.0 | 65.0 | 4 / 8 | 0.388 | 0.775 |" in lines
+    assert "| geoaac | best fixed = fixed-8 | 20 | 70.0 | 65.0 | 5 / 4 | 1 | 1 |" in lines
+    assert "over the 2 test(s) of this table" in text
     for name in ("success", "cost_benefit", "horizon_over_time", "horizon_distribution"):
         assert f"![{name}]({name}.png)" in lines
     assert "**Note:**" not in text  # every method ran every episode
@@ -647,6 +961,19 @@ STUDY_POINTS = {
         "geoaac-nomotion": (405, 23.14), "geoaac-uncorrected": (402, 22.78),
     },
     "synthetic": {"fixed-8": (13, 4.5), "ms": (9, 4.0), "geoaac": (14, 3.0)},
+    # an evaluation regime with controls, our variants, the reference and tuned rules (made
+    # up, as crowded as the second round's regimes): more points than names fit
+    "crowded": {
+        "fixed-1": (460, 23.47), "fixed-2": (460, 23.47), "fixed-4": (460, 23.47),
+        "fixed-8": (432, 17.76), "fixed-12": (382, 16.35), "fixed-16": (382, 16.35),
+        "ms": (419, 18.00), "sa": (453, 15.97), "geoaac": (405, 22.50),
+        "geoaac-nomotion": (405, 23.14), "geoaac-uncorrected": (402, 22.78),
+        "geoaac-latency": (430, 20.1), "geoaac-scaled[alpha=15.0]": (410, 19.6),
+        "shuffled[of=ms]": (425, 18.3), "shuffled[of=sa]": (433, 15.4),
+        "shuffled[of=geoaac]": (401, 22.1), "shuffled[of=geoaac-latency]": (428, 20.4),
+        "phase-reference[far=12,near=4]": (458, 16.8), "geoaac[alpha=8.0,k_min=6]": (420, 17.2),
+        "ms[move_threshold=8.0]": (427, 15.1), "sa[attention_step=1]": (449, 16.2),
+    },
 }  # fmt: skip
 
 
@@ -657,7 +984,7 @@ def _study_summaries(name: str) -> dict[str, dict]:
     return {
         m: {"rate": k / n, "ci95": wilson_interval(k, n), "mean_inferences": x,
             "adaptive": not m.startswith("fixed-")}
-        for m, (k, x) in STUDY_POINTS[name].items()
+        for m, (k, x) in sorted(STUDY_POINTS[name].items(), key=lambda item: method_order(STUDY_POINTS[name]).index(item[0]))
     }  # fmt: skip
 
 
@@ -683,23 +1010,63 @@ def _percent_ticks(ax) -> list[str]:
     return labels
 
 
+def _key(fig) -> dict[str, list[str]]:
+    """The numbered figure's key: number -> methods (labels without their kind's mark)."""
+    keys = [ax for ax in fig.axes if not ax.axison]
+    if not keys:
+        return {}
+    (key,) = keys
+    out = {}
+    for text in key.get_legend().get_texts():
+        number, names = text.get_text().split("  ", 1)
+        out[number] = [_undisplay(n) for n in names.split(", ")]
+    return out
+
+
+def _panel_labels(ax, key: dict[str, list[str]]) -> list[tuple]:
+    """Each label of a data panel and the methods it stands for: a number of the key, or
+    names (with their kind's mark) joined by ", "."""
+    if key:
+        return [(text, key[text.get_text()]) for text in ax.texts]
+    return [(text, [_undisplay(n) for n in text.get_text().split(", ")]) for text in ax.texts]
+
+
+def _undisplay(name: str) -> str:
+    return re.sub(r" \((ours|control|privileged)\)$", "", name)
+
+
 @pytest.mark.parametrize("name", list(STUDY_POINTS))
 def test_cost_benefit_labels_every_method_readably(name: str, tmp_path: Path) -> None:
     """Every method's point and label inside the axes, no two labels overlapping (boxes
     from the renderer), the zoom holding the whole interval of every point it shows, and
-    success ticks in %."""
-    from geoaac_gym.harness.report.plots import cost_benefit_figure, label_box, zoom_region
+    success ticks in %. Up to NAMED_POINTS points the labels are names; a crowded figure
+    numbers its points, and a key names each number once."""
+    from geoaac_gym.harness.report.plots import (
+        NAMED_POINTS,
+        cost_benefit_figure,
+        label_box,
+        zoom_region,
+    )
 
     summaries = _study_summaries(name)
     fig = cost_benefit_figure(summaries)
     renderer = _drawn(fig, tmp_path)
+    key = _key(fig)
+    points = {(s["mean_inferences"], s["rate"], s["ci95"]) for s in summaries.values()}
+    assert bool(key) == (len(points) > NAMED_POINTS), name
+    if key:  # numbered 1..n, each method once, in the order of the summaries
+        assert list(key) == [str(k + 1) for k in range(len(key))]
+        assert [m for ms in key.values() for m in ms] == list(summaries)
+        assert _inside(
+            key_box := fig.axes[-1].get_legend().get_window_extent(renderer), fig.bbox
+        ), key_box
     labelled: list[str] = []
-    for ax in fig.axes:
+    panels = [ax for ax in fig.axes if ax.axison]
+    for ax in panels:
         frame = ax.get_window_extent(renderer)
         (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
         boxes = []
-        for text in ax.texts:
-            methods = text.get_text().split(", ")
+        for text, methods in _panel_labels(ax, key):
             labelled += methods
             box = label_box(text, renderer)
             assert _inside(box, frame), (text.get_text(), box, frame)
@@ -717,10 +1084,39 @@ def test_cost_benefit_labels_every_method_readably(name: str, tmp_path: Path) ->
         assert all(label.endswith("%") for label in _percent_ticks(ax)), _percent_ticks(ax)
     assert sorted(labelled) == sorted(summaries)  # each method labelled once
     zoom = zoom_region(summaries)
-    assert len(fig.axes) == (2 if zoom else 1)
+    assert len(panels) == (2 if zoom else 1)
     if zoom:  # the overview shows every point: the zoom panel is a subset of it
-        full = fig.axes[0]
+        full = panels[0]
         assert full.get_xlim()[0] <= zoom[0][0] and zoom[0][1] <= full.get_xlim()[1]
+
+
+def test_cost_benefit_numbers_the_points_when_names_would_sit_far_from_them(tmp_path: Path) -> None:
+    """Few points (8), but on top of each other (x 10.000 to 10.007 on an axis 1 wide): their
+    names cannot all sit near their points, so the points are numbered."""
+    from geoaac_gym.harness.report.plots import _cost_benefit, _groups, cost_benefit_figure
+    from geoaac_gym.harness.stats import wilson_interval
+
+    summaries = {
+        f"rule-number-{k}": {"rate": 0.9, "ci95": wilson_interval(45, 50),
+                             "mean_inferences": 10.0 + 0.001 * k, "adaptive": True}
+        for k in range(8)
+    }  # fmt: skip
+    _, clean = _cost_benefit(summaries, _groups(summaries), numbered=False)
+    assert not clean
+    assert list(_key(cost_benefit_figure(summaries)).values()) == [[m] for m in summaries]
+
+
+def test_cost_benefit_marks_kinds_and_colours_a_control_as_its_method() -> None:
+    from geoaac_gym.harness.report.plots import MARKERS, method_colors, method_marker
+
+    methods = ["fixed-8", "ms", "geoaac-latency", "shuffled[of=geoaac-latency]",
+               "shuffled[of=sa]", "phase-reference[near=4]"]  # fmt: skip
+    assert [method_marker(m) for m in methods] == ["s", "o", "D", "X", "X", "*"]
+    assert set(MARKERS) == {"fixed", "adaptive", "ours", "control", "privileged"}
+    colors = method_colors(methods)
+    assert colors["shuffled[of=geoaac-latency]"] == colors["geoaac-latency"] != colors["ms"]
+    # sa is not drawn: its control gets a colour of its own
+    assert colors["shuffled[of=sa]"] not in (colors["ms"], colors["geoaac-latency"])
 
 
 def test_the_zoom_keeps_a_fixed_horizon_just_above_the_adaptive_methods(tmp_path: Path) -> None:

@@ -58,18 +58,33 @@ def test_every_committed_regime_matches_its_definition():
 
 
 def test_regimes_share_methods_seeds_and_tuning_budget():
-    evaluation = [r for r in REGIMES.values() if not r.name.startswith("tuning")]
-    assert all(
-        r.selectors == STUDY_METHODS and r.seed == 1000 and r.episodes == 50 for r in evaluation
-    )
+    evaluation = [r for r in REGIMES.values() if r.kind == "evaluation"]
+    assert len(evaluation) == 9
+    assert all(r.seed == 1000 and r.episodes == 50 for r in evaluation)
+    assert all(r.selectors[: len(STUDY_METHODS)] == STUDY_METHODS for r in evaluation)
+    for r in REGIMES.values():
+        if r.kind != "evaluation":  # apart from the demonstrations and the evaluation
+            assert r.seed >= 5000, r.name
     tuning = REGIMES["tuning-hold-4"]
-    assert tuning.seed not in (0, 1000)  # apart from the demonstrations and the evaluation
     budget = {
         m: sum(s.startswith(m + "[") for s in tuning.selectors) for m in ("geoaac", "ms", "sa")
     }
     assert budget == {"geoaac": 8, "ms": 8, "sa": 8}
-    labels = tuning.spec().methods
-    assert tuning.reference in labels and len(set(labels)) == len(labels)
+    second = REGIMES["tuning-async-4"]
+    budget = {
+        m: sum(s.startswith(m + "[") for s in second.selectors)
+        for m in ("geoaac", "ms", "sa", "phase-reference")
+    }
+    assert budget == {"geoaac": 6, "ms": 6, "sa": 6, "phase-reference": 6}
+    for regime in (tuning, second):
+        labels = regime.spec().methods
+        assert regime.reference in labels and len(set(labels)) == len(labels)
+    # every grid holds its method's default configuration
+    from geoaac_gym.selectors import make_selector
+
+    for family in ("geoaac", "ms", "sa"):
+        grid = [make_selector(s) for s in second.selectors if s.startswith(family + "[")]
+        assert any(not s.label_options for s in grid), family
     assert REGIMES["fetch"].spec().tasks[0] == "robotics/FetchReach-v4"
 
 
@@ -138,6 +153,43 @@ def test_run_regime_resumes_extends_and_reports(tmp_path, checkpoint, monkeypatc
     again = run_regime(tiny(checkpoint), results)
     assert again["ran"] == 0
     assert len((results / "timings.jsonl").read_text().splitlines()) == 3  # nothing ran: no line
+
+
+def test_rerun_drops_a_method_once_resumes_and_logs(tmp_path, checkpoint, monkeypatch):
+    results = tmp_path / "results"
+    regime = tiny(checkpoint, selectors=("fixed-4", "geoaac", "geoaac[k_min=2]"))
+    first = run_regime(regime, results)
+    run_dir = results / "tiny"
+    before = {rundir.episode_key(e): e for e in rundir.read_episodes(run_dir / rundir.PACKED_FILE, duplicates="error")}  # fmt: skip
+    with pytest.raises(ValueError, match="--rerun ms: regime tiny has no method 'ms'"):
+        run_regime(regime, results, rerun=["ms"])
+    # interrupted after the first rerun unit: kept; the same command resumes, never drops twice
+    from geoaac_gym.harness import backends
+
+    real, calls = backends.run_unit, []
+
+    def interrupted(policy, spec, unit, **kwargs):
+        calls.append(unit)
+        if len(calls) > 1:
+            raise KeyboardInterrupt
+        return real(policy, spec, unit, **kwargs)
+
+    monkeypatch.setattr(backends, "run_unit", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        run_regime(regime, results, rerun=["geoaac"])  # both configurations of geoaac
+    monkeypatch.setattr(backends, "run_unit", real)
+    marker = json.loads((run_dir / rundir.RERUN_FILE).read_text())
+    assert marker["methods"] == ["geoaac", "geoaac[k_min=2]"] and marker["dropped"] == 6
+    kept = rundir.read_episodes(run_dir / rundir.PACKED_FILE, duplicates="error")
+    assert len(kept) == 3 + 2  # fixed-4 and the first unit (num_envs = 2) of the rerun
+    done = run_regime(regime, results, rerun=["geoaac"])
+    assert done["ran"] == 4 and done["episodes"] == first["episodes"] == 9
+    assert not (run_dir / rundir.RERUN_FILE).exists()
+    log = [json.loads(x) for x in (run_dir / rundir.RERUNS_FILE).read_text().splitlines()]
+    assert [(x["methods"], x["dropped"]) for x in log] == [(["geoaac", "geoaac[k_min=2]"], 6)]
+    after = {rundir.episode_key(e): e for e in rundir.read_episodes(run_dir / rundir.PACKED_FILE, duplicates="error")}  # fmt: skip
+    strip = lambda e: {k: v for k, v in e.items() if k not in TIMING_FIELDS}  # noqa: E731
+    assert {k: strip(e) for k, e in after.items()} == {k: strip(e) for k, e in before.items()}
 
 
 def _snapshot(root: Path) -> dict[str, tuple[bytes, int]]:

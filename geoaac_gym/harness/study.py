@@ -123,6 +123,9 @@ class Regime:
     num_envs: int = 25
     #: The method the report's paired tests compare against every other.
     reference: str = "geoaac"
+    #: ``"evaluation"`` (the summary's cross-regime tables, seed 1000), ``"tuning"`` (seeds
+    #: apart, a section of its own) or ``"scale"`` (GeoAAC's chunk motion on tuning seeds).
+    kind: str = "evaluation"
 
     def spec(self) -> Any:
         """The :class:`~geoaac_gym.harness.sweep.SweepSpec` of this regime."""
@@ -159,6 +162,7 @@ def _regimes(*regimes: Regime) -> dict[str, Regime]:
 
 
 MT10, MULTIMODAL = "metaworld-mt10", "metaworld-mt10-multimodal"
+FETCH_TASKS = ",".join(f"robotics/{t}-v4" for t in ("FetchReach", "FetchPush", "FetchPickAndPlace"))
 REGIMES: dict[str, Regime] = _regimes(
     Regime("clean", MT10, "metaworld-mt10", "MT10, no perturbation"),
     *(
@@ -192,7 +196,7 @@ REGIMES: dict[str, Regime] = _regimes(
     Regime(
         "fetch",
         "fetch",
-        ",".join(f"robotics/{t}-v4" for t in ("FetchReach", "FetchPush", "FetchPickAndPlace")),
+        FETCH_TASKS,
         "Fetch Reach, Push and PickAndPlace (the tasks with a scripted expert)",
     ),  # fmt: skip
     Regime(
@@ -204,17 +208,20 @@ REGIMES: dict[str, Regime] = _regimes(
         episodes=10,
         seed=5000,
         reference="geoaac[alpha=3.0,k_min=4]",
+        kind="tuning",
     ),  # fmt: skip
     Regime(
-        "tuning-async-shift",
+        "tuning-async-4",
         MT10,
-        "metaworld-mt10@async-4,metaworld-mt10@shift-0.3",
-        "second round's tuning, off the ceiling: MT10 with async latency and with shift-0.3, "
-        "equal budgets, seeds apart from the evaluation",
+        "metaworld-mt10@async-4",
+        "second round's tuning, off the ceiling (fixed horizons 76-92 % in async-4): equal "
+        "budgets, seeds apart from the evaluation",
         selectors=SECOND_TUNING_METHODS,
-        episodes=5,
+        episodes=10,
         seed=5000,
+        num_envs=10,
         reference="geoaac[alpha=3.0,k_min=4]",
+        kind="tuning",
     ),  # fmt: skip
     *(
         Regime(
@@ -224,21 +231,58 @@ REGIMES: dict[str, Regime] = _regimes(
             f"GeoAAC's chunk motion M with the {name} policy on tuning seeds (the motion "
             "scale of geoaac-scaled)",
             selectors=("geoaac",),
-            episodes=5,
+            episodes=episodes,
             seed=5000,
+            kind="scale",
         )
-        for name, policy, suite in (
-            ("multimodal", MULTIMODAL, "metaworld-mt10"),
-            (
-                "fetch",
-                "fetch",
-                ",".join(
-                    f"robotics/{t}-v4" for t in ("FetchReach", "FetchPush", "FetchPickAndPlace")
-                ),
-            ),
+        for name, policy, suite, episodes in (  # Fetch's episodes hold ~2 decisions: more
+            ("multimodal", MULTIMODAL, "metaworld-mt10", 5),
+            ("fetch", "fetch", FETCH_TASKS, 20),
         )
     ),  # fmt: skip
 )
+
+
+# --- the second round --------------------------------------------------------------------------
+
+#: The null control of each adaptive method: its horizons at random times.
+CONTROLS = tuple(f"shuffled[of={m}]" for m in ("geoaac", "ms", "sa"))
+#: The families the second round tunes on ``tuning-async-4``, each with its default name.
+TUNED_FAMILIES = {"geoaac": "geoaac", "ms": "ms", "sa": "sa", "phase-reference": None}
+
+
+def tuned_configurations(run_dir: str | Path) -> dict[str, str]:
+    """Per tuned family (:data:`TUNED_FAMILIES`), its best configuration in the tuning run
+    ``run_dir``: the highest success pooled over tasks, a tie going to the fewer inferences
+    per episode, then to the earlier configuration of the grid."""
+    from geoaac_gym.harness.report import load_episodes, method_summaries, success_table
+
+    episodes = load_episodes(run_dir)
+    overall = success_table(episodes)["overall"]
+    cost = {m: s["mean_inferences"] for m, s in method_summaries(episodes).items()}
+    chosen = {}
+    for family in TUNED_FAMILIES:
+        grid = [m for m in overall if m.startswith(family + "[")]
+        if not grid:
+            raise ValueError(f"{run_dir} holds no configuration of {family}")
+        chosen[family] = max(grid, key=lambda m: (overall[m]["rate"], -cost[m], -grid.index(m)))
+    return chosen
+
+
+def motion_scale(run_dir: str | Path, method: str) -> float:
+    """The median chunk motion M (GeoAAC's ``motion`` diagnostic, Eq. 11) over every decision
+    of ``method`` in ``run_dir``, rounded to 0.1: the ``alpha`` of ``geoaac-scaled``."""
+    import numpy as np
+
+    from geoaac_gym.harness.report import load_episodes
+
+    motion = [
+        m for e in load_episodes(run_dir) if e["method"] == method
+        for m in e["diagnostics"].get("motion", [])
+    ]  # fmt: skip
+    if not motion:
+        raise ValueError(f"{run_dir} holds no decision of {method!r} with its motion M")
+    return round(float(np.median(motion)), 1)
 
 
 # --- running ---------------------------------------------------------------------------------
@@ -492,10 +536,8 @@ def _json_safe(row: dict[str, Any]) -> dict[str, Any]:
 
 def _is_evaluation(regime: Regime) -> bool:
     """Whether ``regime`` is one of the study's evaluation regimes (the cross-regime tables of
-    the summary) rather than a tuning or calibration run (a section of its own): today, those
-    that run :data:`STUDY_METHODS`. The summary's columns come from the episodes themselves,
-    so this is the only place that knows how regimes declare their methods."""
-    return regime.selectors == STUDY_METHODS
+    the summary) rather than a tuning or motion-scale run (a section of its own)."""
+    return regime.kind == "evaluation"
 
 
 def write_summary(results: str | Path = RESULTS_DIR) -> Path:

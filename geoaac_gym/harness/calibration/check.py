@@ -413,14 +413,18 @@ def check_traces(
     bootstrap: int = 1000,
     seed: int = 3000,
     eps: float = EPS,
+    groups: Sequence[Any] | None = None,
 ) -> dict[str, Any]:
     """The check's numbers from N generations of O observations.
 
-    ``actions`` (O, N, H, D), ``velocities`` (O, N, T, H, D), ``times`` (T,). Returns
-    ``share`` (:func:`variance_share` with η²'s interval), ``rho``
-    (:func:`boundary_correlation`), the same two for the uncorrected profile
-    (``uncorrected``), the per-observation ``k50`` (O, N) and ``reference_k50`` (O,), their
-    histograms over 1..H, and the pooled ``scale``.
+    ``actions`` (O, N, H, D), ``velocities`` (O, N, T, H, D), ``times`` (T,). Returns, for
+    the corrected profile Ũ (``corrected``) and U (``uncorrected``): ``share``
+    (:func:`variance_share` with η²'s interval), ``rho`` (:func:`boundary_correlation`), the
+    per-observation ``k50`` (O, N), its histogram over 1..H and, with ``groups`` (a label
+    per observation: its task), ``within_group``: η² and ρ within each group of at least 3
+    observations and their means over the groups (point estimates; no difference between
+    the groups' levels can make them). Also ``reference_k50`` (O,), its histogram and the
+    pooled ``scale``.
     """
     actions = np.asarray(actions, dtype=np.float64)
     velocities = np.asarray(velocities, dtype=np.float64)
@@ -450,6 +454,8 @@ def check_traces(
             "k50_histogram": _histogram(k50, horizon),
             "mean_k50": float(k50.mean()),
         }
+        if groups is not None:
+            out[name]["within_group"] = _within_groups(groups, k50, reference)
     out.update(
         reference_k50=reference,
         reference_k50_histogram=_histogram(reference, horizon),
@@ -457,6 +463,30 @@ def check_traces(
         bootstrap=int(bootstrap),
     )
     return out
+
+
+def _within_groups(groups: Sequence[Any], k50: np.ndarray, reference: np.ndarray) -> dict:
+    """η² and ρ within each group of >= 3 observations, and their means over the groups."""
+    labels = list(groups)
+    if len(labels) != len(k50):
+        raise ValueError(f"groups must label the {len(k50)} observations, got {len(labels)}")
+    per_group = {}
+    for label in dict.fromkeys(labels):
+        rows = np.array([g == label for g in labels])
+        if rows.sum() >= 3:
+            with warnings_ignored():
+                rho = np.nanmean(spearman_by_column(k50[rows], reference[rows, None]))
+            per_group[str(label)] = {
+                "observations": int(rows.sum()),
+                "eta2": variance_share(k50[rows])["eta2"],
+                "rho": float(rho),
+            }
+    with warnings_ignored():
+        means = {
+            key: float(np.nanmean([g[key] for g in per_group.values()])) if per_group else math.nan
+            for key in ("eta2", "rho")
+        }
+    return {"groups": len(per_group), **means, "per_group": per_group}
 
 
 def judge(
@@ -595,11 +625,14 @@ def _run_setting(setting: CheckSetting, config: CheckConfig, bar: Progress) -> d
         stats = check_traces(
             arrays["actions"][kept], arrays["velocities"][kept], times,
             bootstrap=config.bootstrap, seed=config.seed,
+            groups=[e["task"] for e, ok in zip(listed, kept, strict=True) if ok],
         )  # fmt: skip
         timings["analysis_s"] = time.perf_counter() - tick
         for name in ("corrected", "uncorrected"):
             part = stats[name]
-            result[name] = {k: part[k] for k in ("share", "rho", "k50_histogram", "mean_k50")}
+            result[name] = {
+                k: part[k] for k in ("share", "rho", "within_group", "k50_histogram", "mean_k50")
+            }
         result["reference_k50_histogram"] = stats["reference_k50_histogram"]
         result["scale"] = stats["scale"]
         corrected = stats["corrected"]
@@ -665,13 +698,14 @@ def check_table(result: dict[str, Any]) -> str:
     """The markdown table of a ``check.json``: one row per setting."""
     lines = [
         "| setting | policy, T | observations kept (of requested) | between-share η² [95 % CI] "
-        "| ICC(1) | ρ [95 % CI] | meets criterion | wall time |",
-        "| --- | --- | ---: | --- | ---: | --- | --- | ---: |",
+        "| ICC(1) | ρ [95 % CI] | meets criterion | wall time | within-task η² / ρ |",
+        "| --- | --- | ---: | --- | ---: | --- | --- | ---: | --- |",
     ]
     for name, s in result["settings"].items():
         counts, verdict = s["counts"], s["verdict"]
         share = s.get("corrected", {}).get("share", {})
         rho = s.get("corrected", {}).get("rho", {})
+        within = s.get("corrected", {}).get("within_group", {})
         failed = [c for c, ok in verdict["checks"].items() if not ok]
         lines.append(
             f"| `{name}` | {s['policy']['name']}, T={s['policy']['denoising_steps']} "
@@ -681,10 +715,16 @@ def check_table(result: dict[str, Any]) -> str:
             f"| {_number(rho.get('value'))} [{_number(rho.get('ci_low'))}, "
             f"{_number(rho.get('ci_high'))}] "
             f"| {'yes' if verdict['meets'] else 'no (' + ', '.join(failed) + ')'} "
-            f"| {s['timings']['total_s']:.0f} s |"
+            f"| {s['timings']['total_s']:.0f} s "
+            f"| {_number(within.get('eta2'))} / {_number(within.get('rho'))} |"
         )
     lines.append("")
     lines.append(f"Criterion (pre-registered): {result['criterion']['text']}")
+    lines.append("")
+    lines.append(
+        "k50 from the profile U~ (the paper-exact geoaac selector's); within-task: the same "
+        "statistics within each task, averaged over the tasks (secondary, point estimates)."
+    )
     lines.append("")
     lines.append(f"Total wall time {result['timings']['total_s']:.0f} s.")
     return "\n".join(lines) + "\n"
