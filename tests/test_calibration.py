@@ -1,5 +1,6 @@
 """``geoaac_gym.harness.calibration``: the statistics against brute force and SciPy, the fidelity gate,
-the stage-wise decomposition, and one small ``geoaac-gym analyze calibration`` run."""
+the stage-wise decomposition, one small ``geoaac-gym analyze calibration`` run, and the
+calibration check (issue 16): variance shares and ρ by hand, one small ``calibration-check`` run."""
 
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ from geoaac_gym.harness.calibration import (
     average_ranks,
     bootstrap_counts,
     bootstrap_spearman,
+    check,
     chunk_fidelity_errors,
     leave_one_out_variance,
     normalized_local_variation,
@@ -369,3 +371,233 @@ def test_cli_rejects_bad_arguments(tmp_path, capsys, extra, message):
 def test_analyze_needs_an_analysis(capsys):
     assert cli.main(["analyze"]) == 2
     assert "ANALYSIS" in capsys.readouterr().err
+
+
+# --- the calibration check (issue 16) --------------------------------------------------------
+
+
+def brute_force_anova(k50: np.ndarray) -> tuple[float, float]:
+    """η² and ICC(1) by the textbook sums of squares, with loops."""
+    obs, count = k50.shape
+    grand = sum(sum(row) for row in k50) / (obs * count)
+    ss_between = ss_within = 0.0
+    for row in k50:
+        mean = sum(row) / count
+        ss_between += count * (mean - grand) ** 2
+        ss_within += sum((x - mean) ** 2 for x in row)
+    ms_between, ms_within = ss_between / (obs - 1), ss_within / (obs * (count - 1))
+    eta2 = ss_between / (ss_between + ss_within)
+    return eta2, (ms_between - ms_within) / (ms_between + (count - 1) * ms_within)
+
+
+def test_variance_share_by_hand():
+    # k50 constant within each observation: all of the variance lies between them.
+    share = check.variance_share(np.array([[3, 3, 3, 3], [8, 8, 8, 8], [5, 5, 5, 5]]))
+    assert share["eta2"] == 1.0 and share["icc1"] == 1.0 and share["within_share"] == 0.0
+    # The same multiset in every observation (equal means): none of it does.
+    share = check.variance_share(np.array([[2, 5, 9], [9, 2, 5], [5, 9, 2]]))
+    assert share["eta2"] == 0.0 and share["within_share"] == 1.0
+    assert share["icc1"] == pytest.approx(-1 / 2)  # MS_B = 0: -MS_W / ((N - 1) MS_W)
+    # Means 3 and 7 (between variance 4), ±1 within (within variance 1): η² = 4 / 5;
+    # MS_B = SS_B/(O-1) = 16, MS_W = SS_W/(O(N-1)) = 4/2 = 2, ICC(1) = (16-2)/(16+1·2).
+    share = check.variance_share(np.array([[2, 4], [6, 8]]))
+    assert (share["total_variance"], share["between_variance"], share["within_variance"]) == (
+        5.0, 4.0, 1.0,
+    )  # fmt: skip
+    assert share["eta2"] == pytest.approx(0.8) and share["icc1"] == pytest.approx(14 / 18)
+    # k50 constant everywhere: nothing to split.
+    assert np.isnan(check.variance_share(np.full((3, 4), 7))["eta2"])
+    with pytest.raises(ValueError, match=r"k50 must have shape \(O, N\)"):
+        check.variance_share(np.arange(4))
+
+
+def test_variance_share_matches_the_sums_of_squares_and_its_bootstrap():
+    rng = np.random.default_rng(1)
+    k50 = rng.integers(1, 17, size=(7, 5)) + rng.integers(0, 6, size=(7, 1))
+    share = check.variance_share(k50)
+    eta2, icc1 = brute_force_anova(k50.astype(float))
+    assert share["eta2"] == pytest.approx(eta2, rel=1e-12)
+    assert share["icc1"] == pytest.approx(icc1, rel=1e-12)
+    assert share["total_variance"] == pytest.approx(k50.var(), rel=1e-12)
+    # A resample is the matrix with observation o repeated counts[o] times.
+    counts = bootstrap_counts(7, 20, seed=3)
+    boot = check.bootstrap_share(k50, counts)
+    for b in range(20):
+        repeated = np.repeat(k50, counts[b], axis=0)
+        assert boot[b] == pytest.approx(check.variance_share(repeated)["eta2"], rel=1e-9)
+    assert check.bootstrap_share(k50, np.ones((1, 7), dtype=int))[0] == pytest.approx(eta2)
+
+
+def test_boundary_correlation_on_a_constructed_case():
+    reference = np.array([2, 5, 7, 11, 16])
+    # Generation 0 and 1 order the observations as the reference does, generation 2 the
+    # reverse way, generation 3 is constant (undefined, left out): ρ = (1 + 1 - 1) / 3.
+    k50 = np.stack([reference, reference + 1, 17 - reference, np.full(5, 4)], axis=1)
+    counts = bootstrap_counts(5, 50, seed=0)
+    rho = check.boundary_correlation(k50, reference, counts)
+    assert rho["value"] == pytest.approx(1 / 3) and rho["undefined_generations"] == 1
+    assert rho["generation_std"] == pytest.approx(np.std([1.0, 1.0, -1.0]))
+    # Every resample with >= 2 distinct observations gives ρ = 1/3 as well; the others none.
+    distinct = (counts > 0).sum(axis=1)
+    assert rho["undefined_resamples"] == int((distinct < 2).sum())
+    assert rho["ci_low"] == pytest.approx(1 / 3) and rho["ci_high"] == pytest.approx(1 / 3)
+    # A partly matching case against SciPy, with ties in the reference.
+    ref = np.array([3, 3, 8, 10, 12, 12])
+    k50 = np.array([[1, 4], [2, 4], [5, 1], [4, 9], [9, 9], [16, 2]])
+    expected = np.mean([scipy_stats.spearmanr(k50[:, i], ref)[0] for i in range(2)])
+    rho = check.boundary_correlation(k50, ref, bootstrap_counts(6, 30, seed=1))
+    assert rho["value"] == pytest.approx(expected)
+    assert rho["ci_low"] <= rho["ci_high"]
+    with pytest.raises(ValueError, match=r"reference must have shape \(6,\)"):
+        check.boundary_correlation(k50, ref[:5], bootstrap_counts(6, 3, seed=1))
+
+
+def test_reference_profile_and_boundaries():
+    rng = np.random.default_rng(2)
+    actions = rng.normal(size=(3, 5, 6, 2)) * [1.0, 3.0]
+    scale = pooled_scale(actions)
+    profile = check.reference_profile(actions, scale)
+    for o in range(3):
+        for k in range(1, 7):
+            prefixes = (actions[o, :, :k] / scale).reshape(5, -1)
+            expected = ((prefixes - prefixes.mean(axis=0)) ** 2).sum() / (4 * k * 2)
+            assert profile[o, k - 1] == pytest.approx(expected, rel=1e-12)
+    from geoaac_gym.geometry import boundary
+
+    assert check.reference_boundaries(actions, scale).tolist() == boundary(profile)[0].tolist()
+    # Variance only in the last 2 steps: R grows from k = 5 on, all its growth at k = 5.
+    late = np.zeros((1, 4, 6, 1))
+    late[0, :, 4:, 0] = [[1.0], [-1.0], [2.0], [-2.0]]
+    assert check.reference_boundaries(late, np.ones(1)).tolist() == [5]
+
+
+def test_generation_boundaries_are_the_geoaac_selectors_k50():
+    from geoaac_gym import ChunkPrediction
+    from geoaac_gym.selectors.geoaac import GeoAAC
+
+    rng = np.random.default_rng(4)
+    velocities = rng.normal(size=(2, 3, 8, 16, 4)) * np.linspace(1, 4, 16)[:, None]
+    k50 = check.generation_boundaries(velocities)
+    raw = check.generation_boundaries(velocities, corrected=False)
+    assert k50.shape == (2, 3)
+    for o in range(2):
+        for i in range(3):
+            pred = ChunkPrediction(np.zeros((16, 4)), velocities=velocities[o, i])
+            paper = GeoAAC().select(pred).diagnostics["k50"]
+            uncorrected = GeoAAC(temporal_correction=False).select(pred).diagnostics["k50"]
+            assert (k50[o, i], raw[o, i]) == (paper, uncorrected)
+
+
+def test_judge_applies_the_preregistered_thresholds():
+    assert check.CRITERION["min_between_share"] == 0.5 and check.CRITERION["min_rho"] == 0.3
+    assert check.CRITERION["min_rho_ci_low"] == 0.1 and check.CRITERION["min_observations"] == 30
+    good = {"value": 0.3, "ci_low": 0.11}
+    assert check.judge(30, 0.5, good)["meets"]  # every bound met exactly (≥) or just (>)
+    assert not check.judge(29, 0.9, good)["checks"]["observations"]
+    assert not check.judge(100, 0.49, good)["checks"]["between_share"]
+    assert not check.judge(100, 0.9, {"value": 0.29, "ci_low": 0.2})["checks"]["rho"]
+    assert not check.judge(100, 0.9, {"value": 0.5, "ci_low": 0.1})["checks"]["rho_ci_low"]
+    assert not check.judge(100, float("nan"), {})["meets"]
+
+
+def test_check_traces_finds_observation_level_structure():
+    # Observation o's traces put all the profile's growth at its own k (the same for every
+    # generation; the noise only scales them), and its samples spread from step k on: the
+    # share is 1 and every generation ranks the observations as the reference does.
+    obs, count, steps, horizon = 6, 4, 4, 16
+    rng = np.random.default_rng(5)
+    velocities = np.ones((obs, count, steps, horizon, 1))
+    actions = np.zeros((obs, count, horizon, 1))
+    for o in range(obs):
+        k = 3 + 2 * o
+        velocities[o, :, :, k - 1 :] *= np.linspace(1, 3, steps)[:, None, None]
+        velocities[o] *= rng.uniform(0.5, 2.0, size=(count, 1, 1, 1))
+        actions[o, :, k - 1 :, 0] = rng.normal(size=(count, 1)) * 3.0
+    result = check.check_traces(actions, velocities, bootstrap=50, groups=list("aaabbb"))
+    corrected = result["corrected"]
+    within = corrected["within_group"]
+    assert within["groups"] == 2 and within["eta2"] == 1.0 and within["rho"] == pytest.approx(1.0)
+    assert within["per_group"]["b"]["observations"] == 3
+    assert corrected["share"]["eta2"] == 1.0
+    assert corrected["rho"]["value"] == pytest.approx(1.0)
+    assert corrected["k50"][:, 0].tolist() == [3, 5, 7, 9, 11, 13]
+    assert result["reference_k50"].tolist() == [3, 5, 7, 9, 11, 13]
+    assert sum(corrected["k50_histogram"]) == obs * count
+
+
+def test_with_denoising_steps_rebuilds_the_sampler_with_the_same_weights():
+    import torch
+
+    from geoaac_gym.policies import FlowMatchingPolicy, FlowPolicyConfig
+
+    policy = FlowMatchingPolicy.init(FlowPolicyConfig(obs_dim=3, action_dim=2, d_model=32))
+    fewer = check.with_denoising_steps(policy, 4)
+    assert (fewer.denoising_steps, policy.denoising_steps) == (4, 8)
+    for (name, a), (_, b) in zip(
+        policy.model.state_dict().items(), fewer.model.state_dict().items(), strict=True
+    ):
+        assert torch.equal(a, b), name
+    pred = fewer.predict(np.zeros(3), rng=0)
+    assert pred.velocities.shape == (4, 16, 2) and pred.times.tolist() == [0, 0.25, 0.5, 0.75]
+    assert policy.predict(np.zeros(3), rng=0).velocities.shape == (8, 16, 2)
+    with pytest.raises(ValueError, match="denoising_steps must be an integer >= 2"):
+        check.with_denoising_steps(policy, 1)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"tasks": ("metaworld/push-v3@shift-0.3",)}, "without '@' perturbations"),
+        ({"settings": ()}, "settings must be names of"),
+        ({"observations_per_task": 0}, "observations_per_task must be an integer >= 1"),
+        ({"samples": 2}, "samples must be an integer >= 3"),
+        ({"max_episodes": 2}, r"max_episodes must be an integer >= 4"),
+    ],
+)
+def test_check_config_names_the_bad_value(kwargs, message):
+    values = {"tasks": ("metaworld/push-v3",), **kwargs}
+    with pytest.raises(ValueError, match=message):
+        check.CheckConfig(**values)
+
+
+def test_calibration_check_end_to_end_small_run(tmp_path, capsys):
+    out = tmp_path / "check"
+    argv = ["analyze", "calibration-check", "--task", "metaworld/reach-v3"]
+    argv += ["--task", "metaworld/push-v3", "--setting", "shift-0.3-failed", "--setting", "steps-4"]
+    argv += ["--observations-per-task", "3", "--samples", "4", "--episodes", "1"]
+    argv += ["--max-episodes", "3", "--max-episode-steps", "40", "--bootstrap", "30"]
+    argv += ["--quiet", "--out", str(out)]
+    assert cli.main(argv) == 0
+    stdout = capsys.readouterr().out
+    assert "| `shift-0.3-failed` |" in stdout and "| `steps-4` | metaworld-mt10, T=4 |" in stdout
+    result = json.loads((out / check.RESULT_FILE).read_text())
+    assert (out / check.TABLE_FILE).read_text() == check.check_table(result)
+    assert result["criterion"] == check.CRITERION and result["command"] == ["geoaac-gym", *argv]
+    assert list(result["settings"]) == ["shift-0.3-failed", "steps-4"]
+    shift, steps = result["settings"]["shift-0.3-failed"], result["settings"]["steps-4"]
+    # Failed only: 40 steps are too few to succeed, and every observation is from such an
+    # episode of the perturbed task.
+    for s in (shift, steps):
+        assert s["counts"]["observations_kept"] == 6 and s["fidelity"]["max_error"] <= 1e-9
+        assert not s["verdict"]["meets"] and not s["verdict"]["checks"]["observations"]
+        assert {"value", "ci_low", "ci_high"} <= set(s["corrected"]["rho"])
+        assert len(s["observations"][0]["k50"]) == 4
+    assert {o["task"] for o in shift["observations"]} == {
+        "metaworld/reach-v3@shift-0.3", "metaworld/push-v3@shift-0.3",
+    }  # fmt: skip
+    failed = {
+        (t, r["episode"]) for t, rows in shift["rollouts"].items() for r in rows if not r["success"]
+    }
+    assert {(o["task"], o["episode"]) for o in shift["observations"]} <= failed
+    assert steps["policy"]["denoising_steps"] == 4 and shift["policy"]["denoising_steps"] == 8
+    assert steps["timings"]["total_s"] > 0 and result["timings"]["total_s"] > 0
+
+
+def test_calibration_check_rejects_bad_arguments(tmp_path, capsys):
+    argv = ["analyze", "calibration-check", "--out", str(tmp_path)]
+    assert cli.main([*argv, "--task", "metaworld/push-v3@shift-0.3"]) == 2
+    assert "without '@' perturbations" in capsys.readouterr().err
+    assert cli.main([*argv, "--observations-per-task", "0"]) == 2
+    assert "--observations-per-task must be an integer >= 1, got 0" in capsys.readouterr().err
+    assert cli.main([*argv, "--setting", "nonsense"]) == 2
+    assert "invalid choice: 'nonsense'" in capsys.readouterr().err

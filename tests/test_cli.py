@@ -19,7 +19,10 @@ from geoaac_gym import cli
 from geoaac_gym.cli import common
 
 #: Every parser: the commands, and the analyses under ``analyze``.
-PARSERS = [(name,) for name in cli.COMMANDS] + [("analyze", "calibration")]
+PARSERS = [(name,) for name in cli.COMMANDS] + [
+    ("analyze", "calibration"),
+    ("analyze", "calibration-check"),
+]
 
 REACH = "metaworld/reach-v3"
 

@@ -329,3 +329,49 @@ def test_committed_episodes_reproduce(name):
         assert diagnostics.keys() == saved["diagnostics"].keys()
         for key, values in diagnostics.items():
             np.testing.assert_allclose(values, saved["diagnostics"][key], rtol=1e-3, atol=1e-3)
+
+
+def _episode(method, episode, success, inferences=10, motion=()):
+    return {
+        "task": TASK, "method": method, "episode": episode, "seed": episode, "success": success,
+        "episode_return": 0.0, "length": 100, "inferences": inferences, "horizons": [8],
+        "seconds": 0.1, "diagnostics": {"motion": list(motion)} if motion else {},
+    }  # fmt: skip
+
+
+def test_tuned_configurations_take_the_best_then_the_cheaper_then_the_first(tmp_path):
+    rows = []
+    # geoaac: [k_min=8] and [k_min=2] both 2/2, [k_min=2] cheaper -> it; [k_min=4] 1/2
+    for i in range(2):
+        rows += [_episode("geoaac[k_min=4]", i, i == 0), _episode("geoaac[k_min=8]", i, True, 9)]
+        rows += [_episode("geoaac[k_min=2]", i, True, 7)]
+        # ms: a full tie -> the first in report order (by option value); sa: one configuration
+        rows += [_episode(f"ms[move_threshold={m}]", i, True) for m in (2.0, 1.0)]
+        rows += [_episode("sa[attention_step=1]", i, False)]
+        rows += [_episode("phase-reference[far=8,near=4]", i, True)]
+    path = tmp_path / "episodes.jsonl"
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert study.tuned_configurations(path) == {
+        "geoaac": "geoaac[k_min=2]",
+        "ms": "ms[move_threshold=1.0]",
+        "sa": "sa[attention_step=1]",
+        "phase-reference": "phase-reference[far=8,near=4]",
+    }
+    with pytest.raises(ValueError, match="holds no configuration of sa"):
+        path.write_text(
+            "".join(json.dumps(r) + "\n" for r in rows if not r["method"].startswith("sa"))
+        )
+        study.tuned_configurations(path)
+
+
+def test_motion_scale_is_the_median_motion_of_the_methods_decisions(tmp_path):
+    rows = [
+        _episode("geoaac", 0, True, motion=(1.0, 20.0)),
+        _episode("geoaac", 1, True, motion=(4.04,)),
+    ]
+    rows += [_episode("fixed-8", 0, True)]
+    path = tmp_path / "episodes.jsonl"
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert study.motion_scale(path, "geoaac") == 4.0  # median of 1, 4.04, 20, rounded
+    with pytest.raises(ValueError, match="no decision of 'fixed-8' with its motion M"):
+        study.motion_scale(path, "fixed-8")

@@ -254,7 +254,7 @@ TUNED_FAMILIES = {"geoaac": "geoaac", "ms": "ms", "sa": "sa", "phase-reference":
 def tuned_configurations(run_dir: str | Path) -> dict[str, str]:
     """Per tuned family (:data:`TUNED_FAMILIES`), its best configuration in the tuning run
     ``run_dir``: the highest success pooled over tasks, a tie going to the fewer inferences
-    per episode, then to the earlier configuration of the grid."""
+    per episode, then to the configuration the report lists first (``method_order``)."""
     from geoaac_gym.harness.report import load_episodes, method_summaries, success_table
 
     episodes = load_episodes(run_dir)
