@@ -375,3 +375,11 @@ def test_motion_scale_is_the_median_motion_of_the_methods_decisions(tmp_path):
     assert study.motion_scale(path, "geoaac") == 4.0  # median of 1, 4.04, 20, rounded
     with pytest.raises(ValueError, match="no decision of 'fixed-8' with its motion M"):
         study.motion_scale(path, "fixed-8")
+
+
+def test_the_motion_scales_are_the_committed_tuning_seeds_medians():
+    for policy, (regime, method) in study.MOTION_SCALE_SOURCES.items():
+        if not (RESULTS / regime / rundir.PACKED_FILE).exists():
+            pytest.skip(f"{regime} is not committed")
+        assert study.motion_scale(RESULTS / regime, method) == study.MOTION_SCALES[policy]
+        assert REGIMES[regime].seed >= 5000  # tuning seeds, never the evaluation's

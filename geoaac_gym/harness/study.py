@@ -102,6 +102,12 @@ SECOND_TUNING_METHODS = (
     ),
 )  # fmt: skip
 
+#: The null control of each adaptive method: its horizons at random times.
+CONTROLS = tuple(f"shuffled[of={m}]" for m in ("geoaac", "ms", "sa"))
+#: The families the second round tunes on ``tuning-async-4``, each with its default name.
+TUNED_FAMILIES = {"geoaac": "geoaac", "ms": "ms", "sa": "sa", "phase-reference": None}
+
+
 RESULTS_DIR = Path("results/study")
 TIMINGS_FILE = "timings.jsonl"
 SUMMARY_FILE = "summary.md"
@@ -163,10 +169,37 @@ def _regimes(*regimes: Regime) -> dict[str, Regime]:
 
 MT10, MULTIMODAL = "metaworld-mt10", "metaworld-mt10-multimodal"
 FETCH_TASKS = ",".join(f"robotics/{t}-v4" for t in ("FetchReach", "FetchPush", "FetchPickAndPlace"))
+
+#: ``geoaac-scaled``'s alpha per policy: :func:`motion_scale` on tuning seeds (MT10: the
+#: default GeoAAC of ``tuning-hold-4``; the others: ``scale-<name>``), held to the committed
+#: episodes by ``tests/test_study.py``.
+MOTION_SCALES = {MT10: 15.1, MULTIMODAL: 11.3, "fetch": 6.4}
+#: Where each policy's motion scale is measured: (regime, method).
+MOTION_SCALE_SOURCES = {
+    MT10: ("tuning-hold-4", "geoaac[alpha=3.0,k_min=4]"),
+    MULTIMODAL: ("scale-multimodal", "geoaac"),
+    "fetch": ("scale-fetch", "geoaac"),
+}
+
+
+def evaluation_methods(policy: str, suite: str) -> tuple[str, ...]:
+    """The methods of an evaluation regime: the first round's (:data:`STUDY_METHODS`), then
+    the second round's: the null controls and our variants (``geoaac-latency`` only under
+    async latency: elsewhere it is ``geoaac`` bit for bit)."""
+    ours = [f"geoaac-scaled[alpha={MOTION_SCALES[policy]}]"]
+    if "@async-" in suite or "@rtc-" in suite:
+        ours.append("geoaac-latency")
+    return (*STUDY_METHODS, *CONTROLS, *ours)
+
+
+def _evaluation(name: str, policy: str, suite: str, description: str) -> Regime:
+    return Regime(name, policy, suite, description, evaluation_methods(policy, suite))
+
+
 REGIMES: dict[str, Regime] = _regimes(
-    Regime("clean", MT10, "metaworld-mt10", "MT10, no perturbation"),
+    _evaluation("clean", MT10, "metaworld-mt10", "MT10, no perturbation"),
     *(
-        Regime(
+        _evaluation(
             f"shift-{s}",
             MT10,
             f"metaworld-mt10@shift-{s}",
@@ -174,26 +207,26 @@ REGIMES: dict[str, Regime] = _regimes(
         )  # fmt: skip
         for s in ("0.2", "0.3", "0.4")
     ),
-    Regime(
+    _evaluation(
         "hold-4",
         MT10,
         "metaworld-mt10@delay-4",
         "MT10, 50 ms inference latency (4 control steps), the robot holding still meanwhile",
     ),  # fmt: skip
-    Regime(
+    _evaluation(
         "async-4",
         MT10,
         "metaworld-mt10@async-4",
         "MT10, 50 ms inference latency, the previous chunk running on meanwhile",
     ),  # fmt: skip
-    Regime("multimodal", MULTIMODAL, "metaworld-mt10", "multimodal demonstrations, MT10"),
-    Regime(
+    _evaluation("multimodal", MULTIMODAL, "metaworld-mt10", "multimodal demonstrations, MT10"),
+    _evaluation(
         "multimodal-hold-4",
         MULTIMODAL,
         "metaworld-mt10@delay-4",
         "multimodal demonstrations, MT10, 50 ms latency (hold)",
     ),  # fmt: skip
-    Regime(
+    _evaluation(
         "fetch",
         "fetch",
         FETCH_TASKS,
@@ -244,11 +277,6 @@ REGIMES: dict[str, Regime] = _regimes(
 
 
 # --- the second round --------------------------------------------------------------------------
-
-#: The null control of each adaptive method: its horizons at random times.
-CONTROLS = tuple(f"shuffled[of={m}]" for m in ("geoaac", "ms", "sa"))
-#: The families the second round tunes on ``tuning-async-4``, each with its default name.
-TUNED_FAMILIES = {"geoaac": "geoaac", "ms": "ms", "sa": "sa", "phase-reference": None}
 
 
 def tuned_configurations(run_dir: str | Path) -> dict[str, str]:
