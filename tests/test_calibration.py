@@ -254,7 +254,7 @@ def test_select_decisions_spreads_over_episodes_and_phases():
         ("observations", 2, "observations must be an integer >= 3, got 2"),
         ("samples", 2, "samples must be an integer >= 3, got 2"),
         ("bootstrap", 0, "bootstrap must be an integer >= 1, got 0"),
-        ("fidelity_tol", -1.0, "fidelity_tol must be a finite number >= 0, got -1.0"),
+        ("fidelity_tol", -1.0, "fidelity_tol must be a finite number >= 0.0, got -1.0"),
         ("episodes", 0, "episodes must be an integer >= 1, got 0"),
     ],
 )
@@ -359,7 +359,7 @@ def test_cli_end_to_end_small_run(tmp_path, capsys):
             ["--policy", "no-such-policy"],
             "no bundled policy or checkpoint directory 'no-such-policy'",
         ),
-        (["--fidelity-tol", "-1"], "--fidelity-tol must be a finite number >= 0, got -1.0"),
+        (["--fidelity-tol", "-1"], "--fidelity-tol must be a finite number >= 0.0, got -1.0"),
         (["--observations", "5"], r"at least the number of tasks \(10\)"),
     ],
 )

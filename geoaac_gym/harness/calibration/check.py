@@ -57,7 +57,7 @@ from geoaac_gym.harness.stats import (
 from geoaac_gym.utils.io_utils import atomic_write, write_json
 from geoaac_gym.utils.progress import Progress
 from geoaac_gym.utils.provenance import git_commit, versions
-from geoaac_gym.utils.validation import check_int
+from geoaac_gym.utils.validation import check_int, check_number
 
 __all__ = [
     "CRITERION",
@@ -229,9 +229,7 @@ class CheckConfig:
             check_int(self.max_episode_steps, "max_episode_steps", 1)
         check_int(self.seed, "seed", 0)
         check_int(self.bootstrap, "bootstrap", 1)
-        tol = self.fidelity_tol
-        if isinstance(tol, bool) or not isinstance(tol, (int, float)) or not (0 <= tol < math.inf):
-            raise ValueError(f"fidelity_tol must be a finite number >= 0, got {tol!r}")
+        check_number(self.fidelity_tol, "fidelity_tol", 0.0)
 
     def to_dict(self) -> dict[str, Any]:
         data = dataclasses.asdict(self)
