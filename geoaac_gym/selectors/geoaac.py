@@ -162,17 +162,8 @@ class GeoAACLatency(GeoAAC):
     """
 
     name = "geoaac-latency"
-
-    def __init__(
-        self,
-        k_min: int = 4,
-        alpha: float = 3.0,
-        temporal_correction: bool = True,
-        motion_bound: bool = True,
-        eps: float = geometry.EPS,
-    ) -> None:
-        super().__init__(k_min, alpha, temporal_correction, motion_bound, eps)
-        self.execution_start: int | None = None  # d, from the wrapper
+    #: d, the index of the first executed action: set by :meth:`attach`.
+    execution_start: int | None = None
 
     def attach(self, env: Any) -> None:
         start = int(env.inference_delay) if env.delay_mode in ("async", "rtc") else 0
