@@ -808,7 +808,8 @@ def test_the_labels_of_committed_results_are_unchanged():
     for regime, selectors, methods in runs:
         labels = [make_selector(name).label for name in selectors]
         assert len(set(labels)) == len(labels), regime
-        assert set(labels) == methods, regime  # the recorded methods, name for name
+        # the recorded methods, name for name (a regime being extended holds a part)
+        assert methods <= set(labels) and methods, regime
         for name, label in zip(selectors, labels, strict=True):
             # An instance built with the same options: the same label, but for options the
             # name gives at their default value ("geoaac[k_min=4,alpha=1.5]"), which it omits.

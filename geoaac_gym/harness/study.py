@@ -2,10 +2,17 @@
 
 A *regime* is one sweep (:mod:`geoaac_gym.harness.sweep`): a policy, a suite with its perturbation
 (``@shift-0.3``, ``@delay-4``, ...), the selectors and a seed range. The evaluation regimes
-run the same eleven methods (:data:`STUDY_METHODS`) on 50 paired episodes per task from run
-seed 1000; the tuning regime (``tuning-hold-4``) gives GeoAAC's ``k_min``/``alpha``, MS's
-``move_threshold`` and SA's attention step the same budget of 8 configurations each, on
-seeds kept apart (run seed 5000).
+(``kind="evaluation"``) run 50 paired episodes per task from run seed 1000: the first
+round's eleven methods (:data:`STUDY_METHODS`), then the second round's
+(:func:`evaluation_methods`): the null controls ``shuffled[of=geoaac|ms|sa]``, our
+variants ``geoaac-scaled`` (at each policy's motion scale, :data:`MOTION_SCALES`) and, under
+async latency, ``geoaac-latency``. Tuning regimes run on seeds kept apart (run seed 5000):
+``tuning-hold-4`` (the first round: 8 configurations each of GeoAAC, MS and SA) and
+``tuning-async-4`` (the second, off the ceiling: 6 each of GeoAAC with alpha on M's scale,
+MS, SA and the privileged ``phase-reference``; :func:`tuned_configurations`). The
+``scale-*`` regimes measure the chunk motion M of the other policies on tuning seeds
+(:func:`motion_scale`). ``--rerun METHOD`` runs a method's episodes again after a fix to
+its rule (:func:`run_regime`).
 
 ``geoaac-gym study hold-4`` runs (or resumes, or extends) one regime into
 ``results/study/hold-4/`` and writes its report; a regime that is complete already is left
