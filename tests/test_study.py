@@ -238,18 +238,19 @@ def test_a_complete_regime_is_left_byte_identical(tmp_path, checkpoint, monkeypa
 
 
 def test_the_committed_regime_is_left_byte_identical(tmp_path):
-    """``geoaac-gym study clean`` on the committed results (copied): nothing runs, no byte
-    or modification time changes."""
-    if not (RESULTS / "clean" / rundir.PACKED_FILE).exists():
-        pytest.skip("the clean regime is not committed")
-    shutil.copytree(RESULTS / "clean", tmp_path / "clean")
+    """``geoaac-gym study scale-fetch`` on the committed results (copied): nothing runs, no
+    byte or modification time changes."""
+    name = "scale-fetch"
+    if not (RESULTS / name / rundir.PACKED_FILE).exists():
+        pytest.skip(f"the {name} regime is not committed")
+    shutil.copytree(RESULTS / name, tmp_path / name)
     before = _snapshot(tmp_path)
-    result = run_regime("clean", tmp_path, command=["geoaac-gym", "study", "clean"])
+    result = run_regime(name, tmp_path, command=["geoaac-gym", "study", name])
     after = _snapshot(tmp_path)
     assert sorted(after) == sorted(before)
-    assert [name for name in before if after[name] != before[name]] == []
+    assert [path for path in before if after[path] != before[path]] == []
     assert result["ran"] == 0 and result["complete"]
-    assert result["episodes"] == REGIMES["clean"].spec().total_episodes
+    assert result["episodes"] == REGIMES[name].spec().total_episodes
 
 
 def test_summary_and_cli(tmp_path, checkpoint, monkeypatch, capsys):
