@@ -68,12 +68,15 @@ def test_compare_writes_a_report_that_matches_the_episodes(tmp_path, capsys):
     report = (out / "report" / "report.md").read_text()
     lines = report.splitlines()
     cost = next(i for i, line in enumerate(lines) if "| inferences / episode |" in line)
+    header = [c.strip() for c in lines[cost].strip("|").split("|")]
+    inferences, steps = header.index("inferences / episode"), header.index("env steps / episode")
     for method in methods:
         mine = [e for e in episodes if e["method"] == method]
         row = next(line for line in lines[cost:] if line.startswith(f"| {method} |"))
         cols = [c.strip() for c in row.strip("|").split("|")]
-        assert float(cols[2]) == pytest.approx(sum(e["inferences"] for e in mine) / 2, abs=0.005)
-        assert float(cols[3]) == pytest.approx(sum(e["length"] for e in mine) / 2, abs=0.05)
+        mean_inferences = sum(e["inferences"] for e in mine) / 2
+        assert float(cols[inferences]) == pytest.approx(mean_inferences, abs=0.005)
+        assert float(cols[steps]) == pytest.approx(sum(e["length"] for e in mine) / 2, abs=0.05)
     assert f"{cells['geoaac'][0]}/2" in report
     assert "ran 4 episodes in " in stdout and f"(4/4 done) -> {out}" in stdout
     assert "report:" in stdout
