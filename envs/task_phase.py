@@ -27,6 +27,7 @@ True
 
 from __future__ import annotations
 
+import weakref
 from typing import Any
 
 import numpy as np
@@ -90,24 +91,27 @@ class PhaseReference(HorizonSelector):
         self.near = check_int(near, "near", low=1)
         self.far = check_int(far, "far", low=1)
         self.radius = check_number(radius, "radius", 0.0, strict=True)
-        self._env: Any = None
+        # Weak: a wrapper <-> selector cycle would keep each episode's simulator (memory in
+        # C that Python's collector does not see) alive until a full collection.
+        self._env: weakref.ref[Any] | None = None
 
     def attach(self, env: Any) -> None:
-        if self._env is not None and self._env is not env:
+        if self._env is not None and self._env() is not env:
             raise ValueError(
                 "a phase-reference selector reads one env's simulator; give each "
                 "ChunkedExecutionWrapper its own (a name or a factory, not one instance)"
             )
         simulator_kind(env)  # a clear error now for an env without the simulator it reads
-        self._env = env
+        self._env = weakref.ref(env)
 
     def _select(self, pred: ChunkPrediction, layout: ActionLayout) -> Decision:
-        if self._env is None:
+        env = None if self._env is None else self._env()
+        if env is None:
             raise ValueError(
                 "phase-reference needs its env: use it through a ChunkedExecutionWrapper "
                 "(geoaac_gym.make(task, selector='phase-reference'))"
             )
-        distance = contact_distance(self._env)
+        distance = contact_distance(env)
         contact = distance < self.radius
         horizon = self.near if contact else self.far
         return Decision(

@@ -227,3 +227,22 @@ def test_a_sweep_runs_controls_after_their_method_with_its_counts(checkpoint, tm
 def test_a_control_of_a_method_outside_the_sweep_is_refused(checkpoint):
     with pytest.raises(ValueError, match="draws the horizons of 'sa', which is not a selector"):
         SweepSpec(str(checkpoint), [TASK], ["geoaac", "shuffled[of=sa]"], episodes=1)
+
+
+@pytest.mark.parametrize("name", ["phase-reference", "shuffled[of=geoaac,horizons=4:1]", "geoaac-latency"])
+def test_an_attached_selector_does_not_keep_its_env_alive(name):
+    # A wrapper <-> selector cycle would keep every episode's simulator (C memory Python's
+    # collector does not count) until a full collection: a study grew to 9 GB that way.
+    import gc
+    import weakref
+
+    gc.disable()
+    try:
+        env = geoaac_gym.make("metaworld/push-v3", selector=name)
+        env.reset(seed=0)
+        simulator = weakref.ref(env.unwrapped)
+        env.close()
+        del env
+        assert simulator() is None
+    finally:
+        gc.enable()

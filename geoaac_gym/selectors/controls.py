@@ -20,6 +20,7 @@ draw the same uniform numbers (comonotone), and a rerun gives the same horizons.
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Iterable, Mapping
 from typing import Any
 
@@ -95,7 +96,7 @@ class Shuffled(HorizonSelector):
             counts = np.array(list(self.horizons.values()), dtype=np.float64)
             self._values = np.array(list(self.horizons), dtype=np.int64)
             self._cdf = np.cumsum(counts) / counts.sum()
-        self._env: Any = None
+        self._env: weakref.ref[Any] | None = None  # weak: no wrapper <-> selector cycle
         self._episodes = -1  # episodes started without a seed
         self._seed = 0
         self._decision = 0
@@ -106,10 +107,11 @@ class Shuffled(HorizonSelector):
         return f"{self.name}[of={self.of}]"
 
     def attach(self, env: Any) -> None:
-        self._env = env
+        self._env = weakref.ref(env)
 
     def reset(self) -> None:
-        seed = None if self._env is None else getattr(self._env, "episode_seed", None)
+        env = None if self._env is None else self._env()
+        seed = None if env is None else getattr(env, "episode_seed", None)
         if seed is None:
             self._episodes += 1
             seed = self._episodes
