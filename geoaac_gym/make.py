@@ -1,4 +1,6 @@
-"""``geoaac_gym.make`` and the registered ``geoaac_gym/Chunked-v0`` id."""
+"""``geoaac_gym.make`` and the registered ids ``geoaac_gym/Chunked-v0`` and
+``geoaac_gym/HorizonSelection-v0`` (:mod:`geoaac_gym.harness.horizon_env`, by its string
+entry point: nothing of the harness is imported until an env is made)."""
 
 from __future__ import annotations
 
@@ -11,10 +13,12 @@ from geoaac_gym.tasks import TASKS, split_latency, split_name, task_spec
 from geoaac_gym.utils.mujoco_gl import default_mujoco_gl
 from geoaac_gym.wrappers import ChunkedExecutionWrapper
 
-__all__ = ["CHUNKED_ENV_ID", "latency_steps", "make", "make_chunked_env"]
+__all__ = ["CHUNKED_ENV_ID", "HORIZON_ENV_ID", "latency_steps", "make", "make_chunked_env"]
 
 #: The Gymnasium id of a chunked env: ``gym.make(CHUNKED_ENV_ID, env_id="Reacher-v5", ...)``.
 CHUNKED_ENV_ID = "geoaac_gym/Chunked-v0"
+#: The Gymnasium id of the horizon-selection MDP: ``gym.make(HORIZON_ENV_ID, task=..., policy=...)``.
+HORIZON_ENV_ID = "geoaac_gym/HorizonSelection-v0"
 
 _WRAPPER_ARGS = (
     "chunk_size",
@@ -156,10 +160,16 @@ def make_chunked_env(
 
 
 def register() -> None:
-    """Register :data:`CHUNKED_ENV_ID` with Gymnasium (idempotent)."""
+    """Register :data:`CHUNKED_ENV_ID` and :data:`HORIZON_ENV_ID` with Gymnasium (idempotent)."""
     if CHUNKED_ENV_ID not in gym.registry:
         gym.register(
             id=CHUNKED_ENV_ID,
             entry_point="geoaac_gym.make:make_chunked_env",
+            disable_env_checker=True,
+        )
+    if HORIZON_ENV_ID not in gym.registry:
+        gym.register(
+            id=HORIZON_ENV_ID,
+            entry_point="geoaac_gym.harness.horizon_env:HorizonSelectionEnv",
             disable_env_checker=True,
         )

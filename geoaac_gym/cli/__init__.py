@@ -76,6 +76,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "geoaac_gym.cli.sac_expert",
         "train a Stable-Baselines3 SAC expert for a MuJoCo task and export its NumPy actor",
     ),
+    "train-horizon": (
+        "geoaac_gym.cli.train_horizon",
+        "train a horizon rule with Stable-Baselines3 PPO and export it for learned[path=DIR]",
+    ),
 }
 
 

@@ -10,7 +10,9 @@ One file per selector, all of the same shape (:class:`HorizonSelector`):
   on the executable part of the chunk under async latency; GeoAAC with its motion scale on
   the suite's scale;
 * :class:`Shuffled` — the null control ``shuffled[of=<method>]``: a method's horizons at
-  random times.
+  random times;
+* :class:`LearnedHorizon` — ``learned[path=DIR]``: a rule trained with ``geoaac-gym
+  train-horizon`` (:mod:`geoaac_gym.selectors.learned`), an MLP run in NumPy.
 
 The privileged ``phase-reference`` (keyed on the simulator's contact phase) lives in
 :mod:`geoaac_gym.envs.task_phase` and is registered as an entry point.
@@ -53,6 +55,7 @@ from geoaac_gym.selectors.base import HorizonSelector, constructor_parameters, f
 from geoaac_gym.selectors.controls import Shuffled
 from geoaac_gym.selectors.fixed import Fixed
 from geoaac_gym.selectors.geoaac import GeoAAC, GeoAACLatency, GeoAACScaled
+from geoaac_gym.selectors.learned import LearnedHorizon
 from geoaac_gym.selectors.multisample import MultiSample
 from geoaac_gym.selectors.self_attention import SelfAttention
 
@@ -64,6 +67,7 @@ __all__ = [
     "GeoAACLatency",
     "GeoAACScaled",
     "HorizonSelector",
+    "LearnedHorizon",
     "MultiSample",
     "SelfAttention",
     "Shuffled",
@@ -77,6 +81,7 @@ __all__ = [
 SELECTOR_NAMES = (
     "fixed-<h>", "geoaac", "geoaac-uncorrected", "geoaac-nomotion", "ms", "sa",
     "geoaac-latency", "geoaac-scaled[alpha=<M scale>]", "shuffled[of=<method>]",
+    "learned[path=<export dir>]",
 )  # fmt: skip
 
 #: The entry-point group in which installed packages declare selectors (name -> class).
@@ -91,6 +96,7 @@ _NAMED: dict[str, tuple[type[HorizonSelector], dict[str, Any]]] = {
     "geoaac-latency": (GeoAACLatency, {}),
     "geoaac-scaled": (GeoAACScaled, {}),
     "shuffled": (Shuffled, {}),
+    "learned": (LearnedHorizon, {}),
 }
 
 

@@ -1,0 +1,110 @@
+"""``geoaac-gym train-horizon``: the command line of :mod:`geoaac_gym.harness.train_horizon`."""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from geoaac_gym.cli import command_line
+from geoaac_gym.cli.common import (
+    REQUIRED,
+    add_command_parser,
+    add_dataclass_options,
+    add_policy_option,
+    add_run_options,
+    add_task_options,
+    check_out,
+    config_from_args,
+    resolve_task_options,
+    set_command,
+)
+from geoaac_gym.harness import train_horizon as train_module
+from geoaac_gym.harness.train_horizon import VECTORS, HorizonTrainConfig, train_horizon
+from geoaac_gym.utils.progress import plural
+
+#: Help of the options derived from :class:`HorizonTrainConfig`.
+CONFIG_HELP = {
+    "timesteps": "decisions to train for, across the sub-envs (a resumed run: the total)",
+    "num_envs": "sub-envs stepped side by side, sub-env j on task j mod the number of tasks "
+    "(default one per task)",
+    "seed": "the first run seed (sub-env j: N + j; never in the evaluation seeds 1000-1999)",
+    "geometry": "drop the geometry features: latency and time only (the ablation)",
+    "inference_cost": "reward cost of each decision (one inference)",
+    "success_bonus": "reward of the episode's first success",
+    "reward_scale": "weight of the task's own reward (off by default: episodes stop at success)",
+    "max_task_steps": "the tasks' episode limit in control steps (default each task's)",
+    "save_every": "checkpoint and export every N timesteps",
+    "n_steps": "PPO: decisions per sub-env per rollout",
+    "batch_size": "PPO: minibatch size",
+    "n_epochs": "PPO: passes over each rollout",
+    "learning_rate": "PPO: Adam learning rate",
+    "gamma": "PPO: discount per decision",
+    "gae_lambda": "PPO: GAE lambda",
+    "ent_coef": "PPO: entropy bonus",
+    "clip_range": "PPO: clip range of the surrogate",
+    "hidden": "hidden layer widths of the MLP",
+    "activation": "activation of the hidden layers",
+    "vector": "SB3's DummyVecEnv (sync: one process) or SubprocVecEnv (async: one per sub-env)",
+}
+
+
+def add_train_horizon_parser(subparsers: Any) -> argparse.ArgumentParser:
+    """Add ``train-horizon`` to the ``geoaac-gym`` sub-parsers (see :mod:`geoaac_gym.cli`)."""
+    # the module docstring less its title line: why PPO, the data, checkpoints, the export
+    p = add_command_parser(
+        subparsers, "train-horizon", "\n\n".join(train_module.__doc__.split("\n\n")[1:])
+    )
+    add_policy_option(p)
+    add_task_options(p, task_help="a task (repeatable), with its latency suffix, e.g. "
+                     "metaworld/push-v3@async-4")  # fmt: skip
+    add_run_options(
+        p, out=REQUIRED, out_metavar="DIR",
+        out_help="the run directory: the export, its model card and curve, checkpoints/",
+        quiet=None,
+    )  # fmt: skip
+    p.add_argument(
+        "--resume", action="store_true", help="continue the run in DIR from its latest checkpoint"
+    )
+    config = p.add_argument_group("training")
+    add_dataclass_options(
+        config, HorizonTrainConfig, help=CONFIG_HELP,
+        choices={"activation": ("tanh", "relu"), "vector": VECTORS},
+        metavar={
+            "inference_cost": "C", "success_bonus": "B", "reward_scale": "W",
+            "learning_rate": "LR", "gamma": "G", "gae_lambda": "L", "ent_coef": "C",
+            "clip_range": "E",
+        },
+    )  # fmt: skip
+    run = p.add_argument_group("run")
+    add_run_options(
+        run, threads=1, threads_note="; each sub-env process uses one",
+        overwrite="start over, deleting DIR's checkpoints",
+    )  # fmt: skip
+    return set_command(
+        p, _train_horizon,
+        saved="the export and a checkpoint of the last save (every --save-every {save_every} "
+        "timesteps) are in {out}; --resume continues it",
+    )  # fmt: skip
+
+
+def _train_horizon(args: argparse.Namespace) -> int:
+    config = config_from_args(HorizonTrainConfig, args)
+    if args.resume and args.overwrite:
+        raise ValueError("--resume and --overwrite exclude each other")
+    check_out(args.out)
+    tasks = resolve_task_options(args.suite, args.task)
+    if not tasks:
+        raise ValueError("name the tasks to train on: --suite SUITE or --task TASK")
+    meta = train_horizon(
+        args.policy, tasks, args.out, config, resume=args.resume, overwrite=args.overwrite,
+        progress=not args.quiet, command=command_line(args),
+    )  # fmt: skip
+    last = meta["curve"][-1] if meta["curve"] else None
+    summary = f"trained {plural(meta['timesteps'], 'timestep')} in {meta['seconds']:.0f} s"
+    if last is not None:
+        summary += (
+            f"; last rollout: success {last['success_rate']:.2f}, "
+            f"{last['mean_inferences']:.1f} inferences per episode"
+        )
+    print(f"{summary}; -> {args.out} (selector learned[path={args.out}])")
+    return 0

@@ -1,0 +1,536 @@
+"""A learned horizon rule: a small MLP over the features of one generation, run in NumPy.
+
+The horizon is the action of an MDP (:class:`geoaac_gym.harness.horizon_env.HorizonSelectionEnv`:
+each step the policy predicts a chunk, the rule picks h, the wrapper executes it); a policy
+trained there (``geoaac-gym train-horizon``, SB3 PPO) is exported to a folder of two files
+and used here as the selector ``learned[path=DIR]``, with neither torch nor SB3.
+
+**The features** (:func:`horizon_features`, the one owner of the vector: the env's
+observation and the selector's input are both this function's output), float32, every entry
+in [0, 1], ``2H + 6`` of them for a chunk of H actions:
+
+====================  =========================================================================
+index                 feature
+====================  =========================================================================
+``0 .. H-1``          GeoAAC's corrected prefix profile Ũ_k (Eq. 5, temporal weights, the
+                      trace's flow times), divided by its largest entry (0 where all are 0)
+``H .. 2H-1``         F_k, the CDF of the positive relative growth of Ũ (Eq. 9)
+``2H``                k̂ / H, the interpolated boundary (Eq. 10)
+``2H + 1``            k50 / H, GeoAAC's boundary ⌊k̂ + ½⌋
+``2H + 2``            q = min(M / s, 1), the chunk's net motion M (Eq. 11) on the scale s of
+                      :func:`motion_scale` (the largest M a chunk of H actions within the
+                      action bounds can have), so that q does not saturate as Eq. 12's α = 3
+                      does on MetaWorld's scale
+``2H + 3``            d / H, the inference delay d in control steps over the chunk size
+``2H + 4``            1 when the chunk runs asynchronously (``delay_mode`` async or rtc
+                      with d > 0), else 0
+``2H + 5``            t / L, the control steps t run in the episode before this decision over
+                      the episode limit L, clipped to 1
+====================  =========================================================================
+
+With ``geometry=False`` (the ablation: latency and time only) entries ``0 .. 2H+2`` are 0 and
+the vector keeps its size, so one network shape serves both. A trace with T = 1 has no
+denoising transition, hence no geometry: its entries ``0 .. 2H+1`` are 0 as well.
+
+**The export** (a folder; :func:`save_export` writes it, :func:`load_export` reads it,
+nothing is unpickled):
+
+* ``model.safetensors``: float32 tensors ``W0, b0, W1, b1, ...`` (hidden layers, each
+  followed by the activation) and ``W_out, b_out`` (the logits over the H horizons);
+  ``W`` is (out, in), as in torch;
+* ``config.json``: ``format`` (``"geoaac-gym-learned-horizon"``), ``format_version``,
+  ``chunk_size`` H, ``features`` (``geometry``, ``size``, ``motion_scale`` (``null``: the
+  env's own, :func:`motion_scale`), ``names``), ``network`` (``hidden``, ``activation``),
+  ``max_episode_steps`` (the training envs' limit if they share one, else ``null``) and
+  ``training`` (free metadata: tasks, policy, seeds, command, time, SB3 version).
+
+The rule is ``h = argmax(logits) + 1`` (deterministic; the first of equal logits).
+
+>>> import numpy as np
+>>> from geoaac_gym import ActionLayout, ChunkPrediction
+>>> v = np.ones((8, 16, 4)); v[:, 10:] *= np.linspace(1, 3, 8)[:, None, None]
+>>> x = horizon_features(ChunkPrediction(np.zeros((16, 4)), velocities=v), ActionLayout(),
+...                      inference_delay=4, delay_mode="async", step=125, max_steps=500)
+>>> x.shape, float(x[33]), float(x[35]), float(x[36]), float(x[37])   # k50 = 11; d/H; async; t/L
+((38,), 0.6875, 0.25, 1.0, 0.25)
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from geoaac_gym import geometry
+from geoaac_gym.planner import DELAY_MODES
+from geoaac_gym.selectors.base import HorizonSelector
+from geoaac_gym.types import ActionLayout, ChunkBatch, ChunkPrediction, Decision
+from geoaac_gym.utils.io_utils import atomic_write_bytes, write_json
+from geoaac_gym.utils.validation import check_int
+
+__all__ = [
+    "ACTIVATIONS",
+    "CONFIG_FILE",
+    "FORMAT",
+    "FORMAT_VERSION",
+    "WEIGHTS_FILE",
+    "LearnedExport",
+    "LearnedHorizon",
+    "decision_env_steps",
+    "episode_limit",
+    "feature_names",
+    "feature_size",
+    "horizon_features",
+    "load_export",
+    "mlp_logits",
+    "motion_scale",
+    "save_export",
+]
+
+#: The ``format`` marker of an export's ``config.json``.
+FORMAT = "geoaac-gym-learned-horizon"
+#: The ``format_version`` :func:`save_export` writes and :func:`load_export` reads.
+FORMAT_VERSION = 1
+CONFIG_FILE = "config.json"
+WEIGHTS_FILE = "model.safetensors"
+
+#: The hidden layers' activations an export may name (SB3's ``activation_fn``, lower case).
+ACTIVATIONS = {
+    "tanh": np.tanh,
+    "relu": lambda x: np.maximum(x, np.float32(0.0)),
+}
+
+#: Where named exports that ship with the package live (``learned[path=<name>]``).
+BUNDLED_DIR = Path(__file__).with_name("learned_rules")
+
+
+# --- the features ---------------------------------------------------------------------------
+
+
+def feature_size(horizon: int) -> int:
+    """Entries of the feature vector of a chunk of ``horizon`` actions: ``2H + 6``."""
+    return 2 * check_int(horizon, "horizon", low=1) + 6
+
+
+def feature_names(horizon: int) -> list[str]:
+    """The names of the entries, in order (what ``config.json`` records).
+
+    >>> feature_names(2)
+    ['profile_1', 'profile_2', 'F_1', 'F_2', 'k_hat', 'k50', 'q', 'delay', 'async', 'time']
+    """
+    size = check_int(horizon, "horizon", low=1)
+    return [
+        *(f"profile_{k}" for k in range(1, size + 1)),
+        *(f"F_{k}" for k in range(1, size + 1)),
+        "k_hat", "k50", "q", "delay", "async", "time",
+    ]  # fmt: skip
+
+
+def motion_scale(layout: ActionLayout, horizon: int) -> float:
+    """The scale s of the motion feature: the largest net motion M (Eq. 11) that a chunk of
+    ``horizon`` actions within ``layout``'s bounds can have, ``H · ‖max(|low|, |high|)‖``
+    over the translation dims plus π with rotation dims (an angle is at most π).
+
+    Dims without finite bounds count as 1 (a unit action); a layout without translation and
+    rotation has M = 0 always, and s = 1.
+
+    >>> motion_scale(ActionLayout(translation=(0, 1, 2), low=-np.ones(4), high=np.ones(4)), 16)
+    27.712812921102035
+    """
+    horizon = check_int(horizon, "horizon", low=1)
+    trans = list(layout.translation)
+    scale = 0.0
+    if trans:
+        if layout.low is not None:
+            reach = np.maximum(np.abs(layout.low[trans]), np.abs(layout.high[trans]))
+            reach = np.where(np.isfinite(reach), reach, 1.0)
+        else:
+            reach = np.ones(len(trans))
+        scale += horizon * float(np.sqrt(np.sum(reach**2)))
+    if layout.rotation:
+        scale += math.pi
+    return scale if scale > 0 else 1.0
+
+
+def decision_env_steps(
+    horizon: int, *, chunk_size: int, inference_delay: int, delay_mode: str
+) -> int:
+    """The control steps a decision of ``horizon`` runs (``info["env_steps"]`` of the
+    wrapper's step unless the episode ends inside it): h without delay, d + h with
+    ``delay_mode="hold"``, and the async clamp ``min(max(h, d + 1), H - d)`` otherwise (the
+    d queued actions plus h - d new ones; the first chunk's lead is d hold actions).
+
+    >>> [decision_env_steps(h, chunk_size=16, inference_delay=4, delay_mode="async") for h in (1, 8, 16)]
+    [5, 8, 12]
+    >>> decision_env_steps(8, chunk_size=16, inference_delay=4, delay_mode="hold")
+    12
+    """
+    if not inference_delay:
+        return int(horizon)
+    if delay_mode == "hold":
+        return int(inference_delay + horizon)
+    return int(min(max(horizon, inference_delay + 1), chunk_size - inference_delay))
+
+
+def episode_limit(env: Any) -> int | None:
+    """The episode limit L of a (chunked) env: its spec's ``max_episode_steps``, else None."""
+    spec = getattr(env, "spec", None)
+    limit = getattr(spec, "max_episode_steps", None)
+    return None if limit is None else int(limit)
+
+
+def horizon_features(
+    pred: ChunkPrediction,
+    layout: ActionLayout,
+    *,
+    inference_delay: int,
+    delay_mode: str = "hold",
+    step: int,
+    max_steps: int,
+    geometry_features: bool = True,
+    scale: float | None = None,
+) -> np.ndarray:
+    """The feature vector (float32, ``2H + 6``, every entry in [0, 1]) of one generation:
+    see the module docstring for the entries.
+
+    Args:
+        pred: the prediction; with ``geometry_features`` its velocity trace is read.
+        layout: the env's action layout (the motion's dims and bounds).
+        inference_delay: d, control steps one inference takes.
+        delay_mode: ``"hold"``, ``"async"`` or ``"rtc"``.
+        step: control steps already run in the episode.
+        max_steps: the episode limit L (>= 1).
+        geometry_features: ``False``: the ablation, entries ``0 .. 2H+2`` are 0.
+        scale: the motion scale s; ``None``: :func:`motion_scale` of ``layout``.
+    """
+    horizon = pred.horizon
+    delay = check_int(inference_delay, "inference_delay")
+    if delay_mode not in DELAY_MODES:
+        raise ValueError(f"delay_mode must be one of {list(DELAY_MODES)}, got {delay_mode!r}")
+    limit = check_int(max_steps, "max_steps", low=1)
+    out = np.zeros(feature_size(horizon), dtype=np.float64)
+    if geometry_features:
+        if pred.velocities is None:
+            raise ValueError(
+                "the geometry features need the prediction's velocity trace (velocities, "
+                "(T, H, D)); use geometry_features=False for the latency-and-time ablation"
+            )
+        if pred.denoising_steps > 1:
+            profile = geometry.prefix_geometry(
+                pred.velocities, pred.times, geometry.temporal_weights(pred.denoising_steps)
+            )
+            k50, k_hat, cdf = geometry.boundary(profile)
+            top = float(profile.max())
+            out[:horizon] = profile / top if top > 0 else 0.0
+            out[horizon : 2 * horizon] = cdf
+            out[2 * horizon] = k_hat / horizon
+            out[2 * horizon + 1] = k50 / horizon
+        s = motion_scale(layout, horizon) if scale is None else float(scale)
+        out[2 * horizon + 2] = geometry.motion_level(geometry.chunk_motion(pred.actions, layout), s)
+    out[2 * horizon + 3] = delay / horizon
+    out[2 * horizon + 4] = 1.0 if delay and delay_mode != "hold" else 0.0
+    out[2 * horizon + 5] = min(max(int(step), 0) / limit, 1.0)
+    return np.clip(out, 0.0, 1.0).astype(np.float32)
+
+
+# --- the export -----------------------------------------------------------------------------
+
+
+class LearnedExport:
+    """A loaded export: the layers (float32), the config, and the NumPy forward pass."""
+
+    def __init__(self, layers: list[tuple[np.ndarray, np.ndarray]], config: dict[str, Any]):
+        self.layers, self.config = layers, config
+        self.chunk_size = int(config["chunk_size"])
+        self.geometry = bool(config["features"]["geometry"])
+        scale = config["features"].get("motion_scale")
+        self.motion_scale = None if scale is None else float(scale)
+        self.activation = config["network"]["activation"]
+        self.max_episode_steps = config.get("max_episode_steps")
+
+    def logits(self, features: np.ndarray) -> np.ndarray:
+        """(..., 2H + 6) features -> (..., H) logits."""
+        return mlp_logits(self.layers, self.activation, features)
+
+
+def mlp_logits(
+    layers: list[tuple[np.ndarray, np.ndarray]], activation: str, features: np.ndarray
+) -> np.ndarray:
+    """The MLP in float32: ``act(W x + b)`` for every layer but the last, then ``W x + b``
+    (SB3's ``mlp_extractor.policy_net`` followed by ``action_net``)."""
+    act = ACTIVATIONS[activation]
+    h = np.asarray(features, dtype=np.float32)
+    for weight, bias in layers[:-1]:
+        h = act(h @ weight.T + bias)
+    weight, bias = layers[-1]
+    return h @ weight.T + bias
+
+
+def _layer_names(hidden: int) -> list[tuple[str, str]]:
+    return [*((f"W{i}", f"b{i}") for i in range(hidden)), ("W_out", "b_out")]
+
+
+def save_export(
+    directory: str | os.PathLike[str],
+    layers: list[tuple[np.ndarray, np.ndarray]],
+    *,
+    chunk_size: int,
+    geometry_features: bool,
+    activation: str,
+    scale: float | None = None,
+    max_episode_steps: int | None = None,
+    training: Mapping[str, Any] | None = None,
+) -> Path:
+    """Write an export (``model.safetensors`` then ``config.json``, each atomically) of the
+    MLP ``layers`` [(W (out, in), b (out,)), ...] to ``directory``; returns it."""
+    from safetensors.numpy import save
+
+    directory = Path(directory)
+    horizon = check_int(chunk_size, "chunk_size", low=1)
+    if activation not in ACTIVATIONS:
+        raise ValueError(f"activation must be one of {sorted(ACTIVATIONS)}, got {activation!r}")
+    names = _layer_names(len(layers) - 1)
+    tensors = {}
+    for (w_name, b_name), (weight, bias) in zip(names, layers, strict=True):
+        tensors[w_name] = np.ascontiguousarray(weight, dtype=np.float32)
+        tensors[b_name] = np.ascontiguousarray(bias, dtype=np.float32)
+    config = {
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "chunk_size": horizon,
+        "features": {
+            "geometry": bool(geometry_features),
+            "size": feature_size(horizon),
+            "motion_scale": None if scale is None else float(scale),
+            "names": feature_names(horizon),
+        },
+        "network": {
+            "hidden": [int(w.shape[0]) for w, _ in layers[:-1]],
+            "activation": activation,
+            "tensors": {k: list(v.shape) for k, v in tensors.items()},
+        },
+        "max_episode_steps": None if max_episode_steps is None else int(max_episode_steps),
+        "training": dict(training or {}),
+    }
+    _check_layers([(tensors[w], tensors[b]) for w, b in names], config, directory / WEIGHTS_FILE)
+    directory.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(directory / WEIGHTS_FILE, save(tensors))
+    write_json(directory / CONFIG_FILE, config)
+    return directory
+
+
+def _check_layers(layers: list[tuple[np.ndarray, np.ndarray]], config: dict, where: Path) -> None:
+    """Shapes chain from the features (2H + 6) to the logits (H); finite values."""
+    inputs, horizon = config["features"]["size"], config["chunk_size"]
+    width = inputs
+    for i, (weight, bias) in enumerate(layers):
+        last = i == len(layers) - 1
+        out = horizon if last else None
+        name = "W_out" if last else f"W{i}"
+        if (
+            weight.ndim != 2
+            or weight.shape[1] != width
+            or (out is not None and weight.shape[0] != out)
+        ):
+            expected = f"({out if out is not None else 'n'}, {width})"
+            raise ValueError(f"{where}: {name} must have shape {expected}, got {weight.shape}")
+        if bias.shape != (weight.shape[0],):
+            raise ValueError(
+                f"{where}: the bias of {name} must have shape ({weight.shape[0]},), got {bias.shape}"
+            )
+        if not (np.isfinite(weight).all() and np.isfinite(bias).all()):
+            raise ValueError(f"{where}: {name} or its bias holds NaN or infinity")
+        width = weight.shape[0]
+
+
+def resolve_export(path: str | os.PathLike[str]) -> Path:
+    """The export folder ``path`` names: a directory, or the name of a bundled export."""
+    directory = Path(path).expanduser()
+    if not directory.is_dir() and (BUNDLED_DIR / str(path)).is_dir():
+        directory = BUNDLED_DIR / str(path)
+    if not directory.is_dir():
+        raise ValueError(
+            f"learned horizon export {str(path)!r} is no directory (expected a folder with "
+            f"{CONFIG_FILE} and {WEIGHTS_FILE}, written by geoaac-gym train-horizon)"
+        )
+    return directory
+
+
+def load_export(path: str | os.PathLike[str]) -> LearnedExport:
+    """Read and check an export folder (see the module docstring); a ``ValueError`` names
+    the file and what was expected."""
+    directory = resolve_export(path)
+    config_path, weights_path = directory / CONFIG_FILE, directory / WEIGHTS_FILE
+    for required in (config_path, weights_path):
+        if not required.is_file():
+            raise ValueError(
+                f"{required} is missing: a learned horizon export holds {CONFIG_FILE} and "
+                f"{WEIGHTS_FILE} (written by geoaac-gym train-horizon)"
+            )
+    try:
+        config = json.loads(config_path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{config_path}: not a JSON file ({exc})") from None
+    if not isinstance(config, dict) or config.get("format") != FORMAT:
+        found = config.get("format") if isinstance(config, dict) else type(config).__name__
+        raise ValueError(f"{config_path}: expected format {FORMAT!r}, got {found!r}")
+    if config.get("format_version") != FORMAT_VERSION:
+        raise ValueError(
+            f"{config_path}: format_version {config.get('format_version')!r} is not the one "
+            f"this version reads ({FORMAT_VERSION})"
+        )
+    try:
+        horizon = check_int(config["chunk_size"], "chunk_size", low=1)
+        features, network = config["features"], config["network"]
+        hidden = [check_int(n, "network.hidden[]", low=1) for n in network["hidden"]]
+        geometry_flag, size = features["geometry"], features["size"]
+        activation = network["activation"]
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(
+            f"{config_path}: expected chunk_size, features (geometry, size, motion_scale) and "
+            f"network (hidden, activation); {type(exc).__name__}: {exc}"
+        ) from None
+    if not isinstance(geometry_flag, bool) or size != feature_size(horizon):
+        raise ValueError(
+            f"{config_path}: features must have geometry true/false and size 2H + 6 = "
+            f"{feature_size(horizon)} for chunk_size {horizon}, got {geometry_flag!r}, {size!r}"
+        )
+    if activation not in ACTIVATIONS:
+        raise ValueError(
+            f"{config_path}: network.activation must be one of {sorted(ACTIVATIONS)}, got "
+            f"{activation!r}"
+        )
+    from safetensors import SafetensorError
+    from safetensors.numpy import load_file
+
+    try:
+        tensors = load_file(weights_path)
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise ValueError(f"{weights_path}: not a safetensors file ({exc})") from None
+    names = _layer_names(len(hidden))
+    expected = [n for pair in names for n in pair]
+    missing = [n for n in expected if n not in tensors]
+    unexpected = sorted(set(tensors) - set(expected))
+    if missing or unexpected:
+        raise ValueError(
+            f"{weights_path}: expected the tensors {expected} (network.hidden = {hidden} in "
+            f"{CONFIG_FILE}); missing {missing}, unexpected {unexpected}"
+        )
+    layers = [(tensors[w].astype(np.float32), tensors[b].astype(np.float32)) for w, b in names]
+    _check_layers(layers, config, weights_path)
+    for i, width in enumerate(hidden):
+        if layers[i][0].shape[0] != width:
+            raise ValueError(
+                f"{weights_path}: W{i} has {layers[i][0].shape[0]} rows, {CONFIG_FILE} says "
+                f"network.hidden[{i}] = {width}"
+            )
+    return LearnedExport(layers, config)
+
+
+# --- the selector ---------------------------------------------------------------------------
+
+
+class LearnedHorizon(HorizonSelector):
+    """The horizon a trained export picks: ``argmax`` of its MLP over :func:`horizon_features`.
+
+    Args:
+        path: the export folder (``model.safetensors`` + ``config.json``, written by
+            ``geoaac-gym train-horizon``), or the name of an export bundled with the package.
+            The label shows the folder's name: ``learned[path=<name>]``.
+
+    The latency (``inference_delay``, ``delay_mode``) and the episode limit come from the
+    wrapper (:meth:`attach`); the selector counts the control steps of its own decisions
+    (:func:`decision_env_steps`) and forgets them at each ``reset``, so it keeps per-episode
+    state (one instance per env). Without a wrapper it assumes no latency and the export's
+    ``max_episode_steps``. Diagnostics: ``margin`` (the top logit minus the runner-up),
+    ``step`` (t), and with geometry ``k50``.
+    """
+
+    name = "learned"
+    keeps_state = True
+
+    def __init__(self, path: str) -> None:
+        if isinstance(path, int) and not isinstance(path, bool):
+            path = str(path)  # a folder named by digits, parsed from a selector name
+        if not isinstance(path, (str, os.PathLike)) or not str(path).strip():
+            raise ValueError(f"path must be an export folder, got {path!r}")
+        self.path = str(path)
+        self.export = load_export(path)
+        #: A geometry-free export reads the chunk's actions only.
+        self.required_fields = ("velocities",) if self.export.geometry else ()
+        self._env_id: int | None = None  # the id, not the env: no wrapper <-> selector cycle
+        self._delay, self._mode = 0, "hold"
+        self._limit = self.export.max_episode_steps
+        self._step = 0
+
+    @property
+    def label(self) -> str:
+        """``learned[path=<the folder's name>]``."""
+        return f"{self.name}[path={Path(self.path).name}]"
+
+    def attach(self, env: Any) -> None:
+        horizon = getattr(env, "chunk_size", self.export.chunk_size)
+        if horizon != self.export.chunk_size:
+            raise ValueError(self._size_error(horizon))
+        if self._env_id is not None and self._env_id != id(env):
+            raise ValueError(
+                f"{self.label} keeps the step count of one episode: give each "
+                "ChunkedExecutionWrapper its own selector"
+            )
+        self._env_id = id(env)
+        self._delay, self._mode = int(env.inference_delay), env.delay_mode
+        limit = episode_limit(env)
+        self._limit = limit if limit is not None else self.export.max_episode_steps
+
+    def _size_error(self, horizon: int) -> str:
+        return (
+            f"{self.label} was trained for chunks of H = {self.export.chunk_size} actions "
+            f"(chunk_size in {Path(self.path) / CONFIG_FILE}), got H = {horizon}"
+        )
+
+    def reset(self) -> None:
+        self._step = 0
+
+    def features(self, pred: ChunkPrediction, layout: ActionLayout) -> np.ndarray:
+        """The input of the next decision (what the env's observation would be)."""
+        if pred.horizon != self.export.chunk_size:
+            raise ValueError(self._size_error(pred.horizon))
+        if self._limit is None:
+            raise ValueError(
+                f"{self.label} needs the episode limit for its time feature: use it in a "
+                "ChunkedExecutionWrapper whose env has max_episode_steps (geoaac_gym.make does)"
+            )
+        return horizon_features(
+            pred, layout, inference_delay=self._delay, delay_mode=self._mode, step=self._step,
+            max_steps=self._limit, geometry_features=self.export.geometry,
+            scale=self.export.motion_scale,
+        )  # fmt: skip
+
+    def _select(self, pred: ChunkPrediction, layout: ActionLayout) -> Decision:
+        x = self.features(pred, layout)
+        logits = self.export.logits(x)
+        choice = int(np.argmax(logits))
+        ranked = np.sort(logits)
+        margin = float(ranked[-1] - ranked[-2]) if len(ranked) > 1 else 0.0
+        diagnostics: dict[str, Any] = {"margin": margin, "step": self._step}
+        if self.export.geometry:
+            diagnostics["k50"] = int(round(float(x[2 * pred.horizon + 1]) * pred.horizon))
+        horizon = choice + 1
+        self._step += decision_env_steps(
+            horizon, chunk_size=pred.horizon, inference_delay=self._delay, delay_mode=self._mode
+        )
+        return Decision(horizon, diagnostics)
+
+    def _select_batch(self, batch: ChunkBatch, layout: ActionLayout) -> list[Decision]:
+        raise ValueError(
+            f"{self.label} keeps per-episode state (the step in the episode): one instance per "
+            "env, each deciding through its wrapper's step()"
+        )
+
+    def _repr_args(self) -> str:
+        return f"path={self.path!r}"
