@@ -384,3 +384,13 @@ def test_the_motion_scales_are_the_committed_tuning_seeds_medians():
             pytest.skip(f"{regime} is not committed")
         assert study.motion_scale(RESULTS / regime, method) == study.MOTION_SCALES[policy]
         assert REGIMES[regime].seed >= 5000  # tuning seeds, never the evaluation's
+
+
+def test_the_tuned_configurations_are_the_committed_tuning_runs_choice():
+    if not (RESULTS / "tuning-async-4" / rundir.PACKED_FILE).exists():
+        pytest.skip("tuning-async-4 is not committed")
+    assert study.tuned_configurations(RESULTS / "tuning-async-4") == study.TUNED
+    for regime in REGIMES.values():  # a tuned default is not run again under another label
+        if regime.kind == "evaluation":
+            assert "ms[move_threshold=3.0]" not in regime.selectors
+            assert study.TUNED["phase-reference"] in regime.selectors

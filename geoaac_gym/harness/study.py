@@ -181,6 +181,14 @@ FETCH_TASKS = ",".join(f"robotics/{t}-v4" for t in ("FetchReach", "FetchPush", "
 #: default GeoAAC of ``tuning-hold-4``; the others: ``scale-<name>``), held to the committed
 #: episodes by ``tests/test_study.py``.
 MOTION_SCALES = {MT10: 15.1, MULTIMODAL: 11.3, "fetch": 6.4}
+#: The second round's tuned configurations: :func:`tuned_configurations` of the committed
+#: ``tuning-async-4`` episodes, written here after it ran (a test holds them to the episodes).
+TUNED = {
+    "geoaac": "geoaac[alpha=16.0,k_min=4]",
+    "ms": "ms[move_threshold=3.0]",
+    "sa": "sa[attention_step=1]",
+    "phase-reference": "phase-reference[far=4,near=12]",
+}
 #: Where each policy's motion scale is measured: (regime, method).
 MOTION_SCALE_SOURCES = {
     MT10: ("tuning-hold-4", "geoaac[alpha=3.0,k_min=4]"),
@@ -191,12 +199,20 @@ MOTION_SCALE_SOURCES = {
 
 def evaluation_methods(policy: str, suite: str) -> tuple[str, ...]:
     """The methods of an evaluation regime: the first round's (:data:`STUDY_METHODS`), then
-    the second round's: the null controls and our variants (``geoaac-latency`` only under
-    async latency: elsewhere it is ``geoaac`` bit for bit)."""
+    the second round's: the null controls, our variants (``geoaac-latency`` only under
+    async latency: elsewhere it is ``geoaac`` bit for bit), the tuned privileged reference and
+    the tuned configurations of GeoAAC, MS and SA that are not their defaults (a default
+    would run the same rule again under another label)."""
+    from geoaac_gym.selectors import make_selector
+
     ours = [f"geoaac-scaled[alpha={MOTION_SCALES[policy]}]"]
     if "@async-" in suite or "@rtc-" in suite:
         ours.append("geoaac-latency")
-    return (*STUDY_METHODS, *CONTROLS, *ours)
+    tuned = [
+        name for family, name in TUNED.items()
+        if family != "phase-reference" and make_selector(name).label_options
+    ]  # fmt: skip
+    return (*STUDY_METHODS, *CONTROLS, *ours, TUNED["phase-reference"], *tuned)
 
 
 def _evaluation(name: str, policy: str, suite: str, description: str) -> Regime:
