@@ -15,7 +15,7 @@ draw the same uniform numbers (comonotone), and a rerun gives the same horizons.
 'shuffled[of=geoaac]'
 >>> control.reset()
 >>> [control.select(ChunkPrediction(np.zeros((16, 4)))).horizon for _ in range(6)]
-[4, 4, 4, 4, 12, 4]
+[4, 4, 4, 4, 4, 12]
 """
 
 from __future__ import annotations
