@@ -111,8 +111,8 @@ SECOND_TUNING_METHODS = (
 
 #: The null control of each adaptive method: its horizons at random times.
 CONTROLS = tuple(f"shuffled[of={m}]" for m in ("geoaac", "ms", "sa"))
-#: The families the second round tunes on ``tuning-async-4``, each with its default name.
-TUNED_FAMILIES = {"geoaac": "geoaac", "ms": "ms", "sa": "sa", "phase-reference": None}
+#: The families the second round tunes on ``tuning-async-4``.
+TUNED_FAMILIES = ("geoaac", "ms", "sa", "phase-reference")
 
 
 RESULTS_DIR = Path("results/study")
@@ -204,9 +204,11 @@ def evaluation_methods(policy: str, suite: str) -> tuple[str, ...]:
     the tuned configurations of GeoAAC, MS and SA that are not their defaults (a default
     would run the same rule again under another label)."""
     from geoaac_gym.selectors import make_selector
+    from geoaac_gym.tasks import split_latency, split_name
 
     ours = [f"geoaac-scaled[alpha={MOTION_SCALES[policy]}]"]
-    if "@async-" in suite or "@rtc-" in suite:
+    latency = split_latency(split_name(suite)[1])[1]
+    if latency.get("delay_mode") in ("async", "rtc"):
         ours.append("geoaac-latency")
     tuned = [
         name for family, name in TUNED.items()
