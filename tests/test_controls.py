@@ -229,7 +229,9 @@ def test_a_control_of_a_method_outside_the_sweep_is_refused(checkpoint):
         SweepSpec(str(checkpoint), [TASK], ["geoaac", "shuffled[of=sa]"], episodes=1)
 
 
-@pytest.mark.parametrize("name", ["phase-reference", "shuffled[of=geoaac,horizons=4:1]", "geoaac-latency"])
+@pytest.mark.parametrize(
+    "name", ["phase-reference", "shuffled[of=geoaac,horizons=4:1]", "geoaac-latency"]
+)
 def test_an_attached_selector_does_not_keep_its_env_alive(name):
     # A wrapper <-> selector cycle would keep every episode's simulator (C memory Python's
     # collector does not count) until a full collection: a study grew to 9 GB that way.
