@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import gzip
 import json
@@ -119,17 +120,12 @@ def test_pack_is_canonical_and_byte_stable_and_unpack_keeps_a_newer_file(tmp_pat
     assert pack_episodes(tmp_path / "nothing-here") is None
 
 
-def test_run_regime_resumes_extends_and_reports(tmp_path, checkpoint, monkeypatch):
-    results = tmp_path / "results"
-    one = run_regime(tiny(checkpoint, selectors=("fixed-4",)), results, command=["one"])
-    assert (one["episodes"], one["ran"]) == (3, 3)
-    run_dir = results / "tiny"
-    assert (run_dir / "episodes.jsonl.gz").exists() and not (run_dir / "episodes.jsonl").exists()
-    # An interruption after the first new episode: it is kept, packed, and the rerun finishes.
+@contextlib.contextmanager
+def interrupted_after_one_unit(monkeypatch):
+    """A ``KeyboardInterrupt`` when the sweep starts its second work unit, as a kill would."""
     from geoaac_gym.harness import backends
 
-    real = backends.run_unit
-    calls = []
+    real, calls = backends.run_unit, []
 
     def interrupted(policy, spec, unit, **kwargs):
         calls.append(unit)
@@ -138,9 +134,21 @@ def test_run_regime_resumes_extends_and_reports(tmp_path, checkpoint, monkeypatc
         return real(policy, spec, unit, **kwargs)
 
     monkeypatch.setattr(backends, "run_unit", interrupted)
-    with pytest.raises(KeyboardInterrupt):
+    try:
+        yield
+    finally:
+        monkeypatch.setattr(backends, "run_unit", real)
+
+
+def test_run_regime_resumes_extends_and_reports(tmp_path, checkpoint, monkeypatch):
+    results = tmp_path / "results"
+    one = run_regime(tiny(checkpoint, selectors=("fixed-4",)), results, command=["one"])
+    assert (one["episodes"], one["ran"]) == (3, 3)
+    run_dir = results / "tiny"
+    assert (run_dir / "episodes.jsonl.gz").exists() and not (run_dir / "episodes.jsonl").exists()
+    # An interruption after the first new episode: it is kept, packed, and the rerun finishes.
+    with pytest.raises(KeyboardInterrupt), interrupted_after_one_unit(monkeypatch):
         run_regime(tiny(checkpoint), results, command=["two"])
-    monkeypatch.setattr(backends, "run_unit", real)
     packed = gzip.decompress((run_dir / "episodes.jsonl.gz").read_bytes()).splitlines()
     assert 3 < len(packed) < 6  # the fixed-4 episodes and the first geoaac unit
     done = run_regime(tiny(checkpoint), results, command=["three"])
@@ -164,20 +172,8 @@ def test_rerun_drops_a_method_once_resumes_and_logs(tmp_path, checkpoint, monkey
     with pytest.raises(ValueError, match="--rerun ms: regime tiny has no method 'ms'"):
         run_regime(regime, results, rerun=["ms"])
     # interrupted after the first rerun unit: kept; the same command resumes, never drops twice
-    from geoaac_gym.harness import backends
-
-    real, calls = backends.run_unit, []
-
-    def interrupted(policy, spec, unit, **kwargs):
-        calls.append(unit)
-        if len(calls) > 1:
-            raise KeyboardInterrupt
-        return real(policy, spec, unit, **kwargs)
-
-    monkeypatch.setattr(backends, "run_unit", interrupted)
-    with pytest.raises(KeyboardInterrupt):
+    with pytest.raises(KeyboardInterrupt), interrupted_after_one_unit(monkeypatch):
         run_regime(regime, results, rerun=["geoaac"])  # both configurations of geoaac
-    monkeypatch.setattr(backends, "run_unit", real)
     marker = json.loads((run_dir / rundir.RERUN_FILE).read_text())
     assert marker["methods"] == ["geoaac", "geoaac[k_min=2]"] and marker["dropped"] == 6
     kept = rundir.read_episodes(run_dir / rundir.PACKED_FILE, duplicates="error")
