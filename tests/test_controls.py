@@ -69,8 +69,19 @@ def test_shuffled_label_omits_the_counts_and_errors_name_the_problem():
         Shuffled(of="ms", horizons="12:1").select(chunk(8))
     with pytest.raises(ValueError, match="horizons must be counts per horizon"):
         make_selector("shuffled[of=ms,horizons=0:3]")
-    with pytest.raises(ValueError, match="of must be the label of a method without options"):
-        Shuffled(of="geoaac[k_min=2]")
+    with pytest.raises(ValueError, match="of must be the label of a method"):
+        Shuffled(of=" ")
+    with pytest.raises(ValueError, match="its brackets do not match"):
+        make_selector("shuffled[of=geoaac[k_min=2,horizons=4:1]")
+
+
+def test_a_control_of_a_configured_method_keeps_its_brackets():
+    # The commas inside of='s brackets belong to the method's label, not to the control's options.
+    name = "shuffled[of=geoaac[alpha=16.0,k_min=4],horizons=4:3/12:1]"
+    control = make_selector(name)
+    assert (control.of, control.horizons) == ("geoaac[alpha=16.0,k_min=4]", {4: 3, 12: 1})
+    assert control.label == "shuffled[of=geoaac[alpha=16.0,k_min=4]]"
+    assert make_selector(control.label).label == control.label
     assert parse_horizon_counts({12: 1, 4: 0, 5: 2}) == {4: 0, 5: 2, 12: 1}
 
 
@@ -222,6 +233,19 @@ def test_a_sweep_runs_controls_after_their_method_with_its_counts(checkpoint, tm
     again = run_sweep(spec, tmp_path / "again", block_size=2)
     strip = lambda es: [{k: v for k, v in e.items() if k not in TIMING_FIELDS} for e in es]  # noqa: E731
     assert strip(again) == strip(episodes)
+
+
+def test_a_sweep_fills_the_control_of_a_configured_method(checkpoint, tmp_path):
+    method = "geoaac[alpha=16.0,k_min=4]"
+    spec = SweepSpec(
+        str(checkpoint), [TASK], [method, f"shuffled[of={method}]"], episodes=2, seed=4,
+        num_envs=2, max_episode_steps=40,
+    )  # fmt: skip
+    episodes = run_sweep(spec, tmp_path / "run", block_size=2)
+    control = [e for e in episodes if e["method"] == f"shuffled[of={method}]"]
+    mine = [h for e in episodes if e["method"] == method for h in e["horizons"]]
+    assert len(control) == 2 and mine
+    assert {h for e in control for h in e["horizons"]} <= set(mine)
 
 
 def test_a_control_of_a_method_outside_the_sweep_is_refused(checkpoint):

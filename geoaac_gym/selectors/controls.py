@@ -86,10 +86,14 @@ class Shuffled(HorizonSelector):
     keeps_state = True  # counts its decisions within the episode
 
     def __init__(self, of: str, horizons: str | Mapping[int, int] | None = None) -> None:
-        if not isinstance(of, str) or not of.strip() or "[" in of:
+        if not isinstance(of, str) or not of.strip():
             raise ValueError(
-                f"of must be the label of a method without options (e.g. 'geoaac'), got {of!r}"
+                f"of must be the label of a method (e.g. 'geoaac' or 'geoaac[alpha=16.0]'), "
+                f"got {of!r}"
             )
+        from geoaac_gym.selectors import parse_selector_name
+
+        parse_selector_name(of)  # a label that does not parse (unmatched brackets) fails here
         self.of = of.strip()
         self.horizons = None if horizons is None else parse_horizon_counts(horizons)
         if self.horizons is not None:

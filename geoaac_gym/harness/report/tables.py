@@ -74,7 +74,7 @@ KINDS = {
     "privileged": "(privileged)",
 }
 #: Label prefixes of the project's own variants (not the paper's rules).
-_OURS = ("geoaac-latency", "geoaac-scaled")
+_OURS = ("geoaac-latency", "geoaac-scaled", "learned[")
 
 
 # ----------------------------------------------------------------------------- loading
@@ -155,12 +155,13 @@ def method_kind(method: str) -> str:
     """What a method label is (one of :data:`KINDS`): ``"fixed"`` (``fixed-<h>``),
     ``"control"`` (the null ``shuffled[of=<method>]``), ``"privileged"``
     (``phase-reference[...]``, keyed on the simulator's task phase), ``"ours"`` (this
-    project's variants: labels starting ``geoaac-latency`` or ``geoaac-scaled``) or
+    project's variants: labels starting ``geoaac-latency``, ``geoaac-scaled`` or ``learned[``,
+    the learned horizon rules) or
     ``"adaptive"`` (any other horizon rule: the paper's and a user's).
 
     >>> [method_kind(m) for m in ("fixed-8", "shuffled[of=ms]", "phase-reference[early=4]",
-    ...                           "geoaac-scaled[alpha=15.0]", "geoaac[k_min=6]")]
-    ['fixed', 'control', 'privileged', 'ours', 'adaptive']
+    ...                           "geoaac-scaled[alpha=15.0]", "learned[path=mt10]", "geoaac[k_min=6]")]
+    ['fixed', 'control', 'privileged', 'ours', 'ours', 'adaptive']
     """
     base = method.split("[", 1)[0]
     if is_fixed(method):
@@ -196,19 +197,15 @@ def control_of(method: str) -> str | None:
     >>> control_of("shuffled[of=geoaac[alpha=8.0,k_min=6]]"), control_of("ms")
     ('geoaac[alpha=8.0,k_min=6]', None)
     """
-    if method_kind(method) != "control" or not method.endswith("]"):
+    if method_kind(method) != "control":
         return None
-    options: dict[str, str] = {}
-    depth, item = 0, ""
-    for char in method[len("shuffled[") : -1] + ",":
-        if char == "," and depth == 0:  # an option ends (commas inside brackets do not)
-            key, _, value = item.partition("=")
-            options[key.strip()] = value.strip()
-            item = ""
-            continue
-        depth += {"[": 1, "]": -1}.get(char, 0)
-        item += char
-    return options.get("of") or None
+    from geoaac_gym.selectors import parse_selector_name
+
+    try:
+        of = parse_selector_name(method)[1].get("of")
+    except ValueError:
+        return None
+    return str(of) if of else None
 
 
 @functools.cache
