@@ -126,14 +126,21 @@ def golden_runs(policy) -> dict[str, list[dict[str, Any]]]:
 
 
 def assert_records_match(got: list[dict[str, Any]], want: list[dict[str, Any]]) -> None:
-    """Equal, up to float rounding in the return (1e-6 relative) and the diagnostics (4 dp)."""
+    """Equal, up to float rounding in the return and the diagnostics; everything discrete
+    (seeds, horizons, lengths, success) exactly.
+
+    torch's CPU kernels differ in the last bits between CPUs, and the drift grows along an
+    episode: the golden record (written on an Intel Xeon) and an AMD EPYC differ by 1.3e-6
+    relative in a return and by 6e-4 relative in a late chunk's motion M. So the return is
+    compared to 1e-5 relative and the diagnostics to 1e-3, as the study's reproduction test
+    does (``tests/test_study.py::test_committed_episodes_reproduce``)."""
     assert [(r["episode"], r["seed"]) for r in got] == [(r["episode"], r["seed"]) for r in want]
     for a, b in zip(got, want, strict=True):
-        assert a["episode_return"] == pytest.approx(b["episode_return"], rel=1e-6, abs=1e-9)
+        assert a["episode_return"] == pytest.approx(b["episode_return"], rel=1e-5, abs=1e-9)
         assert a.keys() == b.keys()
         assert a["diagnostics"].keys() == b["diagnostics"].keys()
         for key, values in b["diagnostics"].items():
-            assert a["diagnostics"][key] == pytest.approx(values, abs=2e-4), key
+            assert a["diagnostics"][key] == pytest.approx(values, rel=1e-3, abs=1e-3), key
         skip = ("episode_return", "diagnostics")
         assert {k: v for k, v in a.items() if k not in skip} == {
             k: v for k, v in b.items() if k not in skip

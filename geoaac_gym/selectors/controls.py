@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from geoaac_gym.selectors.base import HorizonSelector
+from geoaac_gym.selectors.names import parse_selector_name
 from geoaac_gym.types import ActionLayout, ChunkPrediction, Decision
 
 __all__ = ["Shuffled", "format_horizon_counts", "parse_horizon_counts"]
@@ -91,8 +92,6 @@ class Shuffled(HorizonSelector):
                 f"of must be the label of a method (e.g. 'geoaac' or 'geoaac[alpha=16.0]'), "
                 f"got {of!r}"
             )
-        from geoaac_gym.selectors import parse_selector_name
-
         parse_selector_name(of)  # a label that does not parse (unmatched brackets) fails here
         self.of = of.strip()
         self.horizons = None if horizons is None else parse_horizon_counts(horizons)
