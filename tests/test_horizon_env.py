@@ -270,3 +270,51 @@ def test_train_horizon_refuses_evaluation_seeds_and_bad_options(checkpoint, tmp_
     assert check_training_seeds(2000, 4) == range(2000, 2004)
     with pytest.raises(ValueError, match="overlap the evaluation seeds"):
         check_training_seeds(1999, 1)
+
+
+# --- the bundled rules ------------------------------------------------------------------------
+
+BUNDLED = {"mt10": True, "mt10-nogeometry": False}  # name: trained with the geometry features
+
+
+@pytest.mark.parametrize("name", sorted(BUNDLED))
+def test_a_bundled_rule_is_a_small_export_trained_on_tuning_seeds(name):
+    from geoaac_gym.harness.train_horizon import EVALUATION_SEEDS
+    from geoaac_gym.selectors.learned import BUNDLED_DIR
+
+    directory = BUNDLED_DIR / name
+    assert sorted(p.name for p in directory.iterdir()) == sorted(
+        ["README.md", "config.json", "curve.csv", "curve.png", "model.safetensors"]
+    )  # the export and its model card; never SB3's pickled checkpoints
+    assert sum(p.stat().st_size for p in directory.iterdir()) < 200_000
+    config = json.loads((directory / CONFIG_FILE).read_text())
+    assert config["features"]["geometry"] is BUNDLED[name]
+    data = config["training"]["data"]
+    assert data["policy"] == "metaworld-mt10" and len(data["tasks"]) == 30
+    first, last = data["run_seeds"]
+    assert not set(range(first, last + 1)) & set(EVALUATION_SEEDS)
+    card = (directory / "README.md").read_text()
+    assert "geoaac-gym train-horizon" in card and f"{config['training']['timesteps']}" in card
+    rule = geoaac_gym.selectors.make_selector(f"learned[path={name}]")
+    assert isinstance(rule, LearnedHorizon) and rule.label == f"learned[path={name}]"
+
+
+def test_the_bundled_rule_and_its_ablation_share_their_training_but_the_features():
+    from geoaac_gym.selectors.learned import BUNDLED_DIR
+
+    configs = [json.loads((BUNDLED_DIR / n / CONFIG_FILE).read_text())["training"] for n in BUNDLED]
+    settings = [{k: v for k, v in c["settings"].items() if k != "geometry"} for c in configs]
+    assert settings[0] == settings[1]  # same tasks, seeds, reward and PPO settings
+    assert configs[0]["timesteps"] == configs[1]["timesteps"]
+
+
+def test_the_bundled_rule_runs_the_bundled_policy_on_a_real_task():
+    from geoaac_gym.policies import load
+
+    result = evaluate(
+        load("metaworld-mt10"), "metaworld/push-v3@async-4", "learned[path=mt10]",
+        episodes=1, seed=5000, max_episode_steps=60,
+    )  # fmt: skip
+    (record,) = result.records
+    assert result.selector == "learned[path=mt10]" and record.horizons
+    assert all(5 <= h <= 12 for h in record.horizons)  # the async clamp, d = 4
