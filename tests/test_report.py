@@ -501,6 +501,41 @@ def test_baseline_comparisons_when_fixed_8_is_best_and_for_our_variants() -> Non
     ]  # fmt: skip
 
 
+def test_learned_rules_are_a_holm_family_of_their_own_with_the_hand_made_rules_as_baselines():
+    """Adding learned rules leaves the second round's adjusted p-values as they were; a
+    learned rule is tested against the best fixed horizon, fixed-8, GeoAAC, MS, its own
+    control, and the later rule (the ablation) against the earlier one."""
+    from geoaac_gym.harness.report import baseline_comparisons
+
+    before = baseline_comparisons(_baseline_episodes())["rows"]
+    run = {
+        "learned[path=a]": (set(range(10)), 3),  # all 10
+        "shuffled[of=learned[path=a]]": (set(range(4)), 3),  # 0-3
+        "learned[path=b]": (set(range(2)), 3),  # 0-1: the ablation
+    }
+    out = baseline_comparisons(_baseline_episodes() + _baseline_episodes(run))
+    main = [r for r in out["rows"] if r["family"] == "second round"]
+    assert [{k: r[k] for k in ("method", "baseline", "p_holm")} for r in main] == [
+        {k: r[k] for k in ("method", "baseline", "p_holm")} for r in before
+    ]
+    learned = {(r["method"], r["baseline"]): r for r in out["rows"] if r["family"] == "learned"}
+    # best fixed fixed-16 wins 2-9, fixed-8 0-5, geoaac all 10, ms 0-7 (_baseline_episodes)
+    assert sorted(learned) == sorted(
+        [(m, b) for m in ("learned[path=a]", "learned[path=b]")
+         for b in ("fixed-16", "fixed-8", "geoaac", "ms")]
+        + [("learned[path=a]", "shuffled[of=learned[path=a]]"),
+           ("learned[path=b]", "learned[path=a]")]
+    )  # fmt: skip
+    rule_vs_control = learned[("learned[path=a]", "shuffled[of=learned[path=a]]")]
+    assert (rule_vs_control["wins"], rule_vs_control["losses"]) == (6, 0)
+    ablation = learned[("learned[path=b]", "learned[path=a]")]
+    assert (ablation["wins"], ablation["losses"], ablation["roles"]) == (0, 8, ["learned[path=a]"])
+    assert ablation["p_value"] == 2 / 256
+    # Holm over the learned family's 10 tests alone: the smallest raw p (2/256, the ablation
+    # against the rule, and fixed-16's 2/256 against the ablation) times 10
+    assert ablation["p_holm"] == pytest.approx(10 * 2 / 256)
+
+
 def test_baseline_comparisons_pair_only_common_episodes_and_skip_empty_tests() -> None:
     from geoaac_gym.harness.report import baseline_comparisons
 

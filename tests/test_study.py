@@ -390,3 +390,14 @@ def test_the_tuned_configurations_are_the_committed_tuning_runs_choice():
         if regime.kind == "evaluation":
             assert "ms[move_threshold=3.0]" not in regime.selectors
             assert study.TUNED["phase-reference"] in regime.selectors
+
+
+def test_every_evaluation_regime_runs_the_learned_rule_its_control_and_its_ablation():
+    from geoaac_gym.selectors import make_selector
+
+    rule, ablation = study.LEARNED
+    for regime in REGIMES.values():
+        if regime.kind == "evaluation":
+            assert regime.selectors[-3:] == (rule, f"shuffled[of={rule}]", ablation)
+    assert make_selector(rule).label == rule and make_selector(ablation).label == ablation
+    assert make_selector(f"shuffled[of={rule},horizons=4:1]").label == f"shuffled[of={rule}]"

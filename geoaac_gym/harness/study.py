@@ -189,6 +189,12 @@ TUNED = {
     "sa": "sa[attention_step=1]",
     "phase-reference": "phase-reference[far=4,near=12]",
 }
+#: The learned horizon rules (issue 18): the rule bundled for the MT10 policy and its
+#: ablation without the geometry features, trained with ``geoaac-gym train-horizon`` on
+#: tuning seeds (``geoaac_gym/selectors/learned_rules/``). Every evaluation regime runs both
+#: and the rule's shuffled control; under the multimodal and Fetch policies the MT10 rule
+#: is a transfer (the same chunk size and action layout, another policy).
+LEARNED = ("learned[path=mt10]", "learned[path=mt10-nogeometry]")
 #: Where each policy's motion scale is measured: (regime, method).
 MOTION_SCALE_SOURCES = {
     MT10: ("tuning-hold-4", "geoaac[alpha=3.0,k_min=4]"),
@@ -202,7 +208,8 @@ def evaluation_methods(policy: str, suite: str) -> tuple[str, ...]:
     the second round's: the null controls, our variants (``geoaac-latency`` only under
     async latency: elsewhere it is ``geoaac`` bit for bit), the tuned privileged reference and
     the tuned configurations of GeoAAC, MS and SA that are not their defaults (a default
-    would run the same rule again under another label)."""
+    would run the same rule again under another label); then the learned rules
+    (:data:`LEARNED`) with the first one's shuffled control."""
     from geoaac_gym.selectors import make_selector
     from geoaac_gym.tasks import split_latency, split_name
 
@@ -214,7 +221,8 @@ def evaluation_methods(policy: str, suite: str) -> tuple[str, ...]:
         name for family, name in TUNED.items()
         if family != "phase-reference" and make_selector(name).label_options
     ]  # fmt: skip
-    return (*STUDY_METHODS, *CONTROLS, *ours, TUNED["phase-reference"], *tuned)
+    learned = (LEARNED[0], f"shuffled[of={LEARNED[0]}]", *LEARNED[1:])
+    return (*STUDY_METHODS, *CONTROLS, *ours, TUNED["phase-reference"], *tuned, *learned)
 
 
 def _evaluation(name: str, policy: str, suite: str, description: str) -> Regime:
@@ -623,6 +631,7 @@ def write_summary(results: str | Path = RESULTS_DIR) -> Path:
             "",
         ]
         lines += _baseline_lines(evaluation)
+        lines += _learned_lines(evaluation)
         lines += ["", "## GeoAAC against each method: wins / losses (pooled), exact McNemar p", ""]
         others = [m for m in methods if m != "geoaac"]
         lines += _table(evaluation, others, _test_cell)
@@ -683,7 +692,8 @@ def _summary_intro() -> str:
         "`shuffled[of=<method>]` (its own horizon distribution at random: a win says its "
         "timing carries information); the privileged phase reference against the best fixed "
         "horizon. **Holm**: p-values Holm–Bonferroni adjusted over all such tests of the "
-        "regime (one family per regime). Cost is given in policy inferences, in policy "
+        "regime (one family per regime; the learned rules' tests, added later, are a family of "
+        "their own, so they leave the others' adjusted p-values as they were). Cost is given in policy inferences, in policy "
         "samples (MS draws N chunks per inference) and in measured policy seconds per "
         "episode. (ours): this project's variants, not the paper's rules; (control): a null "
         "control; (privileged): reads the simulator's true task phase."
@@ -723,6 +733,45 @@ def _baseline_lines(rows: list[dict[str, Any]]) -> list[str]:
         "Cells: wins / losses of the method against the other (pooled over tasks), exact "
         "McNemar p, Holm-adjusted p; best fixed: which horizon it was. — : not run.",
     ]
+
+
+def _learned_lines(rows: list[dict[str, Any]]) -> list[str]:
+    """The learned rules' tests (their own Holm family per regime): against the best fixed
+    horizon, GeoAAC, MS, SA, the rule's own control, and the ablation against the rule."""
+    from geoaac_gym.harness.report import LEARNED_FAMILY
+
+    learned = [t for row in rows for t in row.get("baseline_tests", [])]
+    if not any(t.get("family") == LEARNED_FAMILY for t in learned):
+        return []
+    lines = [
+        "",
+        "## The learned rules (issue 18): their own Holm family per regime",
+        "",
+        "| regime | method | success % | inferences / episode | vs best fixed | vs geoaac "
+        "| vs ms | vs sa | vs own control | vs the rule |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for row in rows:
+        tests: dict[str, dict[str, dict[str, Any]]] = {}
+        for t in row.get("baseline_tests", []):
+            if t.get("family") == LEARNED_FAMILY:
+                for role in t["roles"]:
+                    tests.setdefault(t["method"], {})[role] = t
+        for method, mine in tests.items():
+            rule = next((r for r in mine if r.startswith("learned[")), None)
+            cells = [
+                _vs_cell(mine.get("best fixed"), named=True),
+                *(_vs_cell(mine.get(m)) for m in ("geoaac", "ms", "sa")),
+                _vs_cell(mine.get("own control")),
+                _vs_cell(mine.get(rule)) if rule else "—",
+            ]
+            m = row["methods"][method]
+            lines.append(
+                f"| `{row['regime']}` | {method} | {_success_cell(m)} | {_cost_cell(m)} | "
+                + " | ".join(cells)
+                + " |"
+            )
+    return lines
 
 
 def _vs_cell(test: dict[str, Any] | None, named: bool = False) -> str:

@@ -41,6 +41,7 @@ from typing import Any
 from geoaac_gym.harness.report.markdown import markdown_report
 from geoaac_gym.harness.report.plots import write_plots
 from geoaac_gym.harness.report.tables import (
+    LEARNED_FAMILY,
     POOLED,
     baseline_comparisons,
     best_fixed,
@@ -48,6 +49,7 @@ from geoaac_gym.harness.report.tables import (
     display_name,
     format_summary,
     format_table,
+    holm_family,
     horizon_episode,
     horizon_histogram,
     is_adaptive,
@@ -67,6 +69,7 @@ from geoaac_gym.harness.rundir import REPORT_DIR, episodes_path
 from geoaac_gym.harness.stats import holm, mcnemar_exact
 
 __all__ = [
+    "LEARNED_FAMILY",
     "POOLED",
     "baseline_comparisons",
     "best_fixed",
@@ -74,6 +77,7 @@ __all__ = [
     "display_name",
     "format_summary",
     "format_table",
+    "holm_family",
     "holm",
     "horizon_episode",
     "horizon_histogram",

@@ -160,13 +160,25 @@ def _baselines_section(baselines: dict[str, Any], summaries: dict[str, Any]) -> 
         "Episodes paired on (task, episode), pooled over tasks. **wins**: the method succeeded "
         "and the one it is tested against failed; **losses**: the reverse. p: exact two-sided "
         "McNemar test on the discordant pairs; **p (Holm)**: Holm–Bonferroni adjusted over the "
-        f"{tests} test(s) of this table (one family), so p (Holm) ≤ 0.05 keeps the chance of "
-        "any false positive among them at 5 %. **own control**: `shuffled[of=<method>]`, the "
+        f"{tests} test(s) of this table ({_families(rows)}), so p (Holm) ≤ 0.05 keeps the "
+        "chance of any false positive within a family at 5 %. **own control**: `shuffled[of=<method>]`, the "
         "method's own horizon distribution drawn at random (paired): a win says its *timing* "
         "carries information. (ours): this project's variants, not the paper's rules; "
         "(control): a null control; (privileged): reads the simulator's true task phase, a "
         "reference no deployable rule has.",
     ]
+
+
+def _families(rows: list[dict[str, Any]]) -> str:
+    """``one family`` or ``families: second round 20 tests, learned 12`` (the learned rules'
+    tests are a family of their own: :func:`~geoaac_gym.harness.report.holm_family`)."""
+    counts: dict[str, int] = {}
+    for r in rows:
+        if not math.isnan(r["p_value"]):
+            counts[r["family"]] = counts.get(r["family"], 0) + 1
+    if len(counts) <= 1:
+        return "one family"
+    return "families: " + ", ".join(f"{name} {n} tests" for name, n in counts.items())
 
 
 def _against(row: dict[str, Any]) -> str:

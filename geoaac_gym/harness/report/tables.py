@@ -478,6 +478,21 @@ def best_fixed(summaries: dict[str, dict[str, Any]]) -> str | None:
 
 #: The roles a baseline plays in :func:`baseline_comparisons`.
 BEST_FIXED, OWN_CONTROL = "best fixed", "own control"
+#: The hand-made rules a learned rule is also tested against (issue 18), when run.
+HAND_MADE_RULES = ("geoaac", "ms", "sa")
+#: The Holm families of :func:`baseline_comparisons`: the second round's tests, and the
+#: learned rules' (issue 18), kept apart so that adding a learned rule to a regime leaves
+#: every adjusted p-value of the second round as it was.
+MAIN_FAMILY, LEARNED_FAMILY = "second round", "learned"
+
+
+def holm_family(method: str) -> str:
+    """The Holm family of ``method``'s tests (:data:`LEARNED_FAMILY` for a learned rule).
+
+    >>> holm_family("learned[path=mt10]"), holm_family("geoaac")
+    ('learned', 'second round')
+    """
+    return LEARNED_FAMILY if method.startswith("learned[") else MAIN_FAMILY
 
 
 def baseline_comparisons(
@@ -486,14 +501,16 @@ def baseline_comparisons(
     """Every adaptive method (:func:`is_adaptive`) against the regime's best fixed horizon
     (:func:`best_fixed`), against fixed-8 and against its own shuffled control
     ``shuffled[of=<method>]`` (when run); the privileged reference against the best fixed
-    horizon. Each test is the exact McNemar test of the pairs pooled over tasks (as the
-    pooled rows of :func:`paired_comparisons`), and all tests together are one Holm family
-    (:func:`~geoaac_gym.harness.stats.holm`).
+    horizon. A learned rule (``learned[...]``) is also tested against the hand-made rules
+    :data:`HAND_MADE_RULES` and against every learned rule before it in report order (its
+    ablation against the rule). Each test is the exact McNemar test of the pairs pooled over
+    tasks (as the pooled rows of :func:`paired_comparisons`); the tests of each
+    :func:`holm_family` are one Holm family (:func:`~geoaac_gym.harness.stats.holm`).
 
     Returns ``{"best_fixed": label or None, "rows": [...]}``; a row: ``method``, ``kind``
-    (:func:`method_kind`), ``baseline``, ``roles`` (``["best fixed"]``, ``["fixed-8"]``,
-    both when the best fixed horizon is fixed-8 — one test then, not two — or
-    ``["own control"]``), ``pairs``, ``method_rate`` and ``baseline_rate`` (over the
+    (:func:`method_kind`), ``family``, ``baseline``, ``roles`` (``["best fixed"]``,
+    ``["fixed-8"]``, both when the best fixed horizon is fixed-8 — one test then, not two —,
+    ``["own control"]`` or, for a learned rule, the other rule's label), ``pairs``, ``method_rate`` and ``baseline_rate`` (over the
     pairs), ``wins`` (the method succeeded, the baseline failed), ``losses``, ``p_value``
     and ``p_holm``. Rows come method by method in report order. Without pairs a test has
     ``p_value`` NaN (rates NaN) and stays out of the family.
@@ -516,6 +533,12 @@ def baseline_comparisons(
         control = f"shuffled[of={method}]"
         if kind != "privileged" and control in summaries:
             against.setdefault(control, []).append(OWN_CONTROL)
+        family = holm_family(method)
+        if family == LEARNED_FAMILY:  # against the hand-made rules and the earlier learned ones
+            learned = [m for m in method_order(summaries) if holm_family(m) == LEARNED_FAMILY]
+            for other in [*HAND_MADE_RULES, *learned[: learned.index(method)]]:
+                if other in summaries:
+                    against.setdefault(other, []).append(other)
         for baseline, roles in against.items():
             pooled: list[tuple[bool, bool]] = []
             for task in tasks:
@@ -528,6 +551,7 @@ def baseline_comparisons(
                 {
                     "method": method,
                     "kind": kind,
+                    "family": family,
                     "baseline": baseline,
                     "roles": roles,
                     "pairs": n,
@@ -539,8 +563,10 @@ def baseline_comparisons(
                 }
             )
     _warn_mismatched(mismatched)
-    for row, adjusted in zip(rows, holm([r["p_value"] for r in rows]), strict=True):
-        row["p_holm"] = adjusted
+    for family in dict.fromkeys(r["family"] for r in rows):
+        members = [r for r in rows if r["family"] == family]
+        for row, adjusted in zip(members, holm([r["p_value"] for r in members]), strict=True):
+            row["p_holm"] = adjusted
     return {"best_fixed": best, "rows": rows}
 
 
