@@ -45,3 +45,6 @@ def test_wheel_holds_every_package_and_the_bundled_data_and_builds_quietly(tmp_p
             assert f"geoaac_gym/policies/checkpoints/{checkpoint.name}/{file.name}" in names
     for file in (ROOT / "envs" / "experts_data").iterdir():
         assert f"geoaac_gym/envs/experts_data/{file.name}" in names
+    for rule in (ROOT / "geoaac_gym" / "selectors" / "learned_rules").iterdir():
+        for file in rule.iterdir():
+            assert f"geoaac_gym/selectors/learned_rules/{rule.name}/{file.name}" in names
