@@ -737,7 +737,8 @@ def _baseline_lines(rows: list[dict[str, Any]]) -> list[str]:
 
 def _learned_lines(rows: list[dict[str, Any]]) -> list[str]:
     """The learned rules' tests (their own Holm family per regime): against the best fixed
-    horizon, GeoAAC, MS, SA, the rule's own control, and the ablation against the rule."""
+    horizon, GeoAAC, MS, SA, the rule's own control, and one learned rule against the other
+    (the rule against its ablation)."""
     from geoaac_gym.harness.report import LEARNED_FAMILY
 
     learned = [t for row in rows for t in row.get("baseline_tests", [])]
@@ -748,7 +749,7 @@ def _learned_lines(rows: list[dict[str, Any]]) -> list[str]:
         "## The learned rules (issue 18): their own Holm family per regime",
         "",
         "| regime | method | success % | inferences / episode | vs best fixed | vs geoaac "
-        "| vs ms | vs sa | vs own control | vs the rule |",
+        "| vs ms | vs sa | vs own control | vs the other learned rule |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row in rows:

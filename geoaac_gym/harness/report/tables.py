@@ -502,8 +502,8 @@ def baseline_comparisons(
     (:func:`best_fixed`), against fixed-8 and against its own shuffled control
     ``shuffled[of=<method>]`` (when run); the privileged reference against the best fixed
     horizon. A learned rule (``learned[...]``) is also tested against the hand-made rules
-    :data:`HAND_MADE_RULES` and against every learned rule before it in report order (its
-    ablation against the rule). Each test is the exact McNemar test of the pairs pooled over
+    :data:`HAND_MADE_RULES` and against every learned rule before it in report order (so of
+    two rules one is tested against the other: in the study, the rule against its ablation). Each test is the exact McNemar test of the pairs pooled over
     tasks (as the pooled rows of :func:`paired_comparisons`); the tests of each
     :func:`holm_family` are one Holm family (:func:`~geoaac_gym.harness.stats.holm`).
 
