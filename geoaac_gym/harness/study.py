@@ -692,10 +692,10 @@ def _summary_intro() -> str:
         "`shuffled[of=<method>]` (its own horizon distribution at random: a win says its "
         "timing carries information); the privileged phase reference against the best fixed "
         "horizon. **Holm**: p-values Holm–Bonferroni adjusted over all such tests of the "
-        "regime (one family per regime; the learned rules' tests, added later, are a family of "
-        "their own, so they leave the others' adjusted p-values as they were). Cost is given in policy inferences, in policy "
-        "samples (MS draws N chunks per inference) and in measured policy seconds per "
-        "episode. (ours): this project's variants, not the paper's rules; (control): a null "
+        "regime (one family per regime; the learned rules' tests, added later, are a family "
+        "of their own, so they leave the others' adjusted p-values as they were). Cost is "
+        "given in policy inferences, in policy samples (MS draws N chunks per inference) and "
+        "in measured policy seconds per episode. (ours): this project's variants, not the paper's rules; (control): a null "
         "control; (privileged): reads the simulator's true task phase."
     )
 
@@ -741,16 +741,16 @@ def _learned_lines(rows: list[dict[str, Any]]) -> list[str]:
     (the rule against its ablation)."""
     from geoaac_gym.harness.report import LEARNED_FAMILY
 
-    learned = [t for row in rows for t in row.get("baseline_tests", [])]
-    if not any(t.get("family") == LEARNED_FAMILY for t in learned):
+    tested = [t for row in rows for t in row.get("baseline_tests", [])]
+    if not any(t.get("family") == LEARNED_FAMILY for t in tested):
         return []
     lines = [
         "",
         "## The learned rules (issue 18): their own Holm family per regime",
         "",
-        "| regime | method | success % | inferences / episode | vs best fixed | vs geoaac "
-        "| vs ms | vs sa | vs own control | vs the other learned rule |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| regime | method | success % | inferences / episode | vs best fixed | vs fixed-8 "
+        "| vs geoaac | vs ms | vs sa | vs own control | vs the other learned rule |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row in rows:
         tests: dict[str, dict[str, dict[str, Any]]] = {}
@@ -760,8 +760,10 @@ def _learned_lines(rows: list[dict[str, Any]]) -> list[str]:
                     tests.setdefault(t["method"], {})[role] = t
         for method, mine in tests.items():
             rule = next((r for r in mine if r.startswith("learned[")), None)
+            best, eight = mine.get("best fixed"), mine.get("fixed-8")
             cells = [
-                _vs_cell(mine.get("best fixed"), named=True),
+                _vs_cell(best, named=True),
+                "= best fixed" if eight is not None and eight is best else _vs_cell(eight),
                 *(_vs_cell(mine.get(m)) for m in ("geoaac", "ms", "sa")),
                 _vs_cell(mine.get("own control")),
                 _vs_cell(mine.get(rule)) if rule else "—",

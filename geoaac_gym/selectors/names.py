@@ -29,7 +29,8 @@ def _option_value(text: str) -> bool | int | float | str:
 def _split_options(name: str, body: str) -> list[str]:
     """The ``key=value`` items of a name's option body: split at the commas outside brackets,
     so that a value may itself be a configured name (``of=geoaac[alpha=8.0,k_min=6]``)."""
-    items, depth, item = [], 0, ""
+    items: list[str] = []
+    depth, item = 0, ""
     for char in body:
         if char == "," and depth == 0:
             items.append(item)
