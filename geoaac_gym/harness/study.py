@@ -739,7 +739,7 @@ def _learned_lines(rows: list[dict[str, Any]]) -> list[str]:
     """The learned rules' tests (their own Holm family per regime): against the best fixed
     horizon, GeoAAC, MS, SA, the rule's own control, and one learned rule against the other
     (the rule against its ablation)."""
-    from geoaac_gym.harness.report import LEARNED_FAMILY
+    from geoaac_gym.harness.report import LEARNED_FAMILY, holm_family
 
     tested = [t for row in rows for t in row.get("baseline_tests", [])]
     if not any(t.get("family") == LEARNED_FAMILY for t in tested):
@@ -759,7 +759,7 @@ def _learned_lines(rows: list[dict[str, Any]]) -> list[str]:
                 for role in t["roles"]:
                     tests.setdefault(t["method"], {})[role] = t
         for method, mine in tests.items():
-            rule = next((r for r in mine if r.startswith("learned[")), None)
+            rule = next((r for r in mine if holm_family(r) == LEARNED_FAMILY), None)
             best, eight = mine.get("best fixed"), mine.get("fixed-8")
             cells = [
                 _vs_cell(best, named=True),

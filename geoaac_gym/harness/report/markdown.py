@@ -161,8 +161,9 @@ def _baselines_section(baselines: dict[str, Any], summaries: dict[str, Any]) -> 
         "and the one it is tested against failed; **losses**: the reverse. p: exact two-sided "
         "McNemar test on the discordant pairs; **p (Holm)**: Holm–Bonferroni adjusted over the "
         f"{tests} test(s) of this table ({_families(rows)}), so p (Holm) ≤ 0.05 keeps the "
-        "chance of any false positive within a family at 5 %. **own control**: `shuffled[of=<method>]`, the "
-        "method's own horizon distribution drawn at random (paired): a win says its *timing* "
+        "chance of any false positive within a family at 5 %. **own control**: "
+        "`shuffled[of=<method>]`, the method's own horizon distribution drawn at random "
+        "(paired): a win says its *timing* "
         "carries information. (ours): this project's variants, not the paper's rules; "
         "(control): a null control; (privileged): reads the simulator's true task phase, a "
         "reference no deployable rule has.",

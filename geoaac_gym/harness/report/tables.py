@@ -74,7 +74,9 @@ KINDS = {
     "privileged": "(privileged)",
 }
 #: Label prefixes of the project's own variants (not the paper's rules).
-_OURS = ("geoaac-latency", "geoaac-scaled", "learned[")
+#: The label prefix of the learned horizon rules (``learned[path=...]``), ours too.
+_LEARNED = "learned["
+_OURS = ("geoaac-latency", "geoaac-scaled", _LEARNED)
 
 
 # ----------------------------------------------------------------------------- loading
@@ -160,7 +162,8 @@ def method_kind(method: str) -> str:
     ``"adaptive"`` (any other horizon rule: the paper's and a user's).
 
     >>> [method_kind(m) for m in ("fixed-8", "shuffled[of=ms]", "phase-reference[early=4]",
-    ...                           "geoaac-scaled[alpha=15.0]", "learned[path=mt10]", "geoaac[k_min=6]")]
+    ...                           "geoaac-scaled[alpha=15.0]", "learned[path=mt10]",
+    ...                           "geoaac[k_min=6]")]
     ['fixed', 'control', 'privileged', 'ours', 'ours', 'adaptive']
     """
     base = method.split("[", 1)[0]
@@ -492,7 +495,7 @@ def holm_family(method: str) -> str:
     >>> holm_family("learned[path=mt10]"), holm_family("geoaac")
     ('learned', 'second round')
     """
-    return LEARNED_FAMILY if method.startswith("learned[") else MAIN_FAMILY
+    return LEARNED_FAMILY if method.startswith(_LEARNED) else MAIN_FAMILY
 
 
 def baseline_comparisons(
@@ -503,15 +506,16 @@ def baseline_comparisons(
     ``shuffled[of=<method>]`` (when run); the privileged reference against the best fixed
     horizon. A learned rule (``learned[...]``) is also tested against the hand-made rules
     :data:`HAND_MADE_RULES` and against every learned rule before it in report order (so of
-    two rules one is tested against the other: in the study, the rule against its ablation). Each test is the exact McNemar test of the pairs pooled over
-    tasks (as the pooled rows of :func:`paired_comparisons`); the tests of each
-    :func:`holm_family` are one Holm family (:func:`~geoaac_gym.harness.stats.holm`).
+    two rules one is tested against the other: in the study, the rule against its
+    ablation). Each test is the exact McNemar test of the pairs pooled over tasks (as the
+    pooled rows of :func:`paired_comparisons`); the tests of each :func:`holm_family` are
+    one Holm family (:func:`~geoaac_gym.harness.stats.holm`).
 
     Returns ``{"best_fixed": label or None, "rows": [...]}``; a row: ``method``, ``kind``
     (:func:`method_kind`), ``family``, ``baseline``, ``roles`` (``["best fixed"]``,
     ``["fixed-8"]``, both when the best fixed horizon is fixed-8 — one test then, not two —,
-    ``["own control"]`` or, for a learned rule, the other rule's label), ``pairs``, ``method_rate`` and ``baseline_rate`` (over the
-    pairs), ``wins`` (the method succeeded, the baseline failed), ``losses``, ``p_value``
+    ``["own control"]`` or, for a learned rule, the other rule's label), ``pairs``,
+    ``method_rate`` and ``baseline_rate`` (over the pairs), ``wins`` (the method succeeded, the baseline failed), ``losses``, ``p_value``
     and ``p_holm``. Rows come method by method in report order. Without pairs a test has
     ``p_value`` NaN (rates NaN) and stays out of the family.
     """
@@ -521,6 +525,7 @@ def baseline_comparisons(
     tasks = run_tasks(episodes)
     rows: list[dict[str, Any]] = []
     mismatched = 0
+    learned = [m for m in method_order(summaries) if holm_family(m) == LEARNED_FAMILY]
     for method in method_order(summaries):
         kind = method_kind(method)
         if kind not in ("adaptive", "ours", "privileged"):
@@ -535,7 +540,6 @@ def baseline_comparisons(
             against.setdefault(control, []).append(OWN_CONTROL)
         family = holm_family(method)
         if family == LEARNED_FAMILY:  # against the hand-made rules and the earlier learned ones
-            learned = [m for m in method_order(summaries) if holm_family(m) == LEARNED_FAMILY]
             for other in [*HAND_MADE_RULES, *learned[: learned.index(method)]]:
                 if other in summaries:
                     against.setdefault(other, []).append(other)
