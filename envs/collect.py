@@ -38,7 +38,7 @@ import warnings
 import zipfile
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -59,6 +59,9 @@ from geoaac_gym.utils.io_utils import atomic_write, remove_stale_temporaries, wr
 from geoaac_gym.utils.progress import Progress
 from geoaac_gym.utils.provenance import git_commit, versions
 from geoaac_gym.utils.validation import check_int, check_number
+
+if TYPE_CHECKING:
+    from geoaac_gym.envs.multimodal import MultimodalExpert
 
 __all__ = [
     "CollectConfig",
@@ -236,7 +239,7 @@ def run_episode(
     from the episode seed (``expert.reset(rng=seed)``, a stream of its own), and the episode
     also holds ``strategy`` and ``strategy_info`` (its ``info()`` as JSON).
     """
-    space = env.action_space
+    space = cast(gym.spaces.Box, env.action_space)  # every task with an expert has a Box one
     low, high = space.low, space.high
     rng = _episode_rng(seed)
     speed = 1.0 if config.speed_range is None else float(rng.uniform(*config.speed_range))
@@ -244,8 +247,8 @@ def run_episode(
     scale[list(translation)] = speed
 
     multimodal = config.demo_style == "multimodal"
-    if multimodal:
-        expert.reset(rng=int(seed))  # the plan depends on the episode seed alone
+    if multimodal:  # a MultimodalExpert: its plan depends on the episode seed alone
+        cast("MultimodalExpert", expert).reset(rng=int(seed))
     elif hasattr(expert, "reset"):
         expert.reset()
     obs, info = env.reset(seed=int(seed))
@@ -290,8 +293,9 @@ def run_episode(
         "speed": speed,
     }
     if multimodal:  # only then: expert-style episodes keep exactly their old keys
-        episode["strategy"] = str(expert.strategy)
-        episode["strategy_info"] = json.dumps(expert.info())
+        planned = cast("MultimodalExpert", expert)
+        episode["strategy"] = str(planned.strategy)
+        episode["strategy_info"] = json.dumps(planned.info())
     return episode
 
 
@@ -314,7 +318,7 @@ def _save_episode(path: Path, episode: dict[str, Any], index: int) -> None:
         else:
             arrays[key] = np.asarray(value)
     arrays["index"] = np.asarray(index)
-    atomic_write(path, lambda f: np.savez(f, **arrays))
+    atomic_write(path, lambda f: np.savez(f, allow_pickle=False, **arrays))
 
 
 def _load_episode(path: Path) -> dict[str, Any] | None:

@@ -95,7 +95,8 @@ class MetaWorldExpert:
 
         if env_name not in ENV_POLICY_MAP:
             raise ValueError(f"MetaWorld has no scripted policy for {env_name!r}")
-        self._policy = ENV_POLICY_MAP[env_name]()
+        # metaworld types the map's values as its abstract Policy; each is a concrete one
+        self._policy = ENV_POLICY_MAP[env_name]()  # type: ignore[abstract]
         self.name = f"metaworld-scripted/{env_name}"
 
     def reset(self) -> None:

@@ -26,7 +26,7 @@ from __future__ import annotations
 import itertools
 import weakref
 from collections.abc import Callable, Iterator, Sequence
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import numpy as np
@@ -311,8 +311,8 @@ class PixelObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def _observation(self, obs: Any) -> dict[str, Any]:
         state = np.empty(self._state_size)
-        base = self.env.unwrapped
-        self._mujoco.mj_getState(self._model, base.data, state, self._spec)
+        data = cast(Any, self.env.unwrapped).data  # a MuJoCo env: checked in __init__
+        self._mujoco.mj_getState(self._model, data, state, self._spec)
         pixels = LazyPixels(self.cameras, lambda camera: self._render(camera, state))
         self._unread[next(self._taken)] = pixels
         return {"agent_pos": obs, "pixels": pixels}

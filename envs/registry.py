@@ -44,7 +44,7 @@ positions).
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any, Literal, cast
 
 import gymnasium as gym
 import numpy as np
@@ -64,6 +64,9 @@ from geoaac_gym.tasks import (
     task_spec,
 )
 from geoaac_gym.utils.mujoco_gl import default_mujoco_gl
+
+if TYPE_CHECKING:
+    from metaworld.sawyer_xyz_env import SawyerXYZEnv
 
 __all__ = [
     "FAMILIES",
@@ -88,6 +91,9 @@ __all__ = [
 
 # MetaWorld's corner cameras render upside down: their frames are flipped.
 _FLIPPED_CAMERAS = frozenset({"corner", "corner2", "corner3", "corner4"})
+
+# The render modes make_env accepts besides None.
+_RenderMode = Literal["rgb_array", "depth_array"]
 
 
 def suite_tasks(suite: str) -> tuple[str, ...]:
@@ -172,7 +178,7 @@ class FlattenGoalObservation(gym.ObservationWrapper, gym.utils.RecordConstructor
             raise ValueError(
                 f"FlattenGoalObservation needs a Dict space with 'observation' and 'desired_goal', got {space}"
             )
-        parts = (space["observation"], space["desired_goal"])
+        parts = [cast(gym.spaces.Box, space[key]) for key in ("observation", "desired_goal")]
         self.observation_space = gym.spaces.Box(
             np.concatenate([p.low for p in parts]),
             np.concatenate([p.high for p in parts]),
@@ -196,7 +202,7 @@ class MetaWorldSeeding(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def __init__(self, env: gym.Env) -> None:
         gym.utils.RecordConstructorArgs.__init__(self)
         gym.Wrapper.__init__(self, env)
-        sawyer = env.unwrapped
+        sawyer = cast("SawyerXYZEnv", env.unwrapped)
         if not hasattr(sawyer, "seeded_rand_vec"):
             raise ValueError(
                 f"MetaWorldSeeding needs a MetaWorld Sawyer env, got {type(sawyer).__name__}"
@@ -206,7 +212,7 @@ class MetaWorldSeeding(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         if seed is not None:
-            self.env.unwrapped.seed(int(seed))
+            cast("SawyerXYZEnv", self.env.unwrapped).seed(int(seed))
         return self.env.reset(options=options)
 
 
@@ -221,14 +227,16 @@ class FlipRender(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def render(self) -> Any:
         frame = self.env.render()
-        return None if frame is None else np.ascontiguousarray(frame[::-1, ::-1])
+        if frame is None:
+            return None
+        return np.ascontiguousarray(cast(np.ndarray, frame)[::-1, ::-1])  # one rgb_array frame
 
 
 # --- factories ---------------------------------------------------------------------------------
 
 
 def _metaworld_env(
-    spec: TaskSpec, render_mode: str | None, camera: str | None, **kwargs: Any
+    spec: TaskSpec, render_mode: _RenderMode | None, camera: str | None, **kwargs: Any
 ) -> gym.Env:
     import pickle
 
@@ -236,6 +244,8 @@ def _metaworld_env(
 
     env_cls = env_dict.ALL_V3_ENVIRONMENTS[spec.env_name]
     env = env_cls(render_mode=render_mode, camera_name=camera, **kwargs)
+    reset_space = env._random_reset_space
+    assert reset_space is not None  # every MetaWorld v3 task sets it in __init__
     # The task MT1 would set, without MT1's 50 resets (~1 s): goal observable, as in the
     # MT benchmarks. Its rand_vec is a placeholder — MetaWorldSeeding draws the positions.
     task_kwargs = dict(env_dict.MT50_V3_ARGS_KWARGS[spec.env_name]["kwargs"])
@@ -243,7 +253,7 @@ def _metaworld_env(
     data = {
         **task_kwargs,
         "env_cls": env_cls,
-        "rand_vec": np.zeros(env._random_reset_space.shape),
+        "rand_vec": np.zeros(reset_space.shape),
         "partially_observable": False,
     }
     env.set_task(Task(env_name=spec.env_name, data=pickle.dumps(data)))  # our own bytes
@@ -253,7 +263,7 @@ def _metaworld_env(
 
 
 def _make_family_env(
-    spec: TaskSpec, render_mode: str | None, camera: str | None, **kwargs: Any
+    spec: TaskSpec, render_mode: _RenderMode | None, camera: str | None, **kwargs: Any
 ) -> gym.Env:
     if spec.family == "metaworld":
         env = _metaworld_env(spec, render_mode, camera, **kwargs)
@@ -340,10 +350,10 @@ def make_env(
         )
 
     default_mujoco_gl()  # before MetaWorld / Gymnasium import MuJoCo
-    env = _make_family_env(spec, render_mode, camera, **kwargs)
+    env = _make_family_env(spec, cast("_RenderMode | None", render_mode), camera, **kwargs)
     # The task's layout travels with the env: ChunkedExecutionWrapper(env) finds it with
     # env.get_wrapper_attr("action_layout"), so the raw wrapper and geoaac_gym.make agree.
-    env.unwrapped.action_layout = spec.layout
+    cast(Any, env.unwrapped).action_layout = spec.layout
     if time_limit:
         env = gym.wrappers.TimeLimit(env, int(limit))
     criterion = {"metaworld": "success", "robotics": "is_success"}.get(

@@ -27,12 +27,15 @@ True
 
 from __future__ import annotations
 
-import weakref
+import functools
+from collections.abc import Callable
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 
-from geoaac_gym.selectors.base import HorizonSelector
+from geoaac_gym.execution import DecisionStep
+from geoaac_gym.selectors.base import PrivilegedSelector
 from geoaac_gym.types import ActionLayout, ChunkPrediction, Decision
 from geoaac_gym.utils.validation import check_int, check_number
 
@@ -72,7 +75,7 @@ def contact_distance(env: Any) -> float:
     return float(np.linalg.norm(np.asarray(target, dtype=np.float64)[:3] - gripper[:3]))
 
 
-class PhaseReference(HorizonSelector):
+class PhaseReference(PrivilegedSelector):
     """Privileged reference: ``near`` actions while the gripper is in contact range of the
     object, ``far`` otherwise (the phase from the simulator, see the module docstring).
 
@@ -85,33 +88,23 @@ class PhaseReference(HorizonSelector):
     """
 
     name = "phase-reference"
-    keeps_state = True  # reads its own env: one instance per env, no batched decision
 
     def __init__(self, near: int = 4, far: int = 12, radius: float = 0.06) -> None:
         self.near = check_int(near, "near", low=1)
         self.far = check_int(far, "far", low=1)
         self.radius = check_number(radius, "radius", 0.0, strict=True)
-        # Weak: a wrapper <-> selector cycle would keep each episode's simulator (memory in
-        # C that Python's collector does not see) alive until a full collection.
-        self._env: weakref.ref[Any] | None = None
 
-    def attach(self, env: Any) -> None:
-        if self._env is not None and self._env() is not env:
-            raise ValueError(
-                "a phase-reference selector reads one env's simulator; give each "
-                "ChunkedExecutionWrapper its own (a name or a factory, not one instance)"
-            )
+    def probe(self, env: gym.Env) -> Callable[[], float]:
         simulator_kind(env)  # a clear error now for an env without the simulator it reads
-        self._env = weakref.ref(env)
+        return functools.partial(contact_distance, env)
 
-    def _select(self, pred: ChunkPrediction, layout: ActionLayout) -> Decision:
-        env = None if self._env is None else self._env()
-        if env is None:
+    def _select(self, pred: ChunkPrediction, layout: ActionLayout, step: DecisionStep) -> Decision:
+        if step.privileged is None:
             raise ValueError(
                 "phase-reference needs its env: use it through a ChunkedExecutionWrapper "
                 "(geoaac_gym.make(task, selector='phase-reference'))"
             )
-        distance = contact_distance(env)
+        distance = float(step.privileged)
         contact = distance < self.radius
         horizon = self.near if contact else self.far
         return Decision(

@@ -144,7 +144,7 @@ class PrintProgress:
                     eta = (total - n) / rate if rate > 0 else float("nan")
                     frac = n / total
                     bar = "#" * int(30 * frac) + "-" * (30 - int(30 * frac))
-                    buf = self.model.ep_info_buffer
+                    buf = self.model.ep_info_buffer or ()
                     ret = np.mean([e["r"] for e in buf]) if buf else float("nan")
                     print(
                         f"[{bar}] {n}/{total} {100 * frac:5.1f}% {rate:6.1f} steps/s "
@@ -180,7 +180,7 @@ def save_expert(model, env_id: str, out: Path, meta: dict, eval_episodes: int) -
     ev = evaluate(env_id, lambda ob: numpy_actor(arrays, ob), eval_episodes)
     out.mkdir(parents=True, exist_ok=True)
     stem = f"sac_{env_id}"
-    atomic_write(out / f"{stem}.npz", lambda f: np.savez(f, **arrays))
+    atomic_write(out / f"{stem}.npz", lambda f: np.savez(f, allow_pickle=False, **arrays))
     ref_idx = [0, 10, 25, 50, 70]
     info = {
         "env_id": env_id,

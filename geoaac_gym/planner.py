@@ -32,7 +32,7 @@ import dataclasses
 
 import numpy as np
 
-__all__ = ["DELAY_MODES", "StepPlan", "plan_step"]
+__all__ = ["DELAY_MODES", "StepPlan", "clamp_horizon", "plan_step"]
 
 DELAY_MODES = ("hold", "async", "rtc")
 
@@ -52,6 +52,21 @@ class StepPlan:
     @property
     def clamped(self) -> bool:
         return self.horizon != self.requested
+
+
+def clamp_horizon(horizon: int, *, size: int, delay: int, mode: str) -> int:
+    """The horizon a step runs: ``horizon`` itself, except on an async timeline with a delay,
+    where it is clamped to ``d + 1 <= h <= H - d`` (one new action at least, and d left for
+    the next inference to overlap).
+
+    >>> [clamp_horizon(h, size=16, delay=4, mode="async") for h in (1, 8, 16)]
+    [5, 8, 12]
+    >>> clamp_horizon(16, size=16, delay=4, mode="hold")
+    16
+    """
+    if not delay or mode == "hold":
+        return int(horizon)
+    return min(max(int(horizon), delay + 1), size - delay)
 
 
 def _clip(actions: np.ndarray, low: np.ndarray, high: np.ndarray, dtype: np.dtype) -> np.ndarray:
@@ -87,7 +102,7 @@ def plan_step(
     if mode == "hold":
         own = _clip(chunk[:requested], low, high, dtype)
         return StepPlan(hold, own, None, requested, requested, 0)
-    clamped = min(max(requested, delay + 1), size - delay)
+    clamped = clamp_horizon(requested, size=size, delay=delay, mode=mode)
     lead = hold if pending is None else pending
     own = _clip(chunk[delay:clamped], low, high, dtype)
     tail = _clip(chunk[clamped:], low, high, dtype)

@@ -20,7 +20,7 @@ import numpy as np
 
 from geoaac_gym.utils.validation import check_int
 
-__all__ = ["as_generator", "episode_seed", "policy_rng", "row_generators"]
+__all__ = ["as_generator", "decision_rng", "episode_seed", "policy_rng", "row_generators"]
 
 # Mixed into the policy-noise stream so that it never coincides with the env's reset stream.
 POLICY_NOISE_TAG = 0x5EED
@@ -39,6 +39,18 @@ def episode_seed(run_seed: int, episode: int) -> int:
 def policy_rng(reset_seed: int) -> np.random.Generator:
     """The policy-noise generator of the episode reset with ``reset_seed``."""
     return np.random.default_rng(np.random.SeedSequence([int(reset_seed), POLICY_NOISE_TAG]))
+
+
+def decision_rng(reset_seed: int, decision: int) -> np.random.Generator:
+    """The generator of a strategy's own draws at decision ``decision`` of the episode reset
+    with ``reset_seed`` (a null control's horizon): paired across methods, apart from the
+    policy noise.
+
+    >>> float(decision_rng(0, 1).random()) == float(decision_rng(0, 1).random())
+    True
+    """
+    sequence = np.random.SeedSequence([int(reset_seed), int(decision), POLICY_NOISE_TAG])
+    return np.random.default_rng(sequence)
 
 
 def as_generator(rng: Any, name: str) -> np.random.Generator:

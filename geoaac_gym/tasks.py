@@ -11,10 +11,11 @@ layouts, and how a name splits. :mod:`geoaac_gym.envs.registry` builds the envs.
 are registered with Gymnasium by string entry point, so ``import geoaac_gym`` followed by
 ``gym.make("metaworld/push-v3")`` imports MetaWorld only when the env is made.
 
->>> split_name("metaworld/push-v3@shift-0.3@async-4")
-('metaworld/push-v3', ('shift-0.3', 'async-4'))
->>> split_latency(("shift-0.3", "async-4"))
-(('shift-0.3',), {'inference_delay': 4, 'delay_mode': 'async'})
+>>> name = TaskName.parse("metaworld/push-v3@shift-0.3@async-4")
+>>> name.base, name.perturbations, name.latency
+('metaworld/push-v3', ('shift-0.3',), Latency(delay=4, mode='async'))
+>>> name.latency.suffix, str(name)
+('async-4', 'metaworld/push-v3@shift-0.3@async-4')
 >>> task_spec("robotics/FetchPush-v4@shift-0.2").max_episode_steps
 50
 """
@@ -35,6 +36,8 @@ __all__ = [
     "FETCH_TASKS",
     "LATENCY_FORMS",
     "LATENCY_SPEC",
+    "Latency",
+    "TaskName",
     "METAWORLD_MT10",
     "METAWORLD_MT50",
     "METAWORLD_DESCRIPTIONS",
@@ -184,6 +187,44 @@ def split_latency(specs: tuple[str, ...]) -> tuple[tuple[str, ...], dict[str, An
         mode = "hold" if match.group(1) == "delay" else match.group(1)
         latency = {"inference_delay": int(match.group(2)), "delay_mode": mode}
     return tuple(rest), latency
+
+
+@dataclasses.dataclass(frozen=True)
+class Latency:
+    """A task name's latency suffix: ``delay-<d>`` (``mode="hold"``), ``async-<d>``, ``rtc-<d>``."""
+
+    delay: int
+    mode: str
+
+    @property
+    def suffix(self) -> str:
+        return f"{'delay' if self.mode == 'hold' else self.mode}-{self.delay}"
+
+    def wrapper_kwargs(self) -> dict[str, Any]:
+        """The :class:`~geoaac_gym.ChunkedExecutionWrapper` arguments it stands for."""
+        return {"inference_delay": self.delay, "delay_mode": self.mode}
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskName:
+    """A task (or suite) name, parsed once: its base, env perturbations and latency."""
+
+    base: str  #: "metaworld/push-v3" (or a suite, "metaworld-mt10")
+    perturbations: tuple[str, ...] = ()  #: ("shift-0.3",), in the name's order
+    latency: Latency | None = None
+
+    @classmethod
+    def parse(cls, name: str) -> TaskName:
+        """The parts of ``name``; a malformed latency suffix is a ``ValueError``."""
+        base, suffixes = split_name(name)
+        perturbations, latency = split_latency(suffixes)
+        if not latency:
+            return cls(base, perturbations)
+        return cls(base, perturbations, Latency(latency["inference_delay"], latency["delay_mode"]))
+
+    def __str__(self) -> str:
+        suffixes = [*self.perturbations, *(() if self.latency is None else (self.latency.suffix,))]
+        return "@".join([self.base, *suffixes])
 
 
 def unknown_task_message(base: str) -> str:

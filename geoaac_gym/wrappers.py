@@ -11,8 +11,9 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from geoaac_gym.execution import DecisionStep, ExecutionContext
 from geoaac_gym.planner import DELAY_MODES, StepPlan, plan_step
-from geoaac_gym.selectors import HorizonSelector, make_selector
+from geoaac_gym.selectors import HorizonSelector, PrivilegedSelector, make_selector
 from geoaac_gym.types import ActionLayout, ActionPrefix, ChunkPrediction, Decision
 from geoaac_gym.utils.validation import check_int
 
@@ -131,8 +132,11 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
           ``select_batch`` for many envs).
         * v0.4.0 - ``delay_mode="rtc"`` and :attr:`prefix`: real-time chunking's guided
           generation.
-        * v0.5.0 - The selector is attached (``HorizonSelector.attach``: it may read the
-          latency, the episode's seed, the simulator); :attr:`episode_seed`.
+        * v0.5.0 - :attr:`episode_seed`.
+        * v0.6.0 - The strategy gets an :class:`~geoaac_gym.execution.ExecutionContext`
+          (:attr:`context`), the reset seed and a :class:`~geoaac_gym.execution.DecisionStep`
+          per decision (:meth:`decision_step`), never the env; ``Decision.actions`` may
+          replace the chunk's first k >= horizon actions.
     """
 
     def __init__(
@@ -210,9 +214,24 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._pending: np.ndarray | None = None  # async: the actions queued for the next step
         self._prefix: ActionPrefix | None = None  # rtc: what the next chunk is guided towards
         self._episode_over = False
+        self._decisions = 0  # decisions made in the episode
+        self._env_steps = 0  # control steps run in the episode
+        self._tail: np.ndarray | None = None  # the last chunk from its executed horizon on
         #: Entry points that build this wrapper themselves (set by ``make_chunked_env``).
         self._root_entry_points: tuple[Any, ...] = ()
-        self.selector.attach(self)  # last: the selector may read any of the above
+        #: How this wrapper executes chunks: what its strategy is told (once, here).
+        self.context = ExecutionContext(
+            chunk_size=horizon,
+            layout=self.layout,
+            inference_delay=self.inference_delay,
+            delay_mode=delay_mode,
+            max_episode_steps=getattr(env.spec, "max_episode_steps", None),
+            control_rate=_control_rate(env),
+        )
+        self.selector.bind(self.context)
+        self._probe = (
+            self.selector.probe(env) if isinstance(self.selector, PrivilegedSelector) else None
+        )
 
     def _chunk_action_space(self, inner: spaces.Box) -> spaces.Dict:
         """The ``Dict`` of exactly the fields the selector reads, shaped (H, D), (T, H, D), ..."""
@@ -258,8 +277,9 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     ) -> tuple[Any, dict[str, Any]]:
         """Resets the inner env and the selector's per-episode state."""
         self.episode_seed = None if seed is None else int(seed)
-        self.selector.reset()
+        self.selector.reset(seed=self.episode_seed)
         self._episode_over = False
+        self._decisions, self._env_steps, self._tail = 0, 0, None
         self._last_action = None
         self._pending = None
         self._prefix = None
@@ -328,7 +348,18 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         """Runs the selector's horizon of the chunk; see the class docstring for ``info``."""
         self._check_open("step")
         pred = self._prediction(action)
-        return self._execute(pred, self.selector.select(pred, self.layout))
+        return self._execute(pred, self.selector.select(pred, self.layout, self.decision_step()))
+
+    def decision_step(self) -> DecisionStep:
+        """What this wrapper tells its strategy at the next decision: the decision's index,
+        the control steps run so far, the previous chunk's tail (and a privileged
+        strategy's reading of the simulator)."""
+        return DecisionStep(
+            decision=self._decisions,
+            env_steps=self._env_steps,
+            tail=self._tail,
+            privileged=None if self._probe is None else self._probe(),
+        )
 
     def step_with_decision(
         self, action: ChunkPrediction | Mapping[str, Any], decision: Decision
@@ -372,12 +403,29 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 f"decision.horizon must be in [1, chunk_size={self.chunk_size}], "
                 f"got {decision.horizon}"
             )
-        if decision.actions is not None and np.shape(decision.actions) != self._expected["actions"]:
-            raise ValueError(
-                f"decision.actions must be None or have shape {self._expected['actions']}, "
-                f"got {np.shape(decision.actions)}"
-            )
         return self._execute(pred, decision)
+
+    def _check_actions(self, decision: Decision) -> None:
+        """``decision.actions``: ``None``, or (k, D) with ``horizon <= k <= H``."""
+        if decision.actions is None:
+            return
+        horizon, dim = self._expected["actions"]
+        shape = np.shape(decision.actions)
+        if len(shape) != 2 or shape[1] != dim or not decision.horizon <= shape[0] <= horizon:
+            raise ValueError(
+                f"decision.actions must be None or have shape (k, {dim}) with "
+                f"horizon={decision.horizon} <= k <= chunk_size={horizon}, got {shape}"
+            )
+
+    @staticmethod
+    def _executed_chunk(pred: ChunkPrediction, decision: Decision) -> np.ndarray:
+        """The chunk a decision runs: its ``actions`` in place of the prediction's first ones."""
+        if decision.actions is None:
+            return pred.actions
+        actions = np.asarray(decision.actions, dtype=np.float64)
+        if len(actions) == len(pred.actions):
+            return actions
+        return np.concatenate([actions, pred.actions[len(actions) :]])
 
     def _check_open(self, method: str) -> None:
         if self._episode_over:
@@ -389,7 +437,8 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self, pred: ChunkPrediction, decision: Decision
     ) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         """Run ``decision`` on the validated ``pred``: plan the sub-steps, step, build ``info``."""
-        chunk = pred.actions if decision.actions is None else decision.actions
+        self._check_actions(decision)
+        chunk = self._executed_chunk(pred, decision)
         delay = self.inference_delay
         plan = plan_step(
             chunk,
@@ -409,6 +458,9 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
         run = self._run(plan)
         obs, info, rewards, lead_run = run.obs, run.info, run.rewards, run.lead_run
+        self._decisions += 1
+        self._env_steps += len(rewards)
+        self._tail = chunk[horizon:]
         info = dict(info)
         info.update(
             horizon=horizon,
@@ -479,6 +531,12 @@ class _SubSteps:
     lead_run: int = 0  # sub-steps of the lead (hold or queued actions) that ran
     observations: list[Any] = dataclasses.field(default_factory=list)
     infos: list[dict[str, Any]] = dataclasses.field(default_factory=list)
+
+
+def _control_rate(env: gym.Env) -> float | None:
+    """Control steps per second: the env's ``render_fps`` (MuJoCo envs set it to 1 / dt)."""
+    fps = env.metadata.get("render_fps")
+    return float(fps) if isinstance(fps, (int, float)) and fps > 0 else None
 
 
 def _resolve_layout(env: gym.Env, layout: ActionLayout | None) -> ActionLayout:

@@ -213,7 +213,13 @@ def read_checkpoint_config(
             raise CheckpointError(
                 f"{config_path}: {key!r} must be a JSON object, found {document.get(key)!r:.80}"
             )
-    weights = document["weights"]
+    _check_weights_entry(document["weights"], config_path)
+    return document
+
+
+def _check_weights_entry(weights: dict[str, Any], config_path: Path) -> None:
+    """Check the ``weights`` object of ``config_path``: the file name, the sha256 and the
+    ``{"dtype": str, "shape": [int, ...]}`` of every listed tensor."""
     if weights.get("file") != WEIGHTS_FILE:
         raise CheckpointError(
             f"{config_path}: weights.file is {weights.get('file')!r}, expected {WEIGHTS_FILE!r}"
@@ -238,7 +244,6 @@ def read_checkpoint_config(
                 f"{config_path}: weights.tensors[{name!r}] must be "
                 f'{{"dtype": str, "shape": [int, ...]}}, found {spec!r:.80}'
             )
-    return document
 
 
 def load_checkpoint(

@@ -13,10 +13,10 @@ policy) the action self-attention for SA, all in env units:
 2. the policy's preprocessor (normalisation, tokenizer, device), then
    ``predict_action_chunk`` (not ``select_action``, whose queue has its own horizon) with
    noise drawn from the caller's NumPy generators, N samples as B·N rows of one call;
-3. the trace is recorded by :func:`~geoaac_gym.policies.adapters.record_euler_integrate`
+3. the trace is recorded by :func:`~geoaac_gym.policies.lerobot_hooks.record_euler_integrate`
    (the guided velocity under RTC), cut from ``max_action_dim`` to the action dims, and
    mapped to env units with the postprocessor's action statistics
-   (:func:`~geoaac_gym.policies.adapters.normalization_affine`, then ``unnormalize``);
+   (:func:`~geoaac_gym.policies.normalization.normalization_affine`, then ``unnormalize``);
 4. every call checks that the env-unit chunk equals the postprocessor's output and that the
    trace re-integrates to the chunk, so a postprocessor that does more than a per-dim affine
    map (relative actions) or a sampler the recorder misreads is an error, not a wrong profile.
@@ -36,12 +36,19 @@ from typing import Any
 
 import numpy as np
 
-from geoaac_gym.policies.adapters import (
-    normalization_affine,
-    record_euler_integrate,
-    reintegrate,
-    unnormalize,
+from geoaac_gym.policies.euler_trace import reintegrate
+from geoaac_gym.policies.lerobot_config import (
+    IMAGE_PREFIX,
+    action_affine,
+    camera_mapping,
+    config_action_dim,
+    config_denoising_steps,
+    input_features,
+    local_tokenizers,
+    preprocessor_has_step,
 )
+from geoaac_gym.policies.lerobot_hooks import record_euler_integrate
+from geoaac_gym.policies.normalization import unnormalize
 from geoaac_gym.seeding import as_generator, row_generators
 from geoaac_gym.tasks import TASKS, task_description
 from geoaac_gym.types import ChunkBatch, ChunkPrediction
@@ -53,12 +60,6 @@ __all__ = ["CHECK_TOLERANCE", "LeRobotPolicy", "require_lerobot"]
 #: chunk vs the postprocessor's output, re-integrated trace vs the chunk. LeRobot samples in
 #: float32; its rounding is ~1e-7 relative.
 CHECK_TOLERANCE = 1e-4
-#: The prefix of LeRobot's image features; the rest of the key is the camera's name.
-IMAGE_PREFIX = "observation.images."
-#: pi0/pi05's placeholder cameras (``empty_cameras``): never in an observation.
-EMPTY_CAMERA = "empty_camera_"
-#: The config fields that hold T, by policy (pi0/pi05, SmolVLA, EO1).
-STEP_FIELDS = ("num_inference_steps", "num_steps", "num_denoise_steps")
 
 
 def require_lerobot() -> Any:
@@ -138,12 +139,12 @@ class LeRobotPolicy:
         self.task = task
         self.check = bool(check)
         self._torch = torch
-        self._features = _input_features(self.config)
-        self._cameras = _cameras(self._features, camera_map)
-        self._action_dim = _action_dim(self.config)
+        self._features = input_features(self.config)
+        self._cameras = camera_mapping(self._features, camera_map)
+        self._action_dim = config_action_dim(self.config)
         self._model_dim = int(getattr(self.config, "max_action_dim", self._action_dim))
-        self._steps = _denoising_steps(self.config)
-        self.action_scale, self.action_offset = _action_affine(postprocessor, self._action_dim)
+        self._steps = config_denoising_steps(self.config)
+        self.action_scale, self.action_offset = action_affine(postprocessor, self._action_dim)
         self.make_kwargs: dict[str, Any] = {}
         if self._cameras:
             first = next(iter(self._cameras))
@@ -207,12 +208,14 @@ class LeRobotPolicy:
             raise ValueError(f"{path / 'config.json'}: {exc}") from exc
         policy = policy_cls.from_pretrained(str(path), config=config)
         overrides = {"device_processor": {"device": str(torch_device)}}
-        for step, settings in _local_tokenizers(path).items():
+        for step, settings in local_tokenizers(path).items():
             overrides[step] = {**overrides.get(step, {}), **settings}
         preprocessor, postprocessor = make_pre_post_processors(
             config,
             pretrained_path=str(path),
-            preprocessor_overrides={k: v for k, v in overrides.items() if _has_step(path, k)},
+            preprocessor_overrides={
+                k: v for k, v in overrides.items() if preprocessor_has_step(path, k)
+            },
         )
         return cls(
             policy,
@@ -456,6 +459,7 @@ class LeRobotPolicy:
     def _check_trace(self, pred: ChunkBatch, noise: np.ndarray) -> None:
         """The trace is one generation of T steps from our noise that re-integrates to the
         chunk (else it is not what made the actions)."""
+        assert pred.velocities is not None and pred.noise is not None  # a recorded trace has both
         steps = pred.velocities.shape[1]
         if steps != self._steps:
             raise ValueError(
@@ -485,119 +489,6 @@ class LeRobotPolicy:
                 "(e.g. use_relative_actions=True adds the state), so the velocity trace cannot "
                 "be put in env units"
             )
-
-
-# --- what the config and processors say ---------------------------------------------------------
-
-
-def _input_features(config: Any) -> dict[str, tuple[int, ...]]:
-    """The observation features an observation must give: name -> shape (without pi0's
-    placeholder cameras)."""
-    features = {
-        key: tuple(feature.shape)
-        for key, feature in (getattr(config, "input_features", None) or {}).items()
-        if not key.startswith(IMAGE_PREFIX + EMPTY_CAMERA)
-    }
-    if not features:
-        raise ValueError(
-            f"the {getattr(config, 'type', 'LeRobot')} config has no input_features: it does not "
-            "say which observations the policy needs"
-        )
-    return features
-
-
-def _cameras(
-    features: Mapping[str, tuple[int, ...]], camera_map: Mapping[str, str] | None
-) -> dict[str, str]:
-    """policy camera -> env camera, for every image feature."""
-    cameras = [k[len(IMAGE_PREFIX) :] for k in features if k.startswith(IMAGE_PREFIX)]
-    camera_map = dict(camera_map or {})
-    unknown = sorted(set(camera_map) - set(cameras))
-    if unknown:
-        raise ValueError(
-            f"camera_map names {unknown}, which are not among the policy's cameras {cameras}"
-        )
-    return {camera: camera_map.get(camera, camera) for camera in cameras}
-
-
-def _action_dim(config: Any) -> int:
-    action = (getattr(config, "output_features", None) or {}).get("action")
-    if action is None or len(action.shape) != 1:
-        raise ValueError(
-            f"the {getattr(config, 'type', 'LeRobot')} config has no 1-d 'action' output feature"
-        )
-    return int(action.shape[0])
-
-
-def _denoising_steps(config: Any) -> int:
-    for name in STEP_FIELDS:
-        value = getattr(config, name, None)
-        if isinstance(value, int) and not isinstance(value, bool) and value >= 1:
-            return value
-    raise ValueError(
-        f"the {getattr(config, 'type', 'LeRobot')} config sets none of {', '.join(STEP_FIELDS)}: "
-        "the number of Euler steps is unknown"
-    )
-
-
-def _action_affine(postprocessor: Any, dim: int) -> tuple[np.ndarray, np.ndarray]:
-    """(scale, offset) of the postprocessor's action un-normalisation, in float64 from the
-    float32 statistics LeRobot computes with."""
-    from lerobot.configs import FeatureType
-    from lerobot.processor import UnnormalizerProcessorStep
-
-    steps = [
-        s for s in getattr(postprocessor, "steps", ()) if isinstance(s, UnnormalizerProcessorStep)
-    ]
-    if not steps:  # nothing un-normalises: the model's space is the env's
-        return np.ones(dim), np.zeros(dim)
-    step = steps[0]
-    mode = step.norm_map.get(FeatureType.ACTION, "IDENTITY")
-    stats = {
-        k: np.asarray(_array(v), dtype=np.float32)
-        for k, v in (step.stats or {}).get("action", {}).items()
-    }
-    if not stats:  # LeRobot leaves a feature without statistics unchanged
-        return np.ones(dim), np.zeros(dim)
-    scale, offset = normalization_affine(mode, stats, eps=float(np.float32(step.eps)))
-    return np.broadcast_to(scale, (dim,)).copy(), np.broadcast_to(offset, (dim,)).copy()
-
-
-def _array(value: Any) -> Any:
-    return value.detach().cpu().numpy() if hasattr(value, "detach") else value
-
-
-def _local_tokenizers(directory: Path) -> dict[str, dict[str, str]]:
-    """Overrides that point a relative ``tokenizer_name`` at its folder inside ``directory``."""
-    import json
-
-    try:
-        saved = json.loads((directory / "policy_preprocessor.json").read_text())
-    except (OSError, ValueError):
-        return {}
-    overrides = {}
-    for step in saved.get("steps", []):
-        name = (step.get("config") or {}).get("tokenizer_name")
-        key = step.get("registry_name") or step.get("class")
-        if (
-            isinstance(name, str)
-            and key
-            and not os.path.isabs(name)
-            and (directory / name).is_dir()
-        ):
-            overrides[key] = {"tokenizer_name": str((directory / name).resolve())}
-    return overrides
-
-
-def _has_step(directory: Path, key: str) -> bool:
-    """Whether the saved preprocessor has a step ``key`` (LeRobot refuses unused overrides)."""
-    import json
-
-    try:
-        saved = json.loads((directory / "policy_preprocessor.json").read_text())
-    except (OSError, ValueError):
-        return False
-    return any(key in (s.get("registry_name"), s.get("class")) for s in saved.get("steps", []))
 
 
 def _add_batch_axis(obs: Mapping[str, Any]) -> dict[str, Any]:

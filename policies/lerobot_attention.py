@@ -206,6 +206,7 @@ def _record_smolvla(policy: Any, capture: _Capture) -> Iterator[None]:
         capture.step += 1
         if not capture.active:
             return forward(*args, **kwargs)
+        assert mask is not None  # LeRobot passes the attention mask with the suffix
         capture.width = mask.shape[-1]  # prefix + suffix: a self-attention layer's keys
         try:
             out = forward(*args, **kwargs)

@@ -20,7 +20,7 @@ import hashlib
 import os
 from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from geoaac_gym.policies.checkpoint import (
     CheckpointError,
@@ -29,6 +29,10 @@ from geoaac_gym.policies.checkpoint import (
     save_checkpoint,
 )
 from geoaac_gym.policies.configuration_flow import FlowPolicyConfig
+
+if TYPE_CHECKING:  # torch is imported when a policy is loaded, not with this module
+    from geoaac_gym.policies.flow_network import FlowActionHead
+    from geoaac_gym.policies.modeling_flow import FlowMatchingPolicy
 
 __all__ = [
     "BUNDLED_DIR",
@@ -63,7 +67,9 @@ def available() -> list[str]:
 
 
 def save_policy(
-    policy: Any, directory: str | os.PathLike, metadata: dict[str, Any] | None = None
+    policy: FlowMatchingPolicy | FlowActionHead,
+    directory: str | os.PathLike,
+    metadata: dict[str, Any] | None = None,
 ) -> Path:
     """Save a :class:`~geoaac_gym.policies.FlowMatchingPolicy` or its network (weights,
     normalisation statistics and config)."""
@@ -83,14 +89,15 @@ def load_policy(
     task: str | None = None,
     seed: int = 0,
     device: Any = None,
-) -> Any:
+) -> FlowMatchingPolicy:
     """The :class:`~geoaac_gym.policies.FlowMatchingPolicy` saved in ``directory``, on
     ``device`` (default the CPU).
 
     The policy's ``metadata`` attribute holds the checkpoint's metadata (training command,
     data, results).
     """
-    from geoaac_gym.policies.modeling_flow import FlowActionHead, FlowMatchingPolicy
+    from geoaac_gym.policies.flow_network import FlowActionHead
+    from geoaac_gym.policies.modeling_flow import FlowMatchingPolicy
 
     state, config_dict, metadata = load_checkpoint(directory, policy_type=POLICY_TYPE)
     try:

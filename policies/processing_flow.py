@@ -1,7 +1,7 @@
 """Normalisation of observations and actions (LeRobot's processing split).
 
 The statistics are fitted on the training demonstrations and live with the model, as
-buffers of :class:`~geoaac_gym.policies.modeling_flow.FlowActionHead`, so that a checkpoint
+buffers of :class:`~geoaac_gym.policies.flow_network.FlowActionHead`, so that a checkpoint
 carries them. Both sides use mean/standard deviation: ``x_norm = (x - mean) / std``.
 Dimensions that never vary in the data (MetaWorld pads its observation with zeros for the
 second object in one-object tasks) get ``std = 1`` rather than a division by ~0.

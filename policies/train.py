@@ -12,7 +12,8 @@ seeded and a pure function of the options:
   uninterrupted run takes (tested bit for bit);
 * every ``--save-every`` steps the averaged (EMA) weights are written to ``CKPT`` as a
   loadable checkpoint and the raw weights + optimizer state to ``CKPT/train/``; rerunning the
-  same command resumes from there (``--overwrite`` starts over);
+  same command resumes from there (it may change ``--save-every``; another value of any
+  other option is refused, naming it; ``--overwrite`` starts over);
 * ``CKPT/train/losses.jsonl`` logs the mean loss of every ``--log-every`` steps and
   ``CKPT/train/loss.png`` plots it;
 * at the end the policy is evaluated on every task at one fixed horizon
@@ -43,6 +44,7 @@ import numpy as np
 
 from geoaac_gym.utils.io_utils import atomic_write_text, write_json
 from geoaac_gym.utils.progress import Progress
+from geoaac_gym.utils.resume import changed_settings, say_resuming
 from geoaac_gym.utils.validation import check_int
 
 __all__ = ["TrainConfig", "build_chunks", "train"]
@@ -53,6 +55,17 @@ RAW_DIR = "raw"
 LOSSES = "losses.jsonl"
 LOSS_PLOT = "loss.png"
 RUN_CONFIG = "train_config.json"
+#: Options a run resumes across another value of: they change neither the steps nor the logs.
+UNRECORDED_OPTIONS = ("save_every",)
+#: How a refused resume names the settings that are not ``--field-name`` options.
+_RUN_OPTIONS = {
+    "tasks": "--task",
+    "obs_dim": "the demonstrations' obs_dim",
+    "action_dim": "the demonstrations' action_dim",
+    "pad_obs": "the demonstrations' pad_obs",
+    "samples": "the demonstrations' samples",
+    "episodes": "the demonstrations' episodes",
+}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -117,7 +130,7 @@ class TrainConfig:
 
 
 def build_chunks(
-    episodes: Sequence[dict[str, Any]],
+    episodes: Sequence[Mapping[str, Any]],
     chunk_size: int,
     tasks: Sequence[str],
     obs_dim: int | None = None,
@@ -272,9 +285,13 @@ class _Run:
 
 
 def _start(
-    out: Path, config: TrainConfig, model_config: Any, samples: dict[str, np.ndarray],
-    run: dict[str, Any], overwrite: bool,
-) -> _Run:  # fmt: skip
+    out: Path,
+    config: TrainConfig,
+    model_config: Any,
+    samples: dict[str, np.ndarray],
+    run: dict[str, Any],
+    overwrite: bool,
+) -> _Run:
     """A fresh run, or the one saved in ``out`` (same options) resumed where it stopped."""
     import torch
 
@@ -308,12 +325,12 @@ def _resume(state: _Run, run: dict[str, Any]) -> None:
     from geoaac_gym.policies.training_state import load_training_state
 
     train_dir = state.train_dir
-    previous = json.loads((train_dir / RUN_CONFIG).read_text())
-    if previous != run:
-        changed = sorted(k for k in run if previous.get(k) != run[k])
+    previous = _recorded(json.loads((train_dir / RUN_CONFIG).read_text()))
+    if previous != _recorded(run):
+        changes = changed_settings(previous, _recorded(run), _RUN_OPTIONS)
         raise ValueError(
-            f"{state.out} holds a training run with different options ({', '.join(changed)} "
-            "differ); rerun with the same options to resume it, or pass --overwrite to start over"
+            f"{state.out} holds a training run with different options: {changes}; rerun with "
+            "the same options to resume it, or pass --overwrite to start over"
         )
     saved = load_training_state(train_dir / STATE_FILE)
     raw, ema = load_policy(train_dir / RAW_DIR), load_policy(state.out)
@@ -331,6 +348,17 @@ def _resume(state: _Run, run: dict[str, Any]) -> None:
     state.window = [float(x) for x in saved["extra"].get("window", [])]
 
 
+def _recorded(run: Mapping[str, Any]) -> dict[str, Any]:
+    """The settings of run record ``run`` that the training depends on, flat: the options
+    (less :data:`UNRECORDED_OPTIONS`), the network's settings that the demonstrations set,
+    and the demonstrations."""
+    options = dict(run.get("train") or {})
+    network = {k: v for k, v in (run.get("model") or {}).items() if k not in options}
+    for name in UNRECORDED_OPTIONS:
+        options.pop(name, None)
+    return {**options, **network, **{k: run.get(k) for k in ("data", "samples", "episodes")}}
+
+
 def _fit(state: _Run, samples: dict[str, np.ndarray], end: int, progress: bool) -> None:
     """Steps ``state.start_step .. end - 1``, saving every ``save_every`` steps and at ``end``."""
     import torch
@@ -345,16 +373,17 @@ def _fit(state: _Run, samples: dict[str, np.ndarray], end: int, progress: bool) 
     with Progress(
         config.steps, "train", done=state.start_step, unit="step", enabled=progress
     ) as bar:
+        say_resuming(bar)
         for step in range(state.start_step, end):
             rng = np.random.default_rng(_step_seed(config.seed, step, 0))
             index = torch.as_tensor(rng.integers(count, size=config.batch_size))
             generator = torch.Generator().manual_seed(_step_seed(config.seed, step, 1))
             for group in optimizer.param_groups:
                 group["lr"] = config.learning_rate(step)
+            batch = {k: v[index] for k, v in tensors.items()}
             loss = model.loss(
-                tensors["obs"][index], tensors["task"][index], tensors["actions"][index],
-                tensors["valid"][index], generator,
-            )  # fmt: skip
+                batch["obs"], batch["task"], batch["actions"], batch["valid"], generator
+            )
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(params, config.grad_clip)
@@ -456,9 +485,13 @@ def train(
 
 
 def _finish(
-    state: _Run, run: dict[str, Any], names: list[str], obs_dims: dict[str, int],
-    evaluate_fn: EvaluateFn | None, command: Sequence[str] | None,
-) -> dict[str, Any]:  # fmt: skip
+    state: _Run,
+    run: dict[str, Any],
+    names: list[str],
+    obs_dims: dict[str, int],
+    evaluate_fn: EvaluateFn | None,
+    command: Sequence[str] | None,
+) -> dict[str, Any]:
     """Plot the losses, evaluate, and save the final checkpoint with its metadata."""
     import torch
 

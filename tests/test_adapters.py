@@ -614,10 +614,17 @@ def test_example_runs(capsys):
 
 
 def test_docstring_examples():
-    # policies/ is not in pytest's doctest paths: run the module's examples here.
+    # The examples of the adapters' modules, also when pytest is given only this file.
     import doctest
 
-    from geoaac_gym.policies import adapters
+    from geoaac_gym.policies import (
+        adapters,
+        euler_trace,
+        lerobot_hooks,
+        normalization,
+        velocity_recorder,
+    )
 
-    failed, attempted = doctest.testmod(adapters, optionflags=doctest.ELLIPSIS)
-    assert attempted >= 10 and failed == 0
+    modules = (adapters, euler_trace, velocity_recorder, lerobot_hooks, normalization)
+    results = [doctest.testmod(m, optionflags=doctest.ELLIPSIS) for m in modules]
+    assert sum(r.attempted for r in results) >= 10 and all(r.failed == 0 for r in results)

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 from tiny_policies import random_policy
 
-from geoaac_gym import ChunkedExecutionWrapper, Decision
+from geoaac_gym import ChunkedExecutionWrapper, ChunkPrediction, Decision
 from geoaac_gym.harness.evaluation import TIMING_FIELDS, evaluate
 from geoaac_gym.policies import FlowMatchingPolicy
 from geoaac_gym.selectors import Fixed, HorizonSelector
@@ -63,7 +63,7 @@ class ByMotion(HorizonSelector):
 
     name = "by-motion"
 
-    def _select(self, pred, layout):
+    def _select(self, pred, layout, step):
         moves = np.abs(np.diff(pred.actions[:, list(layout.translation)], axis=0)).sum()
         return Decision(1 + int(7 * moves) % pred.horizon, {"moves": float(moves)})
 
@@ -73,15 +73,15 @@ class Countdown(HorizonSelector):
     so one instance shared by several envs would give other records."""
 
     name = "countdown"
-    keeps_state = True
+    stateful = True
 
     def __init__(self) -> None:
         self.decisions = 0
 
-    def reset(self) -> None:
+    def reset(self, seed=None) -> None:
         self.decisions = 0
 
-    def _select(self, pred, layout):
+    def _select(self, pred, layout, step):
         self.decisions += 1
         return Decision(1 + self.decisions % 5, {"decisions": self.decisions})
 
@@ -138,13 +138,31 @@ def test_a_selector_that_keeps_state_decides_in_each_env(policy, calls):
     assert len({h for r in batched.records for h in r.horizons}) > 1
 
 
-def test_ms_backward_keeps_state_and_runs_one_by_one(policy, calls):
-    # Its select_batch refuses (one previous chunk per env): the per-env path must be taken.
+def test_ms_backward_batches_with_each_envs_tail(policy, calls):
+    # Each env's step carries its own previous tail: one select_batch per round gives the
+    # records of one selector per sub-env.
     selector = "ms[executed_sample=backward]"
     alone = evaluate(policy, TASK, selector, num_envs=3, vector="sync", **KWARGS)
     batched = evaluate(policy, TASK, selector, num_envs=3, **KWARGS)
-    assert calls["step_with_decision"] == 0
+    assert calls["step_with_decision"] > 0
     assert strip(batched.records) == strip(alone.records)
+    assert len({d for r in batched.records for d in r.diagnostics["executed_sample"]}) > 1
+
+
+def test_an_old_style_selector_still_runs_with_a_deprecation_warning():
+    with pytest.warns(DeprecationWarning, match="keeps_state is deprecated"):
+
+        class Old(HorizonSelector):
+            name = "old"
+            keeps_state = True
+
+            def reset(self):
+                pass
+
+            def _select(self, pred, layout):
+                return Decision(2)
+
+    assert Old.stateful and Old().select(ChunkPrediction(np.zeros((4, 2)))).horizon == 2
 
 
 def test_selectors_of_different_configurations_each_decide(policy, calls):

@@ -60,6 +60,21 @@ def test_every_command_has_help_without_markup(names, capsys):
     assert description and description.rstrip()[-1] in ".)", description  # not mid-sentence
 
 
+@pytest.mark.parametrize(
+    "name, module",
+    [
+        ("train", "geoaac_gym.policies.train"),
+        ("train-horizon", "geoaac_gym.harness.train_horizon"),
+        ("evaluate-experts", "geoaac_gym.harness.experts"),
+        ("report", "geoaac_gym.harness.report"),
+    ],
+)
+def test_help_is_the_clis_own_not_a_library_docstring(name, module, monkeypatch):
+    before = command_parser(name).description
+    monkeypatch.setattr(importlib.import_module(module), "__doc__", "Title.\n\nEdited.")
+    assert command_parser(name).description == before and "Edited" not in before
+
+
 def test_top_level_help_lists_every_command(capsys):
     assert cli.main(["--help"]) == 0
     out = capsys.readouterr().out
@@ -462,6 +477,31 @@ def test_train_sac_expert_defaults():
     assert parser.get_default("out") == str(DATA_DIR)  # envs/experts_data, where experts load from
     assert options(parser)["--env"].choices == ["Pusher-v5", "Reacher-v5"]
     assert parser.get_default("save_every") == 25000 and parser.get_default("threads") == 1
+
+
+def test_train_sac_expert_resumes_its_run_refuses_another_seed_and_overwrite_restarts(
+    tmp_path, capsys
+):
+    pytest.importorskip("stable_baselines3")
+    ckpt, out = tmp_path / "ckpt", tmp_path / "out"
+    ckpt.mkdir()
+    for name in ("Reacher-v5.zip", "Reacher-v5_buffer.pkl"):
+        (ckpt / name).write_bytes(b"")  # a saved run: never loaded, the rerun is refused first
+    meta = {"seed": 1, "learning_starts": 100, "wall_time_s": 1.0}
+    (ckpt / "Reacher-v5_meta.json").write_text(json.dumps(meta))
+    args = ["train-sac-expert", "--env", "Reacher-v5", "--steps", "10", "--eval-episodes", "1"]
+    args += ["--ckpt-dir", str(ckpt), "--out", str(out)]
+    assert cli.main([*args, "--seed", "2"]) == 2
+    assert "--seed (1 there, 2 now)" in capsys.readouterr().err
+    assert cli.main([*args, "--seed", "1", "--learning-starts", "50"]) == 2
+    assert "--learning-starts (100 there, 50 now)" in capsys.readouterr().err
+    assert cli.main([*args, "--seed", "2", "--overwrite"]) == 0  # the saved run is dropped
+    assert "resuming" not in capsys.readouterr().out
+    saved = json.loads((ckpt / "Reacher-v5_meta.json").read_text())
+    assert saved["seed"] == 2 and saved["training_steps"] == 10
+    assert cli.main([*args, "--seed", "2", "--steps", "20"]) == 0  # the same command resumes
+    assert "resuming: 10/20 steps already done" in capsys.readouterr().out
+    assert json.loads((ckpt / "Reacher-v5_meta.json").read_text())["training_steps"] == 20
 
 
 def test_eval_takes_an_episode_limit(tmp_path):

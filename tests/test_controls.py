@@ -14,6 +14,7 @@ from tiny_policies import saved_random_policy
 import geoaac_gym
 from geoaac_gym import ChunkBatch, ChunkPrediction
 from geoaac_gym.envs.task_phase import PhaseReference, contact_distance
+from geoaac_gym.execution import DecisionStep
 from geoaac_gym.harness.evaluation import TIMING_FIELDS
 from geoaac_gym.harness.sweep import SweepSpec, control_selectors, run_sweep
 from geoaac_gym.selectors import GeoAAC, GeoAACLatency, GeoAACScaled, Shuffled, make_selector
@@ -41,14 +42,17 @@ def test_shuffled_is_the_inverse_cdf_of_the_counts_at_seeded_draws():
     control = Shuffled(of="geoaac", horizons="4:3/12:1")
     env = geoaac_gym.make(TASK, selector=control)
     env.reset(seed=77)
-    got = [control.select(chunk()).horizon for _ in range(40)]
+    def horizons():
+        return [control.select(chunk(), step=DecisionStep(decision=j)).horizon for j in range(40)]
+
+    got = horizons()
     expected = [4 if uniform(77, j) < 0.75 else 12 for j in range(40)]
     assert got == expected
     assert set(got) == {4, 12}  # both horizons are drawn in 40 decisions
     env.reset(seed=77)  # the same episode again: the same horizons
-    assert [control.select(chunk()).horizon for _ in range(40)] == expected
+    assert horizons() == expected
     env.reset(seed=78)
-    assert [control.select(chunk()).horizon for _ in range(40)] != expected
+    assert horizons() != expected
 
 
 def test_two_controls_draw_the_same_numbers_paired():
@@ -56,8 +60,9 @@ def test_two_controls_draw_the_same_numbers_paired():
     b = Shuffled(of="sa", horizons="5:1/6:1/7:1/12:1")
     for control in (a, b):
         geoaac_gym.make(TASK, selector=control).reset(seed=5)
-    draws_a = [a.select(chunk()).diagnostics["draw"] for _ in range(10)]
-    draws_b = [b.select(chunk()).diagnostics["draw"] for _ in range(10)]
+    steps = [DecisionStep(decision=j) for j in range(10)]
+    draws_a = [a.select(chunk(), step=step).diagnostics["draw"] for step in steps]
+    draws_b = [b.select(chunk(), step=step).diagnostics["draw"] for step in steps]
     assert draws_a == draws_b == [uniform(5, j) for j in range(10)]
 
 
@@ -184,11 +189,11 @@ def test_contact_distance_is_the_simulators_gripper_to_object_distance():
 def test_phase_reference_keys_the_horizon_on_contact():
     far_away = geoaac_gym.make("metaworld/push-v3", selector="phase-reference[near=3,far=11]")
     far_away.reset(seed=0)
-    decision = far_away.selector.select(chunk())
+    decision = far_away.selector.select(chunk(), step=far_away.decision_step())
     assert decision.horizon == 11 and decision.diagnostics["contact"] == 0
     everywhere = geoaac_gym.make("metaworld/push-v3", selector=PhaseReference(3, 11, radius=10.0))
     everywhere.reset(seed=0)
-    assert everywhere.selector.select(chunk()).horizon == 3
+    assert everywhere.selector.select(chunk(), step=everywhere.decision_step()).horizon == 3
     with pytest.raises(ValueError, match="needs its env"):
         PhaseReference().select(chunk())
     shared = PhaseReference()

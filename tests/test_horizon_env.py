@@ -119,18 +119,18 @@ def test_rewards_and_infos(env):
 
 def test_the_observations_are_the_selectors_features(env, tmp_path):
     """At every decision the env's observation is what ``learned`` computes from the same
-    chunk: its latency (async, clamped horizons) and its own count of the steps."""
+    chunk: its latency (async, clamped horizons) and the steps the wrapper ran."""
     rng = np.random.default_rng(0)
     layers = [(rng.standard_normal((16, feature_size(16))).astype(np.float32), np.zeros(16, np.float32))]  # fmt: skip
     save_export(tmp_path / "rule", layers, chunk_size=16, geometry_features=True, activation="tanh")
     rule = LearnedHorizon(str(tmp_path / "rule"))
-    rule.attach(env.chunked)
+    rule.bind(env.chunked.context)
     obs, _ = env.reset(seed=5002)
-    rule.reset()
     done, horizons = False, []
     while not done:
-        np.testing.assert_array_equal(rule.features(env.prediction, env.chunked.layout), obs)
-        horizon = rule.select(env.prediction, env.chunked.layout).horizon  # counts its steps
+        step = env.chunked.decision_step()
+        np.testing.assert_array_equal(rule.features(env.prediction, env.chunked.layout, step), obs)
+        horizon = rule.select(env.prediction, env.chunked.layout, step).horizon
         obs, _, terminated, truncated, info = env.step(horizon - 1)
         horizons.append(info["horizon"])
         done = terminated or truncated
@@ -227,10 +227,11 @@ def test_train_horizon_end_to_end_and_resume(checkpoint, tmp_path, policy, capsy
     card = (out / "README.md").read_text()
     assert "geoaac-gym train-horizon --policy" in card and "run seeds 5000..5001" in card
 
-    # again without --resume: refused; with it: the step count goes on
-    assert main(train_args(checkpoint, out, "--timesteps", "128")) == 2
-    assert "pass resume (--resume)" in capsys.readouterr().err
+    # the same command again resumes, the step count goes on; --resume is accepted, ignored
     episodes = latest_checkpoint(out)[1]["episodes"]
+    capsys.readouterr()
+    assert main(train_args(checkpoint, out, "--timesteps", "96")) == 0
+    assert "resuming: 64/96 steps already done" in capsys.readouterr().err
     assert main(train_args(checkpoint, out, "--timesteps", "128", "--resume")) == 0
     path, state = latest_checkpoint(out)
     assert path.name == "ppo_128.zip" and state["timesteps"] == 128
@@ -239,13 +240,16 @@ def test_train_horizon_end_to_end_and_resume(checkpoint, tmp_path, policy, capsy
         "ppo_96.zip",
     ]
     assert [r["timesteps"] for r in state["curve"]] == [32, 64, 96, 128]
-    assert len(state["commands"]) == 2 and state["commands"][1].endswith("--resume")
+    assert len(state["commands"]) == 3 and state["commands"][2].endswith("--resume")
     assert all(after > before for after, before in zip(state["episodes"], episodes, strict=True))
     assert json.loads((out / CONFIG_FILE).read_text())["training"]["timesteps"] == 128
 
-    # a resume that changes the run is refused
-    assert main(train_args(checkpoint, out, "--timesteps", "160", "--resume", "--no-geometry")) == 2
-    assert "settings differ from the run" in capsys.readouterr().err
+    # a rerun that changes the training is refused, naming the option and both values
+    assert main(train_args(checkpoint, out, "--timesteps", "160", "--no-geometry")) == 2
+    assert "--no-geometry: geometry (True there, False now)" in capsys.readouterr().err
+    assert main(train_args(checkpoint, out, "--timesteps", "160", "--num-envs", "3")) == 2
+    assert "--num-envs (2 there, 3 now)" in capsys.readouterr().err
+    assert latest_checkpoint(out)[1]["timesteps"] == 128
 
     # the export is a selector: learned[path=OUT] in an evaluation
     result = evaluate(
@@ -253,13 +257,18 @@ def test_train_horizon_end_to_end_and_resume(checkpoint, tmp_path, policy, capsy
     )
     assert result.selector == "learned[path=run]" and result.records[0].inferences > 0
 
+    # --overwrite starts over
+    assert main(train_args(checkpoint, out, "--timesteps", "32", "--overwrite")) == 0
+    assert "resuming" not in capsys.readouterr().err
+    path, state = latest_checkpoint(out)
+    assert [p.name for p in (out / "checkpoints").glob("*.zip")] == ["ppo_32.zip"]
+    assert state["timesteps"] == 32 and len(state["commands"]) == 1
+
 
 def test_train_horizon_refuses_evaluation_seeds_and_bad_options(checkpoint, tmp_path, capsys):
     assert main(train_args(checkpoint, tmp_path / "a", "--seed", "999", "--timesteps", "8")) == 2
     err = capsys.readouterr().err
     assert "run seeds 999..1000 (one per sub-env) overlap the evaluation seeds 1000-1999" in err
-    assert main(train_args(checkpoint, tmp_path / "b", "--resume")) == 2
-    assert "nothing to resume" in capsys.readouterr().err
     assert main(train_args(checkpoint, tmp_path / "c", "--timesteps", "0")) == 2
     assert "--timesteps must be" in capsys.readouterr().err
     assert (

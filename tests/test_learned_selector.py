@@ -6,22 +6,21 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from geoaac_gym import ActionLayout, ChunkPrediction
+from geoaac_gym.execution import DecisionStep, ExecutionContext
 from geoaac_gym.selectors import GeoAAC, LearnedHorizon, make_selector
 from geoaac_gym.selectors.learned import (
     CONFIG_FILE,
     WEIGHTS_FILE,
-    decision_env_steps,
     feature_names,
     feature_size,
     horizon_features,
     load_export,
-    motion_scale,
+    max_chunk_motion,
     save_export,
 )
 
@@ -97,17 +96,17 @@ def test_latency_mode_and_time_entries():
         features(pred, max_steps=0)
 
 
-def test_feature_names_and_motion_scale():
+def test_feature_names_and_max_chunk_motion():
     assert len(feature_names(H)) == feature_size(H) == 38
     assert feature_names(H)[2 * H :] == ["k_hat", "k50", "q", "delay", "async", "time"]
-    assert motion_scale(LAYOUT, 16) == 16 * math.sqrt(3)
+    assert max_chunk_motion(LAYOUT, 16) == 16 * math.sqrt(3)
     rotation = ActionLayout(
         translation=(0, 1), rotation=(2, 3, 4), low=-2 * np.ones(5), high=np.ones(5)
     )
-    assert motion_scale(rotation, 10) == 10 * math.sqrt(8) + math.pi  # max(|low|, |high|) = 2
+    assert max_chunk_motion(rotation, 10) == 10 * math.sqrt(8) + math.pi  # max(|low|, |high|) = 2
     unbounded = ActionLayout(translation=(0, 1, 2))
-    assert motion_scale(unbounded, 4) == 4 * math.sqrt(3)
-    assert motion_scale(ActionLayout(translation=()), 4) == 1.0
+    assert max_chunk_motion(unbounded, 4) == 4 * math.sqrt(3)
+    assert max_chunk_motion(ActionLayout(translation=()), 4) == 1.0
 
 
 @pytest.mark.parametrize(
@@ -115,10 +114,9 @@ def test_feature_names_and_motion_scale():
     [(5, 0, "hold", 5), (5, 4, "hold", 9), (1, 4, "async", 5), (8, 4, "async", 8),
      (16, 4, "rtc", 12), (16, 0, "async", 16)],
 )  # fmt: skip
-def test_decision_env_steps(horizon, delay, mode, steps):
-    assert (
-        decision_env_steps(horizon, chunk_size=16, inference_delay=delay, delay_mode=mode) == steps
-    )
+def test_a_decisions_env_steps(horizon, delay, mode, steps):
+    context = ExecutionContext(chunk_size=16, inference_delay=delay, delay_mode=mode)
+    assert context.env_steps(horizon) == steps
 
 
 # --- the export and the selector ------------------------------------------------------------
@@ -153,19 +151,19 @@ def by_hand(layers, x: np.ndarray) -> int:
     return int(np.argmax(w2 @ h + b2)) + 1
 
 
-def fake_env(delay=4, mode="async", limit=500, chunk_size=H):
-    return SimpleNamespace(
-        chunk_size=chunk_size, inference_delay=delay, delay_mode=mode,
-        spec=SimpleNamespace(max_episode_steps=limit),
-    )  # fmt: skip
+def context(delay=4, mode="async", limit=500, chunk_size=H):
+    return ExecutionContext(
+        chunk_size=chunk_size, layout=LAYOUT, inference_delay=delay, delay_mode=mode,
+        max_episode_steps=limit,
+    )  # fmt: skip - one call
 
 
-def test_the_selector_is_the_hand_computed_mlp_and_counts_its_steps(export):
+def test_the_selector_is_the_hand_computed_mlp_and_reads_the_steps_run(export):
     rule = make_selector(f"learned[path={export}]")
     assert isinstance(rule, LearnedHorizon) and rule.label == "learned[path=rule]"
-    assert rule.keeps_state and rule.required_fields == ("velocities",)
-    rule.attach(fake_env())
-    rule.reset()
+    assert not rule.stateful and rule.required_fields == ("velocities",)
+    assert rule.spec.kind.value == "learned" and rule.spec.kind.is_ours
+    rule.bind(context())
     rng = np.random.default_rng(1)
     step, chosen = 0, []
     for _ in range(8):
@@ -175,16 +173,13 @@ def test_the_selector_is_the_hand_computed_mlp_and_counts_its_steps(export):
         x = horizon_features(
             pred, LAYOUT, inference_delay=4, delay_mode="async", step=step, max_steps=500
         )
-        decision = rule.select(pred, LAYOUT)
+        decision = rule.select(pred, LAYOUT, DecisionStep(env_steps=step))
         assert decision.horizon == by_hand(load_export(export).layers, x)
         assert decision.diagnostics["step"] == step
-        step += decision_env_steps(
-            decision.horizon, chunk_size=H, inference_delay=4, delay_mode="async"
-        )
+        step += rule.context.env_steps(decision.horizon)
         chosen.append(decision.horizon)
     assert len(set(chosen)) > 1  # the weights are not degenerate: the test can fail
-    rule.reset()
-    assert rule.select(pred, LAYOUT).diagnostics["step"] == 0
+    assert rule.select(pred, LAYOUT).diagnostics["step"] == 0  # no step: the first decision
 
 
 def test_export_files_and_round_trip(export):
@@ -205,7 +200,7 @@ def test_a_geometry_free_export_needs_no_trace(tmp_path):
     )  # fmt: skip
     rule = LearnedHorizon(str(path))
     assert rule.required_fields == ()
-    decision = rule.select(ChunkPrediction(np.zeros((H, 4))), LAYOUT)  # unattached: no latency
+    decision = rule.select(ChunkPrediction(np.zeros((H, 4))), LAYOUT)  # unbound: no latency
     assert 1 <= decision.horizon <= H and "k50" not in decision.diagnostics
 
 
@@ -249,16 +244,15 @@ def test_errors_name_the_file_and_what_was_expected(tmp_path, export):
 def test_a_chunk_size_mismatch_is_refused(export):
     rule = LearnedHorizon(str(export))
     with pytest.raises(ValueError, match=r"trained for chunks of H = 16 actions .* got H = 8"):
-        rule.attach(fake_env(chunk_size=8, delay=2))
+        rule.bind(context(chunk_size=8, delay=2))
     with pytest.raises(ValueError, match=r"got H = 8"):
         rule.select(ChunkPrediction(np.zeros((8, 4)), velocities=np.ones((8, 8, 4))), LAYOUT)
     with pytest.raises(ValueError, match="needs ChunkPrediction field"):
         rule.select(ChunkPrediction(np.zeros((H, 4))), LAYOUT)
-    with pytest.raises(ValueError, match="keeps per-episode state"):
-        rule.select_batch([known_trace(), known_trace()], LAYOUT)
-    rule.attach(fake_env())
-    with pytest.raises(ValueError, match="give each ChunkedExecutionWrapper its own selector"):
-        rule.attach(fake_env())
+    rule.bind(context())
+    steps = [DecisionStep(env_steps=0), DecisionStep(env_steps=250)]
+    batch = rule.select_batch([known_trace(), known_trace()], LAYOUT, steps)
+    assert [d.diagnostics["step"] for d in batch] == [0, 250]  # each row's own step
 
 
 # --- SB3's PPO policy, exported -------------------------------------------------------------

@@ -93,7 +93,7 @@ def test_guidance_weight_is_clipped_and_finite(tau, beta):
 def test_guided_velocity_on_a_linear_field_by_hand(network):
     import torch
 
-    from geoaac_gym.policies.modeling_flow import Guide, guided_velocity
+    from geoaac_gym.policies.flow_guidance import Guide, guided_velocity
 
     rng = np.random.default_rng(0)
     a = rng.normal(size=(3, 3))  # v(x) = x @ a per action row: dÂ/dx = I + (1 - tau) a^T per row

@@ -147,8 +147,12 @@ def test_resume_check(tmp_path):
     run = {"spec": {**spec, "selectors": ["a"]}, "policy_sha256": "sha"}
     check_resume(tmp_path, run, spec, "sha")  # more selectors: extended in place
     assert spec_extends(run["spec"], spec) and not spec_extends(spec, run["spec"])
-    with pytest.raises(ValueError, match=r"other settings .*'episodes': \(2, 3\)"):
+    with pytest.raises(ValueError, match=r"other settings: .*--episodes \(2 there, 3 now\)"):
         check_resume(tmp_path, run, {**spec, "episodes": 3}, "sha")
+    # --num-envs changes no record: a run resumes across it
+    check_resume(tmp_path, {"spec": {**spec, "num_envs": 1}}, {**spec, "num_envs": 10}, "sha")
+    with pytest.raises(ValueError, match=r"--no-stop-on-success: stop_on_success \(True there"):
+        check_resume(tmp_path, {"spec": {**spec, "stop_on_success": True}}, spec, "sha")
     with pytest.raises(ValueError, match="the checkpoint 'p' changed"):
         check_resume(tmp_path, run, spec, "other-sha")
     check_resume(tmp_path, {"spec": spec}, spec, "sha")  # no fingerprint saved: accepted

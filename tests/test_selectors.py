@@ -678,9 +678,8 @@ def test_selector_names_carry_options():
     assert tuned.label == "geoaac-nomotion[alpha=1.5,k_min=2]"
     assert make_selector("ms[move_threshold=2,executed_sample=mean]").executed_sample == "mean"
     assert make_selector("sa[attention_step=5]").label == "sa[attention_step=5]"
-    assert make_selector("geoaac[temporal_correction=false]").label == (
-        "geoaac-uncorrected[temporal_correction=False]"
-    )
+    # an option the base label shows is not repeated in brackets
+    assert make_selector("geoaac[temporal_correction=false]").label == "geoaac-uncorrected"
     assert make_selector("fixed-8[]").label == "fixed-8"
     bad = {
         "geoaac[kmin=2]": r"unknown option\(s\) \['kmin'\]; geoaac takes \['k_min', 'alpha'",
@@ -725,21 +724,21 @@ def test_a_selector_out_of_range_is_a_bug_not_a_silent_horizon():
 
 
 def test_ms_backward_picks_the_sample_nearest_the_previous_tail():
-    ms = MultiSample(executed_sample="backward")
+    from geoaac_gym.selectors.multisample import _nearest_to_tail
+
     samples = np.zeros((3, 4, 1))
     samples[1, :2, 0] = [1.0, 0.0]
     samples[2, :2, 0] = [1.2, 2.1]
-    ms._tail = np.array([[1.0], [2.0]])
     # discounted L2 over the 2-step overlap: s0 1 + 0.99*2 = 2.98, s1 0 + 0.99*2 = 1.98,
     # s2 0.2 + 0.99*0.1 = 0.299 -> sample 2
-    assert ms._nearest_to_tail(samples) == 2
-    ms._tail = np.array([[1.0], [0.0]])  # s1 matches exactly
-    assert ms._nearest_to_tail(samples) == 1
-    ms.reset()
-    assert ms._nearest_to_tail(samples) == 0  # no previous chunk: the first sample
+    assert _nearest_to_tail(samples, np.array([[1.0], [2.0]])) == 2
+    assert _nearest_to_tail(samples, np.array([[1.0], [0.0]])) == 1  # s1 matches exactly
+    assert _nearest_to_tail(samples, None) == 0  # no previous chunk: the first sample
 
 
-def test_ms_backward_keeps_the_unexecuted_tail_and_refuses_batches():
+def test_ms_backward_reads_the_previous_tail_from_the_step_and_batches():
+    from geoaac_gym.execution import DecisionStep
+
     rng = np.random.default_rng(3)
     layout = ActionLayout(translation=(0,))
     samples = rng.normal(size=(5, 6, 1))
@@ -747,9 +746,13 @@ def test_ms_backward_keeps_the_unexecuted_tail_and_refuses_batches():
     first = ms.select(ChunkPrediction(samples[0], samples=samples), layout)
     assert first.diagnostics["executed_sample"] == 0
     np.testing.assert_array_equal(first.actions, samples[0])
-    np.testing.assert_array_equal(ms._tail, samples[0][first.horizon :])
-    with pytest.raises(ValueError, match="one selector per env"):
-        ms.select_batch([ChunkPrediction(samples[0], samples=samples)], layout)
+    step = DecisionStep(decision=1, tail=samples[3][:4])
+    second = ms.select(ChunkPrediction(samples[0], samples=samples), layout, step)
+    assert second.diagnostics["executed_sample"] == 3  # its own tail: distance 0
+    pred = ChunkPrediction(samples[0], samples=samples)
+    batch = ms.select_batch([pred, pred], layout, [DecisionStep(), step])
+    assert [d.diagnostics["executed_sample"] for d in batch] == [0, 3]
+    assert not ms.stateful
 
 
 # --- labels: instances and names agree; committed labels stay ----------------------------------

@@ -109,22 +109,11 @@ def test_ms_short_chunks(horizon):
         assert all(d.diagnostics["k_ent"] == d.diagnostics["k_move"] == 1 for d in decisions)
 
 
-def test_ms_backward_keeps_state_and_refuses_batches():
-    assert MultiSample(executed_sample="backward").keeps_state is True
-    assert MultiSample().keeps_state is MultiSample(executed_sample="mean").keeps_state is False
-    batch = ms_batch(np.random.default_rng(0), 2, 3, 4, 3)
-    with pytest.raises(ValueError, match="one selector per env"):
-        MultiSample(executed_sample="backward").select_batch(batch)
-    # one decision at a time it works, and remembers the unexecuted tail
-    ms = MultiSample(executed_sample="backward", move_threshold=0.0)
-    first = ms.select(batch[0])
-    np.testing.assert_array_equal(ms._tail, batch.samples[0, 0][first.horizon :])
-
-
-def test_keeps_state_defaults_to_false():
-    assert HorizonSelector.keeps_state is False
-    for selector in (Fixed(4), GeoAAC(), GeoAAC(motion_bound=False), SelfAttention()):
-        assert selector.keeps_state is False
+def test_stateful_defaults_to_false():
+    assert HorizonSelector.stateful is False
+    for selector in (Fixed(4), GeoAAC(), GeoAAC(motion_bound=False), SelfAttention(),
+                     MultiSample(executed_sample="backward")):  # fmt: skip - a list of cases
+        assert selector.stateful is False
 
 
 # --- SA ------------------------------------------------------------------------------------

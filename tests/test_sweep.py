@@ -245,7 +245,9 @@ def test_other_spec_is_refused_and_overwrite_starts_afresh(tmp_path, checkpoint,
     first = make_spec(checkpoint, episodes=1, selectors=["fixed-4"])
     run_sweep(first, run_dir)
     other = make_spec(checkpoint, episodes=2, selectors=["geoaac"])
-    with pytest.raises(ValueError, match=r"other settings .*'episodes': \(1, 2\).*--overwrite"):
+    with pytest.raises(
+        ValueError, match=r"other settings: .*--episodes \(1 there, 2 now\).*--overwrite"
+    ):
         run_sweep(other, run_dir)
     assert [e["method"] for e in file_episodes(run_dir)] == ["fixed-4"]  # left as it was
     episodes = run_sweep(other, run_dir, overwrite=True)
@@ -330,6 +332,37 @@ def test_cli_errors_exit_nonzero_with_clear_messages(tmp_path, checkpoint, capsy
     out = capsys.readouterr().out
     assert "task" in out and "fixed-4" in out and "/2)" in out  # the success table
     assert "ran 2 episodes in " in out and f"(2/2 done) -> {tmp_path / 'run'}" in out
+
+
+def test_a_rerun_resumes_across_num_envs_and_overwrite_starts_over(tmp_path, checkpoint, capsys):
+    run_dir = tmp_path / "run"
+    base = ["sweep", "--policy", str(checkpoint), "--task", TASK, "--selector", "fixed-4"]
+    base += ["--episodes", "2", "--seed", str(SEED), "--max-episode-steps", str(STEPS)]
+    base += ["--out", str(run_dir), "--quiet"]
+    assert cli.main([*base, "--num-envs", "1"]) == 0
+    whole = file_episodes(run_dir)
+    episodes_file = run_dir / rundir.EPISODES_FILE
+    episodes_file.write_text(json.dumps(whole[0]) + "\n")  # as if stopped after one episode
+    capsys.readouterr()
+
+    # the same command with another --num-envs (no record depends on it): resumed
+    assert cli.main([*base, "--num-envs", "2"]) == 0
+    captured = capsys.readouterr()
+    assert "resuming: 1/2 episodes already done" in captured.err
+    assert "ran 1 episode in " in captured.out
+    resumed = file_episodes(run_dir)
+    assert resumed[0] == whole[0] and strip(resumed) == strip(whole)  # kept, and the same records
+
+    # an option that changes the records is refused, naming it and both values
+    assert cli.main([*base, "--seed", str(SEED + 1)]) == 2
+    assert f"--seed ({SEED} there, {SEED + 1} now)" in capsys.readouterr().err
+    assert file_episodes(run_dir) == resumed
+
+    # --overwrite starts over
+    assert cli.main([*base, "--overwrite"]) == 0
+    captured = capsys.readouterr()
+    assert "resuming" not in captured.err and "ran 2 episodes in " in captured.out
+    assert strip(file_episodes(run_dir)) == strip(whole)
 
 
 # --- pinning: duplicates, re-emitted keys, the checkpoint, the options ------------------------

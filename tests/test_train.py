@@ -139,13 +139,17 @@ def test_training_lowers_the_loss_and_saves_a_loadable_checkpoint(demos, tmp_pat
     )
 
 
-def test_an_interrupted_run_resumes_bit_for_bit(demos, tmp_path):
+def test_an_interrupted_run_resumes_bit_for_bit(demos, tmp_path, capsys):
     config = TrainConfig(steps=40, save_every=10, seed=2, **TINY)
     whole, parts = tmp_path / "whole", tmp_path / "parts"
     run_train(demos, whole, config, progress=False, eval_episodes=0)
     partial = run_train(demos, parts, config, progress=False, eval_episodes=0, stop_after=17)
     assert partial["training"]["step"] == 17
-    run_train(demos, parts, config, progress=False, eval_episodes=0)  # the same call resumes
+    capsys.readouterr()
+    # the same call resumes, and may save at another --save-every (no step depends on it)
+    resumed = TrainConfig(steps=40, save_every=7, seed=2, **TINY)
+    run_train(demos, parts, resumed, progress=False, eval_episodes=0)
+    assert "resuming: 17/40 steps already done" in capsys.readouterr().err
     for name in ("", "train/raw"):
         a, b = state_of(whole / name), state_of(parts / name)
         for key in a:
@@ -153,7 +157,9 @@ def test_an_interrupted_run_resumes_bit_for_bit(demos, tmp_path):
     assert (whole / "train" / "losses.jsonl").read_text() == (
         parts / "train" / "losses.jsonl"
     ).read_text()
-    with pytest.raises(ValueError, match=r"different options \(train differ\).*--overwrite"):
+    with pytest.raises(
+        ValueError, match=r"different options: --steps \(40 there, 41 now\).*--overwrite"
+    ):
         run_train(
             demos,
             parts,

@@ -919,7 +919,7 @@ def test_step_with_decision_runs_the_given_decision_not_the_selectors():
         ({"horizon": 8}, r"decision must be a Decision, got dict"),
         (
             Decision(8, actions=np.zeros((H, 3))),
-            r"decision.actions must be None or have shape \(16, 2\), got \(16, 3\)",
+            r"decision.actions must be None or have shape \(k, 2\) with horizon=\d+ <= k <= chunk_size=16, got \(16, 3\)",
         ),
     ],
 )

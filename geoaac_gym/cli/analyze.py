@@ -87,18 +87,25 @@ def _add_calibration_parser(analyses: Any) -> argparse.ArgumentParser:
     add_policy_option(what)
     add_task_options(what, suite_help=f"; default {DEFAULT_SUITE} unless --task")
     add_dataclass_options(
-        what, CalibrationConfig, help=CONFIG_HELP, exclude=("policy", "tasks", *_STATISTICS),
+        what,
+        CalibrationConfig,
+        help=CONFIG_HELP,
+        exclude=("policy", "tasks", *_STATISTICS),
         metavar=_METAVARS,
-    )  # fmt: skip
+    )
     stats = p.add_argument_group("statistics")
     add_dataclass_options(
         stats, CalibrationConfig, help=CONFIG_HELP, only=_STATISTICS, metavar=_METAVARS
     )
     how = p.add_argument_group("how to run")
     add_run_options(
-        how, out=DEFAULT_OUT, out_metavar="DIR", out_help="output directory", threads=1,
+        how,
+        out=DEFAULT_OUT,
+        out_metavar="DIR",
+        out_help="output directory",
+        threads=1,
         threads_note=": fastest for this small model on a busy machine",
-    )  # fmt: skip
+    )
     how.add_argument("--no-plots", dest="plots", action="store_false", help="write no PNGs")
     return set_command(
         p, _calibration, saved=f"the traces of finished tasks are cached in {{out}}/{CACHE_DIR}"
@@ -160,27 +167,40 @@ def _add_check_parser(analyses: Any) -> argparse.ArgumentParser:
     )
     what = p.add_argument_group("what to measure")
     what.add_argument(
-        "--setting", action="append", default=[], choices=tuple(settings), metavar="NAME",
+        "--setting",
+        action="append",
+        default=[],
+        choices=tuple(settings),
+        metavar="NAME",
         help=f"a setting (repeatable; default all: {', '.join(settings)})",
-    )  # fmt: skip
+    )
     add_task_options(
         what, suites=False, task_help=f"an unperturbed task (repeatable; default {DEFAULT_SUITE})"
     )
     add_dataclass_options(
-        what, calibration_check.CheckConfig, help=CHECK_HELP,
+        what,
+        calibration_check.CheckConfig,
+        help=CHECK_HELP,
         exclude=("tasks", "settings", *_STATISTICS),
         metavar=_METAVARS,
-    )  # fmt: skip
+    )
     stats = p.add_argument_group("statistics")
     add_dataclass_options(
-        stats, calibration_check.CheckConfig, help=CHECK_HELP, only=_STATISTICS,
+        stats,
+        calibration_check.CheckConfig,
+        help=CHECK_HELP,
+        only=_STATISTICS,
         metavar=_METAVARS,
-    )  # fmt: skip
+    )
     how = p.add_argument_group("how to run")
     add_run_options(
-        how, out=calibration_check.DEFAULT_OUT, out_metavar="DIR", out_help="output directory",
-        threads=1, threads_note=": fastest for this small model on a busy machine",
-    )  # fmt: skip
+        how,
+        out=calibration_check.DEFAULT_OUT,
+        out_metavar="DIR",
+        out_help="output directory",
+        threads=1,
+        threads_note=": fastest for this small model on a busy machine",
+    )
     return set_command(p, _calibration_check)
 
 

@@ -73,15 +73,19 @@ def add_collect_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     div = p.add_argument_group("diversity (off by default; see envs/DEMONSTRATIONS.md)")
     add_dataclass_options(
-        div, CollectConfig, help=CONFIG_HELP, only=_DIVERSITY,
+        div,
+        CollectConfig,
+        help=CONFIG_HELP,
+        only=_DIVERSITY,
         metavar={"dart_noise": "STD", "speed_range": ("LO", "HI")},
         choices={"demo_style": DEMO_STYLES},
-    )  # fmt: skip
+    )
     run = p.add_argument_group("run")
     add_run_options(
-        run, quiet="no progress output",
+        run,
+        quiet="no progress output",
         overwrite="discard staged episodes of these tasks in DIR instead of resuming from them",
-    )  # fmt: skip
+    )
     return set_command(p, _collect, saved=f"finished episodes are staged in {{out}}/{STAGING}")
 
 

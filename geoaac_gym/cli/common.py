@@ -1,8 +1,10 @@
 """What the ``geoaac-gym`` commands share: their common options, the options derived from the
-library's config dataclasses, the one command skeleton, and help text rendered from docstrings.
+library's config dataclasses, the one command skeleton, and how help text is shown.
 
 * :func:`add_command_parser` adds a command's parser (help from :data:`geoaac_gym.cli.COMMANDS`,
-  description and epilog shown as written).
+  the description written in the command's module and refilled by :func:`describe`, the
+  epilog shown as written). A library docstring is never a command's help: the CLI says
+  what the command does, in its own words.
 * :func:`add_task_options` (``--suite``/``--task``), :func:`add_policy_option` (``--policy``),
   :func:`add_episode_options` (``--episodes``/``--seed``) and :func:`add_run_options`
   (``--out``/``--overwrite``/``--backend``/``--workers``/``--ray-address``/``--threads``/
@@ -43,6 +45,7 @@ from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from geoaac_gym.utils.resume import option_name
 from geoaac_gym.utils.validation import MissingExtraError, check_int
 
 __all__ = [
@@ -119,10 +122,9 @@ def _fill(paragraph: str) -> str:
 
 
 def describe(text: str | None) -> str:
-    """``text`` (docstring paragraphs, or prose written here) as plain text for ``--help``:
+    """``text`` (a command's description, prose) as plain text for ``--help``: any reST
     markup rendered (:func:`plain`), paragraphs and bullet items refilled; doctests, literal
-    (indented) blocks and lone ``::`` left out (a docstring's usage example is the library's
-    view; ``--help`` shows the usage)."""
+    (indented) blocks and lone ``::`` left out (``--help`` shows the usage)."""
     paragraphs = [p.strip("\n") for p in (text or "").split("\n\n") if p.strip()]
     shown = []
     for p in paragraphs:
@@ -167,10 +169,13 @@ def add_task_options(
 
         names = ", ".join(SUITES)
         group.add_argument(
-            "--suite", action="append", default=[], metavar="SUITE",
+            "--suite",
+            action="append",
+            default=[],
+            metavar="SUITE",
             help=f"a suite of tasks (repeatable{suite_help}): {names}; '@' suffixes allowed "
             "(e.g. metaworld-mt10@shift-0.3, metaworld-mt10@delay-4)",
-        )  # fmt: skip
+        )
     group.add_argument("--task", action="append", default=[], metavar="TASK", help=task_help)
 
 
@@ -258,9 +263,12 @@ def add_episode_options(
     (each left out when its default is None)."""
     if episodes is not None:
         group.add_argument(
-            "--episodes", type=int, default=episodes, metavar="N",
+            "--episodes",
+            type=int,
+            default=episodes,
+            metavar="N",
             help=f"{episodes_help} (default {episodes})",
-        )  # fmt: skip
+        )
     if seed is not None:
         group.add_argument(
             "--seed", type=int, default=seed, metavar="N", help=f"{seed_help} (default {seed})"
@@ -301,27 +309,36 @@ def add_run_options(
         from geoaac_gym.harness.backends import BACKENDS  # light: no torch, no MuJoCo
 
         group.add_argument(
-            "--backend", choices=BACKENDS, default="inprocess",
+            "--backend",
+            choices=BACKENDS,
+            default="inprocess",
             help="where episodes run: in this process, a process pool or Ray workers (default "
             "inprocess; the same records)",
-        )  # fmt: skip
+        )
         group.add_argument(
-            "--workers", type=int, default=1, metavar="N",
+            "--workers",
+            type=int,
+            default=1,
+            metavar="N",
             help="worker processes for --backend process/ray (default 1)",
-        )  # fmt: skip
+        )
         group.add_argument(
-            "--ray-address", metavar="ADDRESS",
+            "--ray-address",
+            metavar="ADDRESS",
             help="the Ray cluster --backend ray joins (it is RAY_ADDRESS for the run): its "
             "head's host:port, 'auto' (the cluster `ray start` runs on this machine) or "
             "ray://host:port (Ray Client); each worker takes one of its CPUs (default: "
             "RAY_ADDRESS if set, else a private local Ray of --workers CPUs)",
-        )  # fmt: skip
+        )
     if threads is not False:
         shown = "torch's choice" if threads is None else threads
         group.add_argument(
-            "--threads", type=int, default=threads, metavar="N",
+            "--threads",
+            type=int,
+            default=threads,
+            metavar="N",
             help=f"torch threads of this process (default {shown}{threads_note})",
-        )  # fmt: skip
+        )
     if quiet is not None:
         group.add_argument("--quiet", action="store_true", help=quiet)
 
@@ -336,10 +353,6 @@ def check_out(path: str | Path) -> None:
 
 
 # --- options derived from config dataclasses ---------------------------------------------------
-
-
-def _flag(name: str) -> str:
-    return "--" + name.replace("_", "-")
 
 
 def _option_type(hint: Any) -> tuple[type, int | str | None]:
@@ -397,7 +410,7 @@ def add_dataclass_options(
         kind, nargs = _option_type(hints[field.name])
         text = help[field.name]  # a KeyError: every option needs its help text
         if kind is bool:
-            flag = _flag(("no_" if default else "") + field.name)
+            flag = option_name(("no_" if default else "") + field.name)
             action = "store_false" if default else "store_true"
             group.add_argument(flag, dest=field.name, action=action, default=default, help=text)
         else:
@@ -410,7 +423,7 @@ def add_dataclass_options(
                 options["metavar"] = metavar.get(field.name, "N")
             if field.name in choices:
                 options["choices"] = tuple(choices[field.name])
-            group.add_argument(_flag(field.name), dest=field.name, **options)
+            group.add_argument(option_name(field.name), dest=field.name, **options)
         added.append(field.name)
     return added
 
@@ -426,7 +439,7 @@ def config_from_args(cls: type, args: argparse.Namespace, **values: Any) -> Any:
         elif hasattr(args, field.name):
             value = getattr(args, field.name)
             kwargs[field.name] = tuple(value) if isinstance(value, list) else value
-            flags[field.name] = _flag(field.name)
+            flags[field.name] = option_name(field.name)
     try:
         return cls(**kwargs)
     except ValueError as exc:
@@ -543,6 +556,7 @@ def run_command(
 
     track(None)
     created = _new_dirs(args)
+    usage_errors: tuple[type[BaseException], ...] = (*errors, MissingExtraError)
     try:
         _check_run_options(args)
         if getattr(args, "threads", None) is not None:
@@ -554,7 +568,7 @@ def run_command(
     except KeyboardInterrupt:
         _remove_empty(created)
         return interrupted(saved.format(**vars(args)) if saved else None)
-    except (*errors, MissingExtraError) as exc:  # a missing extra says how to install it
+    except usage_errors as exc:  # a missing extra says how to install it
         _remove_empty(created)
         parser.error(str(exc))  # raises SystemExit(2)
     except BaseException:

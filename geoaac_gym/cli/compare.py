@@ -50,19 +50,28 @@ def _add_common(
     add_policy_option(p)
     add_task_options(p)
     add_dataclass_options(
-        p, SweepSpec, help=SPEC_HELP, only=("episodes", "seed", "num_envs"),
+        p,
+        SweepSpec,
+        help=SPEC_HELP,
+        only=("episodes", "seed", "num_envs"),
         defaults={"episodes": episodes, "num_envs": NUM_ENVS},
-    )  # fmt: skip
+    )
     add_run_options(
-        p, out=REQUIRED if run_dir is None else run_dir, backend=True, threads=1,
+        p,
+        out=REQUIRED if run_dir is None else run_dir,
+        backend=True,
+        threads=1,
         threads_note=": fastest for these small models on a busy machine",
         overwrite="start over instead of resuming",
-    )  # fmt: skip
+    )
     p.add_argument(
-        "--selector", action="append", default=[], metavar="NAME",
+        "--selector",
+        action="append",
+        default=[],
+        metavar="NAME",
         help=f"horizon selector(s) (repeatable; default {' '.join(selectors)}); any selector "
         "name, NAME[key=value,...], package.module:Class[...] or an installed plugin",
-    )  # fmt: skip
+    )
 
 
 def add_compare_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -85,14 +94,19 @@ def add_eval_parser(subparsers: Any) -> argparse.ArgumentParser:
     add_dataclass_options(p, SweepSpec, help=SPEC_HELP, only=("max_episode_steps",))
     p.add_argument("--report", action="store_true", help="also write the report")
     p.add_argument(
-        "--video", default=None, metavar="DIR",
+        "--video",
+        default=None,
+        metavar="DIR",
         help="also record episodes as MP4 files in DIR (<task>-<selector>-episode-<i>.mp4; "
         "needs moviepy: pip install 'geoaac-gym[video]')",
-    )  # fmt: skip
+    )
     p.add_argument(
-        "--video-episodes", type=int, default=3, metavar="N",
+        "--video-episodes",
+        type=int,
+        default=3,
+        metavar="N",
         help="with --video: record the first N episodes of each task and selector (default 3)",
-    )  # fmt: skip
+    )
     return set_command(
         p, lambda args: _run(args, EVAL_SELECTORS, (), report=args.report), _ERRORS, saved=SAVED
     )

@@ -8,10 +8,29 @@ import time
 from typing import Any
 
 from geoaac_gym.cli.common import add_command_parser, add_episode_options, set_command
-from geoaac_gym.harness import experts as experts_module
 from geoaac_gym.harness.experts import DEFAULT_TASKS, evaluate_task, format_table
 from geoaac_gym.utils.io_utils import write_json
 from geoaac_gym.utils.validation import check_int
+
+_DESCRIPTION = """\
+Episode i is reset with seed i (--seed0 shifts them), on the registry's envs (exact
+seeding, MetaWorld included, and a bool info["success"] with the registry's criteria),
+in the one rollout loop (geoaac_gym.harness.evaluation.rollout: the expert as a
+one-action chunk policy, ExpertPolicy, executed with fixed-1):
+
+* MetaWorld: success at any step; the episode ends at the first success (as MetaWorld's
+  terminate_on_success does) or after 500 steps, so length is steps to success.
+* Fetch, Reacher-v5, Pusher-v5: full episodes (50 / 50 / 100 steps); success is the
+  criterion on the *last* step (the object is still on the goal, the fingertip still on
+  the target).
+
+Every row also gives success_any_step: the criterion met at some step of the episode
+(for MetaWorld the same as success). evaluate_task(..., stop_on_success=True) ends every
+family's episodes at the first success, as geoaac_gym.harness.evaluation.evaluate does
+by default, so that success and length compare with a policy's.
+
+The default task list is the MT10 tasks, the three Fetch tasks with experts, Reacher and
+Pusher."""
 
 #: Episodes per task (envs/EXPERTS.md reports 50).
 EPISODES = 50
@@ -19,18 +38,18 @@ EPISODES = 50
 
 def add_evaluate_experts_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Add ``evaluate-experts`` to the ``geoaac-gym`` sub-parsers (see :mod:`geoaac_gym.cli`)."""
-    # the module docstring less its title line
-    p = add_command_parser(
-        subparsers, "evaluate-experts", "\n\n".join(experts_module.__doc__.split("\n\n")[1:])
-    )
+    p = add_command_parser(subparsers, "evaluate-experts", _DESCRIPTION)
     add_episode_options(p, episodes=EPISODES)
     p.add_argument(
         "--seed0", type=int, default=0, metavar="N", help="episode i is reset with seed0 + i"
     )
     p.add_argument(
-        "--tasks", nargs="+", default=list(DEFAULT_TASKS), metavar="TASK",
+        "--tasks",
+        nargs="+",
+        default=list(DEFAULT_TASKS),
+        metavar="TASK",
         help="the tasks (default: the MT10 tasks, the Fetch tasks with experts, Reacher, Pusher)",
-    )  # fmt: skip
+    )
     p.add_argument("--json", default=None, metavar="PATH", help="also write the results here")
     return set_command(p, _evaluate_experts)
 

@@ -37,21 +37,31 @@ def add_evaluate_policy_parser(subparsers: Any) -> argparse.ArgumentParser:
     add_policy_option(p, positional=True)
     add_task_options(p)
     p.add_argument(
-        "--horizons", type=int, nargs="+", default=list(HORIZONS), metavar="H",
+        "--horizons",
+        type=int,
+        nargs="+",
+        default=list(HORIZONS),
+        metavar="H",
         help=f"the fixed horizons (default {' '.join(map(str, HORIZONS))})",
-    )  # fmt: skip
+    )
     add_episode_options(
         p, episodes=EPISODES, seed=SEED, episodes_help="episodes per task and horizon"
     )
     p.add_argument(
-        "--num-envs", type=int, default=NUM_ENVS, metavar="N",
+        "--num-envs",
+        type=int,
+        default=NUM_ENVS,
+        metavar="N",
         help=f"envs stepped together with batched inference (default {NUM_ENVS})",
-    )  # fmt: skip
+    )
     p.add_argument("--no-experts", action="store_true", help="leave out the experts' column")
     add_run_options(
-        p, out=REQUIRED, out_metavar="JSON", quiet=None,
+        p,
+        out=REQUIRED,
+        out_metavar="JSON",
+        quiet=None,
         out_help="the results JSON (a .jsonl log of finished results beside it)",
-    )  # fmt: skip
+    )
     return set_command(p, _evaluate_policy, saved="finished results are logged in {out}.jsonl")
 
 

@@ -8,7 +8,6 @@ from pathlib import Path
 from typing import Any
 
 from geoaac_gym.cli.common import add_command_parser, set_command
-from geoaac_gym.harness import report as report_module
 from geoaac_gym.harness.report import (
     format_summary,
     load_episodes,
@@ -16,14 +15,32 @@ from geoaac_gym.harness.report import (
     write_report,
 )
 
+_DESCRIPTION = """\
+A run directory holds episodes.jsonl — one JSON object per finished episode, with task,
+method (the selector label), episode, seed, success, episode_return, length, inferences,
+horizons and seconds — and optionally run.json (free metadata: command, versions,
+commit). Episodes are *paired*: episode i of every method of a task starts from the same
+reset seed, so methods are compared episode by episode with McNemar's exact test rather
+than as two independent proportions.
+
+geoaac-gym report RUN_DIR writes into RUN_DIR/report/:
+
+* report.md — the tasks × methods success table (the paper's Table III; best per row in
+  bold), every adaptive method against the run's best fixed horizon, fixed-8 and its own
+  shuffled control (Holm-adjusted p-values, baseline_comparisons), the paired
+  comparisons of the reference (default geoaac) against every other method, the
+  per-method cost table (inferences, policy samples and measured policy seconds per
+  episode) and the plots; methods are marked by kind: (ours), (control), (privileged)
+  (method_kind);
+* table.csv (success rates), comparisons.csv (paired counts and p-values);
+* success.png, cost_benefit.png, horizon_over_time.png, horizon_distribution.png and,
+  when the records carry motion primitives (geoaac_gym.harness.phases),
+  horizon_by_primitive.png (the paper's Fig. 4 analogue)."""
+
 
 def add_report_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Add ``report`` to the ``geoaac-gym`` sub-parsers (see :mod:`geoaac_gym.cli`)."""
-    # the module docstring less its title line and its closing notes: what a run holds and
-    # what the report writes
-    parser = add_command_parser(
-        subparsers, "report", "\n\n".join(report_module.__doc__.split("\n\n")[1:4])
-    )
+    parser = add_command_parser(subparsers, "report", _DESCRIPTION)
     parser.add_argument("run_dir", metavar="RUN_DIR", help="a run directory (or its .jsonl)")
     parser.add_argument(
         "--out", metavar="DIR", default=None, help="output directory (default RUN_DIR/report)"

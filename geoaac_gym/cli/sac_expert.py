@@ -17,6 +17,8 @@ from geoaac_gym.envs.train_sac_expert import (
     PrintProgress,
     save_expert,
 )
+from geoaac_gym.utils.progress import JobCount
+from geoaac_gym.utils.resume import changed_settings
 from geoaac_gym.utils.validation import check_int
 
 _DESCRIPTION = """\
@@ -27,8 +29,9 @@ seeded episodes, the success criterion, reference observation/action pairs). Tha
 the mujoco experts of geoaac_gym.envs.experts run, with no torch and no SB3.
 
 SB3's own .zip checkpoint holds pickles: it goes only to --ckpt-dir, with the replay buffer,
-so that --resume can continue a run; it is never meant to be committed. Every --save-every
-steps both are saved and the actor exported. Details: envs/EXPERTS.md."""
+so that rerunning the same command continues the run (--overwrite starts over; another
+--seed or --learning-starts is refused); it is never meant to be committed. Every
+--save-every steps both are saved and the actor exported. Details: envs/EXPERTS.md."""
 
 #: Where SB3's own checkpoint (pickles) and replay buffer go: never the repository.
 CKPT_DIR = Path("/tmp/geoaac_sac")
@@ -45,30 +48,49 @@ def add_train_sac_expert_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, required=True, metavar="N", help="total training steps")
     p.add_argument("--seed", type=int, default=0, metavar="N", help="the seed (default 0)")
     add_run_options(
-        p, out=DATA_DIR, out_metavar="DIR", quiet=None, threads=1,
+        p,
+        out=DATA_DIR,
+        out_metavar="DIR",
+        quiet=None,
+        threads=1,
         out_help="where sac_<env>.npz and sac_<env>.json go",
-    )  # fmt: skip
-    p.add_argument(
-        "--ckpt-dir", type=Path, default=CKPT_DIR, metavar="DIR",
-        help=f"SB3's checkpoint and replay buffer, for --resume (default {CKPT_DIR})",
-    )  # fmt: skip
-    p.add_argument(
-        "--resume", action="store_true", help="continue from <ckpt-dir>/<env>.zip + buffer"
+        overwrite="start over instead of resuming the run in --ckpt-dir",
     )
     p.add_argument(
-        "--save-every", type=int, default=25000, metavar="N",
+        "--ckpt-dir",
+        type=Path,
+        default=CKPT_DIR,
+        metavar="DIR",
+        help=f"SB3's checkpoint and replay buffer, which a rerun resumes from (default {CKPT_DIR})",
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="deprecated and ignored: rerunning the same command resumes the run in --ckpt-dir",
+    )
+    p.add_argument(
+        "--save-every",
+        type=int,
+        default=25000,
+        metavar="N",
         help="checkpoint + export period (default 25000)",
-    )  # fmt: skip
+    )
     p.add_argument(
-        "--eval-episodes", type=int, default=50, metavar="N",
+        "--eval-episodes",
+        type=int,
+        default=50,
+        metavar="N",
         help="episodes of each export's evaluation (default 50)",
-    )  # fmt: skip
+    )
     p.add_argument(
-        "--learning-starts", type=int, default=None, metavar="N",
+        "--learning-starts",
+        type=int,
+        default=None,
+        metavar="N",
         help="SAC's learning_starts (default: "
         + ", ".join(f"{env} {n}" for env, n in DEFAULT_LEARNING_STARTS.items())
         + ")",
-    )  # fmt: skip
+    )
     return set_command(p, _train_sac_expert)
 
 
@@ -78,7 +100,6 @@ def _train_sac_expert(args: argparse.Namespace) -> int:
     if args.learning_starts is not None:
         check_int(args.learning_starts, "--learning-starts", 0)
     import gymnasium as gym
-    from stable_baselines3 import SAC
 
     env_id, ckpt_dir = args.env, Path(args.ckpt_dir)
     ckpt_dir.mkdir(parents=True, exist_ok=True)
@@ -87,17 +108,12 @@ def _train_sac_expert(args: argparse.Namespace) -> int:
     meta_path = ckpt_dir / f"{env_id}_meta.json"
 
     env = gym.make(env_id)
-    prev_wall, prev_commands = 0.0, []
-    if args.resume:
-        model = SAC.load(zip_path, env=env, seed=args.seed)
-        model.load_replay_buffer(buf_path)
-        prev = json.loads(meta_path.read_text())
-        prev_wall = prev["wall_time_s"]
-        prev_commands = prev.get("commands", [prev.get("command", "")])
-        print(f"resumed {zip_path} at {model.num_timesteps} steps", flush=True)
-    else:
-        ls = args.learning_starts or DEFAULT_LEARNING_STARTS[env_id]
-        model = SAC("MlpPolicy", env, seed=args.seed, learning_starts=ls, verbose=0)
+    model, prev = _sac_model(args, env, zip_path, buf_path, meta_path)
+    prev_wall = prev["wall_time_s"] if prev else 0.0
+    prev_commands = prev.get("commands", [prev.get("command", "")]) if prev else []
+    resuming = JobCount(args.steps, done=model.num_timesteps, noun="step").resume_line()
+    if resuming:
+        print(resuming, flush=True)
     callback = PrintProgress(args.steps)
     command = " ".join(command_line(args))
     t0 = time.time()
@@ -118,3 +134,36 @@ def _train_sac_expert(args: argparse.Namespace) -> int:
         meta_path.write_text(json.dumps(meta))
         save_expert(model, env_id, Path(args.out), meta, args.eval_episodes)
     return 0
+
+
+def _sac_model(
+    args: argparse.Namespace, env: Any, zip_path: Path, buf_path: Path, meta_path: Path
+) -> tuple[Any, dict[str, Any] | None]:
+    """(SAC model, the metadata of the run it continues or None): the run saved in
+    ``--ckpt-dir`` (its zip, replay buffer and metadata) unless ``--overwrite``, which
+    deletes it; a new model when there is none. A saved run of another ``--seed`` (or
+    another ``--learning-starts``, when given) is a ``ValueError`` naming them."""
+    from stable_baselines3 import SAC
+
+    learning_starts = args.learning_starts or DEFAULT_LEARNING_STARTS[args.env]
+    files = (zip_path, buf_path, meta_path)
+    if args.overwrite:
+        for path in files:
+            path.unlink(missing_ok=True)
+    if not all(path.is_file() for path in files):
+        model = SAC("MlpPolicy", env, seed=args.seed, learning_starts=learning_starts, verbose=0)
+        return model, None
+    prev = json.loads(meta_path.read_text())
+    wanted = {"seed": args.seed}
+    if args.learning_starts is not None:  # else the saved run's
+        wanted["learning_starts"] = learning_starts
+    changes = changed_settings({k: prev.get(k) for k in wanted}, wanted)
+    if changes:
+        raise ValueError(
+            f"{args.ckpt_dir} holds a {args.env} training run with other settings: {changes}; "
+            "rerun with the same options to resume it, or pass --overwrite to start over, or "
+            "choose another --ckpt-dir"
+        )
+    model = SAC.load(zip_path, env=env, seed=args.seed)
+    model.load_replay_buffer(buf_path)
+    return model, prev

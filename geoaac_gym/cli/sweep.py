@@ -71,28 +71,41 @@ def add_sweep_parser(subparsers: Any) -> argparse.ArgumentParser:
     add_policy_option(what)
     add_task_options(what, task_help="a task (repeatable), e.g. metaworld/push-v3@shift-0.2")
     what.add_argument(
-        "--selector", action="append", default=[], required=True, metavar="NAME",
+        "--selector",
+        action="append",
+        default=[],
+        required=True,
+        metavar="NAME",
         help=f"a horizon selector (repeatable): {', '.join(SELECTOR_NAMES)}, with options "
         "NAME[key=value,...], package.module:Class[...] or an installed plugin",
-    )  # fmt: skip
+    )
     add_dataclass_options(
-        what, SweepSpec, help=SPEC_HELP, defaults={"episodes": DEFAULT_EPISODES},
+        what,
+        SweepSpec,
+        help=SPEC_HELP,
+        defaults={"episodes": DEFAULT_EPISODES},
         only=("episodes", "seed", "max_episode_steps", "stop_on_success"),
-    )  # fmt: skip
+    )
     how = p.add_argument_group("how to run")
     add_dataclass_options(
         how, SweepSpec, help=SPEC_HELP, only=("num_envs",), defaults={"num_envs": NUM_ENVS}
     )
     how.add_argument(
-        "--block-size", type=int, default=DEFAULT_BLOCK_SIZE, metavar="N",
+        "--block-size",
+        type=int,
+        default=DEFAULT_BLOCK_SIZE,
+        metavar="N",
         help=f"episodes per work unit (default {DEFAULT_BLOCK_SIZE}, at least --num-envs)",
-    )  # fmt: skip
+    )
     add_run_options(
-        how, out=REQUIRED, backend=True, threads=1,
+        how,
+        out=REQUIRED,
+        backend=True,
+        threads=1,
         threads_note="; torch's own choice, one per core, is 10-20x slower for these small "
         "models on a busy machine",
         overwrite="delete the episodes of an earlier sweep in RUN_DIR instead of resuming",
-    )  # fmt: skip
+    )
     return set_command(p, _sweep, saved=SAVED)
 
 

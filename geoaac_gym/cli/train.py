@@ -22,10 +22,35 @@ from geoaac_gym.harness.model_card import (
     EVAL_SEED,
     training_evaluation,
 )
-from geoaac_gym.policies import train as train_module
 from geoaac_gym.policies.configuration_flow import TIME_SAMPLING
 from geoaac_gym.policies.train import TrainConfig, train
 from geoaac_gym.utils.progress import plural
+
+_DESCRIPTION = """\
+geoaac-gym train --data DIR --out CKPT reads the Minari datasets that geoaac-gym collect
+wrote into DIR (one or many tasks; several tasks make a multi-task policy with a task
+embedding, and observations of tasks that differ in size are zero-padded to the largest:
+the config's pad_obs, which the policy applies the same way at inference), fits the
+normalisation, and trains the velocity network with the rectified-flow loss. Everything
+is seeded and a pure function of the options:
+
+* step s draws its minibatch indices, noise and flow times from generators seeded by
+  (seed, s) alone, so a run resumed after an interruption takes exactly the steps an
+  uninterrupted run takes (tested bit for bit);
+* every --save-every steps the averaged (EMA) weights are written to CKPT as a loadable
+  checkpoint and the raw weights + optimizer state to CKPT/train/; rerunning the same
+  command resumes from there (it may change --save-every; another value of any other
+  option is refused, naming it; --overwrite starts over);
+* CKPT/train/losses.jsonl logs the mean loss of every --log-every steps and
+  CKPT/train/loss.png plots it;
+* at the end the policy is evaluated on every task at one fixed horizon (--eval-horizon,
+  --eval-episodes, evaluation seed --eval-seed, kept apart from the demonstration seeds)
+  and the results go into the checkpoint's metadata (the library function train takes
+  the demonstrations and this evaluation as arguments, evaluate_fn: it depends on
+  neither the envs nor the harness).
+
+The checkpoint (CKPT/config.json + CKPT/model.safetensors) loads with
+geoaac_gym.policies.load(CKPT)."""
 
 #: Help of the options derived from :class:`TrainConfig`.
 CONFIG_HELP = {
@@ -54,8 +79,7 @@ CONFIG_HELP = {
 
 def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
     """Add ``train`` to the ``geoaac-gym`` sub-parsers (see :mod:`geoaac_gym.cli`)."""
-    # the module docstring less its title line: what it reads, how it trains, what it writes
-    p = add_command_parser(subparsers, "train", "\n\n".join(train_module.__doc__.split("\n\n")[1:]))
+    p = add_command_parser(subparsers, "train", _DESCRIPTION)
     p.add_argument(
         "--data", required=True, metavar="DIR", help="a `geoaac-gym collect` output directory"
     )
@@ -71,17 +95,26 @@ def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     final = p.add_argument_group("the final evaluation")
     final.add_argument(
-        "--eval-episodes", type=int, default=EVAL_EPISODES, metavar="N",
+        "--eval-episodes",
+        type=int,
+        default=EVAL_EPISODES,
+        metavar="N",
         help=f"episodes per task (0: skip; default {EVAL_EPISODES})",
-    )  # fmt: skip
+    )
     final.add_argument(
-        "--eval-horizon", type=int, default=EVAL_HORIZON, metavar="H",
+        "--eval-horizon",
+        type=int,
+        default=EVAL_HORIZON,
+        metavar="H",
         help=f"its fixed horizon (default {EVAL_HORIZON})",
-    )  # fmt: skip
+    )
     final.add_argument(
-        "--eval-seed", type=int, default=EVAL_SEED, metavar="N",
+        "--eval-seed",
+        type=int,
+        default=EVAL_SEED,
+        metavar="N",
         help=f"its run seed (default {EVAL_SEED})",
-    )  # fmt: skip
+    )
     run = p.add_argument_group("run")
     add_run_options(run, threads=None, overwrite="start over instead of resuming a run in CKPT")
     return set_command(

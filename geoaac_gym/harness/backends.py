@@ -6,8 +6,9 @@ with one of :data:`BACKENDS` and hands each finished episode's dict to ``emit``:
 
 * ``"inprocess"``: one unit after the other with the caller's policy; ``emit`` gets each
   episode as it ends.
-* ``"process"``: a spawn ``ProcessPoolExecutor`` of ``workers`` processes, each loading the
-  policy once; ``emit`` gets a unit's episodes when the unit finishes.
+* ``"process"``: a ``ProcessPoolExecutor`` of ``workers`` processes (started as
+  :func:`~geoaac_gym.harness.processes.start_method` says), each loading the policy once;
+  ``emit`` gets a unit's episodes when the unit finishes.
 * ``"ray"``: ``workers`` Ray actors of one CPU each (needs ``pip install geoaac-gym[ray]``);
   as ``"process"``. Where they run (:func:`ray_address`): the Ray this process has joined
   already, if any; else the cluster at ``ray_address`` (``--ray-address``), else at
@@ -40,6 +41,8 @@ import tempfile
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
+
+from geoaac_gym.harness.processes import start_method
 
 __all__ = [
     "BACKENDS",
@@ -268,10 +271,9 @@ def _run_process_pool(spec: Any, units: Sequence[Any], workers: int, emit: Emit)
     import multiprocessing
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
-    # "spawn": forking a parent that has imported torch/MuJoCo (threads, GL state) can hang.
     executor = ProcessPoolExecutor(
         max_workers=workers,
-        mp_context=multiprocessing.get_context("spawn"),
+        mp_context=multiprocessing.get_context(start_method()),
         initializer=_init_pool_worker,
         # The files, not the path: the workers load what the driver fingerprinted.
         initargs=(policy_source(spec.policy), _threads_per_worker(workers)),
@@ -341,7 +343,9 @@ def check_ray_address(address: str | None, timeout: float = RAY_CONNECT_TIMEOUT)
     """A ``ValueError`` naming ``address`` (a :func:`ray_address`) unless it is ``None``,
     ``auto`` or an address whose host accepts a TCP connection on its port within
     ``timeout`` seconds: ``ray.init`` would retry a dead address for many minutes."""
-    endpoint = None if address is None else _endpoint(address)
+    if address is None:
+        return
+    endpoint = _endpoint(address)
     if endpoint is None:
         return
     try:
@@ -360,7 +364,7 @@ def _loopback_only(ray: Any) -> Iterator[None]:
     multi-node support is off (``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``, read once, at import,
     into ``ray_constants.ENABLE_RAY_CLUSTER``); with the node address 127.0.0.1 every server
     of the node listens there only (tested)."""
-    constants = getattr(getattr(ray, "_private", None), "ray_constants", None)
+    constants: Any = getattr(getattr(ray, "_private", None), "ray_constants", None)
     if not hasattr(constants, "ENABLE_RAY_CLUSTER"):  # another Ray: its defaults
         yield
         return

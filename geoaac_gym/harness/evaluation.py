@@ -51,7 +51,7 @@ from geoaac_gym.policies.base import check_policy
 from geoaac_gym.seeding import episode_seed, policy_rng
 from geoaac_gym.selectors import make_selector
 from geoaac_gym.selectors.base import HorizonSelector
-from geoaac_gym.tasks import split_latency, split_name
+from geoaac_gym.tasks import TaskName
 from geoaac_gym.types import ActionLayout
 from geoaac_gym.utils.observations import (
     assign_rows,
@@ -326,7 +326,7 @@ def evaluate(
             stateful selector needs one instance per env); an instance is used as is when
             ``num_envs == 1``. In-process with several envs, one instance decides each
             round's chunks with one ``select_batch`` unless the selector declares
-            ``keeps_state = True`` (then each env's own instance decides in its ``step``):
+            ``stateful = True`` (then each env's own instance decides in its ``step``):
             a selector that remembers anything between decisions must declare it. With
             ``vector="async"`` the selector (or factory) is pickled into the worker
             processes (with cloudpickle).
@@ -397,7 +397,7 @@ def rollout(
     noise is still ``policy_rng`` of it). The records come in the order they were drawn."""
     check_policy(policy)
     make_kwargs = env_kwargs(policy, task, max_episode_steps=max_episode_steps)
-    new_selector = _selector_factory(selector, num_envs)
+    first, new_selector = _selector_factory(selector, num_envs)
     if video_dir is not None:
         episodes = list(episodes)
     num_slots = min(num_envs, len(episodes)) if isinstance(episodes, Sized) else num_envs
@@ -407,15 +407,15 @@ def rollout(
     )  # fmt: skip
     if vector == "none":
         record = set(list(episodes)[:video_episodes]) if video_dir is not None else set()
-        run, label = _inprocess(settings, new_selector, make_kwargs, num_slots, video_dir, record)
+        selectors = [first, *(new_selector() for _ in range(num_slots - 1))]
+        run, label = _inprocess(settings, selectors, make_kwargs, video_dir, record)
     else:
         if not isinstance(episodes, Sized):
             raise ValueError(f"vector={vector!r} needs a sized sequence of episodes")
-        # One local instance for the label and the fields; the envs build their own.
-        probe = make_selector(selector) if isinstance(selector, str) else new_selector()
-        latency = split_latency(split_name(task)[1])[1]
-        delay_mode = latency.get("delay_mode", make_kwargs.get("delay_mode", "hold"))
-        run, label = _Episodes(settings, probe, delay_mode), probe.label
+        # The first instance for the label and the fields; the envs build their own.
+        latency = TaskName.parse(task).latency
+        delay_mode = make_kwargs.get("delay_mode", "hold") if latency is None else latency.mode
+        run, label = _Episodes(settings, first, delay_mode), first.label
         sub_selector = selector if isinstance(selector, str) else new_selector
         _run_vector(run, vector, task, sub_selector, make_kwargs, num_slots)
     return EvaluationResult(task=task, selector=label, records=[run.records[i] for i in run.order])
@@ -496,19 +496,18 @@ def _make_env(task: str, selector: Any, make_kwargs: dict[str, Any]) -> Any:
 
 def _inprocess(
     settings: _Settings,
-    new_selector: Callable[[], Any],
+    selectors: list[HorizonSelector],
     make_kwargs: dict[str, Any],
-    num_slots: int,
     video_dir: str | Path | None,
     record: set[int],
 ) -> tuple[_Episodes, str]:
-    """Build ``num_slots`` envs (recorded ones with ``video_dir``) and run them: (run, label)."""
+    """Build one env per selector (recorded ones with ``video_dir``) and run them: (run, label)."""
     task = settings.task
     kwargs = {**make_kwargs, **(video.render_kwargs(task) if video_dir is not None else {})}
-    envs = [_make_env(task, new_selector(), kwargs) for _ in range(num_slots)]
+    envs = [_make_env(task, selector, kwargs) for selector in selectors]
     probe = envs[0].selector
     run = _Episodes(settings, probe, envs[0].delay_mode)
-    recorders = [None] * num_slots
+    recorders = [None] * len(envs)
     if video_dir is not None:  # (closes the envs if it fails)
         envs, recorders = video.with_video(envs, task, probe.label, Path(video_dir))
     _run_inprocess(run, envs, recorders, record)
@@ -540,7 +539,9 @@ def _run_inprocess(run: _Episodes, envs: list[Any], recorders: list[Any], record
         while active:
             obs = stack_observations([s.obs for s in active])
             batch = run.predict(obs, active, [s.env.prefix for s in active] if run.guided else None)
-            decisions = _decide_round(shared, batch, envs[0]) if len(active) > 1 else None
+            decisions = (
+                _decide_round(shared, batch, [s.env for s in active]) if len(active) > 1 else None
+            )
             still = []
             for i, slot in enumerate(active):
                 # (unpacked at once: no name keeps the step's observation alive past a reset)
@@ -567,7 +568,7 @@ def _shared_selector(envs: list[Any]) -> HorizonSelector | None:
     own (what its ``step`` would add to a prediction before ``select``); else ``None``. The
     envs are built from one task with the same arguments: one layout."""
     probe = envs[0].selector
-    if len(envs) < 2 or probe.keeps_state:
+    if len(envs) < 2 or probe.stateful:
         return None
     same = all(
         type(env.selector) is type(probe)
@@ -578,20 +579,23 @@ def _shared_selector(envs: list[Any]) -> HorizonSelector | None:
     return probe if same else None
 
 
-def _decide_round(selector: HorizonSelector | None, batch: Any, env: Any) -> list[Any] | None:
+def _decide_round(selector: HorizonSelector | None, batch: Any, envs: list[Any]) -> list[Any] | None:
     """One ``select_batch`` for the round's predictions, with the envs' own layout (bounds
-    included), as each env's ``step`` would call ``select``: the same decisions, one call.
+    included) and decision steps, as each env's ``step`` would call ``select``: the same
+    decisions, one call.
 
     ``None`` (each env decides in its ``step``) without a shared selector, or when a field
     of the batch does not have the shape the env's action space asks for: then the env's
     ``step`` raises its own error, which names the env's H, D and T."""
     if selector is None:
         return None
+    env = envs[0]
     for name, space in env.action_space.items():
         value = getattr(batch, name, None)
         if value is None or np.shape(value)[1:] != space.shape:
             return None
-    return selector.select_batch(batch, env.layout)
+    steps = [e.decision_step() for e in envs]
+    return selector.select_batch(batch, env.layout, steps)
 
 
 # --- gymnasium.vector ------------------------------------------------------------------------
@@ -727,17 +731,20 @@ def _scalar_diagnostics(diagnostics: Any) -> dict[str, float | int]:
     return out
 
 
-def _selector_factory(selector: Any, num_envs: int) -> Callable[[], Any]:
+def _selector_factory(
+    selector: Any, num_envs: int
+) -> tuple[HorizonSelector, Callable[[], HorizonSelector]]:
+    """The first env's selector (built now: a bad name fails before any env is made) and a
+    factory of the others' (one instance per env)."""
     if isinstance(selector, str):
-        make_selector(selector)  # fail early on an unknown name
-        return lambda: make_selector(selector)
+        return make_selector(selector), lambda: make_selector(selector)
     if isinstance(selector, HorizonSelector):
         if num_envs > 1:
             raise ValueError(
                 "selector must be a name or a factory when num_envs > 1 (one instance per env), "
                 f"got the instance {selector!r}"
             )
-        return lambda: selector
+        return selector, lambda: selector
     if callable(selector):
-        return selector
+        return selector(), selector
     raise ValueError(f"selector must be a selector name, instance or factory, got {selector!r}")

@@ -52,7 +52,7 @@ from geoaac_gym.make import HORIZON_ENV_ID, make
 from geoaac_gym.policies.base import check_policy
 from geoaac_gym.seeding import episode_seed, policy_rng
 from geoaac_gym.selectors.base import HorizonSelector
-from geoaac_gym.selectors.learned import episode_limit, feature_size, horizon_features
+from geoaac_gym.selectors.learned import feature_size, horizon_features
 from geoaac_gym.types import ActionLayout, ChunkPrediction, Decision
 from geoaac_gym.utils.observations import stack_observations
 from geoaac_gym.utils.validation import check_int, check_number
@@ -87,7 +87,7 @@ class HorizonSelectionEnv(gym.Env):
             ``max_episode_steps``, which ``gym.make`` keeps for its own ``TimeLimit`` on
             decisions).
         motion_scale: the scale of the motion feature; ``None``: the layout's
-            (:func:`~geoaac_gym.selectors.learned.motion_scale`).
+            (:func:`~geoaac_gym.selectors.learned.max_chunk_motion`).
 
     ``info`` of a step: ``horizon`` (what ran), ``requested_horizon`` (``a + 1``),
     ``env_steps``, ``task_reward`` (the task's summed reward), ``success``, ``is_success``
@@ -135,7 +135,7 @@ class HorizonSelectionEnv(gym.Env):
             selector=_AgentChoice(),
             **env_kwargs(policy, task, max_episode_steps=max_task_steps),
         )
-        self.max_steps = episode_limit(self.chunked)
+        self.max_steps = self.chunked.context.max_episode_steps
         if self.max_steps is None:
             raise ValueError(f"task {task!r} has no episode limit (max_episode_steps)")
         self.chunk_size = self.chunked.chunk_size
@@ -161,10 +161,15 @@ class HorizonSelectionEnv(gym.Env):
 
     def _features(self) -> np.ndarray:
         return horizon_features(
-            self._pred, self.chunked.layout, inference_delay=self.chunked.inference_delay,
-            delay_mode=self.chunked.delay_mode, step=self._steps, max_steps=self.max_steps,
-            geometry_features=self.geometry, scale=self.motion_scale,
-        )  # fmt: skip
+            self._pred,
+            self.chunked.layout,
+            inference_delay=self.chunked.inference_delay,
+            delay_mode=self.chunked.delay_mode,
+            step=self._steps,
+            max_steps=self.max_steps,
+            geometry_features=self.geometry,
+            scale=self.motion_scale,
+        )
 
     def _predict(self) -> None:
         guidance = {}

@@ -52,6 +52,7 @@ from pathlib import Path
 from typing import Any
 
 from geoaac_gym.utils.io_utils import atomic_write, atomic_write_bytes
+from geoaac_gym.utils.resume import changed_settings
 from geoaac_gym.utils.validation import check_choice
 
 __all__ = [
@@ -66,6 +67,7 @@ __all__ = [
     "RERUNS_FILE",
     "RERUN_FILE",
     "RUN_FILE",
+    "UNRECORDED_SETTINGS",
     "EpisodeLog",
     "canonical_key",
     "canonical_order",
@@ -99,6 +101,14 @@ KEY_FIELDS = ("task", "method", "episode")
 DUPLICATES = ("error", "first", "last")
 #: What :func:`read_episodes` does with a damaged line that is not the last.
 BAD_LINES = ("raise", "skip")
+#: Spec settings that change no episode's record: a run resumes across another value.
+UNRECORDED_SETTINGS = ("num_envs",)
+#: The options of the spec settings named otherwise than ``--field-name``.
+_SPEC_OPTIONS = {
+    "tasks": "--task",
+    "selectors": "--selector",
+    "stop_on_success": "--no-stop-on-success: stop_on_success",
+}
 
 Key = tuple[str, str, int]  # (task, method, episode)
 
@@ -318,27 +328,30 @@ def check_resume(
     run_dir: Path, run: dict[str, Any] | None, spec: dict[str, Any], sha: str | None
 ) -> None:
     """Refuse to add episodes of spec dict ``spec`` (checkpoint fingerprint ``sha``) to a run
-    dir that holds another spec's (``run``: its :func:`read_run`)."""
+    dir that holds another spec's (``run``: its :func:`read_run`): a ``ValueError`` naming
+    each option that differs and both values. The settings of :data:`UNRECORDED_SETTINGS`
+    may differ (they change no record), and more selectors extend the run in place."""
     hint = "rerun with the same options to resume, or pass --overwrite, or choose another --out"
     if run is None:
         if (run_dir / EPISODES_FILE).exists():
             raise ValueError(f"{run_dir} has {EPISODES_FILE} but no {RUN_FILE}; {hint}")
         return
     saved = run.get("spec")
-    if spec_extends(saved, spec):
-        saved = spec
-    if saved != spec:
-        saved = saved if isinstance(saved, dict) else {}
-        diff = {k: (saved.get(k), v) for k, v in spec.items() if saved.get(k) != v}
-        raise ValueError(
-            f"{run_dir} holds a sweep with other settings (setting: (saved, requested)) "
-            f"{diff}; {hint}"
-        )
+    saved = _recorded(saved if isinstance(saved, dict) else {})
+    wanted = _recorded(spec)
+    if saved != wanted and not spec_extends(saved, wanted):
+        changes = changed_settings(saved, wanted, _SPEC_OPTIONS)
+        raise ValueError(f"{run_dir} holds a sweep with other settings: {changes}; {hint}")
     if run.get("policy_sha256") not in (None, sha):
         raise ValueError(
             f"the checkpoint {spec.get('policy')!r} changed since {run_dir} was started (its "
             f"config.json sha256 differs); {hint}"
         )
+
+
+def _recorded(spec: dict[str, Any]) -> dict[str, Any]:
+    """The settings of spec dict ``spec`` that its records depend on."""
+    return {k: v for k, v in spec.items() if k not in UNRECORDED_SETTINGS}
 
 
 # --- canonical order -------------------------------------------------------------------------
@@ -355,9 +368,12 @@ def canonical_key(
     def key(e: dict[str, Any]) -> tuple[int, str, int, str, int]:
         t, m = e["task"], e["method"]
         return (
-            task_rank.get(t, len(task_rank)), t,
-            method_rank.get(m, len(method_rank)), m, int(e["episode"]),
-        )  # fmt: skip
+            task_rank.get(t, len(task_rank)),
+            t,
+            method_rank.get(m, len(method_rank)),
+            m,
+            int(e["episode"]),
+        )
 
     return key
 
@@ -450,7 +466,7 @@ def drop_methods(run_dir: str | os.PathLike, methods: Sequence[str]) -> dict[str
     }
     write_json(marker_path, marker)  # first: a kill after it resumes, never drops twice
     text = "".join(json.dumps(e) + "\n" for e in kept)
-    atomic_write(plain, lambda f: f.write(text.encode()), "wb")
+    atomic_write_bytes(plain, text.encode())
     pack_episodes(run_dir)
     return marker
 

@@ -20,10 +20,12 @@ What it does:
   newest two are kept): SB3's
   ``ppo_<timesteps>.zip`` (weights and optimizer; **it holds pickles: never commit it**) and
   ``ppo_<timesteps>.json`` (how far each sub-env's episodes got, the curve, the wall time,
-  the commands). ``resume=True`` continues from the latest: the step count, the weights,
-  the optimizer, each sub-env at its next episode; torch and NumPy are reseeded from
+  the commands). A rerun continues from the latest: the step count, the weights, the
+  optimizer, each sub-env at its next episode; torch and NumPy are reseeded from
   ``seed + timesteps``, so a resumed run is reproducible (not bit-identical to one that
-  never stopped: the sampling RNG's state is not saved).
+  never stopped: the sampling RNG's state is not saved). It may train for more
+  ``timesteps``, save at another ``save_every`` or step its sub-envs with another
+  ``vector``; any other setting must be the run's. ``overwrite=True`` starts over.
 * **the export**, rewritten at every checkpoint, in ``OUT``: ``model.safetensors`` +
   ``config.json`` (:func:`~geoaac_gym.selectors.learned.save_export`; checked against SB3's
   deterministic ``predict`` before it is written), ``curve.csv`` and ``curve.png`` (success
@@ -37,10 +39,7 @@ import csv
 import dataclasses
 import functools
 import io
-import json
 import math
-import multiprocessing
-import re
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -48,16 +47,18 @@ from typing import Any
 
 import numpy as np
 
-from geoaac_gym.selectors.learned import (
-    ACTIVATIONS,
-    CONFIG_FILE,
-    WEIGHTS_FILE,
-    feature_size,
-    load_export,
-    save_export,
+from geoaac_gym.harness.horizon_export import (
+    CHECKPOINT_DIR,
+    export_policy,
+    latest_checkpoint,
+    policy_layers,
+    save_checkpoint,
 )
-from geoaac_gym.utils.io_utils import atomic_write, atomic_write_text, write_json
-from geoaac_gym.utils.progress import Progress, plural
+from geoaac_gym.harness.processes import start_method
+from geoaac_gym.selectors.learned import ACTIVATIONS, CONFIG_FILE, WEIGHTS_FILE, feature_size
+from geoaac_gym.utils.io_utils import atomic_write_bytes, atomic_write_text
+from geoaac_gym.utils.progress import Progress
+from geoaac_gym.utils.resume import changed_settings, say_resuming
 from geoaac_gym.utils.validation import check_choice, check_int, check_number
 
 __all__ = [
@@ -75,17 +76,19 @@ __all__ = [
 
 #: The evaluation's run seeds: a horizon rule never trains on them.
 EVALUATION_SEEDS = range(1000, 2000)
-#: Where SB3's checkpoints (pickles) go, inside the run directory.
-CHECKPOINT_DIR = "checkpoints"
 #: The columns of ``curve.csv``: one row per PPO rollout.
 CURVE_FIELDS = (
-    "timesteps", "episodes", "success_rate", "mean_inferences", "mean_horizon",
-    "mean_return", "seconds",
-)  # fmt: skip
+    "timesteps",
+    "episodes",
+    "success_rate",
+    "mean_inferences",
+    "mean_horizon",
+    "mean_return",
+    "seconds",
+)
 #: What a run writes next to its checkpoints (the export, its curve, its model card).
 EXPORT_FILES = (WEIGHTS_FILE, CONFIG_FILE, "curve.csv", "curve.png", "README.md")
 VECTORS = ("sync", "async")
-_CHECKPOINT = re.compile(r"ppo_(\d+)\.zip")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -171,133 +174,25 @@ def _make_env(task: str, policy: Any, config: HorizonTrainConfig) -> Any:
 
     torch.set_num_threads(1)
     return HorizonSelectionEnv(
-        task, policy, geometry=config.geometry, inference_cost=config.inference_cost,
-        success_bonus=config.success_bonus, reward_scale=config.reward_scale,
+        task,
+        policy,
+        geometry=config.geometry,
+        inference_cost=config.inference_cost,
+        success_bonus=config.success_bonus,
+        reward_scale=config.reward_scale,
         max_task_steps=config.max_task_steps,
-    )  # fmt: skip
+    )
 
 
 def _vector_env(tasks: Sequence[str], policy: Any, config: HorizonTrainConfig, n: int) -> Any:
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
 
-    fns = [functools.partial(_make_env, tasks[j % len(tasks)], policy, config) for j in range(n)]
+    fns: list[Callable[[], Any]] = [
+        functools.partial(_make_env, tasks[j % len(tasks)], policy, config) for j in range(n)
+    ]
     if config.vector == "sync":
         return VecMonitor(DummyVecEnv(fns))
-    method = "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
-    return VecMonitor(SubprocVecEnv(fns, start_method=method))
-
-
-# --- the export -----------------------------------------------------------------------------
-
-
-def policy_layers(model: Any) -> tuple[list[tuple[np.ndarray, np.ndarray]], str]:
-    """The actor of an SB3 PPO ``MlpPolicy`` as float32 (W, b) layers and its activation:
-    ``mlp_extractor.policy_net`` (Linear + activation) then ``action_net`` (the logits)."""
-    import torch.nn as nn
-
-    policy = model.policy
-    if type(policy.features_extractor).__name__ != "FlattenExtractor":
-        raise TypeError("only the MlpPolicy with a FlattenExtractor (Box observations) is exported")
-    activation = policy.activation_fn.__name__.lower()
-    if activation not in ACTIVATIONS:
-        raise TypeError(
-            f"activation {policy.activation_fn.__name__} is not one of {sorted(ACTIVATIONS)}"
-        )
-    linears = []
-    for module in policy.mlp_extractor.policy_net:
-        if isinstance(module, nn.Linear):
-            linears.append(module)
-        elif type(module) is not policy.activation_fn:
-            raise TypeError(
-                f"unexpected layer {module!r} (only Linear + {activation} are exported)"
-            )
-    linears.append(policy.action_net)
-
-    def arrays(linear: Any) -> tuple[np.ndarray, np.ndarray]:
-        weight = linear.weight.detach().cpu().numpy().astype(np.float32)
-        return weight, linear.bias.detach().cpu().numpy().astype(np.float32)
-
-    return [arrays(linear) for linear in linears], activation
-
-
-def export_policy(
-    model: Any,
-    out: Path,
-    *,
-    chunk_size: int,
-    geometry_features: bool,
-    max_episode_steps: int | None,
-    training: dict[str, Any],
-    check_obs: np.ndarray | None = None,
-) -> dict[str, Any]:
-    """Write the export of ``model`` to ``out`` after checking, on ``check_obs`` (and 256
-    uniform feature vectors), that its NumPy decisions are SB3's deterministic ``predict``
-    wherever the top two logits are not within 1e-5; returns the check's numbers."""
-    layers, activation = policy_layers(model)
-    rng = np.random.default_rng(0)
-    size = feature_size(chunk_size)
-    obs = rng.random((256, size), dtype=np.float32)
-    if check_obs is not None and len(check_obs):
-        obs = np.concatenate([np.asarray(check_obs, dtype=np.float32).reshape(-1, size), obs])
-    from geoaac_gym.selectors.learned import mlp_logits
-
-    logits = mlp_logits(layers, activation, obs)
-    ours = np.argmax(logits, axis=1)
-    sb3, _ = model.predict(obs, deterministic=True)
-    ranked = np.sort(logits, axis=1)
-    clear = ranked[:, -1] - ranked[:, -2] > 1e-5
-    disagree = int(np.sum((ours != np.asarray(sb3)) & clear))
-    if disagree:
-        raise RuntimeError(f"the NumPy export disagrees with SB3's predict on {disagree} inputs")
-    check = {"observations": int(len(obs)), "agree": int(np.sum(ours == np.asarray(sb3)))}
-    save_export(
-        out, layers, chunk_size=chunk_size, geometry_features=geometry_features,
-        activation=activation, max_episode_steps=max_episode_steps,
-        training={**training, "numpy_vs_sb3": check},
-    )  # fmt: skip
-    load_export(out)  # what the selector will read
-    return check
-
-
-# --- checkpoints ------------------------------------------------------------------------------
-
-
-def latest_checkpoint(out: str | Path) -> tuple[Path, dict[str, Any]] | None:
-    """The newest checkpoint of run directory ``out`` that has both its files: (the SB3 zip,
-    its state), or ``None``."""
-    folder = Path(out) / CHECKPOINT_DIR
-    found = []
-    for path in folder.glob("ppo_*.zip") if folder.is_dir() else ():
-        match = _CHECKPOINT.fullmatch(path.name)
-        if match and path.with_suffix(".json").is_file():
-            found.append((int(match.group(1)), path))
-    if not found:
-        return None
-    path = max(found)[1]
-    return path, json.loads(path.with_suffix(".json").read_text(encoding="utf-8"))
-
-
-#: Checkpoints kept in ``OUT/checkpoints`` (the newest; older ones are deleted).
-KEEP_CHECKPOINTS = 2
-
-
-def _save_checkpoint(model: Any, out: Path, state: dict[str, Any]) -> Path:
-    """``ppo_<timesteps>.zip`` then its ``.json``; then the older ones beyond the newest
-    :data:`KEEP_CHECKPOINTS` are deleted."""
-    folder = out / CHECKPOINT_DIR
-    folder.mkdir(parents=True, exist_ok=True)
-    zip_path = folder / f"ppo_{model.num_timesteps}.zip"
-    buffer = io.BytesIO()
-    model.save(buffer)
-    atomic_write(zip_path, lambda f: f.write(buffer.getvalue()))
-    write_json(zip_path.with_suffix(".json"), state)  # last: a zip without it is not a checkpoint
-    steps = sorted(
-        int(m.group(1)) for p in folder.glob("ppo_*.zip") if (m := _CHECKPOINT.fullmatch(p.name))
-    )
-    for old in steps[:-KEEP_CHECKPOINTS]:  # the json first: a zip alone is no checkpoint
-        (folder / f"ppo_{old}.json").unlink(missing_ok=True)
-        (folder / f"ppo_{old}.zip").unlink(missing_ok=True)
-    return zip_path
+    return VecMonitor(SubprocVecEnv(fns, start_method=start_method()))
 
 
 # --- the curve and the model card ------------------------------------------------------------
@@ -375,7 +270,7 @@ def _write_curve(out: Path, rows: list[dict[str, Any]]) -> None:
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=110)
     plt.close(fig)
-    atomic_write(out / "curve.png", lambda f: f.write(buffer.getvalue()))
+    atomic_write_bytes(out / "curve.png", buffer.getvalue())
 
 
 def _model_card(meta: dict[str, Any]) -> str:
@@ -458,28 +353,67 @@ def _callback(curve: _Curve, bar: Progress, target: int, started: float) -> Any:
     return _Track()
 
 
+@dataclasses.dataclass
+class _Training:
+    """A training run: what it trains on, and the checkpoint it continues (if any)."""
+
+    out: Path
+    policy: str
+    tasks: list[str]
+    config: HorizonTrainConfig
+    seeds: range  #: the run seeds, one per sub-env
+    state: dict[str, Any]  #: the state of the checkpoint it continues (empty lists if none)
+    checkpoint: Path | None = None  #: the SB3 zip it continues
+
+    @property
+    def num_envs(self) -> int:
+        return len(self.seeds)
+
+    @property
+    def settings(self) -> dict[str, Any]:
+        """What a resumed run must share with the run it continues."""
+        return {
+            **self.config.run_settings(),
+            "num_envs": self.num_envs,
+            "tasks": self.tasks,
+            "policy": self.policy,
+        }
+
+
+#: How a refused resume names the settings that are not ``--field-name`` options.
+_SETTING_OPTIONS = {"geometry": "--no-geometry: geometry", "tasks": "--task"}
+
+
 def train_horizon(
     policy: str,
     tasks: Sequence[str],
     out: str | Path,
     config: HorizonTrainConfig = HorizonTrainConfig(),
     *,
-    resume: bool = False,
     overwrite: bool = False,
     progress: bool = True,
     command: Sequence[str] | None = None,
-    log: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
-    """Train (or resume) a horizon rule on ``tasks`` with the chunk ``policy`` (a name for
+    """Train a horizon rule on ``tasks`` with the chunk ``policy`` (a name for
     :func:`geoaac_gym.policies.load`: every sub-env loads its own) and export it to ``out``;
-    returns the export's training metadata. See the module docstring."""
-    import stable_baselines3
-    import torch
-    from stable_baselines3 import PPO
-    from stable_baselines3.common.utils import set_random_seed
+    returns the export's training metadata. A training run in ``out`` is continued from its
+    latest checkpoint (a ``ValueError`` names each setting that differs from it);
+    ``overwrite=True`` deletes its checkpoints and export and starts over. See the module
+    docstring."""
+    run = _new_training(policy, tasks, Path(out), config)
+    _open_checkpoint(run, overwrite)
+    vec = _vector_env(run.tasks, policy, config, run.num_envs)
+    try:
+        return _learn(run, _ppo_model(run, vec), vec, progress, command)
+    finally:
+        vec.close()
 
-    import geoaac_gym
 
+def _new_training(
+    policy: str, tasks: Sequence[str], out: Path, config: HorizonTrainConfig
+) -> _Training:
+    """The run of ``tasks`` (each once) with its sub-envs' run seeds, checked: a sub-env per
+    task at least, tuning seeds only (:func:`check_training_seeds`)."""
     tasks = list(dict.fromkeys(tasks))
     if not tasks:
         raise ValueError("tasks must name at least one task")
@@ -490,109 +424,144 @@ def train_horizon(
             f"task at least), got {num_envs}"
         )
     seeds = check_training_seeds(config.seed, num_envs)
-    out = Path(out)
-    previous = latest_checkpoint(out)
-    if previous is not None and not (resume or overwrite):
-        raise ValueError(
-            f"{out} holds a training run ({previous[1]['timesteps']} timesteps): pass resume "
-            "(--resume) to continue it or overwrite (--overwrite) to start over"
-        )
-    if resume and previous is None:
-        raise ValueError(f"nothing to resume: {out / CHECKPOINT_DIR} holds no checkpoint")
-    if overwrite and not resume:  # the old run's checkpoints and export, nothing else
+    state: dict[str, Any] = {"curve": [], "seconds": 0.0, "commands": [], "episodes": None}
+    return _Training(out, policy, tasks, config, seeds, state)
+
+
+def _open_checkpoint(run: _Training, overwrite: bool) -> None:
+    """Continue the latest checkpoint of ``run.out`` (its settings must be the run's), or,
+    with ``overwrite``, delete the checkpoints and the export there (nothing else)."""
+    out = run.out
+    if overwrite:
         for path in (out / CHECKPOINT_DIR).glob("ppo_*"):
             path.unlink()
         for name in EXPORT_FILES:
             (out / name).unlink(missing_ok=True)
-    settings = {**config.run_settings(), "num_envs": num_envs, "tasks": tasks, "policy": policy}
-    state: dict[str, Any] = {"curve": [], "seconds": 0.0, "commands": [], "episodes": None}
-    if resume:
-        state = previous[1]
-        if state["settings"] != settings:
-            diff = sorted(k for k in settings if state["settings"].get(k) != settings[k])
-            raise ValueError(
-                f"resume: these settings differ from the run in {out}: "
-                + ", ".join(
-                    f"{k} ({state['settings'].get(k)!r} there, {settings[k]!r} now)" for k in diff
-                )
-            )
-    say = log or print
-    vec = _vector_env(tasks, policy, config, num_envs)
-    try:
-        chunk_size = vec.get_attr("chunk_size")[0]
-        limits = sorted(set(vec.get_attr("max_steps")))
-        if resume:
-            model = PPO.load(previous[0], env=vec, device="cpu")
-            set_random_seed(config.seed + model.num_timesteps)
-            vec.seed(config.seed)
-            vec.set_options([{"episode": e + 1} for e in state["episodes"]])
-            say(f"resuming {previous[0]} at {plural(model.num_timesteps, 'timestep')}")
-        else:
-            model = PPO(
-                "MlpPolicy", vec, n_steps=config.n_steps, batch_size=config.batch_size,
-                n_epochs=config.n_epochs, learning_rate=config.learning_rate, gamma=config.gamma,
-                gae_lambda=config.gae_lambda, ent_coef=config.ent_coef,
-                clip_range=config.clip_range, seed=config.seed, device="cpu", verbose=0,
-                policy_kwargs={
-                    "net_arch": list(config.hidden),
-                    "activation_fn": {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU}[config.activation],
-                },
-            )  # fmt: skip
-        commands = [*state["commands"], " ".join(command or [])]
-        curve = _Curve(num_envs, state["curve"], state["seconds"])
-        started = time.perf_counter()
-        name = out.resolve().name
-        with Progress(
-            config.timesteps, "train-horizon", done=min(model.num_timesteps, config.timesteps),
-            unit="step", enabled=progress,
-        ) as bar:  # fmt: skip
-            callback = _callback(curve, bar, config.timesteps, started)
-            while True:
-                remaining = config.timesteps - model.num_timesteps
-                if remaining > 0:
-                    model.learn(
-                        min(config.save_every, remaining), callback=callback,
-                        reset_num_timesteps=False,
-                    )  # fmt: skip
-                seconds = round(state["seconds"] + time.perf_counter() - started, 1)
-                meta = {
-                    "name": name,
-                    "chunk_size": int(chunk_size),
-                    "timesteps": int(model.num_timesteps),
-                    "seconds": seconds,
-                    "settings": settings,
-                    "data": {
-                        "policy": policy,
-                        "tasks": tasks,
-                        "num_envs": num_envs,
-                        "run_seeds": [seeds.start, seeds.stop - 1],
-                        "episodes": [int(e) + 1 for e in vec.get_attr("episode")],
-                    },  # fmt: skip
-                    "curve": curve.rows,
-                    "commands": commands,
-                    "versions": {
-                        "stable_baselines3": stable_baselines3.__version__,
-                        "torch": torch.__version__,
-                        "geoaac_gym": geoaac_gym.__version__,
-                    },
-                }
-                check_obs = getattr(model.rollout_buffer, "observations", None)
-                export_policy(
-                    model, out, chunk_size=int(chunk_size), geometry_features=config.geometry,
-                    max_episode_steps=limits[0] if len(limits) == 1 else None,
-                    training={k: v for k, v in meta.items() if k != "curve"},
-                    check_obs=None if check_obs is None else check_obs[: config.n_steps],
-                )  # fmt: skip
-                _write_curve(out, curve.rows)
-                atomic_write_text(out / "README.md", _model_card(meta))
-                _save_checkpoint(
-                    model, out,
-                    {**state, "timesteps": int(model.num_timesteps), "seconds": seconds,
-                     "settings": settings, "curve": curve.rows, "commands": commands,
-                     "episodes": [int(e) for e in vec.get_attr("episode")]},
-                )  # fmt: skip
-                if model.num_timesteps >= config.timesteps:
-                    break
-    finally:
-        vec.close()
+        return
+    previous = latest_checkpoint(out)
+    if previous is None:
+        return
+    path, state = previous
+    changes = changed_settings(state["settings"], run.settings, _SETTING_OPTIONS)
+    if changes:
+        raise ValueError(
+            f"{out} holds a training run with other settings: {changes}; rerun with the same "
+            "options to resume it, or pass --overwrite to start over"
+        )
+    run.checkpoint, run.state = path, state
+
+
+def _ppo_model(run: _Training, vec: Any) -> Any:
+    """A new PPO model on ``vec``, or the checkpoint's, reseeded from ``seed + timesteps``
+    and with each sub-env at its next episode."""
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.utils import set_random_seed
+
+    config = run.config
+    if run.checkpoint is not None:
+        model = PPO.load(run.checkpoint, env=vec, device="cpu")
+        set_random_seed(config.seed + model.num_timesteps)
+        vec.seed(config.seed)
+        vec.set_options([{"episode": e + 1} for e in run.state["episodes"]])
+        return model
+    activation = {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU}[config.activation]
+    return PPO(
+        "MlpPolicy",
+        vec,
+        n_steps=config.n_steps,
+        batch_size=config.batch_size,
+        n_epochs=config.n_epochs,
+        learning_rate=config.learning_rate,
+        gamma=config.gamma,
+        gae_lambda=config.gae_lambda,
+        ent_coef=config.ent_coef,
+        clip_range=config.clip_range,
+        seed=config.seed,
+        device="cpu",
+        verbose=0,
+        policy_kwargs={"net_arch": list(config.hidden), "activation_fn": activation},
+    )
+
+
+def _learn(
+    run: _Training, model: Any, vec: Any, progress: bool, command: Sequence[str] | None
+) -> dict[str, Any]:
+    """Train up to ``config.timesteps``, saving every ``save_every`` timesteps and at the
+    end (:func:`_save`); returns the last save's metadata."""
+    config, state = run.config, run.state
+    commands = [*state["commands"], " ".join(command or [])]
+    curve = _Curve(run.num_envs, state["curve"], state["seconds"])
+    started = time.perf_counter()
+    done = min(model.num_timesteps, config.timesteps)
+    with Progress(
+        config.timesteps, "train-horizon", done=done, unit="step", enabled=progress
+    ) as bar:
+        say_resuming(bar)
+        callback = _callback(curve, bar, config.timesteps, started)
+        while True:
+            remaining = config.timesteps - model.num_timesteps
+            if remaining > 0:
+                chunk = min(config.save_every, remaining)
+                model.learn(chunk, callback=callback, reset_num_timesteps=False)
+            seconds = round(state["seconds"] + time.perf_counter() - started, 1)
+            meta = _save(run, model, vec, curve.rows, commands, seconds)
+            if model.num_timesteps >= config.timesteps:
+                return meta
+
+
+def _save(
+    run: _Training,
+    model: Any,
+    vec: Any,
+    curve: list[dict[str, Any]],
+    commands: list[str],
+    seconds: float,
+) -> dict[str, Any]:
+    """Write the export (checked against SB3), its curve and model card, then the
+    checkpoint; returns the export's training metadata (with the curve)."""
+    import stable_baselines3
+    import torch
+
+    import geoaac_gym
+
+    chunk_size = int(vec.get_attr("chunk_size")[0])
+    limits = sorted(set(vec.get_attr("max_steps")))
+    meta = {
+        "name": run.out.resolve().name,
+        "chunk_size": chunk_size,
+        "timesteps": int(model.num_timesteps),
+        "seconds": seconds,
+        "settings": run.settings,
+        "data": {
+            "policy": run.policy,
+            "tasks": run.tasks,
+            "num_envs": run.num_envs,
+            "run_seeds": [run.seeds.start, run.seeds.stop - 1],
+            "episodes": [int(e) + 1 for e in vec.get_attr("episode")],
+        },
+        "curve": curve,
+        "commands": commands,
+        "versions": {
+            "stable_baselines3": stable_baselines3.__version__,
+            "torch": torch.__version__,
+            "geoaac_gym": geoaac_gym.__version__,
+        },
+    }
+    check_obs = getattr(model.rollout_buffer, "observations", None)
+    export_policy(
+        model,
+        run.out,
+        chunk_size=chunk_size,
+        geometry_features=run.config.geometry,
+        max_episode_steps=limits[0] if len(limits) == 1 else None,
+        training={k: v for k, v in meta.items() if k != "curve"},
+        check_obs=None if check_obs is None else check_obs[: run.config.n_steps],
+    )
+    _write_curve(run.out, curve)
+    atomic_write_text(run.out / "README.md", _model_card(meta))
+    episodes = [int(e) for e in vec.get_attr("episode")]
+    checkpoint = {"timesteps": meta["timesteps"], "seconds": seconds, "settings": run.settings}
+    checkpoint |= {"curve": curve, "commands": commands, "episodes": episodes}
+    save_checkpoint(model, run.out, {**run.state, **checkpoint})
     return meta

@@ -43,6 +43,7 @@ package gives it in the ``geoaac_gym.selectors`` entry-point group::
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import importlib
 import importlib.metadata
@@ -51,11 +52,17 @@ import re
 from pathlib import Path
 from typing import Any
 
-from geoaac_gym.selectors.base import HorizonSelector, constructor_parameters, format_options
+from geoaac_gym.selectors.base import (
+    HorizonSelector,
+    PrivilegedSelector,
+    constructor_parameters,
+    shown_options,
+)
 from geoaac_gym.selectors.controls import Shuffled
 from geoaac_gym.selectors.fixed import Fixed
 from geoaac_gym.selectors.geoaac import GeoAAC, GeoAACLatency, GeoAACScaled
 from geoaac_gym.selectors.learned import LearnedHorizon
+from geoaac_gym.selectors.methods import MethodKind, MethodSpec
 from geoaac_gym.selectors.multisample import MultiSample
 from geoaac_gym.selectors.names import parse_selector_name
 from geoaac_gym.selectors.self_attention import SelfAttention
@@ -69,10 +76,14 @@ __all__ = [
     "GeoAACScaled",
     "HorizonSelector",
     "LearnedHorizon",
+    "MethodKind",
+    "MethodSpec",
     "MultiSample",
+    "PrivilegedSelector",
     "SelfAttention",
     "Shuffled",
     "make_selector",
+    "method_spec",
     "parse_selector_name",
     "plugin_selectors",
 ]
@@ -194,6 +205,19 @@ def _resolve(name: str, base: str) -> tuple[type[HorizonSelector], dict[str, Any
         ) from None
 
 
+def method_spec(name: str | HorizonSelector, **kwargs: Any) -> MethodSpec:
+    """The :class:`~geoaac_gym.selectors.methods.MethodSpec` a selector name means (kind,
+    family, options, cost), without building the selector (no weights are loaded).
+
+    >>> spec = method_spec("shuffled[of=geoaac-latency]")
+    >>> spec.kind.value, spec.family, spec.control_of
+    ('control', 'geoaac', 'geoaac-latency')
+    >>> method_spec("ms").samples_per_decision, method_spec("fixed-8").fixed_horizon
+    (20, 8)
+    """
+    return _parse(name, kwargs)[0]
+
+
 def make_selector(name: str | HorizonSelector, **kwargs: Any) -> HorizonSelector:
     """A selector by name; ``kwargs`` go to its constructor. A selector instance passes through.
 
@@ -204,7 +228,8 @@ def make_selector(name: str | HorizonSelector, **kwargs: Any) -> HorizonSelector
     :attr:`~HorizonSelector.label` then ends in the options (and the ``kwargs`` that are not
     defaults), sorted by key, so that runs of different configurations are told apart in
     records and reports. Without options in the name the label shows the constructor's
-    options that are not defaults, as for an instance built directly.
+    options that are not defaults, as for an instance built directly. The name is parsed
+    once, into the selector's :attr:`~HorizonSelector.spec`.
     """
     if isinstance(name, HorizonSelector):
         if kwargs:
@@ -212,6 +237,23 @@ def make_selector(name: str | HorizonSelector, **kwargs: Any) -> HorizonSelector
                 f"selector kwargs {sorted(kwargs)} given with a selector instance {name!r}"
             )
         return name
+    spec, cls, arguments = _parse(name, kwargs)
+    try:
+        return cls.from_spec(spec, arguments)
+    except ValueError as exc:  # a bad option value: "k_min must be an integer >= 1, got 'abc'"
+        raise ValueError(f"selector {name!r}: {exc}") from None
+
+
+def _parse(
+    name: str | HorizonSelector, kwargs: dict[str, Any]
+) -> tuple[MethodSpec, type[HorizonSelector], dict[str, Any]]:
+    """A name's spec, class and constructor arguments: the one parse of a selector name."""
+    if isinstance(name, HorizonSelector):
+        if kwargs:
+            raise ValueError(
+                f"selector kwargs {sorted(kwargs)} given with a selector instance {name!r}"
+            )
+        return name.spec, type(name), {}
     if not isinstance(name, str):
         raise ValueError(f"selector must be a name or a HorizonSelector, got {type(name).__name__}")
     base, options = parse_selector_name(name)
@@ -232,14 +274,15 @@ def make_selector(name: str | HorizonSelector, **kwargs: Any) -> HorizonSelector
         inspect.signature(cls.__init__).bind(None, **arguments)
     except TypeError as exc:
         raise ValueError(f"selector {name!r}: {exc} (options: {accepted})") from None
-    try:
-        selector = cls(**arguments)
-    except ValueError as exc:  # a bad option value: "k_min must be an integer >= 1, got 'abc'"
-        raise ValueError(f"selector {name!r}: {exc}") from None
-    if options:  # the name's options as given (defaults too), as labels have always been
-        shown = {k: v for k, v in selector.label_options.items() if k in kwargs}
-        selector.options_suffix = format_options({**options, **shown})
-    return selector
+    # The label shows the preset, the name's options as given (defaults too) and the kwargs
+    # that are not defaults.
+    spec = cls.describe({**preset, **options, **shown_options(cls, kwargs)})
+    if spec.control_of is not None:  # a control belongs to its method's family
+        try:
+            spec = dataclasses.replace(spec, family=method_spec(spec.control_of).family)
+        except ValueError:  # a method this process cannot resolve: its base name stays
+            pass
+    return spec, cls, arguments
 
 
 _VARIADIC = (inspect.Parameter.VAR_POSITIONAL, inspect.Parameter.VAR_KEYWORD)

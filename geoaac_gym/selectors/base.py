@@ -5,12 +5,25 @@ from __future__ import annotations
 import abc
 import functools
 import inspect
-from collections.abc import Mapping, Sequence
+import warnings
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, ClassVar
 
+import gymnasium as gym
+
+from geoaac_gym.execution import DecisionStep, ExecutionContext
+from geoaac_gym.selectors.methods import MethodKind, MethodSpec
 from geoaac_gym.types import ActionLayout, ChunkBatch, ChunkPrediction, Decision
 
-__all__ = ["HorizonSelector", "as_batch", "constructor_parameters", "decisions", "format_options"]
+__all__ = [
+    "HorizonSelector",
+    "PrivilegedSelector",
+    "as_batch",
+    "constructor_parameters",
+    "decisions",
+    "format_options",
+    "shown_options",
+]
 
 
 def format_options(options: Mapping[str, Any]) -> str:
@@ -51,6 +64,23 @@ def _given_options(cls: type, args: tuple[Any, ...], kwargs: dict[str, Any]) -> 
         elif kind is not inspect.Parameter.VAR_POSITIONAL or value:
             options[key] = value
     return options
+
+
+def shown_options(cls: type, options: Mapping[str, Any]) -> dict[str, Any]:
+    """The ``options`` of a constructor call of ``cls`` that differ from its defaults.
+
+    >>> from geoaac_gym.selectors import GeoAAC
+    >>> shown_options(GeoAAC, {"k_min": 4, "alpha": 1.5})
+    {'alpha': 1.5}
+    """
+    parameters = _signature(cls).parameters
+    shown = {}
+    for key in sorted(options):
+        parameter = parameters.get(key)
+        default = inspect.Parameter.empty if parameter is None else parameter.default
+        if not _is_default(options[key], default):
+            shown[key] = options[key]
+    return shown
 
 
 def _is_default(value: Any, default: Any) -> bool:
@@ -94,30 +124,36 @@ def decisions(
 
 
 class HorizonSelector(abc.ABC):
-    """Picks how many actions of a predicted chunk to execute before replanning.
+    """Picks how many actions of a predicted chunk to execute before replanning (and, if it
+    wants, which actions: :attr:`Decision.actions`).
 
     Writing one: subclass it, and
 
-    * set :attr:`name`, the label of its runs in records and reports;
+    * set :attr:`name`, the base of the label of its runs in records and reports, and
+      :attr:`kind` (:class:`~geoaac_gym.selectors.methods.MethodKind`: a user's rule is
+      ``ADAPTIVE`` by default);
     * declare :attr:`required_fields`, the :class:`~geoaac_gym.types.ChunkPrediction`
       fields it reads besides ``actions`` (``"velocities"``, ``"samples"``, ``"attention"``):
       the wrapper's action space asks the policy for exactly these, and :meth:`select`
       refuses a prediction without them;
-    * implement :meth:`_select` ``(pred, layout) -> Decision``: ``pred`` is a validated
+    * implement :meth:`_select` ``(pred, layout, step) -> Decision``: ``pred`` is a validated
       :class:`~geoaac_gym.types.ChunkPrediction` (float64 arrays: ``pred.actions`` (H, D),
       ``pred.velocities`` (T, H, D), ...), ``layout`` the env's
       :class:`~geoaac_gym.types.ActionLayout` (which dims are translation, rotation,
-      gripper); return a :class:`~geoaac_gym.types.Decision`: the horizon, in
-      ``[1, pred.horizon]``, and a dict of diagnostics (scalars are recorded per episode).
+      gripper), ``step`` the wrapper's :class:`~geoaac_gym.execution.DecisionStep` (decision
+      index, env steps so far, the previous chunk's tail); return a
+      :class:`~geoaac_gym.types.Decision`: the horizon, in ``[1, pred.horizon]``, and a dict
+      of diagnostics (scalars are recorded per episode).
 
-    Optional: :meth:`reset` to forget per-episode state, :meth:`_select_batch` for a
-    vectorised path (it must give what :meth:`_select` gives one by one, bit for bit), and
-    :attr:`keeps_state` = ``True`` when a decision depends on earlier decisions of the
-    episode: such a selector is one instance per env, and callers never decide for several
-    envs with one :meth:`select_batch` (its :meth:`_select_batch` should refuse). Constructor
-    options are keyword arguments with defaults; the ones a call sets to another value are
-    part of the :attr:`label` (``"halfway[fraction=0.25]"``), so that two configurations
-    never share one.
+    Optional: :meth:`bind` to check or keep the wrapper's
+    :class:`~geoaac_gym.execution.ExecutionContext` (stored as :attr:`context`),
+    :meth:`reset` ``(seed)`` to start an episode, :meth:`_select_batch` for a vectorised path
+    (it must give what :meth:`_select` gives one by one, bit for bit), and :attr:`stateful` =
+    ``True`` when a decision depends on state kept between decisions of an episode: such a
+    selector is one instance per env, and callers never decide for several envs with one
+    :meth:`select_batch` (its :meth:`_select_batch` should refuse). Constructor options are
+    keyword arguments with defaults; the ones a call sets to another value are part of the
+    :attr:`label` (``"halfway[fraction=0.25]"``), so that two configurations never share one.
 
     Example:
         >>> import numpy as np
@@ -129,13 +165,15 @@ class HorizonSelector(abc.ABC):
         ...     def __init__(self, fraction: float = 0.5):
         ...         self.fraction = fraction
         ...
-        ...     def _select(self, pred, layout):
+        ...     def _select(self, pred, layout, step):
         ...         horizon = max(1, round(self.fraction * pred.horizon))
         ...         return Decision(horizon, {"fraction": self.fraction})
         >>> Halfway().select(ChunkPrediction(np.zeros((16, 4)))).horizon
         8
         >>> Halfway().label, Halfway(fraction=0.25).label
         ('halfway', 'halfway[fraction=0.25]')
+        >>> Halfway(fraction=0.25).spec.kind
+        <MethodKind.ADAPTIVE: 'adaptive'>
 
     Saved in an importable module (``mypkg/rules.py``), it is a selector name everywhere one
     is taken: ``make_selector("mypkg.rules:Halfway[fraction=0.25]")``, ``geoaac_gym.make``,
@@ -144,8 +182,12 @@ class HorizonSelector(abc.ABC):
     in the ``geoaac_gym.selectors`` entry-point group).
     """
 
-    #: Short name used in reports and by :func:`~geoaac_gym.selectors.make_selector`.
+    #: The base of the label, and the name :func:`~geoaac_gym.selectors.make_selector` takes.
     name: ClassVar[str] = "selector"
+    #: What kind of rule this is (reports group and test methods by it).
+    kind: ClassVar[MethodKind] = MethodKind.ADAPTIVE
+    #: The rule it is a configuration or variant of; ``None``: its own :attr:`name`.
+    family: ClassVar[str | None] = None
     #: Prediction fields, besides ``actions``, that must be present.
     required_fields: ClassVar[tuple[str, ...]] = ()
     #: Prediction fields that are used when present (defaults otherwise).
@@ -155,21 +197,63 @@ class HorizonSelector(abc.ABC):
     base_label_options: ClassVar[tuple[str, ...]] = ()
     #: Stochastic chunks per decision the policy must draw (MS: N; others: none).
     samples_per_decision: int = 0
-    #: ``True`` when a decision depends on earlier decisions of the episode (MS with
-    #: ``executed_sample="backward"``) or on its own env (:meth:`attach`): one instance per
-    #: env, and no batched decision across envs (an evaluation round then lets each env's own
-    #: instance decide).
-    keeps_state: bool = False
+    #: Policy inferences per decision.
+    inferences_per_decision: ClassVar[int] = 1
+    #: ``True`` when a decision depends on state kept between the decisions of an episode
+    #: (set at :meth:`reset`): one instance per env, and no batched decision across envs.
+    stateful: ClassVar[bool] = False
 
-    #: The label's options as ``make_selector`` got them in a name, e.g.
-    #: ``"[alpha=1.5,k_min=2]"``; ``""``: the constructor's options that are not defaults.
-    options_suffix: str = ""
+    #: The wrapper's :class:`~geoaac_gym.execution.ExecutionContext` once :meth:`bind` ran.
+    context: ExecutionContext | None = None
 
     def __new__(cls, *args: Any, **kwargs: Any) -> HorizonSelector:
         # The constructor's arguments, for the label (whatever __init__ stores them as).
         self = super().__new__(cls)
         self._constructor_options = _given_options(cls, args, kwargs)
         return self
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        _adapt_old_hooks(cls)
+
+    # --- identity -------------------------------------------------------------------------
+
+    @classmethod
+    def describe(cls, options: Mapping[str, Any]) -> MethodSpec:
+        """The :class:`~geoaac_gym.selectors.methods.MethodSpec` of this class configured
+        with the label's ``options`` (the constructor options a name or call sets, presets
+        included), without building it.
+
+        >>> from geoaac_gym.selectors import GeoAAC
+        >>> GeoAAC.describe({"temporal_correction": False, "k_min": 2}).label
+        'geoaac-uncorrected[k_min=2]'
+        """
+        shown = cls._label_options(options)
+        rest = {k: v for k, v in shown.items() if k not in cls.base_label_options}
+        return MethodSpec(
+            label=cls._base_label(shown) + format_options(rest),
+            base=cls.name,
+            options=MethodSpec.sorted_options(shown),
+            kind=cls.kind,
+            family=cls.family or cls.name,
+            samples_per_decision=cls._samples(shown),
+            inferences_per_decision=cls.inferences_per_decision,
+        )
+
+    @classmethod
+    def _label_options(cls, options: Mapping[str, Any]) -> dict[str, Any]:
+        """The options the label and the spec show (all of them by default)."""
+        return dict(options)
+
+    @classmethod
+    def _base_label(cls, options: Mapping[str, Any]) -> str:
+        """The label before its ``[...]``: :attr:`name` by default."""
+        return cls.name
+
+    @classmethod
+    def _samples(cls, options: Mapping[str, Any]) -> int:
+        """Stochastic chunks per decision with these options."""
+        return int(cls.samples_per_decision)
 
     @property
     def label_options(self) -> dict[str, Any]:
@@ -180,40 +264,51 @@ class HorizonSelector(abc.ABC):
         >>> GeoAAC(k_min=8, alpha=1.5, temporal_correction=False).label_options
         {'alpha': 1.5, 'k_min': 8}
         """
-        given = getattr(self, "_constructor_options", {})
-        parameters = _signature(type(self)).parameters
-        options = {}
-        for key in sorted(given):
-            parameter = parameters.get(key)
-            default = inspect.Parameter.empty if parameter is None else parameter.default
-            if key not in self.base_label_options and not _is_default(given[key], default):
-                options[key] = given[key]
-        return options
+        shown = shown_options(type(self), getattr(self, "_constructor_options", {}))
+        return {k: v for k, v in shown.items() if k not in self.base_label_options}
+
+    @property
+    def spec(self) -> MethodSpec:
+        """This configuration as a :class:`~geoaac_gym.selectors.methods.MethodSpec`: the
+        one :func:`~geoaac_gym.selectors.make_selector` parsed, or, for an instance built
+        directly, its constructor's options that are not defaults."""
+        spec = self.__dict__.get("_spec")
+        if spec is None:  # the constructor's options do not change: once
+            options = shown_options(type(self), getattr(self, "_constructor_options", {}))
+            spec = self.__dict__["_spec"] = type(self).describe(options)
+        return spec
 
     @property
     def label(self) -> str:
         """A name that identifies this configuration: ``"fixed-8"``, ``"geoaac"``,
-        ``"geoaac[alpha=1.5,k_min=8]"``: the base label, then :attr:`options_suffix` if set
-        (a name's options), else the :attr:`label_options` (``[key=value,...]``)."""
-        suffix = self.options_suffix
-        if not suffix:
-            suffix = self.__dict__.get("_options_label")
-            if suffix is None:  # the constructor's options do not change: once
-                suffix = self.__dict__["_options_label"] = format_options(self.label_options)
-        return self._base_label() + suffix
+        ``"geoaac[alpha=1.5,k_min=8]"`` (:attr:`spec`'s label)."""
+        return self.spec.label
 
-    def _base_label(self) -> str:
-        return self.name
+    @classmethod
+    def from_spec(cls, spec: MethodSpec, arguments: Mapping[str, Any]) -> HorizonSelector:
+        """An instance built with ``arguments`` whose identity is ``spec`` (what
+        :func:`~geoaac_gym.selectors.make_selector` returns)."""
+        selector = cls(**arguments)
+        selector.__dict__["_spec"] = spec
+        return selector
 
-    def reset(self) -> None:  # noqa: B027 - optional hook, a no-op for stateless selectors
-        """Forget any per-episode state (none by default)."""
+    # --- execution ------------------------------------------------------------------------
 
-    def attach(self, env: Any) -> None:  # noqa: B027 - optional hook
-        """Called once by the :class:`~geoaac_gym.ChunkedExecutionWrapper` that takes this
-        selector, with the wrapper itself, so that a rule may read how the chunk is executed
-        (``env.inference_delay``, ``env.delay_mode``), the seed of the episode
-        (``env.episode_seed``, set by each ``reset``) or, for a privileged reference, the
-        simulator (``env.unwrapped``). Nothing by default."""
+    def bind(self, context: ExecutionContext) -> None:
+        """Take the wrapper's execution context (once per wrapper; stored as :attr:`context`).
+
+        A stateful selector serves one env: binding it to a second wrapper is an error.
+        Override to check the context (call ``super().bind(context)``)."""
+        if self.stateful and self.context is not None and self.context is not context:
+            raise ValueError(
+                f"{self.label} keeps per-episode state for one env: give each "
+                "ChunkedExecutionWrapper its own selector (a name or a factory, not one instance)"
+            )
+        self.context = context
+
+    def reset(self, seed: int | None = None) -> None:  # noqa: B027 - optional hook
+        """Start an episode: ``seed`` is the env's reset seed (``None`` without one).
+        Forgets any per-episode state (none by default)."""
 
     def check(self, pred: ChunkPrediction | ChunkBatch) -> None:
         """Raise a :class:`ValueError` naming what is missing for this selector."""
@@ -227,14 +322,20 @@ class HorizonSelector(abc.ABC):
     def _missing_hint(self, missing: list[str]) -> str:
         return "pass them when building the ChunkPrediction"
 
-    def select(self, pred: ChunkPrediction, layout: ActionLayout | None = None) -> Decision:
-        """The horizon for one prediction; ``1 <= horizon <= pred.horizon``."""
+    def select(
+        self,
+        pred: ChunkPrediction,
+        layout: ActionLayout | None = None,
+        step: DecisionStep | None = None,
+    ) -> Decision:
+        """The horizon for one prediction; ``1 <= horizon <= pred.horizon``. ``step``: what
+        the wrapper knows of the episode so far (a first decision without one)."""
         if not isinstance(pred, ChunkPrediction):
             pred = ChunkPrediction.from_dict(pred)
         layout = ActionLayout() if layout is None else layout
         layout.check(pred.action_dim)
         self.check(pred)
-        decision = self._select(pred, layout)
+        decision = self._select(pred, layout, _FIRST if step is None else step)
         if not 1 <= decision.horizon <= pred.horizon:  # a bug in the selector, never the caller's
             raise AssertionError(
                 f"{self.label} chose {decision.horizon} outside [1, {pred.horizon}]"
@@ -245,8 +346,11 @@ class HorizonSelector(abc.ABC):
         self,
         batch: ChunkBatch | Sequence[ChunkPrediction] | Mapping[str, Any],
         layout: ActionLayout | None = None,
+        steps: Sequence[DecisionStep] | None = None,
     ) -> list[Decision]:
-        """The horizons for B predictions at once (e.g. one per sub-env of a vector env).
+        """The horizons for B predictions at once (e.g. one per sub-env of a vector env),
+        ``steps`` being each env's :class:`~geoaac_gym.execution.DecisionStep` (first
+        decisions without them).
 
         Gives exactly what :meth:`select` gives one by one.
         """
@@ -254,16 +358,105 @@ class HorizonSelector(abc.ABC):
         layout = ActionLayout() if layout is None else layout
         layout.check(batch.actions.shape[-1])
         self.check(batch)
-        return self._select_batch(batch, layout)
+        if steps is None:
+            steps = [_FIRST] * len(batch)
+        elif len(steps) != len(batch):
+            raise ValueError(f"steps must have one DecisionStep per row ({len(batch)}), got {len(steps)}")
+        return self._select_batch(batch, layout, steps)
 
     @abc.abstractmethod
-    def _select(self, pred: ChunkPrediction, layout: ActionLayout) -> Decision: ...
+    def _select(self, pred: ChunkPrediction, layout: ActionLayout, step: DecisionStep) -> Decision:
+        ...
 
-    def _select_batch(self, batch: ChunkBatch, layout: ActionLayout) -> list[Decision]:
-        return [self._select(batch[i], layout) for i in range(len(batch))]
+    def _select_batch(
+        self, batch: ChunkBatch, layout: ActionLayout, steps: Sequence[DecisionStep]
+    ) -> list[Decision]:
+        return [self._select(batch[i], layout, steps[i]) for i in range(len(batch))]
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self._repr_args()})"
 
     def _repr_args(self) -> str:
         return ""
+
+
+#: The step of a decision made without a wrapper: the first of an episode.
+_FIRST = DecisionStep()
+
+
+def _adapt_old_hooks(cls: type) -> None:
+    """Accept selectors written for 0.5 (``keeps_state``, ``_select(pred, layout)``,
+    ``_select_batch(batch, layout)``, ``reset()``), with a :class:`DeprecationWarning`."""
+    if "keeps_state" in cls.__dict__:
+        warnings.warn(
+            f"{cls.__name__}.keeps_state is deprecated: declare stateful = True",
+            DeprecationWarning,
+            stacklevel=3,
+        )
+        cls.stateful = bool(cls.__dict__["keeps_state"])  # type: ignore[attr-defined]
+    select = cls.__dict__.get("_select")
+    if select is not None and _positional_count(select) == 2:
+        warnings.warn(
+            f"{cls.__name__}._select(pred, layout) is deprecated: take a third argument, "
+            "step (a geoaac_gym.execution.DecisionStep)",
+            DeprecationWarning,
+            stacklevel=3,
+        )
+
+        @functools.wraps(select)
+        def _select(self: Any, pred: Any, layout: Any, step: Any = None) -> Any:
+            return select(self, pred, layout)
+
+        cls._select = _select  # type: ignore[attr-defined]
+    select_batch = cls.__dict__.get("_select_batch")
+    if select_batch is not None and _positional_count(select_batch) == 2:
+        warnings.warn(
+            f"{cls.__name__}._select_batch(batch, layout) is deprecated: take a third "
+            "argument, steps (one geoaac_gym.execution.DecisionStep per row)",
+            DeprecationWarning,
+            stacklevel=3,
+        )
+
+        @functools.wraps(select_batch)
+        def _select_batch(self: Any, batch: Any, layout: Any, steps: Any = None) -> Any:
+            return select_batch(self, batch, layout)
+
+        cls._select_batch = _select_batch  # type: ignore[attr-defined]
+    reset = cls.__dict__.get("reset")
+    if reset is not None and _positional_count(reset) == 0:
+        warnings.warn(
+            f"{cls.__name__}.reset() is deprecated: take seed=None (the episode's reset seed)",
+            DeprecationWarning,
+            stacklevel=3,
+        )
+
+        @functools.wraps(reset)
+        def _reset(self: Any, seed: int | None = None) -> None:
+            reset(self)
+
+        cls.reset = _reset  # type: ignore[attr-defined]
+
+
+def _positional_count(function: Any) -> int:
+    """Parameters of ``function`` besides ``self``; -1 with ``*args``."""
+    parameters = list(inspect.signature(function).parameters.values())[1:]
+    if any(p.kind is inspect.Parameter.VAR_POSITIONAL for p in parameters):
+        return -1
+    return len(parameters)
+
+
+class PrivilegedSelector(HorizonSelector):
+    """A reference that reads the simulator: the one way a strategy sees more than the chunk.
+
+    The wrapper calls :meth:`probe` once with its inner env and, before every decision,
+    calls what it returned; the reading arrives as ``step.privileged``. The selector holds
+    neither the env nor the probe (the wrapper does), and is stateful: one instance per env.
+    """
+
+    kind = MethodKind.PRIVILEGED
+    stateful = True
+
+    @abc.abstractmethod
+    def probe(self, env: gym.Env) -> Callable[[], Any]:
+        """A function of no arguments that reads what this reference needs from ``env``;
+        raise a :class:`ValueError` for an env without it."""

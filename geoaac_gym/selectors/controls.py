@@ -4,36 +4,37 @@
 ``<method>``'s empirical horizon distribution (its counts per horizon in the same regime and
 task, ``horizons=``). If a method's gain over it is nil, the method's *timing* carried no
 information: any rule with the same mix of horizons would do as well. Each draw is seeded by
-the episode's reset seed and the decision's index alone (``SeedSequence([seed, decision,
-0x5EED])``), so a control's episode i is paired with every method's episode i, two controls
-draw the same uniform numbers (comonotone), and a rerun gives the same horizons.
+the episode's reset seed and the decision's index alone (:func:`~geoaac_gym.seeding.decision_rng`), so a control's episode i is paired with every method's episode i, two
+controls draw the same uniform numbers (comonotone), and a rerun gives the same horizons.
 
 >>> import numpy as np
 >>> from geoaac_gym import ChunkPrediction
+>>> from geoaac_gym.execution import DecisionStep
 >>> control = Shuffled(of="geoaac", horizons="4:3/12:1")   # 4 three times, 12 once
->>> control.label
-'shuffled[of=geoaac]'
->>> control.reset()
->>> [control.select(ChunkPrediction(np.zeros((16, 4)))).horizon for _ in range(6)]
+>>> control.label, control.spec.kind.value, control.spec.control_of
+('shuffled[of=geoaac]', 'control', 'geoaac')
+>>> control.reset(seed=0)
+>>> pred = ChunkPrediction(np.zeros((16, 4)))
+>>> [control.select(pred, step=DecisionStep(decision=i)).horizon for i in range(6)]
 [4, 4, 4, 4, 4, 12]
 """
 
 from __future__ import annotations
 
-import weakref
+import dataclasses
 from collections.abc import Iterable, Mapping
 from typing import Any
 
 import numpy as np
 
+from geoaac_gym.execution import DecisionStep
+from geoaac_gym.seeding import decision_rng
 from geoaac_gym.selectors.base import HorizonSelector
+from geoaac_gym.selectors.methods import MethodKind, MethodSpec
 from geoaac_gym.selectors.names import parse_selector_name
 from geoaac_gym.types import ActionLayout, ChunkPrediction, Decision
 
 __all__ = ["Shuffled", "format_horizon_counts", "parse_horizon_counts"]
-
-#: Mixed into every draw's seed, so that a control's numbers differ from the policy noise's.
-_SALT = 0x5EED
 
 
 def parse_horizon_counts(horizons: str | Mapping[int, int]) -> dict[int, int]:
@@ -78,13 +79,14 @@ class Shuffled(HorizonSelector):
             the label: within a regime the control of ``of`` is one rule). Sweeps and the
             study fill it per task from ``of``'s episodes in the same run directory.
 
-    The episode's seed comes from the wrapper (``env.episode_seed``, see
-    :meth:`~HorizonSelector.attach`); without one (a ``reset()`` with no seed, or no wrapper)
-    the selector counts its own episodes from 0. Diagnostics: ``draw``, the uniform number.
+    The episode's seed comes from :meth:`reset` (the wrapper passes its reset seed; without
+    one the selector counts its own episodes from 0), the decision's index from each
+    decision's ``step``. Diagnostics: ``draw``, the uniform number.
     """
 
     name = "shuffled"
-    keeps_state = True  # counts its decisions within the episode
+    kind = MethodKind.CONTROL
+    stateful = True  # the episode's seed
 
     def __init__(self, of: str, horizons: str | Mapping[int, int] | None = None) -> None:
         if not isinstance(of, str) or not of.strip():
@@ -99,28 +101,26 @@ class Shuffled(HorizonSelector):
             counts = np.array(list(self.horizons.values()), dtype=np.float64)
             self._values = np.array(list(self.horizons), dtype=np.int64)
             self._cdf = np.cumsum(counts) / counts.sum()
-        self._env: weakref.ref[Any] | None = None  # weak: no wrapper <-> selector cycle
         self._episodes = -1  # episodes started without a seed
         self._seed = 0
-        self._decision = 0
 
-    @property
-    def label(self) -> str:
-        """``shuffled[of=<method>]``, however it was named: the counts are not part of it."""
-        return f"{self.name}[of={self.of}]"
+    @classmethod
+    def describe(cls, options: Mapping[str, Any]) -> MethodSpec:
+        """``shuffled[of=<method>]``, however it was named: the counts are not part of it.
+        Its family is its method's base name (:func:`~geoaac_gym.selectors.method_spec`
+        refines it to the method's own family)."""
+        of = str(options.get("of", "")).strip()
+        spec = super().describe({"of": of})
+        family = parse_selector_name(of)[0] if of else cls.name
+        return dataclasses.replace(spec, family=family, control_of=of)
 
-    def attach(self, env: Any) -> None:
-        self._env = weakref.ref(env)
-
-    def reset(self) -> None:
-        env = None if self._env is None else self._env()
-        seed = None if env is None else getattr(env, "episode_seed", None)
+    def reset(self, seed: int | None = None) -> None:
         if seed is None:
             self._episodes += 1
             seed = self._episodes
-        self._seed, self._decision = int(seed), 0
+        self._seed = int(seed)
 
-    def _select(self, pred: ChunkPrediction, layout: ActionLayout) -> Decision:
+    def _select(self, pred: ChunkPrediction, layout: ActionLayout, step: DecisionStep) -> Decision:
         if self.horizons is None:
             raise ValueError(
                 f"shuffled[of={self.of}] has no horizon distribution: pass horizons='h:count/...' "
@@ -131,9 +131,7 @@ class Shuffled(HorizonSelector):
                 f"shuffled[of={self.of}] draws horizons up to {int(self._values[-1])}, but the "
                 f"chunk holds {pred.horizon} actions"
             )
-        sequence = np.random.SeedSequence([self._seed, self._decision, _SALT])
-        draw = float(np.random.Generator(np.random.PCG64(sequence)).random())
-        self._decision += 1
+        draw = float(decision_rng(self._seed, step.decision).random())
         index = min(int(np.searchsorted(self._cdf, draw, side="right")), len(self._values) - 1)
         return Decision(int(self._values[index]), {"draw": draw})
 

@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
 from geoaac_gym import geometry
+from geoaac_gym.execution import DecisionStep, ExecutionContext
 from geoaac_gym.selectors.base import HorizonSelector, decisions
+from geoaac_gym.selectors.methods import MethodKind
 from geoaac_gym.types import ActionLayout, ChunkBatch, ChunkPrediction, Decision
 from geoaac_gym.utils.validation import check_int, check_number
 
@@ -76,11 +79,12 @@ class GeoAAC(HorizonSelector):
         self.motion_bound = bool(motion_bound)
         self.eps = float(eps)
 
-    def _base_label(self) -> str:
-        suffix = ("" if self.temporal_correction else "-uncorrected") + (
-            "" if self.motion_bound else "-nomotion"
+    @classmethod
+    def _base_label(cls, options: Mapping[str, Any]) -> str:
+        suffix = ("" if options.get("temporal_correction", True) else "-uncorrected") + (
+            "" if options.get("motion_bound", True) else "-nomotion"
         )
-        return self.name + suffix
+        return cls.name + suffix
 
     def _missing_hint(self, missing: list[str]) -> str:
         return "record the velocity at every integration step (see geoaac_gym.policies.trace_euler)"
@@ -95,7 +99,7 @@ class GeoAAC(HorizonSelector):
         weights = geometry.temporal_weights(steps) if self.temporal_correction else None
         return geometry.prefix_geometry(velocities, times, weights, self.eps)
 
-    def _select(self, pred: ChunkPrediction, layout: ActionLayout) -> Decision:
+    def _select(self, pred: ChunkPrediction, layout: ActionLayout, step: DecisionStep) -> Decision:
         # One decision sits on every chunk of every rollout: plain floats after the profile.
         horizon = pred.horizon
         if pred.denoising_steps == 1:
@@ -112,7 +116,9 @@ class GeoAAC(HorizonSelector):
             chosen = max(k50, k_motion)
         return Decision(min(max(chosen, 1), horizon), diagnostics)
 
-    def _select_batch(self, batch: ChunkBatch, layout: ActionLayout) -> list[Decision]:
+    def _select_batch(
+        self, batch: ChunkBatch, layout: ActionLayout, steps: Sequence[DecisionStep]
+    ) -> list[Decision]:
         # The same arithmetic as _select, vectorised over the batch (tests hold them equal):
         # every step is one call for all envs; then one Decision per env, built cheaply.
         horizon = batch.horizon
@@ -156,43 +162,50 @@ class GeoAACLatency(GeoAAC):
     actions) and returns its boundary k' as the horizon: execution then ends at action
     d + k', the boundary of that part (the wrapper's clamp d + 1 <= h <= H - d still holds).
     With no delay, or ``delay_mode="hold"`` (every action runs), it is :class:`GeoAAC`
-    exactly. The delay comes from the wrapper (:meth:`attach`); options as for GeoAAC.
+    exactly. The delay comes from the wrapper's context (:meth:`bind`); options as for GeoAAC.
 
     Diagnostics: GeoAAC's, over the executable part, and ``execution_start`` (d).
     """
 
     name = "geoaac-latency"
-    #: d, the index of the first executed action: set by :meth:`attach`.
-    execution_start: int | None = None
+    kind = MethodKind.OURS
+    family = "geoaac"
 
-    def attach(self, env: Any) -> None:
-        start = int(env.inference_delay) if env.delay_mode in ("async", "rtc") else 0
-        if self.execution_start is not None and self.execution_start != start:
+    def bind(self, context: ExecutionContext) -> None:
+        if self.context is not None and self.context.execution_start != context.execution_start:
             raise ValueError(
-                f"geoaac-latency is attached to wrappers that execute from action "
-                f"{self.execution_start} and {start}; give each wrapper its own selector"
+                f"geoaac-latency is bound to wrappers that execute from action "
+                f"{self.context.execution_start} and {context.execution_start}; give each "
+                "wrapper its own selector"
             )
-        self.execution_start = start
+        super().bind(context)
 
-    def _select(self, pred: ChunkPrediction, layout: ActionLayout) -> Decision:
-        start = self.execution_start or 0
+    @property
+    def execution_start(self) -> int:
+        """d, the index of the first executed action (0 before :meth:`bind`)."""
+        return 0 if self.context is None else self.context.execution_start
+
+    def _select(self, pred: ChunkPrediction, layout: ActionLayout, step: DecisionStep) -> Decision:
+        start = self.execution_start
         if not start:
-            return super()._select(pred, layout)
+            return super()._select(pred, layout, step)
         part = ChunkPrediction(
             pred.actions[start:], velocities=pred.velocities[:, start:], times=pred.times
         )
-        decision = super()._select(part, layout)
+        decision = super()._select(part, layout, step)
         decision.diagnostics["execution_start"] = start
         return decision
 
-    def _select_batch(self, batch: ChunkBatch, layout: ActionLayout) -> list[Decision]:
-        start = self.execution_start or 0
+    def _select_batch(
+        self, batch: ChunkBatch, layout: ActionLayout, steps: Sequence[DecisionStep]
+    ) -> list[Decision]:
+        start = self.execution_start
         if not start:
-            return super()._select_batch(batch, layout)
+            return super()._select_batch(batch, layout, steps)
         part = ChunkBatch(
             batch.actions[:, start:], velocities=batch.velocities[:, :, start:], times=batch.times
         )
-        decided = super()._select_batch(part, layout)
+        decided = super()._select_batch(part, layout, steps)
         for decision in decided:
             decision.diagnostics["execution_start"] = start
         return decided
@@ -205,6 +218,8 @@ class GeoAACScaled(GeoAAC):
     default: the value is part of the label (``geoaac-scaled[alpha=14.9]``) and of the run."""
 
     name = "geoaac-scaled"
+    kind = MethodKind.OURS
+    family = "geoaac"
 
     def __init__(
         self,

@@ -18,7 +18,7 @@ index                 feature
 ``2H``                k̂ / H, the interpolated boundary (Eq. 10)
 ``2H + 1``            k50 / H, GeoAAC's boundary ⌊k̂ + ½⌋
 ``2H + 2``            q = min(M / s, 1), the chunk's net motion M (Eq. 11) on the scale s of
-                      :func:`motion_scale` (the largest M a chunk of H actions within the
+                      :func:`max_chunk_motion` (the largest M a chunk of H actions within the
                       action bounds can have), so that q does not saturate as Eq. 12's α = 3
                       does on MetaWorld's scale
 ``2H + 3``            d / H, the inference delay d in control steps over the chunk size
@@ -40,7 +40,7 @@ nothing is unpickled):
   ``W`` is (out, in), as in torch;
 * ``config.json``: ``format`` (``"geoaac-gym-learned-horizon"``), ``format_version``,
   ``chunk_size`` H, ``features`` (``geometry``, ``size``, ``motion_scale`` (``null``: the
-  env's own, :func:`motion_scale`), ``names``), ``network`` (``hidden``, ``activation``),
+  env's own, :func:`max_chunk_motion`), ``names``), ``network`` (``hidden``, ``activation``),
   ``max_episode_steps`` (the training envs' limit if they share one, else ``null``) and
   ``training`` (free metadata: tasks, policy, seeds, command, time, SB3 version).
 
@@ -67,9 +67,11 @@ from typing import Any
 import numpy as np
 
 from geoaac_gym import geometry
+from geoaac_gym.execution import DecisionStep, ExecutionContext
 from geoaac_gym.planner import DELAY_MODES
 from geoaac_gym.selectors.base import HorizonSelector
-from geoaac_gym.types import ActionLayout, ChunkBatch, ChunkPrediction, Decision
+from geoaac_gym.selectors.methods import MethodKind
+from geoaac_gym.types import ActionLayout, ChunkPrediction, Decision
 from geoaac_gym.utils.io_utils import atomic_write_bytes, write_json
 from geoaac_gym.utils.validation import check_int
 
@@ -81,14 +83,12 @@ __all__ = [
     "WEIGHTS_FILE",
     "LearnedExport",
     "LearnedHorizon",
-    "decision_env_steps",
-    "episode_limit",
     "feature_names",
     "feature_size",
     "horizon_features",
     "load_export",
     "mlp_logits",
-    "motion_scale",
+    "max_chunk_motion",
     "save_export",
 ]
 
@@ -131,7 +131,7 @@ def feature_names(horizon: int) -> list[str]:
     ]  # fmt: skip
 
 
-def motion_scale(layout: ActionLayout, horizon: int) -> float:
+def max_chunk_motion(layout: ActionLayout, horizon: int) -> float:
     """The scale s of the motion feature: the largest net motion M (Eq. 11) that a chunk of
     ``horizon`` actions within ``layout``'s bounds can have, ``H · ‖max(|low|, |high|)‖``
     over the translation dims plus π with rotation dims (an angle is at most π).
@@ -139,7 +139,7 @@ def motion_scale(layout: ActionLayout, horizon: int) -> float:
     Dims without finite bounds count as 1 (a unit action); a layout without translation and
     rotation has M = 0 always, and s = 1.
 
-    >>> motion_scale(ActionLayout(translation=(0, 1, 2), low=-np.ones(4), high=np.ones(4)), 16)
+    >>> max_chunk_motion(ActionLayout(translation=(0, 1, 2), low=-np.ones(4), high=np.ones(4)), 16)
     27.712812921102035
     """
     horizon = check_int(horizon, "horizon", low=1)
@@ -155,33 +155,6 @@ def motion_scale(layout: ActionLayout, horizon: int) -> float:
     if layout.rotation:
         scale += math.pi
     return scale if scale > 0 else 1.0
-
-
-def decision_env_steps(
-    horizon: int, *, chunk_size: int, inference_delay: int, delay_mode: str
-) -> int:
-    """The control steps a decision of ``horizon`` runs (``info["env_steps"]`` of the
-    wrapper's step unless the episode ends inside it): h without delay, d + h with
-    ``delay_mode="hold"``, and the async clamp ``min(max(h, d + 1), H - d)`` otherwise (the
-    d queued actions plus h - d new ones; the first chunk's lead is d hold actions).
-
-    >>> [decision_env_steps(h, chunk_size=16, inference_delay=4, delay_mode="async") for h in (1, 8, 16)]
-    [5, 8, 12]
-    >>> decision_env_steps(8, chunk_size=16, inference_delay=4, delay_mode="hold")
-    12
-    """
-    if not inference_delay:
-        return int(horizon)
-    if delay_mode == "hold":
-        return int(inference_delay + horizon)
-    return int(min(max(horizon, inference_delay + 1), chunk_size - inference_delay))
-
-
-def episode_limit(env: Any) -> int | None:
-    """The episode limit L of a (chunked) env: its spec's ``max_episode_steps``, else None."""
-    spec = getattr(env, "spec", None)
-    limit = getattr(spec, "max_episode_steps", None)
-    return None if limit is None else int(limit)
 
 
 def horizon_features(
@@ -206,7 +179,7 @@ def horizon_features(
         step: control steps already run in the episode.
         max_steps: the episode limit L (>= 1).
         geometry_features: ``False``: the ablation, entries ``0 .. 2H+2`` are 0.
-        scale: the motion scale s; ``None``: :func:`motion_scale` of ``layout``.
+        scale: the motion scale s; ``None``: :func:`max_chunk_motion` of ``layout``.
     """
     horizon = pred.horizon
     delay = check_int(inference_delay, "inference_delay")
@@ -230,7 +203,7 @@ def horizon_features(
             out[horizon : 2 * horizon] = cdf
             out[2 * horizon] = k_hat / horizon
             out[2 * horizon + 1] = k50 / horizon
-        s = motion_scale(layout, horizon) if scale is None else float(scale)
+        s = max_chunk_motion(layout, horizon) if scale is None else float(scale)
         out[2 * horizon + 2] = geometry.motion_level(geometry.chunk_motion(pred.actions, layout), s)
     out[2 * horizon + 3] = delay / horizon
     out[2 * horizon + 4] = 1.0 if delay and delay_mode != "hold" else 0.0
@@ -444,15 +417,14 @@ class LearnedHorizon(HorizonSelector):
             The label shows the folder's name: ``learned[path=<name>]``.
 
     The latency (``inference_delay``, ``delay_mode``) and the episode limit come from the
-    wrapper (:meth:`attach`); the selector counts the control steps of its own decisions
-    (:func:`decision_env_steps`) and forgets them at each ``reset``, so it keeps per-episode
-    state (one instance per env). Without a wrapper it assumes no latency and the export's
-    ``max_episode_steps``. Diagnostics: ``margin`` (the top logit minus the runner-up),
-    ``step`` (t), and with geometry ``k50``.
+    wrapper's context (:meth:`bind`), the control steps run so far from each decision's
+    ``step``. Without a wrapper it assumes no latency, the export's ``max_episode_steps`` and
+    the episode's first decision. Diagnostics: ``margin`` (the top logit minus the
+    runner-up), ``step`` (t), and with geometry ``k50``.
     """
 
     name = "learned"
-    keeps_state = True
+    kind = MethodKind.LEARNED
 
     def __init__(self, path: str) -> None:
         if isinstance(path, int) and not isinstance(path, bool):
@@ -463,29 +435,19 @@ class LearnedHorizon(HorizonSelector):
         self.export = load_export(path)
         #: A geometry-free export reads the chunk's actions only.
         self.required_fields = ("velocities",) if self.export.geometry else ()
-        self._env_id: int | None = None  # the id, not the env: no wrapper <-> selector cycle
-        self._delay, self._mode = 0, "hold"
-        self._limit = self.export.max_episode_steps
-        self._step = 0
 
-    @property
-    def label(self) -> str:
-        """``learned[path=<the folder's name>]``."""
-        return f"{self.name}[path={Path(self.path).name}]"
+    @classmethod
+    def _label_options(cls, options: Mapping[str, Any]) -> dict[str, Any]:
+        """The folder's name, not its path: ``learned[path=<name>]``."""
+        shown = dict(options)
+        if "path" in shown:
+            shown["path"] = Path(str(shown["path"])).name
+        return shown
 
-    def attach(self, env: Any) -> None:
-        horizon = getattr(env, "chunk_size", self.export.chunk_size)
-        if horizon != self.export.chunk_size:
-            raise ValueError(self._size_error(horizon))
-        if self._env_id is not None and self._env_id != id(env):
-            raise ValueError(
-                f"{self.label} keeps the step count of one episode: give each "
-                "ChunkedExecutionWrapper its own selector"
-            )
-        self._env_id = id(env)
-        self._delay, self._mode = int(env.inference_delay), env.delay_mode
-        limit = episode_limit(env)
-        self._limit = limit if limit is not None else self.export.max_episode_steps
+    def bind(self, context: ExecutionContext) -> None:
+        if context.chunk_size != self.export.chunk_size:
+            raise ValueError(self._size_error(context.chunk_size))
+        super().bind(context)
 
     def _size_error(self, horizon: int) -> str:
         return (
@@ -493,44 +455,40 @@ class LearnedHorizon(HorizonSelector):
             f"(chunk_size in {Path(self.path) / CONFIG_FILE}), got H = {horizon}"
         )
 
-    def reset(self) -> None:
-        self._step = 0
-
-    def features(self, pred: ChunkPrediction, layout: ActionLayout) -> np.ndarray:
-        """The input of the next decision (what the env's observation would be)."""
+    def features(
+        self, pred: ChunkPrediction, layout: ActionLayout, step: DecisionStep | None = None
+    ) -> np.ndarray:
+        """The input of the decision at ``step`` (what the env's observation would be)."""
         if pred.horizon != self.export.chunk_size:
             raise ValueError(self._size_error(pred.horizon))
-        if self._limit is None:
+        context = self.context
+        limit = self.export.max_episode_steps if context is None else context.max_episode_steps
+        if limit is None:
             raise ValueError(
                 f"{self.label} needs the episode limit for its time feature: use it in a "
                 "ChunkedExecutionWrapper whose env has max_episode_steps (geoaac_gym.make does)"
             )
         return horizon_features(
-            pred, layout, inference_delay=self._delay, delay_mode=self._mode, step=self._step,
-            max_steps=self._limit, geometry_features=self.export.geometry,
+            pred,
+            layout,
+            inference_delay=0 if context is None else context.inference_delay,
+            delay_mode="hold" if context is None else context.delay_mode,
+            step=0 if step is None else step.env_steps,
+            max_steps=limit,
+            geometry_features=self.export.geometry,
             scale=self.export.motion_scale,
-        )  # fmt: skip
+        )
 
-    def _select(self, pred: ChunkPrediction, layout: ActionLayout) -> Decision:
-        x = self.features(pred, layout)
+    def _select(self, pred: ChunkPrediction, layout: ActionLayout, step: DecisionStep) -> Decision:
+        x = self.features(pred, layout, step)
         logits = self.export.logits(x)
         choice = int(np.argmax(logits))
         ranked = np.sort(logits)
         margin = float(ranked[-1] - ranked[-2]) if len(ranked) > 1 else 0.0
-        diagnostics: dict[str, Any] = {"margin": margin, "step": self._step}
+        diagnostics: dict[str, Any] = {"margin": margin, "step": step.env_steps}
         if self.export.geometry:
             diagnostics["k50"] = int(round(float(x[2 * pred.horizon + 1]) * pred.horizon))
-        horizon = choice + 1
-        self._step += decision_env_steps(
-            horizon, chunk_size=pred.horizon, inference_delay=self._delay, delay_mode=self._mode
-        )
-        return Decision(horizon, diagnostics)
-
-    def _select_batch(self, batch: ChunkBatch, layout: ActionLayout) -> list[Decision]:
-        raise ValueError(
-            f"{self.label} keeps per-episode state (the step in the episode): one instance per "
-            "env, each deciding through its wrapper's step()"
-        )
+        return Decision(choice + 1, diagnostics)
 
     def _repr_args(self) -> str:
         return f"path={self.path!r}"

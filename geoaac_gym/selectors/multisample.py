@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
+from typing import Any
+
 import numpy as np
 
 from geoaac_gym import geometry
+from geoaac_gym.execution import DecisionStep
 from geoaac_gym.selectors.base import HorizonSelector, decisions
 from geoaac_gym.types import ActionLayout, ChunkBatch, ChunkPrediction, Decision
 from geoaac_gym.utils.validation import check_int, check_number
@@ -119,8 +123,8 @@ class MultiSample(HorizonSelector):
         executed_sample: ``"first"`` executes the prediction's ``actions`` (by convention
             ``samples[0]``); ``"mean"`` executes the sample nearest (L2) to the mean chunk;
             ``"backward"`` the sample nearest, by 0.99-discounted L2, to the unexecuted tail of
-            the previous chunk (sample 0 at an episode's first decision; stateful, so one
-            selector per env). The chosen sample is returned in :attr:`Decision.actions`.
+            the previous chunk (the wrapper's ``step.tail``; sample 0 at an episode's first
+            decision). The chosen sample is returned in :attr:`Decision.actions`.
         weights: (w_pos, w_rot, w_grip) of step 2.
         toggle_weight: movement added in step 5 to a prefix in which the binarised gripper
             toggles at least once (the authors' ``0.2 * int(any(diff(g[:k])))``: an
@@ -168,13 +172,10 @@ class MultiSample(HorizonSelector):
         self.executed_sample = executed_sample
         self.weights = tuple(float(w) for w in weights)
         self.toggle_weight = float(toggle_weight)
-        self._tail: np.ndarray | None = None  # "backward": the previous chunk's unexecuted rest
-        # "backward" decides from the previous chunk's tail: one instance per env, no batches.
-        self.keeps_state = executed_sample == "backward"
 
-    def reset(self) -> None:
-        """Forget the previous chunk (``executed_sample="backward"`` keeps it between decisions)."""
-        self._tail = None
+    @classmethod
+    def _samples(cls, options: Mapping[str, Any]) -> int:
+        return int(options.get("num_samples", 20))
 
     def _missing_hint(self, missing: list[str]) -> str:
         return f"draw N >= 2 chunks per observation (e.g. policy.predict(obs, num_samples={self.samples_per_decision}))"
@@ -187,12 +188,12 @@ class MultiSample(HorizonSelector):
                 f"MultiSample needs samples with N >= 2 chunks for a covariance, got N={count}"
             )
 
-    def _select(self, pred: ChunkPrediction, layout: ActionLayout) -> Decision:
+    def _select(self, pred: ChunkPrediction, layout: ActionLayout, step: DecisionStep) -> Decision:
         # The batched rule on one row: every step works on the trailing axes alone, so a
         # decision has the same bits alone and inside a batch (tests hold them equal).
         samples, index, executed = pred.samples, None, pred.actions
         if self.executed_sample == "backward":
-            index = self._nearest_to_tail(samples)
+            index = _nearest_to_tail(samples, step.tail)
         elif self.executed_sample == "mean":
             index = int(_nearest_to_mean(samples))
         if index is not None:
@@ -203,19 +204,17 @@ class MultiSample(HorizonSelector):
             entropy=entropy, prefix_entropy=prefix, movement=movement, k_ent=int(k_ent),
             k_move=int(k_move),
         )  # fmt: skip
-        if self.executed_sample == "backward":
-            self._tail = executed[int(chosen) :].copy()
         return Decision(int(chosen), diag, None if index is None else executed)
 
-    def _select_batch(self, batch: ChunkBatch, layout: ActionLayout) -> list[Decision]:
-        if self.keeps_state:
-            raise ValueError(
-                "MultiSample(executed_sample='backward') keeps one previous chunk, so it cannot "
-                "decide for a batch of envs; use one selector per env (one wrapper each)"
-            )
+    def _select_batch(
+        self, batch: ChunkBatch, layout: ActionLayout, steps: Sequence[DecisionStep]
+    ) -> list[Decision]:
         samples, executed, indices = batch.samples, batch.actions, None
         if self.executed_sample == "mean":
             indices = _nearest_to_mean(samples)
+        elif self.executed_sample == "backward":
+            indices = np.array([_nearest_to_tail(samples[i], s.tail) for i, s in enumerate(steps)])
+        if indices is not None:
             executed = samples[np.arange(len(batch)), indices]
         entropy, prefix, movement, k_ent, k_move, chosen = self._rule(samples, executed, layout)
         rows = zip(entropy, prefix, movement, k_ent.tolist(), k_move.tolist(), strict=True)
@@ -253,17 +252,18 @@ class MultiSample(HorizonSelector):
         chosen = np.minimum(np.maximum(k_move, k_ent), horizon)
         return entropy, prefix, movement, k_ent, k_move, chosen
 
-    def _nearest_to_tail(self, samples: np.ndarray) -> int:
-        """The sample whose first actions are nearest the previous chunk's unexecuted tail:
-        ``argmin_i Σ_k 0.99^k ‖s_i[k] - tail[k]‖`` over the overlap; sample 0 without a tail."""
-        if self._tail is None or len(self._tail) == 0:
-            return 0
-        overlap = min(len(self._tail), samples.shape[1])
-        gaps = np.linalg.norm(samples[:, :overlap] - self._tail[:overlap], axis=-1)  # (N, k)
-        return int(np.argmin(gaps @ (0.99 ** np.arange(overlap))))
-
     def _repr_args(self) -> str:
         return (
             f"move_threshold={self.move_threshold}, num_samples={self.samples_per_decision}, "
             f"executed_sample={self.executed_sample!r}"
         )
+
+
+def _nearest_to_tail(samples: np.ndarray, tail: np.ndarray | None) -> int:
+    """The sample whose first actions are nearest the previous chunk's unexecuted tail:
+    ``argmin_i Σ_k 0.99^k ‖s_i[k] - tail[k]‖`` over the overlap; sample 0 without a tail."""
+    if tail is None or len(tail) == 0:
+        return 0
+    overlap = min(len(tail), samples.shape[1])
+    gaps = np.linalg.norm(samples[:, :overlap] - tail[:overlap], axis=-1)  # (N, k)
+    return int(np.argmin(gaps @ (0.99 ** np.arange(overlap))))

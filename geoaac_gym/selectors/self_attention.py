@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
+from geoaac_gym.execution import DecisionStep
 from geoaac_gym.selectors.base import HorizonSelector, decisions
 from geoaac_gym.types import ActionLayout, ChunkBatch, ChunkPrediction, Decision
 from geoaac_gym.utils.validation import check_int
@@ -140,13 +142,15 @@ class SelfAttention(HorizonSelector):
             "attention maps cannot use SA (request it with predict(..., record_attention=True))"
         )
 
-    def _select(self, pred: ChunkPrediction, layout: ActionLayout) -> Decision:
+    def _select(self, pred: ChunkPrediction, layout: ActionLayout, step: DecisionStep) -> Decision:
         # One decision is a batch of one through the batched rule: the same bits by design.
         if pred.horizon == 1:
             return self._single_action()
         return self._decide(pred.attention[None])[0]
 
-    def _select_batch(self, batch: ChunkBatch, layout: ActionLayout) -> list[Decision]:
+    def _select_batch(
+        self, batch: ChunkBatch, layout: ActionLayout, steps: Sequence[DecisionStep]
+    ) -> list[Decision]:
         if batch.horizon == 1:
             return [self._single_action() for _ in range(len(batch))]
         return self._decide(batch.attention)

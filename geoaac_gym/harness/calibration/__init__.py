@@ -6,7 +6,8 @@ the rank statistics and the bootstrap are :mod:`geoaac_gym.harness.stats`'),
 :func:`run_calibration`), :mod:`~geoaac_gym.harness.calibration.figures` (figures, summary) and
 :mod:`~geoaac_gym.harness.calibration.check` (``geoaac-gym analyze calibration-check``: the
 between-observation share of k50's variance and ρ of one generation's k50 with the reference
-boundary, per setting, against a pre-registered criterion; issue 16).
+boundary, per setting, against a pre-registered criterion; the statistics are
+:mod:`~geoaac_gym.harness.calibration.check_statistics`').
 
 The paper (Sec. III-A/B) checks on GR00T N1.5 / LIBERO that the prefix-wise denoising
 geometry U_k tracks the predictive uncertainty of the prefix A_{1:k}, that the stage-wise

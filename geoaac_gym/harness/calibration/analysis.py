@@ -11,7 +11,8 @@ array([4.  , 6.25, 0.25])
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import math
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -40,6 +41,7 @@ __all__ = [
     "normalized_local_variation",
     "pooled_scale",
     "trace_errors",
+    "within_groups",
 ]
 
 
@@ -295,24 +297,17 @@ def _within_groups(
     groups: Sequence[Any], raw: np.ndarray, corrected: np.ndarray, reference: np.ndarray
 ) -> dict[str, Any]:
     """ρ_k of U and Ũ within each group (>= 3 observations), and their mean over the groups."""
-    labels = list(groups)
-    if len(labels) != raw.shape[0]:
-        raise ValueError(f"groups must label the {raw.shape[0]} observations, got {len(labels)}")
-    per_group: dict[str, dict[str, np.ndarray]] = {}
-    for label in dict.fromkeys(labels):
-        rows = np.array([g == label for g in labels])
-        if rows.sum() >= 3:
-            per_group[str(label)] = {
-                name: spearman_by_column(values[rows], reference[rows]).mean(axis=0)
-                for name, values in (("U", raw), ("U_tilde", corrected))
-            }
+    per_group, mean = within_groups(
+        groups,
+        raw.shape[0],
+        lambda rows: {
+            name: spearman_by_column(values[rows], reference[rows]).mean(axis=0)
+            for name, values in (("U", raw), ("U_tilde", corrected))
+        },
+        ("U", "U_tilde"),
+    )
     if not per_group:
         return {"groups": 0, "per_group": {}}
-    with warnings_ignored():
-        mean = {
-            name: np.nanmean([g[name] for g in per_group.values()], axis=0)
-            for name in ("U", "U_tilde")
-        }
     return {
         "groups": len(per_group),
         "U": mean["U"],
@@ -320,3 +315,40 @@ def _within_groups(
         "difference": mean["U_tilde"] - mean["U"],
         "per_group": per_group,
     }
+
+
+def within_groups(
+    groups: Sequence[Any],
+    count: int,
+    statistic: Callable[[np.ndarray], dict[str, Any]],
+    keys: Sequence[str],
+) -> tuple[dict[str, dict[str, Any]], dict[str, Any]]:
+    """A statistic within each group of at least 3 observations, and its means over the groups.
+
+    Args:
+        groups: a label per observation (its task), ``count`` of them.
+        count: how many observations there are.
+        statistic: ``rows -> {key: value}`` of one group, ``rows`` its (count,) boolean mask.
+        keys: the keys whose values are averaged over the groups (ignoring NaN).
+
+    Returns ``(per_group, means)``: the statistic of each group, by label in the order the
+    labels first occur, and ``{key: nanmean over the groups (axis 0)}`` (NaN without groups).
+
+    >>> per_group, means = within_groups("aaab", 4, lambda rows: {"n": rows.sum()}, ("n",))
+    >>> {label: int(s["n"]) for label, s in per_group.items()}, float(means["n"])
+    ({'a': 3}, 3.0)
+    """
+    labels = list(groups)
+    if len(labels) != count:
+        raise ValueError(f"groups must label the {count} observations, got {len(labels)}")
+    per_group = {}
+    for label in dict.fromkeys(labels):
+        rows = np.array([g == label for g in labels])
+        if rows.sum() >= 3:
+            per_group[str(label)] = statistic(rows)
+    with warnings_ignored():
+        means = {
+            key: np.nanmean([g[key] for g in per_group.values()], axis=0) if per_group else math.nan
+            for key in keys
+        }
+    return per_group, means

@@ -1,6 +1,6 @@
 """``geoaac-gym analyze calibration-check``: does GeoAAC's boundary k50 have something to find?
 
-Issue 16, item 4. Per setting (a policy, a task set, T, which episodes), from N generations
+Per setting (a policy, a task set, T, which episodes), from N generations
 of each of about 100 observations (``docs/calibration.md``, "Calibration check"):
 
 * **k50 of a generation**: :func:`geoaac_gym.geometry.boundary` of its profile Ũ_k (Eq. 5,
@@ -17,13 +17,8 @@ of each of about 100 observations (``docs/calibration.md``, "Calibration check")
 
 The settings are :data:`SETTINGS`; the observations come from the calibration's rollouts
 (:func:`~geoaac_gym.harness.calibration.run.rollout_observations`, ``failed_only`` for the
-shift setting), the generations from its noise streams and fidelity gate.
-
->>> k50 = np.array([[4, 4, 4], [9, 9, 9]])        # constant within each observation
->>> float(variance_share(k50)["eta2"])
-1.0
->>> float(variance_share(np.array([[4, 9, 6], [9, 6, 4]]))["eta2"])   # equal means
-0.0
+shift setting), the generations from its noise streams and fidelity gate. The statistics
+are :mod:`~geoaac_gym.harness.calibration.check_statistics`' (importable from here too).
 """
 
 from __future__ import annotations
@@ -39,22 +34,25 @@ from typing import Any
 
 import numpy as np
 
-from geoaac_gym.geometry import EPS, boundary, prefix_geometry, temporal_weights
-from geoaac_gym.harness.calibration.analysis import pooled_scale, trace_errors
+from geoaac_gym.harness.calibration.analysis import trace_errors
+from geoaac_gym.harness.calibration.check_statistics import (
+    CRITERION,
+    bootstrap_share,
+    boundary_correlation,
+    check_traces,
+    generation_boundaries,
+    judge,
+    reference_boundaries,
+    reference_profile,
+    variance_share,
+)
 from geoaac_gym.harness.calibration.run import (
     CalibrationConfig,
     generate,
     jsonable,
     rollout_observations,
 )
-from geoaac_gym.harness.stats import (
-    bootstrap_counts,
-    bootstrap_spearman,
-    percentile_ci,
-    spearman_by_column,
-    warnings_ignored,
-)
-from geoaac_gym.utils.io_utils import atomic_write, write_json
+from geoaac_gym.utils.io_utils import atomic_write_bytes, write_json
 from geoaac_gym.utils.progress import Progress
 from geoaac_gym.utils.provenance import git_commit, versions
 from geoaac_gym.utils.validation import check_int, check_number
@@ -86,26 +84,6 @@ DEFAULT_OUT = "results/calibration/check"
 RESULT_FILE = "check.json"
 TABLE_FILE = "check.md"
 
-#: The pre-registered rule (issue 16, item 4), fixed in docs/calibration.md before any number
-#: of the check was computed: the brief's example thresholds.
-CRITERION: dict[str, Any] = {
-    "min_observations": 30,
-    "min_between_share": 0.5,
-    "min_rho": 0.3,
-    "min_rho_ci_low": 0.1,
-    "text": (
-        "A setting has within-chunk structure worth a study regime if, with at least 30 "
-        "observations kept, (1) the between-observation share of k50's variance (eta^2 = "
-        "SS_between / SS_total of the one-way ANOVA over observations, k50 from the profile "
-        "U~ of the paper-exact geoaac selector) is >= 0.5, (2) the mean rho over the N "
-        "generations (Spearman across observations of one generation's k50 with the k50 of "
-        "the observation's N-sample reference profile R_k) is >= 0.3, and (3) the lower end "
-        "of rho's 95% bootstrap interval is > 0.1. Fixed before any number of the check was "
-        "computed; the baseline is judged by the same rule (it is the study's clean regime "
-        "already); secondary numbers (ICC(1), the uncorrected profile U) are not part of it."
-    ),
-}
-
 
 # --- the settings ----------------------------------------------------------------------------
 
@@ -136,7 +114,7 @@ class CheckSetting:
         return tuple(t + suffix for t in tasks)
 
 
-#: The settings of issue 16, item 4: the baseline and (a), (b), (c).
+#: The settings of the check: the baseline and (a), (b), (c).
 SETTINGS: dict[str, CheckSetting] = {
     s.name: s
     for s in (
@@ -159,7 +137,7 @@ SETTINGS: dict[str, CheckSetting] = {
             denoising_steps=4,
             description="(c) metaworld-mt10 with T=4 Euler steps, MT10 clean",
         ),
-    )  # fmt: skip
+    )
 }
 
 
@@ -240,277 +218,17 @@ class CheckConfig:
         """The calibration's configuration of ``setting``'s rollouts and generations."""
         tasks = setting.tasks(self.tasks)
         return CalibrationConfig(
-            setting.policy, tasks, observations=self.observations_per_task * len(tasks),
-            samples=self.samples, episodes=self.episodes, rollout_horizon=self.rollout_horizon,
-            max_episode_steps=self.max_episode_steps, seed=self.seed, bootstrap=self.bootstrap,
+            setting.policy,
+            tasks,
+            observations=self.observations_per_task * len(tasks),
+            samples=self.samples,
+            episodes=self.episodes,
+            rollout_horizon=self.rollout_horizon,
+            max_episode_steps=self.max_episode_steps,
+            seed=self.seed,
+            bootstrap=self.bootstrap,
             fidelity_tol=self.fidelity_tol,
-        )  # fmt: skip
-
-
-# --- the statistics (pure, on arrays) --------------------------------------------------------
-
-
-def _k50_matrix(k50: Any) -> np.ndarray:
-    k50 = np.asarray(k50, dtype=np.float64)
-    if k50.ndim != 2 or k50.shape[0] < 2 or k50.shape[1] < 2:
-        raise ValueError(
-            f"k50 must have shape (O, N) with O >= 2 observations and N >= 2 generations, "
-            f"got {k50.shape}"
         )
-    return k50
-
-
-def variance_share(k50: Any) -> dict[str, float]:
-    """The one-way ANOVA of k50 (O, N) with the observation as the factor.
-
-    Returns ``eta2`` = SS_B / SS_T = Var_o(k̄_o) / Var(k50) (population variances: the share
-    of the total variance that lies between the observations' means), ``within_share`` =
-    1 − η², the random-effects ``icc1`` = (MS_B − MS_W) / (MS_B + (N − 1)·MS_W) (the
-    between variance component's share, without the σ²_W / N that the means carry),
-    ``total_variance``, ``between_variance`` (of the means) and ``within_variance`` (the
-    mean of the observations' population variances). All NaN when k50 is constant.
-
-    >>> s = variance_share(np.array([[2.0, 4.0], [6.0, 8.0]]))  # means 3, 7; within ±1
-    >>> [float(s[k]) for k in ("total_variance", "between_variance", "within_variance", "eta2")]
-    [5.0, 4.0, 1.0, 0.8]
-    """
-    k50 = _k50_matrix(k50)
-    obs, count = k50.shape
-    means = k50.mean(axis=1)
-    between = float(means.var())  # Var_o(k̄_o), population
-    within = float(k50.var(axis=1).mean())  # mean over o of the population variance
-    total = between + within  # = k50.var(): the law of total variance, balanced design
-    ms_between = count * obs * between / (obs - 1)
-    ms_within = count * obs * within / (obs * (count - 1))
-    nan = math.nan
-    denominator = ms_between + (count - 1) * ms_within
-    return {
-        "eta2": between / total if total > 0 else nan,
-        "within_share": within / total if total > 0 else nan,
-        "icc1": (ms_between - ms_within) / denominator if denominator > 0 else nan,
-        "total_variance": total,
-        "between_variance": between,
-        "within_variance": within,
-    }
-
-
-def bootstrap_share(k50: Any, counts: np.ndarray) -> np.ndarray:
-    """η² of :func:`variance_share` in each bootstrap resample of the observations: (B,).
-
-    ``counts`` (B, O) from :func:`~geoaac_gym.harness.stats.bootstrap_counts`; observation o
-    enters resample b ``counts[b, o]`` times with all its N generations.
-
-    >>> k50 = np.array([[2.0, 4.0], [6.0, 8.0], [1.0, 1.0]])
-    >>> float(bootstrap_share(k50, np.array([[1, 1, 0]]))[0])   # the first two: 0.8
-    0.8
-    """
-    k50 = _k50_matrix(k50)
-    counts = np.asarray(counts, dtype=np.float64)
-    if counts.ndim != 2 or counts.shape[1] != k50.shape[0]:
-        raise ValueError(f"counts must have shape (B, O={k50.shape[0]}), got {counts.shape}")
-    weights = counts / counts.sum(axis=1, keepdims=True)
-    means, own = k50.mean(axis=1), k50.var(axis=1)
-    grand = weights @ means
-    between = weights @ means**2 - grand**2
-    within = weights @ own
-    total = between + within
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(total > 0, np.maximum(between, 0.0) / total, np.nan)
-
-
-def generation_boundaries(
-    velocities: Any, times: Any = None, *, corrected: bool = True, eps: float = EPS
-) -> np.ndarray:
-    """k50 of every generation, (...): ``boundary`` of its Ũ_k (``corrected``) or U_k.
-
-    ``velocities`` (..., T, H, D), as the GeoAAC selector reads them (T >= 2).
-    """
-    velocities = np.asarray(velocities, dtype=np.float64)
-    if velocities.ndim < 3 or velocities.shape[-3] < 2:
-        raise ValueError(
-            f"velocities must have shape (..., T, H, D) with T >= 2, got {velocities.shape}"
-        )
-    weights = temporal_weights(velocities.shape[-3]) if corrected else None
-    return boundary(prefix_geometry(velocities, times, weights, eps), eps)[0]
-
-
-def reference_profile(actions: Any, scale: Any = None) -> np.ndarray:
-    """R_k^{(o)}: the per-element variance of all N generations' prefixes, (O, H).
-
-    ``actions`` (O, N, H, D) standardised by ``scale`` (D,) (default
-    :func:`~geoaac_gym.harness.calibration.analysis.pooled_scale`);
-    ``R_k = Σ_i ‖P_i − m̄‖² / ((N − 1)·k·D)``, ``P_i = vec(A_i[:k] / σ)``.
-
-    >>> a = np.array([0.0, 2.0, 4.0, 2.0, 6.0, 0.0]).reshape(1, 3, 2, 1)  # N=3, H=2
-    >>> # step 1: {0, 4, 6}, SS = 56/3, R_1 = SS / 2; step 2: {2, 2, 0}, SS = 8/3, R_2 = 64/3 / 4
-    >>> np.round(reference_profile(a, np.ones(1)), 6).tolist()
-    [[9.333333, 5.333333]]
-    """
-    actions = np.asarray(actions, dtype=np.float64)
-    if actions.ndim != 4 or actions.shape[1] < 2:
-        raise ValueError(f"actions must have shape (O, N >= 2, H, D), got {actions.shape}")
-    count, horizon, dim = actions.shape[1:]
-    scale = pooled_scale(actions) if scale is None else np.asarray(scale, dtype=np.float64)
-    if scale.shape != (dim,) or not (np.isfinite(scale).all() and (scale > 0).all()):
-        raise ValueError(f"scale must hold {dim} positive finite numbers, got {scale!r}")
-    standard = actions / scale
-    deviation = standard - standard.mean(axis=1, keepdims=True)
-    per_step = np.einsum("onhd,onhd->oh", deviation, deviation)  # Σ_i ‖Ã_i,h − m̄_h‖²
-    elements = (count - 1) * dim * np.arange(1, horizon + 1, dtype=np.float64)
-    return np.cumsum(per_step, axis=-1) / elements
-
-
-def reference_boundaries(actions: Any, scale: Any = None, eps: float = EPS) -> np.ndarray:
-    """k50 of each observation's reference profile :func:`reference_profile`: (O,) ints."""
-    return boundary(reference_profile(actions, scale), eps)[0]
-
-
-def boundary_correlation(k50: Any, reference: Any, counts: np.ndarray) -> dict[str, Any]:
-    """ρ = mean_i Spearman_o(k50[o, i], reference[o]) and its bootstrap interval.
-
-    ``k50`` (O, N), ``reference`` (O,), ``counts`` (B, O). Undefined ρ_i (a constant column)
-    are left out of the mean (``undefined_generations`` counts them); ``undefined_resamples``
-    counts the resamples with no defined ρ_i.
-
-    >>> k50 = np.array([[1, 2], [2, 1], [3, 3]]); ref = np.array([1, 2, 3])
-    >>> float(boundary_correlation(k50, ref, np.array([[1, 1, 1]]))["value"])   # (1 + 0.5) / 2
-    0.75
-    """
-    k50 = _k50_matrix(k50)
-    reference = np.asarray(reference, dtype=np.float64)
-    if reference.shape != k50.shape[:1]:
-        raise ValueError(f"reference must have shape ({k50.shape[0]},), got {reference.shape}")
-    per_generation = spearman_by_column(k50, reference[:, None])  # (N,)
-    with warnings_ignored():
-        boot = np.nanmean(bootstrap_spearman(k50, reference[:, None], counts), axis=1)
-        value = float(np.nanmean(per_generation))
-        spread = float(np.nanstd(per_generation))
-    low, high = percentile_ci(boot)
-    return {
-        "value": value,
-        "ci_low": float(low),
-        "ci_high": float(high),
-        "generation_std": spread,
-        "undefined_generations": int(np.isnan(per_generation).sum()),
-        "undefined_resamples": int(np.isnan(boot).sum()),
-    }
-
-
-def _histogram(values: np.ndarray, horizon: int) -> list[int]:
-    """How often each of 1..H occurs."""
-    return np.bincount(np.asarray(values, dtype=np.int64).ravel(), minlength=horizon + 1)[
-        1 : horizon + 1
-    ].tolist()
-
-
-def check_traces(
-    actions: Any,
-    velocities: Any,
-    times: Any = None,
-    *,
-    bootstrap: int = 1000,
-    seed: int = 3000,
-    eps: float = EPS,
-    groups: Sequence[Any] | None = None,
-) -> dict[str, Any]:
-    """The check's numbers from N generations of O observations.
-
-    ``actions`` (O, N, H, D), ``velocities`` (O, N, T, H, D), ``times`` (T,). Returns, for
-    the corrected profile Ũ (``corrected``) and U (``uncorrected``): ``share``
-    (:func:`variance_share` with η²'s interval), ``rho`` (:func:`boundary_correlation`), the
-    per-observation ``k50`` (O, N), its histogram over 1..H and, with ``groups`` (a label
-    per observation: its task), ``within_group``: η² and ρ within each group of at least 3
-    observations and their means over the groups (point estimates; no difference between
-    the groups' levels can make them). Also ``reference_k50`` (O,), its histogram and the
-    pooled ``scale``.
-    """
-    actions = np.asarray(actions, dtype=np.float64)
-    velocities = np.asarray(velocities, dtype=np.float64)
-    if actions.ndim != 4 or velocities.ndim != 5 or velocities.shape[:2] != actions.shape[:2]:
-        raise ValueError(
-            f"actions (O, N, H, D) and velocities (O, N, T, H, D) must agree, got "
-            f"{actions.shape}, {velocities.shape}"
-        )
-    obs, _, horizon, _ = actions.shape
-    if obs < 3:
-        raise ValueError(f"a rank correlation across observations needs O >= 3, got O={obs}")
-    counts = bootstrap_counts(obs, check_int(bootstrap, "bootstrap", 1), seed)
-    scale = pooled_scale(actions)
-    reference = reference_boundaries(actions, scale, eps)
-    out: dict[str, Any] = {"observations": obs, "samples": int(actions.shape[1])}
-    for name, corrected in (("corrected", True), ("uncorrected", False)):
-        k50 = generation_boundaries(velocities, times, corrected=corrected, eps=eps)
-        low, high = percentile_ci(bootstrap_share(k50, counts))
-        out[name] = {
-            "share": {
-                **variance_share(k50),
-                "eta2_ci_low": float(low),
-                "eta2_ci_high": float(high),
-            },
-            "rho": boundary_correlation(k50, reference, counts),
-            "k50": k50,
-            "k50_histogram": _histogram(k50, horizon),
-            "mean_k50": float(k50.mean()),
-        }
-        if groups is not None:
-            out[name]["within_group"] = _within_groups(groups, k50, reference)
-    out.update(
-        reference_k50=reference,
-        reference_k50_histogram=_histogram(reference, horizon),
-        scale=scale,
-        bootstrap=int(bootstrap),
-    )
-    return out
-
-
-def _within_groups(groups: Sequence[Any], k50: np.ndarray, reference: np.ndarray) -> dict:
-    """η² and ρ within each group of >= 3 observations, and their means over the groups."""
-    labels = list(groups)
-    if len(labels) != len(k50):
-        raise ValueError(f"groups must label the {len(k50)} observations, got {len(labels)}")
-    per_group = {}
-    for label in dict.fromkeys(labels):
-        rows = np.array([g == label for g in labels])
-        if rows.sum() >= 3:
-            with warnings_ignored():
-                rho = np.nanmean(spearman_by_column(k50[rows], reference[rows, None]))
-            per_group[str(label)] = {
-                "observations": int(rows.sum()),
-                "eta2": variance_share(k50[rows])["eta2"],
-                "rho": float(rho),
-            }
-    with warnings_ignored():
-        means = {
-            key: float(np.nanmean([g[key] for g in per_group.values()])) if per_group else math.nan
-            for key in ("eta2", "rho")
-        }
-    return {"groups": len(per_group), **means, "per_group": per_group}
-
-
-def judge(
-    observations: int, share: float, rho: dict[str, Any], criterion: dict | None = None
-) -> dict:
-    """The verdict of ``criterion`` (default :data:`CRITERION`): each condition and ``meets``.
-
-    >>> judge(100, 0.62, {"value": 0.41, "ci_low": 0.2})["meets"]
-    True
-    >>> judge(100, 0.62, {"value": 0.41, "ci_low": 0.05})["checks"]["rho_ci_low"]
-    False
-    """
-    rule = CRITERION if criterion is None else criterion
-
-    def at_least(value: Any, bound: float, strict: bool = False) -> bool:  # NaN/None: no
-        if value is None or not math.isfinite(value):
-            return False
-        return value > bound if strict else value >= bound
-
-    checks = {
-        "observations": observations >= rule["min_observations"],
-        "between_share": at_least(share, rule["min_between_share"]),
-        "rho": at_least(rho.get("value"), rule["min_rho"]),
-        "rho_ci_low": at_least(rho.get("ci_low"), rule["min_rho_ci_low"], strict=True),
-    }
-    return {"meets": all(checks.values()), "checks": checks}
 
 
 # --- the run ---------------------------------------------------------------------------------
@@ -569,6 +287,52 @@ def _run_setting(setting: CheckSetting, config: CheckConfig, bar: Progress) -> d
             f"rollout_horizon must be in [1, H={about['chunk_size']}], got {config.rollout_horizon}"
         )
     timings = {"rollouts_s": 0.0, "generation_s": 0.0}
+    parts, times, listed, rollouts = _setting_traces(policy, setting, config, calib, bar, timings)
+    result: dict[str, Any] = {
+        "setting": dataclasses.asdict(setting),
+        "policy": about,
+        "counts": {"observations_requested": config.observations_per_task * len(calib.tasks)},
+        "tasks_without_observations": [
+            t for t in calib.tasks if not any(o["task"] == t for o in listed)
+        ],
+        "rollouts": rollouts,
+    }
+    arrays: dict[str, np.ndarray] = {}
+    kept = np.zeros(0, dtype=bool)
+    if times is not None:  # some task gave observations
+        arrays, kept, result["fidelity"] = _fidelity_gate(
+            parts, times, listed, config.fidelity_tol, timings
+        )
+    kept_count = int(kept.sum())
+    result["counts"].update(
+        observations_rolled=len(listed),
+        observations_kept=kept_count,
+        observations_refused=len(listed) - kept_count,
+    )
+    verdict_share: float = math.nan
+    verdict_rho: dict[str, Any] = {}
+    if kept_count >= 3:
+        verdict_share, verdict_rho = _setting_statistics(
+            result, listed, arrays, kept, times, config, timings
+        )
+    result["verdict"] = judge(kept_count, verdict_share, verdict_rho)
+    result["observations"] = listed
+    timings["total_s"] = time.perf_counter() - started
+    result["timings"] = timings
+    return result
+
+
+def _setting_traces(
+    policy: Any,
+    setting: CheckSetting,
+    config: CheckConfig,
+    calib: CalibrationConfig,
+    bar: Progress,
+    timings: dict[str, float],
+) -> tuple[dict[str, list[np.ndarray]], np.ndarray | None, list[dict[str, Any]], dict]:
+    """The rollouts and generations of one setting, task by task: the generations' arrays
+    (lists, one entry per task with observations), their flow times (``None``: no task gave
+    observations), one entry per observation and the rollouts' episodes per task."""
     parts: dict[str, list[np.ndarray]] = {"actions": [], "velocities": [], "noise": []}
     listed: list[dict[str, Any]] = []
     rollouts: dict[str, list[dict[str, Any]]] = {}
@@ -577,9 +341,14 @@ def _run_setting(setting: CheckSetting, config: CheckConfig, bar: Progress) -> d
         bar.set_postfix(f"{setting.name} {task}")
         tick = time.perf_counter()
         obs, records, episodes = rollout_observations(
-            policy, task, config.observations_per_task, calib, failed_only=setting.failed_only,
-            failed_episodes=config.failed_episodes, max_episodes=config.max_episodes,
-        )  # fmt: skip
+            policy,
+            task,
+            config.observations_per_task,
+            calib,
+            failed_only=setting.failed_only,
+            failed_episodes=config.failed_episodes,
+            max_episodes=config.max_episodes,
+        )
         timings["rollouts_s"] += time.perf_counter() - tick
         rollouts[task] = episodes
         if len(obs):
@@ -594,57 +363,61 @@ def _run_setting(setting: CheckSetting, config: CheckConfig, bar: Progress) -> d
                 values.append(arrays[name])
             listed += [{"index": first + j, "task": task, **r} for j, r in enumerate(records)]
         bar.update(config.observations_per_task)
-    result: dict[str, Any] = {
-        "setting": dataclasses.asdict(setting),
-        "policy": about,
-        "counts": {"observations_requested": config.observations_per_task * len(calib.tasks)},
-        "tasks_without_observations": [
-            t for t in calib.tasks if not any(o["task"] == t for o in listed)
-        ],  # fmt: skip
-        "rollouts": rollouts,
-    }
-    kept_count = 0
-    if listed:
-        tick = time.perf_counter()
-        arrays = {name: np.concatenate(values) for name, values in parts.items()}
-        errors = trace_errors(arrays["actions"], arrays["velocities"], times, arrays["noise"])
-        kept = errors <= config.fidelity_tol
-        timings["fidelity_s"] = time.perf_counter() - tick
-        for entry, error, ok in zip(listed, errors, kept, strict=True):
-            entry.update(fidelity_error=float(error), refused=not bool(ok))
-        kept_count = int(kept.sum())
-        result["fidelity"] = {"tol": config.fidelity_tol, "max_error": float(errors.max())}
-    result["counts"].update(
-        observations_rolled=len(listed), observations_kept=kept_count,
-        observations_refused=len(listed) - kept_count,
-    )  # fmt: skip
-    if kept_count >= 3:
-        tick = time.perf_counter()
-        stats = check_traces(
-            arrays["actions"][kept], arrays["velocities"][kept], times,
-            bootstrap=config.bootstrap, seed=config.seed,
-            groups=[e["task"] for e, ok in zip(listed, kept, strict=True) if ok],
-        )  # fmt: skip
-        timings["analysis_s"] = time.perf_counter() - tick
-        for name in ("corrected", "uncorrected"):
-            part = stats[name]
-            result[name] = {
-                k: part[k] for k in ("share", "rho", "within_group", "k50_histogram", "mean_k50")
-            }
-        result["reference_k50_histogram"] = stats["reference_k50_histogram"]
-        result["scale"] = stats["scale"]
-        corrected = stats["corrected"]
-        verdict_share, verdict_rho = corrected["share"]["eta2"], corrected["rho"]
-        used = [e for e in listed if not e["refused"]]
-        for entry, row, ref in zip(used, corrected["k50"], stats["reference_k50"], strict=True):
-            entry.update(reference_k50=int(ref), k50=row.astype(int).tolist())
-    else:
-        verdict_share, verdict_rho = math.nan, {}
-    result["verdict"] = judge(kept_count, verdict_share, verdict_rho)
-    result["observations"] = listed
-    timings["total_s"] = time.perf_counter() - started
-    result["timings"] = timings
-    return result
+    return parts, times, listed, rollouts
+
+
+def _fidelity_gate(
+    parts: dict[str, list[np.ndarray]],
+    times: np.ndarray,
+    listed: list[dict[str, Any]],
+    tol: float,
+    timings: dict[str, float],
+) -> tuple[dict[str, np.ndarray], np.ndarray, dict[str, float]]:
+    """The generations' arrays joined, which observations pass the gate (each entry of
+    ``listed`` gets its error and whether it was refused) and the gate's summary."""
+    tick = time.perf_counter()
+    arrays = {name: np.concatenate(values) for name, values in parts.items()}
+    errors = trace_errors(arrays["actions"], arrays["velocities"], times, arrays["noise"])
+    kept = errors <= tol
+    timings["fidelity_s"] = time.perf_counter() - tick
+    for entry, error, ok in zip(listed, errors, kept, strict=True):
+        entry.update(fidelity_error=float(error), refused=not bool(ok))
+    return arrays, kept, {"tol": tol, "max_error": float(errors.max())}
+
+
+def _setting_statistics(
+    result: dict[str, Any],
+    listed: list[dict[str, Any]],
+    arrays: dict[str, np.ndarray],
+    kept: np.ndarray,
+    times: np.ndarray | None,
+    config: CheckConfig,
+    timings: dict[str, float],
+) -> tuple[float, dict[str, Any]]:
+    """The statistics of the kept observations into ``result`` (and each used entry of
+    ``listed`` gets its k50s); returns η² and ρ of the corrected profile, for the verdict."""
+    tick = time.perf_counter()
+    stats = check_traces(
+        arrays["actions"][kept],
+        arrays["velocities"][kept],
+        times,
+        bootstrap=config.bootstrap,
+        seed=config.seed,
+        groups=[e["task"] for e, ok in zip(listed, kept, strict=True) if ok],
+    )
+    timings["analysis_s"] = time.perf_counter() - tick
+    for name in ("corrected", "uncorrected"):
+        part = stats[name]
+        result[name] = {
+            k: part[k] for k in ("share", "rho", "within_group", "k50_histogram", "mean_k50")
+        }
+    result["reference_k50_histogram"] = stats["reference_k50_histogram"]
+    result["scale"] = stats["scale"]
+    corrected = stats["corrected"]
+    used = [e for e in listed if not e["refused"]]
+    for entry, row, ref in zip(used, corrected["k50"], stats["reference_k50"], strict=True):
+        entry.update(reference_k50=int(ref), k50=row.astype(int).tolist())
+    return corrected["share"]["eta2"], corrected["rho"]
 
 
 def run_check(
@@ -684,7 +457,7 @@ def run_check(
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / RESULT_FILE, result)
     table = check_table(result)
-    atomic_write(out / TABLE_FILE, lambda f: f.write(table.encode()))
+    atomic_write_bytes(out / TABLE_FILE, table.encode())
     return result
 
 

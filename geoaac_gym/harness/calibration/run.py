@@ -287,6 +287,8 @@ def generate(
         times = np.array(row_times[0])
         if on_observation is not None:
             on_observation()
+    if times is None:
+        raise ValueError(f"{task}: generate needs at least one observation, got none")
     arrays = {name: np.stack(values) for name, values in parts.items()}
     arrays["times"] = times
     return arrays
@@ -306,7 +308,9 @@ def task_file(directory: Path, index: int, task: str) -> Path:
 
 def save_task(path: Path, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write(path, lambda f: np.savez(f, meta=np.array(json.dumps(meta)), **arrays))
+    atomic_write(
+        path, lambda f: np.savez(f, allow_pickle=False, meta=np.array(json.dumps(meta)), **arrays)
+    )
 
 
 def load_task(path: Path, expected: dict[str, Any]) -> tuple[dict[str, np.ndarray], dict] | None:
