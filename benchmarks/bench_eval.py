@@ -32,7 +32,7 @@ env work), selectors ``--selectors`` (default fixed-8 and geoaac).
   around the policy times it).
 * *batched vs one-by-one* (the same run, at ``--compare-at`` envs, default 10): with several
   envs, ``evaluate`` decides a round with one ``selector.select_batch``; the *one-by-one*
-  row runs the same episodes with the selector declared stateful (``keeps_state = True`` on
+  row runs the same episodes with the selector declared stateful (``stateful = True`` on
   each instance), which makes ``evaluate`` decide env by env in each wrapper's ``step``, the
   path before batching. *same* says whether the two gave identical records (horizons,
   diagnostics, returns): they must. *us/dec*: the seconds in ``select`` / ``select_batch``
@@ -225,7 +225,7 @@ class SelectorClock:
         def make() -> Any:
             selector = make_selector(name)
             if one_by_one:
-                selector.keeps_state = True
+                selector.stateful = True  # this instance only: one decision per step
             select, select_batch = selector.select, selector.select_batch
 
             def timed_select(pred: Any, layout: Any = None) -> Any:

@@ -19,73 +19,38 @@ from geoaac_gym.utils.validation import check_int
 
 __all__ = ["DELAY_MODES", "ChunkedExecutionWrapper"]
 
-#: What the robot does while a chunk is being computed (``inference_delay > 0``).
 
-
-class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
+class ChunkedExecutionWrapper(
+    gym.Wrapper[Any, Mapping[str, Any], Any, Any], gym.utils.RecordConstructorArgs
+):
     """Executes an action chunk for as many sub-steps as a horizon selector decides.
 
     Each :meth:`step` takes one flow-matching generation — a
     :class:`~geoaac_gym.types.ChunkPrediction` or the equivalent dict — asks the selector for
-    a horizon k (1 <= k <= H), runs the first k actions on the inner env (clipped to its
-    action space), and returns the observation after the last one, like Gymnasium's
-    ``RepeatAction`` but with the number of repeats chosen per chunk. It stops early when
-    the inner env terminates or truncates and never steps a finished episode.
+    a horizon k (1 <= k <= H) and, if it wants, the actions to run (``Decision.actions``),
+    runs them on the inner env (clipped to its action space) and returns the observation
+    after the last one, like Gymnasium's ``RepeatAction`` with the repeats chosen per chunk.
+    It stops early when the inner env terminates or truncates.
 
-    The :attr:`action_space` is a ``Dict`` of exactly the fields the selector reads, shaped
-    from the inner ``Box(D,)`` action space, ``chunk_size`` H, ``denoising_steps`` T and
-    ``num_samples`` N: always ``actions`` (H, D); ``velocities`` (T, H, D) for GeoAAC;
-    ``samples`` (N, H, D) for MS; ``attention`` (H, H) for SA. The flow times of the trace
-    are a property of the policy's integrator, so they are a constructor argument
-    (``times``, default ``t / T``); a step dict may still carry its own ``"times"``.
+    The :attr:`action_space` is a ``Dict`` of exactly the fields the selector reads:
+    ``actions`` (H, D); ``velocities`` (T, H, D) for GeoAAC; ``samples`` (N, H, D) for MS;
+    ``attention`` (H, H) for SA. The selector gets the wrapper's
+    :class:`~geoaac_gym.execution.ExecutionContext` once (:attr:`context`), the reset seed
+    at every :meth:`reset` and a :class:`~geoaac_gym.execution.DecisionStep` with every
+    decision (:meth:`decision_step`), never the env.
 
-    The returned ``info`` is the last sub-step's info plus:
+    ``info`` is the last sub-step's info plus ``horizon``, ``executed`` (sub-steps run),
+    ``substep_rewards`` (the returned reward is their sum), ``success``, ``diagnostics``,
+    ``selector`` (its label), ``env_steps`` and ``executed_chunk`` (the (H, D) chunk the
+    executed actions come from); with a delay ``held`` or ``overlap``, ``requested_horizon``
+    and ``clamped``; with ``return_substeps=True`` ``substep_observations`` and
+    ``substep_infos``.
 
-    * ``horizon`` — what the selector chose; ``executed`` — sub-steps actually run
-      (``< horizon`` only if the episode ended inside the chunk);
-    * ``substep_rewards`` — a list of the ``executed`` rewards (the returned reward is their sum);
-    * ``success`` — whether any sub-step reported ``success`` or ``is_success``;
-    * ``diagnostics`` — the selector's intermediate quantities; ``selector`` — its label;
-    * ``env_steps`` — inner-env steps this call ran (all of them: held, overlap, executed);
-    * ``executed_chunk`` — the (H, D) chunk the executed actions come from: the prediction's
-      ``actions``, or the sample the selector chose to execute (``ms[executed_sample=mean]``);
-    * with ``return_substeps=True``: ``substep_observations`` and ``substep_infos`` (lists).
-
-    :meth:`step_with_decision` runs a chunk with a decision made already (for instance one
-    ``selector.select_batch`` for the chunks of many envs): ``step`` is ``selector.select``
-    followed by it.
-
-    **Inference latency** (``inference_delay=d`` control steps; 0, the default, is the
-    behaviour above bit for bit). The observation a step returns is the one the next chunk is
-    computed from; computing it takes d env steps, during which the world goes on:
-
-    * ``delay_mode="hold"`` (stop and think): each step first runs d *hold* actions — zero
-      on every dim except the gripper, which repeats its last command (0 before the first
-      one); zero torque for torque tasks; ``hold_action`` overrides the zero — and then the
-      chunk's first h actions. The hold steps count against the episode limit, their
-      rewards are in the sum (and first in ``substep_rewards``), and they can end the episode.
-      ``info["held"]`` counts them; ``env_steps = held + executed``.
-    * ``delay_mode="async"`` (real-time chunking): while the next chunk is computed the robot
-      keeps executing the current one. A chunk's first d actions belong to time already
-      spent, so execution of chunk j starts at index d; a step runs first the d actions the
-      previous chunk queued (``info["overlap"]``; hold actions before the first chunk of an
-      episode), then actions d..h-1 of the new chunk, and queues actions h..h+d-1 of it for
-      the next step. The horizon is clamped to ``d + 1 <= h <= H - d`` so that at least one
-      new action runs and the chunk has the d actions the next inference needs; the
-      selector's own choice is ``info["requested_horizon"]`` and ``info["clamped"]`` says if it
-      was changed. Here ``executed = env_steps = overlap + (h - d)``: every env step a
-      decision accounts for, and over an episode the horizons sum to the env steps (minus a
-      cut at the end). Needs ``H >= 2d + 1``.
-    * ``delay_mode="rtc"`` (real-time chunking with guided generation, Black et al. 2025): the
-      timeline of ``"async"``; after each step :attr:`prefix` holds the chunk's actions from
-      the horizon on (the first d of them queued), which a policy that supports guidance
-      inpaints the next chunk towards (``predict(obs, prefix=env.prefix)``).
-
-    Timeline with d = 2, H = 8 (``a_j[i]`` is action i of chunk j, ``|`` an observation)::
-
-        hold : |  hold hold a0[0] a0[1] a0[2] | hold hold a1[0] a1[1] ...
-        async:  | hold hold a0[2] a0[3] | a0[4] a0[5] a1[2] a1[3] a1[4] | a1[5] a1[6] ...
-                  (h0 = 4: a0[4:6] run while chunk 1 is computed)      (h1 = 5)
+    Inference latency (``inference_delay=d``): with ``delay_mode="hold"`` each step first
+    runs d hold actions (zeros, the gripper repeating its last command); with ``"async"`` the
+    robot keeps executing the previous chunk's queued actions while the next is computed, and
+    the horizon is clamped to ``d + 1 <= h <= H - d``; ``"rtc"`` is async with :attr:`prefix`
+    offered to a guided policy. ``docs/latency.md`` draws the timelines.
 
     Example:
         >>> import gymnasium as gym, numpy as np
@@ -97,46 +62,36 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         >>> obs, reward, terminated, truncated, info = env.step({"actions": np.zeros((16, 2))})
         >>> info["horizon"], info["executed"], len(info["substep_rewards"])
         (4, 4, 4)
-        >>> env = ChunkedExecutionWrapper(gym.make("Reacher-v5"), "geoaac")
-        >>> sorted(env.action_space.keys())
-        ['actions', 'velocities']
+        >>> env.decision_step().decision, env.decision_step().env_steps
+        (1, 4)
 
     Args:
         env: the env to execute on; its action space must be a ``Box`` of shape (D,).
         selector: a :class:`~geoaac_gym.selectors.HorizonSelector` or a name for
-            :func:`~geoaac_gym.selectors.make_selector` (``"geoaac"``, ``"fixed-8"``, ``"ms"``...,
-            or your own as ``"package.module:Class[key=value,...]"``).
+            :func:`~geoaac_gym.selectors.make_selector` (``"geoaac"``, ``"fixed-8"``, ``"ms"``,
+            ``"package.module:Class[key=value,...]"``).
         chunk_size: H, the actions per predicted chunk.
         denoising_steps: T, the integration steps of the velocity trace.
         num_samples: N, stochastic chunks per decision (MS); default the selector's.
-        layout: the :class:`~geoaac_gym.types.ActionLayout`; ``None`` uses the env's own
-            (``env.get_wrapper_attr("action_layout")``, which every task of
-            :mod:`geoaac_gym.envs` carries) or else :meth:`ActionLayout.for_box` (first three
-            dims translational). Bounds missing from the layout are taken from the action
-            space.
+        layout: the :class:`~geoaac_gym.types.ActionLayout`; ``None`` uses the env's
+            ``action_layout`` (every task of :mod:`geoaac_gym.envs` has one), else
+            :meth:`ActionLayout.for_box`. Missing bounds come from the action space.
         times: (T,) flow times of the trace, ascending or descending; ``None`` = ``t / T``.
         return_substeps: also return every sub-step's observation and info.
         selector_kwargs: passed to :func:`make_selector` when ``selector`` is a name.
-        inference_delay: d, control steps one inference takes (see above); 0: none.
-        delay_mode: ``"hold"``, ``"async"`` or ``"rtc"``, what the robot does during those
-            steps (``"rtc"``: the timeline of ``"async"``, and :attr:`prefix` offers the
-            policy what the next chunk should continue).
-        hold_action: (D,) the hold action's values on the non-gripper dims (default zeros,
-            clipped to the action space).
+        inference_delay: d, control steps one inference takes; 0: none.
+        delay_mode: ``"hold"``, ``"async"`` or ``"rtc"``.
+        hold_action: (D,) the hold action's non-gripper values (default zeros).
 
     Change logs:
         * v0.1.0 - Initially added.
         * v0.2.0 - ``inference_delay``, ``delay_mode``, ``hold_action``; ``info["env_steps"]``
           and ``info["executed_chunk"]``; ``layout=None`` uses the env's ``action_layout``.
-        * v0.3.0 - :meth:`step_with_decision`: a chunk with a horizon decided already (one
-          ``select_batch`` for many envs).
-        * v0.4.0 - ``delay_mode="rtc"`` and :attr:`prefix`: real-time chunking's guided
-          generation.
+        * v0.3.0 - :meth:`step_with_decision`.
+        * v0.4.0 - ``delay_mode="rtc"`` and :attr:`prefix`.
         * v0.5.0 - :attr:`episode_seed`.
-        * v0.6.0 - The strategy gets an :class:`~geoaac_gym.execution.ExecutionContext`
-          (:attr:`context`), the reset seed and a :class:`~geoaac_gym.execution.DecisionStep`
-          per decision (:meth:`decision_step`), never the env; ``Decision.actions`` may
-          replace the chunk's first k >= horizon actions.
+        * v0.6.0 - :attr:`context` and :meth:`decision_step` for the strategy instead of the
+          env; ``Decision.actions`` may replace the chunk's first k >= horizon actions.
     """
 
     def __init__(
@@ -187,28 +142,10 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 np.zeros((1, 1)), velocities=np.zeros((self.denoising_steps, 1, 1)), times=times
             ).times
         self.return_substeps = bool(return_substeps)
-
-        horizon, dim = self.chunk_size, inner.shape[0]
         self.action_space = self._chunk_action_space(inner)
-        self._expected = {
-            "actions": (horizon, dim),
-            "velocities": (self.denoising_steps, horizon, dim),
-            "samples": (self.num_samples, horizon, dim),
-            "attention": (horizon, horizon),
-        }
+        self._expected = self._field_shapes(inner.shape[0])
         self._low, self._high, self._dtype = inner.low, inner.high, inner.dtype
-        check_int(inference_delay, "inference_delay")
-        if delay_mode not in DELAY_MODES:
-            raise ValueError(f"delay_mode must be one of {list(DELAY_MODES)}, got {delay_mode!r}")
-        self.inference_delay = int(inference_delay)
-        self.delay_mode = delay_mode
-        #: The ``seed`` of the latest :meth:`reset` (``None`` before one, or without a seed).
-        self.episode_seed: int | None = None
-        if delay_mode != "hold" and 2 * self.inference_delay + 1 > horizon:
-            raise ValueError(
-                f"delay_mode={delay_mode!r} with inference_delay={inference_delay} needs chunk_size >= "
-                f"2 * inference_delay + 1 = {2 * self.inference_delay + 1}, got {horizon}"
-            )
+        self._set_latency(inference_delay, delay_mode)
         self._hold = _hold_values(hold_action, inner)
         self._last_action: np.ndarray | None = None
         self._pending: np.ndarray | None = None  # async: the actions queued for the next step
@@ -221,10 +158,10 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._root_entry_points: tuple[Any, ...] = ()
         #: How this wrapper executes chunks: what its strategy is told (once, here).
         self.context = ExecutionContext(
-            chunk_size=horizon,
+            chunk_size=self.chunk_size,
             layout=self.layout,
             inference_delay=self.inference_delay,
-            delay_mode=delay_mode,
+            delay_mode=self.delay_mode,
             max_episode_steps=getattr(env.spec, "max_episode_steps", None),
             control_rate=_control_rate(env),
         )
@@ -232,6 +169,31 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._probe = (
             self.selector.probe(env) if isinstance(self.selector, PrivilegedSelector) else None
         )
+
+    def _field_shapes(self, dim: int) -> dict[str, tuple[int, ...]]:
+        """The shape each prediction field must have in this env."""
+        horizon = self.chunk_size
+        return {
+            "actions": (horizon, dim),
+            "velocities": (self.denoising_steps, horizon, dim),
+            "samples": (self.num_samples, horizon, dim),
+            "attention": (horizon, horizon),
+        }
+
+    def _set_latency(self, inference_delay: int, delay_mode: str) -> None:
+        check_int(inference_delay, "inference_delay")
+        if delay_mode not in DELAY_MODES:
+            raise ValueError(f"delay_mode must be one of {list(DELAY_MODES)}, got {delay_mode!r}")
+        self.inference_delay = int(inference_delay)
+        self.delay_mode = delay_mode
+        #: The ``seed`` of the latest :meth:`reset` (``None`` before one, or without a seed).
+        self.episode_seed: int | None = None
+        if delay_mode != "hold" and 2 * self.inference_delay + 1 > self.chunk_size:
+            raise ValueError(
+                f"delay_mode={delay_mode!r} with inference_delay={inference_delay} needs "
+                f"chunk_size >= 2 * inference_delay + 1 = {2 * self.inference_delay + 1}, "
+                f"got {self.chunk_size}"
+            )
 
     def _chunk_action_space(self, inner: spaces.Box) -> spaces.Dict:
         """The ``Dict`` of exactly the fields the selector reads, shaped (H, D), (T, H, D), ..."""
@@ -375,7 +337,7 @@ class ChunkedExecutionWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         envs and a selector that keeps no per-episode state), then one call per env. The
         decision must come from a selector configured as this wrapper's (and, for the
         records to be :meth:`step`'s, from ``layout=env.layout``); a selector that keeps
-        per-episode state (``keeps_state``) must decide through :meth:`step`.
+        per-episode state (``stateful``) must decide through :meth:`step`.
 
         Example:
             >>> import gymnasium as gym, numpy as np

@@ -6,7 +6,7 @@ path, on a real MuJoCo task, for the bundled selectors and for a user selector w
 vectorised path. The one-by-one reference with the very same predictions is
 ``vector="sync"`` with as many envs (the same rows in every round's batch, each sub-env
 deciding in its own ``step``); ``num_envs=1`` is the reference too where the policy's rows
-do not depend on their batch. A selector that keeps per-episode state (``keeps_state``) is
+do not depend on their batch. A selector that keeps per-episode state (``stateful``) is
 left to each env's ``step``. Which path ran is read off the wrapper: how often each of its
 two step methods was called.
 """

@@ -42,6 +42,7 @@ def test_shuffled_is_the_inverse_cdf_of_the_counts_at_seeded_draws():
     control = Shuffled(of="geoaac", horizons="4:3/12:1")
     env = geoaac_gym.make(TASK, selector=control)
     env.reset(seed=77)
+
     def horizons():
         return [control.select(chunk(), step=DecisionStep(decision=j)).horizon for j in range(40)]
 

@@ -153,7 +153,10 @@ def by_hand(layers, x: np.ndarray) -> int:
 
 def context(delay=4, mode="async", limit=500, chunk_size=H):
     return ExecutionContext(
-        chunk_size=chunk_size, layout=LAYOUT, inference_delay=delay, delay_mode=mode,
+        chunk_size=chunk_size,
+        layout=LAYOUT,
+        inference_delay=delay,
+        delay_mode=mode,
         max_episode_steps=limit,
     )  # fmt: skip - one call
 

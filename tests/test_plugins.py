@@ -38,7 +38,7 @@ class Halfway(HorizonSelector):
             raise ValueError(f"fraction must be in (0, 1], got {fraction!r}")
         self.fraction, self.k_min = fraction, k_min
 
-    def _select(self, pred, layout):
+    def _select(self, pred, layout, step):
         horizon = max(self.k_min, round(self.fraction * pred.horizon))
         return Decision(min(horizon, pred.horizon), {"fraction": self.fraction})
 

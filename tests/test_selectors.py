@@ -716,7 +716,7 @@ def test_select_takes_dicts_and_batches_take_lists_and_dicts():
 
 def test_a_selector_out_of_range_is_a_bug_not_a_silent_horizon():
     class Rogue(HorizonSelector):
-        def _select(self, pred, layout):
+        def _select(self, pred, layout, step):
             return Decision(pred.horizon + 1)
 
     with pytest.raises(AssertionError, match=r"outside \[1, 4\]"):

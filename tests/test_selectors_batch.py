@@ -4,7 +4,7 @@ GeoAAC, MS and SA decide for a whole batch in one vectorised pass; ``select`` is
 one through the same code. These tests compare every horizon, every diagnostic (arrays
 element by element, exactly) and MS's executed chunk, on hand cases (degenerate covariance,
 H = 1, ties, run lengths, every layout kind) and on random batches (hypothesis), and check
-``keeps_state``: the selectors that cannot decide for several envs at once say so.
+``stateful``: the selectors that cannot decide for several envs at once say so.
 """
 
 from __future__ import annotations

@@ -401,3 +401,16 @@ def test_every_evaluation_regime_runs_the_learned_rule_its_control_and_its_ablat
             assert regime.selectors[-3:] == (rule, f"shuffled[of={rule}]", ablation)
     assert make_selector(rule).label == rule and make_selector(ablation).label == ablation
     assert make_selector(f"shuffled[of={rule},horizons=4:1]").label == f"shuffled[of={rule}]"
+
+
+def test_the_summary_is_rebuilt_byte_for_byte_from_the_committed_episodes(tmp_path):
+    """``--summary`` on the committed episodes (each regime linked, read only) writes the
+    committed ``summary.md`` and ``summary.json`` byte for byte."""
+    if not (RESULTS / "hold-4" / rundir.PACKED_FILE).exists():
+        pytest.skip("the study's episodes are not committed")
+    for name in REGIMES:
+        if (RESULTS / name).is_dir():
+            (tmp_path / name).symlink_to(RESULTS / name, target_is_directory=True)
+    study.write_summary(tmp_path)
+    for name in ("summary.md", "summary.json"):
+        assert (tmp_path / name).read_bytes() == (RESULTS / name).read_bytes(), name

@@ -88,7 +88,7 @@ class CountingResets(Fixed):
         super().__init__(h)
         self.resets = 0
 
-    def reset(self) -> None:
+    def reset(self, seed=None) -> None:
         self.resets += 1
 
 
@@ -612,7 +612,7 @@ def test_custom_selector_instance():
     class Two(HorizonSelector):
         name = "two"
 
-        def _select(self, pred, layout):
+        def _select(self, pred, layout, step):
             from geoaac_gym import Decision
 
             return Decision(2, {"note": "always two"})

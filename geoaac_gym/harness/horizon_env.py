@@ -50,6 +50,7 @@ from gymnasium import spaces
 from geoaac_gym.harness.evaluation import env_kwargs
 from geoaac_gym.make import HORIZON_ENV_ID, make
 from geoaac_gym.policies.base import check_policy
+from geoaac_gym.execution import DecisionStep
 from geoaac_gym.seeding import episode_seed, policy_rng
 from geoaac_gym.selectors.base import HorizonSelector
 from geoaac_gym.selectors.learned import feature_size, horizon_features
@@ -65,7 +66,7 @@ class _AgentChoice(HorizonSelector):
 
     name = "agent"
 
-    def _select(self, pred: ChunkPrediction, layout: ActionLayout) -> Decision:
+    def _select(self, pred: ChunkPrediction, layout: ActionLayout, step: DecisionStep) -> Decision:
         raise RuntimeError("HorizonSelectionEnv decides every horizon through its action")
 
 

@@ -82,6 +82,7 @@ __all__ = [
     "PrivilegedSelector",
     "SelfAttention",
     "Shuffled",
+    "describe_label",
     "make_selector",
     "method_spec",
     "parse_selector_name",
@@ -216,6 +217,21 @@ def method_spec(name: str | HorizonSelector, **kwargs: Any) -> MethodSpec:
     (20, 8)
     """
     return _parse(name, kwargs)[0]
+
+
+def describe_label(label: str) -> MethodSpec:
+    """The spec of a label read back from records that carry no method fields: as
+    :func:`method_spec` where this process knows the method, else an adaptive rule named by
+    the label's base (a user's selector that is not installed here).
+
+    >>> describe_label("mypkg.rules:Halfway[fraction=0.25]").kind.value
+    'adaptive'
+    """
+    try:
+        return method_spec(label)
+    except ValueError:
+        base, options = parse_selector_name(label)
+        return MethodSpec(label=label, base=base, options=MethodSpec.sorted_options(options))
 
 
 def make_selector(name: str | HorizonSelector, **kwargs: Any) -> HorizonSelector:

@@ -361,12 +361,15 @@ class HorizonSelector(abc.ABC):
         if steps is None:
             steps = [_FIRST] * len(batch)
         elif len(steps) != len(batch):
-            raise ValueError(f"steps must have one DecisionStep per row ({len(batch)}), got {len(steps)}")
+            raise ValueError(
+                f"steps must have one DecisionStep per row ({len(batch)}), got {len(steps)}"
+            )
         return self._select_batch(batch, layout, steps)
 
     @abc.abstractmethod
-    def _select(self, pred: ChunkPrediction, layout: ActionLayout, step: DecisionStep) -> Decision:
-        ...
+    def _select(
+        self, pred: ChunkPrediction, layout: ActionLayout, step: DecisionStep
+    ) -> Decision: ...
 
     def _select_batch(
         self, batch: ChunkBatch, layout: ActionLayout, steps: Sequence[DecisionStep]
@@ -391,7 +394,7 @@ def _adapt_old_hooks(cls: type) -> None:
         warnings.warn(
             f"{cls.__name__}.keeps_state is deprecated: declare stateful = True",
             DeprecationWarning,
-            stacklevel=3,
+            stacklevel=4,
         )
         cls.stateful = bool(cls.__dict__["keeps_state"])  # type: ignore[attr-defined]
     select = cls.__dict__.get("_select")
@@ -400,7 +403,7 @@ def _adapt_old_hooks(cls: type) -> None:
             f"{cls.__name__}._select(pred, layout) is deprecated: take a third argument, "
             "step (a geoaac_gym.execution.DecisionStep)",
             DeprecationWarning,
-            stacklevel=3,
+            stacklevel=4,
         )
 
         @functools.wraps(select)
@@ -414,7 +417,7 @@ def _adapt_old_hooks(cls: type) -> None:
             f"{cls.__name__}._select_batch(batch, layout) is deprecated: take a third "
             "argument, steps (one geoaac_gym.execution.DecisionStep per row)",
             DeprecationWarning,
-            stacklevel=3,
+            stacklevel=4,
         )
 
         @functools.wraps(select_batch)
@@ -427,7 +430,7 @@ def _adapt_old_hooks(cls: type) -> None:
         warnings.warn(
             f"{cls.__name__}.reset() is deprecated: take seed=None (the episode's reset seed)",
             DeprecationWarning,
-            stacklevel=3,
+            stacklevel=4,
         )
 
         @functools.wraps(reset)

@@ -6,8 +6,13 @@ records, sweeps and reports read its fields, never the label's text.
 
 >>> spec = MethodSpec(label="fixed-8", base="fixed", options=(("h", 8),),
 ...                   kind=MethodKind.FIXED, family="fixed")
->>> spec.kind.is_fixed, spec.option("h"), spec.record_fields()
-(True, 8, {'method_kind': 'fixed', 'method_family': 'fixed', 'method_options': {'h': 8}})
+>>> spec.kind.is_fixed, spec.option("h"), spec.fixed_horizon
+(True, 8, 8)
+>>> record = {"method": "fixed-8", **spec.record_fields()}
+>>> sorted(spec.record_fields())
+['method_base', 'method_control_of', 'method_family', 'method_kind', 'method_options', 'samples_per_decision']
+>>> MethodSpec.from_record(record) == spec
+True
 """
 
 from __future__ import annotations
@@ -19,8 +24,16 @@ from typing import Any
 
 __all__ = ["RECORD_FIELDS", "MethodKind", "MethodSpec"]
 
-#: The keys :meth:`MethodSpec.record_fields` adds to an episode record.
-RECORD_FIELDS = ("method_kind", "method_family", "method_options")
+#: The keys :meth:`MethodSpec.record_fields` adds to an episode record (whose ``method`` is
+#: the label).
+RECORD_FIELDS = (
+    "method_base",
+    "method_kind",
+    "method_family",
+    "method_options",
+    "method_control_of",
+    "samples_per_decision",
+)
 
 
 class MethodKind(str, enum.Enum):
@@ -101,10 +114,29 @@ class MethodSpec:
     def record_fields(self) -> dict[str, Any]:
         """The fields an episode record carries about its method (:data:`RECORD_FIELDS`)."""
         return {
+            "method_base": self.base,
             "method_kind": self.kind.value,
             "method_family": self.family,
             "method_options": self.option_dict,
+            "method_control_of": self.control_of,
+            "samples_per_decision": self.samples_per_decision,
         }
+
+    @classmethod
+    def from_record(cls, record: Mapping[str, Any]) -> MethodSpec:
+        """The spec an episode record carries (its ``method`` and :data:`RECORD_FIELDS`)."""
+        missing = [key for key in ("method", *RECORD_FIELDS) if key not in record]
+        if missing:
+            raise ValueError(f"an episode record without its method's fields {missing}")
+        return cls(
+            label=record["method"],
+            base=record["method_base"],
+            options=cls.sorted_options(record["method_options"]),
+            kind=MethodKind(record["method_kind"]),
+            family=record["method_family"],
+            samples_per_decision=int(record["samples_per_decision"]),
+            control_of=record["method_control_of"],
+        )
 
     @staticmethod
     def sorted_options(options: Mapping[str, Any]) -> tuple[tuple[str, Any], ...]:
