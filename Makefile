@@ -2,7 +2,7 @@
 #   make compare - the main job: geoaac-gym compare (bundled MT10 policy, fixed/MS/SA/GeoAAC, report)
 #   make demo   - every horizon selector on a chunked Reacher-v5 env with an analytic flow
 #   make test   - the fast test suite (what CI runs);  make test-all  - slow tests too
-#   make lint   - ruff;  make bench  - the benchmarks of benchmarks/README.md (~8 min)
+#   make lint   - ruff and mypy;  make bench  - the benchmarks of benchmarks/README.md (~8 min)
 #   make install-lerobot / test-lerobot - the second environment: Python 3.12, lerobot 0.6.1,
 #                 torch 2.11 (PyPI's CUDA build, ~6 GB; runs on the CPU), and its LeRobot tests
 PYTHON ?= python3
@@ -60,7 +60,7 @@ test-lerobot: $(LEROBOT_STAMP)
 	HF_HUB_OFFLINE=1 $(LEROBOT_VENV)/bin/python -m pytest -q -m "not slow" $(LEROBOT_TESTS)
 
 lint: $(STAMP)
-	$(BIN)/ruff check . && $(BIN)/ruff format --check .
+	$(BIN)/ruff check . && $(BIN)/ruff format --check . && $(BIN)/mypy
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_core.py

@@ -69,7 +69,9 @@ def clamp_horizon(horizon: int, *, size: int, delay: int, mode: str) -> int:
     return min(max(int(horizon), delay + 1), size - delay)
 
 
-def _clip(actions: np.ndarray, low: np.ndarray, high: np.ndarray, dtype: np.dtype) -> np.ndarray:
+def _clip(
+    actions: np.ndarray, low: np.ndarray, high: np.ndarray, dtype: np.dtype | type
+) -> np.ndarray:
     # Two ufuncs: np.clip's Python layer costs more than both on 16 x D values.
     return np.minimum(np.maximum(actions, low), high).astype(dtype, copy=False)
 

@@ -173,7 +173,8 @@ def split_name(name: str) -> tuple[str, tuple[str, ...]]:
 def split_latency(specs: tuple[str, ...]) -> tuple[tuple[str, ...], dict[str, Any]]:
     """Separate ``delay-<d>`` / ``async-<d>`` / ``rtc-<d>`` from the env perturbations of a
     task name."""
-    rest, latency = [], {}
+    rest: list[str] = []
+    latency: dict[str, Any] = {}
     for spec in specs:
         match = LATENCY_SPEC.match(spec)
         if match is None:

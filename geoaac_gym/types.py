@@ -219,6 +219,17 @@ class ChunkPrediction:
         """N, the number of stochastic samples (``None`` without samples)."""
         return None if self.samples is None else self.samples.shape[0]
 
+    def require(self, name: str) -> np.ndarray:
+        """The field ``name`` (a strategy's ``required_fields`` made sure it is set).
+
+        Raises:
+            ValueError: the field is not set.
+        """
+        value = getattr(self, name)
+        if value is None:
+            raise ValueError(f"this {type(self).__name__} has no {name}")
+        return value
+
     def flow_times(self) -> np.ndarray:
         """The flow times of the trace: ``times`` if given, else ``t / T`` (the spec's default)."""
         if self.velocities is None:
@@ -282,13 +293,25 @@ class ChunkBatch:
         return self.actions.shape[0]
 
     def __getitem__(self, index: int) -> ChunkPrediction:
-        return ChunkPrediction(
-            **{f: None if (v := getattr(self, f)) is None else v[index] for f in PREDICTION_FIELDS}
-        )
+        rows: dict[str, Any] = {
+            f: None if (v := getattr(self, f)) is None else v[index] for f in PREDICTION_FIELDS
+        }
+        return ChunkPrediction(**rows)
 
     @property
     def horizon(self) -> int:
         return self.actions.shape[1]
+
+    def require(self, name: str) -> np.ndarray:
+        """The field ``name`` (a strategy's ``required_fields`` made sure it is set).
+
+        Raises:
+            ValueError: the field is not set.
+        """
+        value = getattr(self, name)
+        if value is None:
+            raise ValueError(f"this {type(self).__name__} has no {name}")
+        return value
 
     def flow_times(self) -> np.ndarray:
         """(B, T) flow times: ``times`` if given, else ``t / T``."""
@@ -360,6 +383,7 @@ class ActionLayout:
     gripper: int | None = None
     low: np.ndarray | None = None
     high: np.ndarray | None = None
+    _max_index: int = dataclasses.field(default=-1, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         set_ = object.__setattr__
@@ -396,7 +420,7 @@ class ActionLayout:
                 set_(self, name, array)
         if (self.low is None) != (self.high is None):
             raise ValueError("low and high must be given together")
-        if self.low is not None:
+        if self.low is not None and self.high is not None:
             if self.low.shape != self.high.shape:
                 raise ValueError(f"low {self.low.shape} and high {self.high.shape} differ in shape")
             if (self.low >= self.high).any():
@@ -418,6 +442,13 @@ class ActionLayout:
         ) and same_bounds
 
     __hash__ = None  # type: ignore[assignment]  # holds arrays
+
+    @property
+    def bounds(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(low, high)``, or ``None`` for a layout without bounds."""
+        if self.low is None or self.high is None:
+            return None
+        return self.low, self.high
 
     @property
     def max_index(self) -> int:

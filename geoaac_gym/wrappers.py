@@ -220,7 +220,7 @@ class ChunkedExecutionWrapper(
         return spaces.Dict(action_fields)
 
     @property
-    def spec(self) -> gym.envs.registration.EnvSpec | None:
+    def spec(self) -> gym.envs.registration.EnvSpec | None:  # type: ignore[override]  # an attribute in gym.Wrapper
         """The spec ``gym.make(env.spec)`` rebuilds this env from.
 
         A wrapper built by a registered entry point (``geoaac_gym/Chunked-v0``) *is* that
@@ -415,7 +415,7 @@ class ChunkedExecutionWrapper(
         )
         horizon = plan.horizon
         self._pending = plan.queued
-        if self.delay_mode == "rtc" and delay:
+        if self.delay_mode == "rtc" and delay and plan.tail is not None:
             self._prefix = ActionPrefix(plan.tail, delay)
 
         run = self._run(plan)
@@ -504,6 +504,7 @@ def _control_rate(env: gym.Env) -> float | None:
 def _resolve_layout(env: gym.Env, layout: ActionLayout | None) -> ActionLayout:
     """``layout``, else the env's own ``action_layout``, else the box default; with bounds."""
     inner = env.action_space
+    assert isinstance(inner, spaces.Box)  # checked by the wrapper before
     if layout is None:  # the task's own layout when the env carries one (geoaac_gym.envs)
         try:
             layout = env.get_wrapper_attr("action_layout")

@@ -21,6 +21,7 @@ from geoaac_gym.harness.evaluation import TIMING_FIELDS, evaluate
 from geoaac_gym.harness.rundir import read_episodes
 from geoaac_gym.harness.sweep import SweepSpec, run_sweep, work_units
 from geoaac_gym.policies import load
+from geoaac_gym.selectors import RECORD_FIELDS, method_spec
 
 TASK = "metaworld/reach-v3"
 SELECTORS = ["fixed-4", "geoaac"]
@@ -56,8 +57,10 @@ def reference(checkpoint: Path) -> list[dict]:
         result = evaluate(
             policy, TASK, selector, episodes=EPISODES, seed=SEED, max_episode_steps=STEPS
         )
+        fields = method_spec(selector).record_fields()
         episodes += [
-            {"task": TASK, "method": result.selector, **r.to_dict()} for r in result.records
+            {"task": TASK, "method": result.selector, **fields, **r.to_dict()}
+            for r in result.records
         ]
     assert len({e["episode_return"] for e in episodes}) == len(episodes)  # all different
     return strip(episodes)
@@ -287,6 +290,9 @@ def test_selector_options_in_the_name_label_the_records(tmp_path, checkpoint):
     assert [e["method"] for e in episodes] == ["geoaac"] * 2 + ["geoaac[alpha=0.5,k_min=1]"] * 2
     with pytest.raises(ValueError, match=r"unknown option\(s\) \['kmin'\]"):
         make_spec(checkpoint, selectors=["geoaac[kmin=1]"])
+    # A bad option value fails with the spec too, before any run starts.
+    with pytest.raises(ValueError, match=r"selectors: .*k_min must be an integer >= 1, got 'abc'"):
+        make_spec(checkpoint, selectors=["geoaac[k_min=abc]"])
 
 
 def test_a_running_sweep_locks_its_directory(tmp_path, checkpoint):
@@ -433,7 +439,11 @@ def test_a_unit_passes_the_spec_to_evaluate(monkeypatch, checkpoint):
     assert (
         episodes
         == seen
-        == [{"task": TASK, "method": "fixed-4", "episode": i, "success": False} for i in (4, 2)]
+        == [
+            {"task": TASK, "method": "fixed-4", **method_spec("fixed-4").record_fields(),
+             "episode": i, "success": False}
+            for i in (4, 2)
+        ]  # fmt: skip
     )
     ((policy, task, selector, kwargs),) = calls
     assert (policy, task, selector) == ("POLICY", TASK, "fixed-4")

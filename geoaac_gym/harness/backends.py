@@ -43,6 +43,7 @@ from pathlib import Path
 from typing import Any
 
 from geoaac_gym.harness.processes import start_method
+from geoaac_gym.policies.base import ChunkPolicy
 
 __all__ = [
     "BACKENDS",
@@ -71,20 +72,24 @@ Emit = Callable[[Sequence[dict[str, Any]]], None]
 
 
 def run_unit(
-    policy: Any,
+    policy: ChunkPolicy,
     spec: Any,
     unit: Any,
     on_episode: Callable[[dict[str, Any]], None] | None = None,
 ) -> list[dict[str, Any]]:
     """Run ``unit`` of the sweep ``spec`` with ``policy``; the episodes' dicts
-    (``{"task", "method", **EpisodeRecord.to_dict()}``). ``on_episode`` gets each as the
-    episode ends."""
+    (``{"task", "method", **MethodSpec.record_fields(), **EpisodeRecord.to_dict()}``: the
+    method's label, then its typed fields, :data:`~geoaac_gym.selectors.methods.RECORD_FIELDS`).
+    ``on_episode`` gets each as the episode ends."""
     from geoaac_gym.harness.evaluation import evaluate
+    from geoaac_gym.selectors import method_spec
 
     episodes: list[dict[str, Any]] = []
+    described = method_spec(unit.selector)  # a control's counts do not change its spec
 
     def finished(record: Any) -> None:
-        episodes.append({"task": unit.task, "method": unit.method, **record.to_dict()})
+        fields = described.record_fields()
+        episodes.append({"task": unit.task, "method": unit.method, **fields, **record.to_dict()})
         if on_episode is not None:
             on_episode(episodes[-1])
 
@@ -108,7 +113,7 @@ def run_unit(
 
 def run_units(
     backend: str,
-    policy: Any,
+    policy: ChunkPolicy,
     spec: Any,
     units: Sequence[Any],
     workers: int,

@@ -10,9 +10,13 @@ The run directory (:mod:`geoaac_gym.harness.rundir`) holds ``run.json`` (the spe
 command of the latest run and every earlier one, package versions, git commit, the
 checkpoint's fingerprint, started/updated times, episodes done), ``episodes.jsonl`` (one
 JSON object per finished episode, in the order they finished: ``{"task", "method"`` (the
-selector's label), ``"episode", "seed", "success", "episode_return", "length",
-"inferences", "horizons", "seconds", ...}``, the fields of :meth:`EpisodeRecord.to_dict`)
-and ``.lock``, held (``flock``) while a sweep runs, so two runs cannot share the dir.
+selector's label), the method's typed fields (``"method_kind", "method_family",
+"method_options", ..., "samples_per_decision"``:
+:meth:`~geoaac_gym.selectors.MethodSpec.record_fields`), ``"episode", "seed", "success",
+"episode_return", "length", "inferences", "horizons", "seconds", ...}``, the fields of
+:meth:`EpisodeRecord.to_dict`) and ``.lock``, held (``flock``) while a sweep runs, so two
+runs cannot share the dir. Records written without the method's fields (older runs) are
+read and resumed as they are.
 
 **Pairing.** Episode ``i`` of a task is reset with ``episode_seed(spec.seed, i)`` and its
 policy noise is seeded by that reset seed alone (see :mod:`geoaac_gym.harness.evaluation`), so every
@@ -69,8 +73,9 @@ from geoaac_gym.harness.rundir import (
     read_episodes,
     read_run,
 )
+from geoaac_gym.policies.base import ChunkPolicy
 from geoaac_gym.policies.pretrained import policy_name
-from geoaac_gym.tasks import split_latency, split_name, task_spec
+from geoaac_gym.tasks import TaskName, split_name, task_spec
 from geoaac_gym.utils.io_utils import write_json
 from geoaac_gym.utils.progress import Progress
 from geoaac_gym.utils.provenance import git_commit, versions
@@ -105,14 +110,16 @@ def _check_task(task: Any) -> str:
         raise ValueError(f"tasks must hold task names, got {task!r}")
     try:
         task_spec(task)
-        for perturbation in split_latency(split_name(task)[1])[0]:
+        for perturbation in TaskName.parse(task).perturbations:
             parse_perturbation(perturbation)
     except ValueError as exc:
         raise ValueError(f"tasks: {exc}") from None
     return task
 
 
-def _selector_label(name: Any) -> str:
+def _checked_label(name: Any) -> str:
+    """The label of the selector ``name``, built once to check it: a bad name or option value
+    fails with the spec, before any run starts."""
     from geoaac_gym.selectors import make_selector
 
     if not isinstance(name, str):
@@ -184,7 +191,7 @@ class SweepSpec:
             object.__setattr__(self, name, tuple(value))
         for task in self.tasks:
             _check_task(task)
-        labels = [_selector_label(s) for s in self.selectors]
+        labels = [_checked_label(s) for s in self.selectors]
         for selector in self.selectors:
             of = _control_of(selector)
             if of is not None and of not in labels:
@@ -207,7 +214,9 @@ class SweepSpec:
     @functools.cached_property
     def methods(self) -> tuple[str, ...]:
         """The selectors' labels (``EvaluationResult.selector``), the ``method`` of a record."""
-        return tuple(_selector_label(s) for s in self.selectors)
+        from geoaac_gym.selectors import method_spec
+
+        return tuple(method_spec(s).label for s in self.selectors)
 
     @property
     def total_episodes(self) -> int:
@@ -296,11 +305,11 @@ def control_selectors(
         if of is None:
             continue
         for task in spec.tasks:
-            episodes = [done.get((task, of, i)) for i in range(spec.episodes)]
-            if any(e is None for e in episodes):
+            keys = [(task, of, i) for i in range(spec.episodes)]
+            if any(key not in done for key in keys):
                 out[task, selector] = None
                 continue
-            counts = format_horizon_counts(h for e in episodes for h in e["horizons"])
+            counts = format_horizon_counts(h for key in keys for h in done[key]["horizons"])
             out[task, selector] = f"shuffled[of={of},horizons={counts}]"
     return out
 
@@ -308,7 +317,9 @@ def control_selectors(
 # --- running ---------------------------------------------------------------------------------
 
 
-def check_policy_tasks(policy: Any, tasks: Sequence[str], name: str | None = None) -> None:
+def check_policy_tasks(
+    policy: ChunkPolicy | str | os.PathLike[str], tasks: Sequence[str], name: str | None = None
+) -> None:
     """Refuse tasks a multi-task policy was not trained on (``policy.tasks``; a single-task
     policy's is empty: any env with its spaces will do), naming the bundled policy that knows
     them. ``policy`` may be a bundled name or a checkpoint directory (its ``config.json`` is

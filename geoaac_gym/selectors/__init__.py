@@ -9,6 +9,8 @@ One file per selector, all of the same shape (:class:`HorizonSelector`):
 * :class:`GeoAACLatency`, :class:`GeoAACScaled` — variants of ours (not the paper's): GeoAAC
   on the executable part of the chunk under async latency; GeoAAC with its motion scale on
   the suite's scale;
+* :class:`TemporalEnsemble` — ``temporal-ensemble``, ACT's temporal ensembling: a query per
+  control step, each action the weighted average of every prediction made for its time;
 * :class:`Shuffled` — the null control ``shuffled[of=<method>]``: a method's horizons at
   random times;
 * :class:`LearnedHorizon` — ``learned[path=DIR]``: a rule trained with ``geoaac-gym
@@ -66,6 +68,7 @@ from geoaac_gym.selectors.methods import MethodKind, MethodSpec
 from geoaac_gym.selectors.multisample import MultiSample
 from geoaac_gym.selectors.names import parse_selector_name
 from geoaac_gym.selectors.self_attention import SelfAttention
+from geoaac_gym.selectors.temporal_ensemble import TemporalEnsemble
 
 __all__ = [
     "ENTRY_POINT_GROUP",
@@ -82,6 +85,7 @@ __all__ = [
     "PrivilegedSelector",
     "SelfAttention",
     "Shuffled",
+    "TemporalEnsemble",
     "describe_label",
     "make_selector",
     "method_spec",
@@ -94,7 +98,7 @@ __all__ = [
 SELECTOR_NAMES = (
     "fixed-<h>", "geoaac", "geoaac-uncorrected", "geoaac-nomotion", "ms", "sa",
     "geoaac-latency", "geoaac-scaled[alpha=<M scale>]", "shuffled[of=<method>]",
-    "learned[path=<export dir>]",
+    "learned[path=<export dir>]", "temporal-ensemble",
 )  # fmt: skip
 
 #: The entry-point group in which installed packages declare selectors (name -> class).
@@ -110,6 +114,7 @@ _NAMED: dict[str, tuple[type[HorizonSelector], dict[str, Any]]] = {
     "geoaac-scaled": (GeoAACScaled, {}),
     "shuffled": (Shuffled, {}),
     "learned": (LearnedHorizon, {}),
+    "temporal-ensemble": (TemporalEnsemble, {}),
 }
 
 

@@ -39,12 +39,17 @@ def format_options(options: Mapping[str, Any]) -> str:
 
 @functools.cache
 def _signature(cls: type) -> inspect.Signature:
-    return inspect.signature(cls.__init__)
+    return inspect.signature(_init_of(cls))
+
+
+def _init_of(cls: type) -> Any:
+    """``cls.__init__``, read from the class (the one its instances run)."""
+    return getattr(cls, "__init__")  # noqa: B009 - mypy refuses cls.__init__ on a type
 
 
 def constructor_parameters(cls: type) -> dict[str, inspect.Parameter]:
     """The parameters of ``cls.__init__`` without ``self``, by name (none without one)."""
-    if cls.__init__ is object.__init__:
+    if _init_of(cls) is object.__init__:
         return {}
     return dict(list(_signature(cls).parameters.items())[1:])
 
@@ -188,8 +193,9 @@ class HorizonSelector(abc.ABC):
     kind: ClassVar[MethodKind] = MethodKind.ADAPTIVE
     #: The rule it is a configuration or variant of; ``None``: its own :attr:`name`.
     family: ClassVar[str | None] = None
-    #: Prediction fields, besides ``actions``, that must be present.
-    required_fields: ClassVar[tuple[str, ...]] = ()
+    #: Prediction fields, besides ``actions``, that must be present (an instance may narrow
+    #: it: a learned rule without geometry reads no velocities).
+    required_fields: tuple[str, ...] = ()
     #: Prediction fields that are used when present (defaults otherwise).
     optional_fields: ClassVar[tuple[str, ...]] = ()
     #: Constructor options the base label already shows (Fixed's ``h`` in ``"fixed-8"``),
@@ -205,6 +211,8 @@ class HorizonSelector(abc.ABC):
 
     #: The wrapper's :class:`~geoaac_gym.execution.ExecutionContext` once :meth:`bind` ran.
     context: ExecutionContext | None = None
+    #: The arguments of the constructor call, by parameter name (set by ``__new__``).
+    _constructor_options: dict[str, Any]
 
     def __new__(cls, *args: Any, **kwargs: Any) -> HorizonSelector:
         # The constructor's arguments, for the label (whatever __init__ stores them as).

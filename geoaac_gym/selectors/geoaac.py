@@ -104,7 +104,7 @@ class GeoAAC(HorizonSelector):
         horizon = pred.horizon
         if pred.denoising_steps == 1:
             return self._no_geometry(horizon)
-        profile = self._profile(pred.velocities, pred.times)
+        profile = self._profile(pred.require("velocities"), pred.times)
         k50, k_hat, cdf = geometry.boundary(profile, self.eps)
         diagnostics = {"profile": profile, "F": cdf, "k_hat": k_hat, "k50": k50, **_NO_MOTION}
         chosen = k50
@@ -122,17 +122,21 @@ class GeoAAC(HorizonSelector):
         # The same arithmetic as _select, vectorised over the batch (tests hold them equal):
         # every step is one call for all envs; then one Decision per env, built cheaply.
         horizon = batch.horizon
-        if batch.velocities.shape[1] == 1:
+        velocities = batch.require("velocities")
+        if velocities.shape[1] == 1:
             return [self._no_geometry(horizon) for _ in range(len(batch))]
-        profile = self._profile(batch.velocities, batch.times)
+        profile = self._profile(velocities, batch.times)
         k50, k_hat, cdf = geometry.boundary(profile, self.eps)
         if self.motion_bound:
             motion = geometry.chunk_motion(batch.actions, layout)
             q = geometry.motion_level(motion, self.alpha)
             k_motion = geometry.level_lower_bound(q, horizon, self.k_min)
             chosen = np.maximum(k50, k_motion)
-            rows = zip(profile, cdf, k_hat.tolist(), k50.tolist(), k_motion.tolist(),
-                       motion.tolist(), q.tolist(), strict=True)  # fmt: skip
+            motions, levels = np.asarray(motion).tolist(), np.asarray(q).tolist()
+            rows = zip(
+                profile, cdf, k_hat.tolist(), k50.tolist(), k_motion.tolist(), motions, levels,
+                strict=True,
+            )  # fmt: skip - one row per env
         else:
             chosen = k50
             nan = [math.nan] * len(batch)
@@ -190,7 +194,7 @@ class GeoAACLatency(GeoAAC):
         if not start:
             return super()._select(pred, layout, step)
         part = ChunkPrediction(
-            pred.actions[start:], velocities=pred.velocities[:, start:], times=pred.times
+            pred.actions[start:], velocities=pred.require("velocities")[:, start:], times=pred.times
         )
         decision = super()._select(part, layout, step)
         decision.diagnostics["execution_start"] = start
@@ -203,7 +207,9 @@ class GeoAACLatency(GeoAAC):
         if not start:
             return super()._select_batch(batch, layout, steps)
         part = ChunkBatch(
-            batch.actions[:, start:], velocities=batch.velocities[:, :, start:], times=batch.times
+            batch.actions[:, start:],
+            velocities=batch.require("velocities")[:, :, start:],
+            times=batch.times,
         )
         decided = super()._select_batch(part, layout, steps)
         for decision in decided:

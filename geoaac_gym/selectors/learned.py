@@ -60,7 +60,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -100,7 +100,7 @@ CONFIG_FILE = "config.json"
 WEIGHTS_FILE = "model.safetensors"
 
 #: The hidden layers' activations an export may name (SB3's ``activation_fn``, lower case).
-ACTIVATIONS = {
+ACTIVATIONS: dict[str, Callable[[np.ndarray], np.ndarray]] = {
     "tanh": np.tanh,
     "relu": lambda x: np.maximum(x, np.float32(0.0)),
 }
@@ -146,8 +146,9 @@ def max_chunk_motion(layout: ActionLayout, horizon: int) -> float:
     trans = list(layout.translation)
     scale = 0.0
     if trans:
-        if layout.low is not None:
-            reach = np.maximum(np.abs(layout.low[trans]), np.abs(layout.high[trans]))
+        if layout.bounds is not None:
+            low, high = layout.bounds
+            reach = np.maximum(np.abs(low[trans]), np.abs(high[trans]))
             reach = np.where(np.isfinite(reach), reach, 1.0)
         else:
             reach = np.ones(len(trans))
@@ -188,14 +189,16 @@ def horizon_features(
     limit = check_int(max_steps, "max_steps", low=1)
     out = np.zeros(feature_size(horizon), dtype=np.float64)
     if geometry_features:
-        if pred.velocities is None:
+        velocities = pred.velocities
+        if velocities is None:
             raise ValueError(
                 "the geometry features need the prediction's velocity trace (velocities, "
                 "(T, H, D)); use geometry_features=False for the latency-and-time ablation"
             )
-        if pred.denoising_steps > 1:
+        steps = velocities.shape[0]
+        if steps > 1:
             profile = geometry.prefix_geometry(
-                pred.velocities, pred.times, geometry.temporal_weights(pred.denoising_steps)
+                velocities, pred.times, geometry.temporal_weights(steps)
             )
             k50, k_hat, cdf = geometry.boundary(profile)
             top = float(profile.max())

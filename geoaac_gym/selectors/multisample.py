@@ -74,9 +74,9 @@ def step_entropy(
 
 def _normalise(samples: np.ndarray, layout: ActionLayout) -> np.ndarray:
     """Map to [-1, 1] with the layout's bounds where they are finite (MS step 1)."""
-    if layout.low is None:
+    if layout.bounds is None:
         return samples
-    low, high = layout.low, layout.high
+    low, high = layout.bounds
     finite = np.isfinite(low) & np.isfinite(high)
     if not finite.any():
         return samples
@@ -99,7 +99,7 @@ def _first_true(mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     K may be 0."""
     if mask.shape[-1] == 0:
         return np.zeros(mask.shape[:-1], dtype=np.int64), np.zeros(mask.shape[:-1], dtype=bool)
-    return np.argmax(mask, axis=-1), mask.any(axis=-1)
+    return np.argmax(mask, axis=-1), np.asarray(mask.any(axis=-1))
 
 
 class MultiSample(HorizonSelector):
@@ -170,7 +170,8 @@ class MultiSample(HorizonSelector):
         self.move_threshold = float(move_threshold)
         self.samples_per_decision = int(num_samples)
         self.executed_sample = executed_sample
-        self.weights = tuple(float(w) for w in weights)
+        w_pos, w_rot, w_grip = (float(w) for w in weights)
+        self.weights = (w_pos, w_rot, w_grip)
         self.toggle_weight = float(toggle_weight)
 
     @classmethod
@@ -182,7 +183,7 @@ class MultiSample(HorizonSelector):
 
     def check(self, pred) -> None:
         super().check(pred)
-        count = pred.samples.shape[-3]
+        count = pred.require("samples").shape[-3]
         if count < 2:
             raise ValueError(
                 f"MultiSample needs samples with N >= 2 chunks for a covariance, got N={count}"
@@ -191,7 +192,7 @@ class MultiSample(HorizonSelector):
     def _select(self, pred: ChunkPrediction, layout: ActionLayout, step: DecisionStep) -> Decision:
         # The batched rule on one row: every step works on the trailing axes alone, so a
         # decision has the same bits alone and inside a batch (tests hold them equal).
-        samples, index, executed = pred.samples, None, pred.actions
+        samples, index, executed = pred.require("samples"), None, pred.actions
         if self.executed_sample == "backward":
             index = _nearest_to_tail(samples, step.tail)
         elif self.executed_sample == "mean":
@@ -199,17 +200,20 @@ class MultiSample(HorizonSelector):
         if index is not None:
             executed = samples[index]
         entropy, prefix, movement, k_ent, k_move, chosen = self._rule(samples, executed, layout)
-        diag = {} if index is None else {"executed_sample": index}
+        diag: dict[str, Any] = {} if index is None else {"executed_sample": index}
         diag.update(
-            entropy=entropy, prefix_entropy=prefix, movement=movement, k_ent=int(k_ent),
+            entropy=entropy,
+            prefix_entropy=prefix,
+            movement=movement,
+            k_ent=int(k_ent),
             k_move=int(k_move),
-        )  # fmt: skip
+        )
         return Decision(int(chosen), diag, None if index is None else executed)
 
     def _select_batch(
         self, batch: ChunkBatch, layout: ActionLayout, steps: Sequence[DecisionStep]
     ) -> list[Decision]:
-        samples, executed, indices = batch.samples, batch.actions, None
+        samples, executed, indices = batch.require("samples"), batch.actions, None
         if self.executed_sample == "mean":
             indices = _nearest_to_mean(samples)
         elif self.executed_sample == "backward":

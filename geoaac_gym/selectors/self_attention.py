@@ -146,14 +146,14 @@ class SelfAttention(HorizonSelector):
         # One decision is a batch of one through the batched rule: the same bits by design.
         if pred.horizon == 1:
             return self._single_action()
-        return self._decide(pred.attention[None])[0]
+        return self._decide(pred.require("attention")[None])[0]
 
     def _select_batch(
         self, batch: ChunkBatch, layout: ActionLayout, steps: Sequence[DecisionStep]
     ) -> list[Decision]:
         if batch.horizon == 1:
             return [self._single_action() for _ in range(len(batch))]
-        return self._decide(batch.attention)
+        return self._decide(batch.require("attention"))
 
     @staticmethod
     def _single_action() -> Decision:

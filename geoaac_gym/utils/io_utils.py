@@ -49,7 +49,7 @@ def fsync_dir(directory: str | os.PathLike[str]) -> None:
 
 
 def atomic_write(
-    path: str | os.PathLike[str], write: Callable[[IO[Any]], None], mode: str = "wb"
+    path: str | os.PathLike[str], write: Callable[[IO[Any]], object], mode: str = "wb"
 ) -> Path:
     """Call ``write(f)`` on a temporary file opened with ``mode`` and rename it to ``path``.
 
@@ -61,7 +61,8 @@ def atomic_write(
     path = Path(path)
     tmp = path.with_name(f".{path.name}{TEMP_MARK}{os.getpid()}-{secrets.token_hex(4)}")
     try:
-        with open(tmp, "x" + mode[1:], **({} if "b" in mode else {"encoding": "utf-8"})) as f:
+        encoding = None if "b" in mode else "utf-8"
+        with open(tmp, "x" + mode[1:], encoding=encoding) as f:
             write(f)
             f.flush()
             os.fsync(f.fileno())

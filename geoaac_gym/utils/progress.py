@@ -97,7 +97,8 @@ class Progress:
         self, total: int, desc: str, *, done: int = 0, unit: str = "ep", enabled: bool = True
     ) -> None:
         self.total, self.desc, self.n = int(total), desc, int(done)
-        self.job = track(JobCount(total, int(done), NOUNS.get(unit, unit)))
+        self.job = JobCount(total, int(done), NOUNS.get(unit, unit))
+        track(self.job)
         self.bar: Any = None
         if enabled:
             from tqdm.auto import tqdm

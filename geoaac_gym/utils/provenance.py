@@ -39,11 +39,18 @@ def git_commit(root: str | Path | None = None) -> dict[str, Any] | None:
     files."""
     root = Path(root) if root is not None else Path(__file__).resolve().parents[2]
     try:
-        run = {"capture_output": True, "text": True, "timeout": 10, "check": True}
-        commit = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], **run)
-        status = subprocess.run(
-            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"], **run
-        )
+        def git(*args: str) -> str:
+            done = subprocess.run(
+                ["git", "-C", str(root), *args],
+                capture_output=True,
+                text=True,
+                timeout=10,
+                check=True,
+            )
+            return done.stdout.strip()
+
+        commit = git("rev-parse", "HEAD")
+        status = git("status", "--porcelain", "--untracked-files=no")
     except (OSError, subprocess.SubprocessError):
         return None
-    return {"commit": commit.stdout.strip(), "dirty": bool(status.stdout.strip())}
+    return {"commit": commit, "dirty": bool(status)}

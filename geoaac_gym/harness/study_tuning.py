@@ -1,0 +1,63 @@
+"""Values a study sets from its own tuning runs, read back from their episodes.
+
+* :func:`tuned_configurations` — per selector, its best configuration in a tuning run;
+* :func:`median_chunk_motion` — the median chunk motion M of a method's decisions (GeoAAC's
+  ``motion`` diagnostic), the motion scale ``alpha`` of ``geoaac-scaled``.
+
+A study writes the values into its configuration once its tuning runs are done, and a test
+holds them to the committed episodes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+__all__ = ["median_chunk_motion", "tuned_configurations"]
+
+
+def tuned_configurations(run_dir: str | Path, families: Sequence[str]) -> dict[str, str]:
+    """Per selector of ``families`` (``"ms"``), its best configuration in the tuning run
+    ``run_dir``: the highest success pooled over tasks, a tie going to the fewer inferences
+    per episode, then to the configuration the report lists first (``method_order``).
+
+    A selector's configurations are the methods it builds with options
+    (:func:`~geoaac_gym.selectors.describe_label`: its ``base`` and ``options``).
+
+    Raises:
+        ValueError: ``run_dir`` holds no configuration of one of ``families``.
+    """
+    from geoaac_gym.harness.report import load_episodes, method_summaries, success_table
+    from geoaac_gym.selectors import describe_label
+
+    episodes = load_episodes(run_dir)
+    overall = success_table(episodes)["overall"]
+    cost = {m: s["mean_inferences"] for m, s in method_summaries(episodes).items()}
+    specs = {m: describe_label(m) for m in overall}
+    chosen = {}
+    for family in families:
+        grid = [m for m in overall if specs[m].base == family and specs[m].options]
+        if not grid:
+            raise ValueError(f"{run_dir} holds no configuration of {family}")
+        chosen[family] = max(grid, key=lambda m: (overall[m]["rate"], -cost[m], -grid.index(m)))
+    return chosen
+
+
+def median_chunk_motion(run_dir: str | Path, method: str) -> float:
+    """The median chunk motion M (GeoAAC's ``motion`` diagnostic, Eq. 11) over every decision
+    of ``method`` in ``run_dir``, rounded to 0.1: the ``alpha`` of ``geoaac-scaled``.
+
+    Raises:
+        ValueError: ``run_dir`` holds no decision of ``method`` with its motion.
+    """
+    import numpy as np
+
+    from geoaac_gym.harness.report import load_episodes
+
+    motion = [
+        m for e in load_episodes(run_dir) if e["method"] == method
+        for m in e["diagnostics"].get("motion", [])
+    ]  # fmt: skip
+    if not motion:
+        raise ValueError(f"{run_dir} holds no decision of {method!r} with its motion M")
+    return round(float(np.median(motion)), 1)
