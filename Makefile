@@ -17,7 +17,8 @@ LEROBOT_VENV ?= .venv-lerobot
 LEROBOT_STAMP := $(LEROBOT_VENV)/.installed
 # The tests that need the real LeRobot packages (they skip in the default environment).
 LEROBOT_TESTS := tests/test_lerobot_adapter.py tests/test_lerobot_smolvla.py \
-	tests/test_lerobot_attention.py tests/test_lerobot_eval.py tests/test_adapter_recipes.py
+	tests/test_lerobot_attention.py tests/test_lerobot_eval.py tests/test_adapter_recipes.py \
+	tests/test_lerobot_temporal_ensemble.py
 
 export MUJOCO_GL ?= egl
 

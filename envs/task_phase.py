@@ -42,9 +42,9 @@ from geoaac_gym.utils.validation import check_int, check_number
 __all__ = ["PhaseReference", "contact_distance", "simulator_kind"]
 
 
-def simulator_kind(env: Any) -> str:
+def simulator_kind(env: gym.Env) -> str:
     """``"metaworld"`` or ``"fetch"``: the simulators :func:`contact_distance` reads."""
-    sim = env.unwrapped
+    sim: Any = env.unwrapped  # a MetaWorld or Fetch env, read by duck typing
     if hasattr(sim, "tcp_center") and hasattr(sim, "_get_pos_objects"):
         return "metaworld"
     if hasattr(sim, "_utils") and hasattr(sim, "goal"):  # Gymnasium-Robotics Fetch
@@ -55,11 +55,11 @@ def simulator_kind(env: Any) -> str:
     )
 
 
-def contact_distance(env: Any) -> float:
+def contact_distance(env: gym.Env) -> float:
     """Metres from the gripper to the task's object (the goal for reach tasks), read from the
     simulator of ``env`` (any wrapper of a MetaWorld or Gymnasium-Robotics Fetch env) after
     its ``reset``."""
-    sim = env.unwrapped
+    sim: Any = env.unwrapped  # a MetaWorld or Fetch env, read by duck typing
     if simulator_kind(env) == "metaworld":
         gripper = np.asarray(sim.tcp_center, dtype=np.float64)
         if "Reach" in type(sim).__name__:

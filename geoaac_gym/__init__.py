@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from geoaac_gym.make import CHUNKED_ENV_ID, make, register
 from geoaac_gym.selectors import make_selector
+from geoaac_gym.snapshot import restore, snapshot
 from geoaac_gym.tasks import register_tasks
 from geoaac_gym.types import ActionLayout, ChunkBatch, ChunkPrediction, Decision
 from geoaac_gym.wrappers import ChunkedExecutionWrapper
@@ -35,6 +36,8 @@ __all__ = [
     "__version__",
     "make",
     "make_selector",
+    "restore",
+    "snapshot",
 ]
 
 register()

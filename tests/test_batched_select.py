@@ -162,7 +162,7 @@ def test_an_old_style_selector_still_runs_with_a_deprecation_warning():
             def _select(self, pred, layout):
                 return Decision(2)
 
-    assert Old.stateful and Old().select(ChunkPrediction(np.zeros((4, 2)))).horizon == 2
+    assert Old.stateful and Old().select(ChunkPrediction(np.zeros((4, 3)))).horizon == 2
 
 
 def test_selectors_of_different_configurations_each_decide(policy, calls):

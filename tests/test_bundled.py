@@ -30,9 +30,12 @@ def test_the_bundled_policies_are_there_and_small():
 
 
 def test_every_study_regime_has_its_policy_bundled():
-    from geoaac_gym.harness.study import REGIMES
+    from geoaac_gym.harness.study import import_config
 
-    assert {r.policy for r in REGIMES.values()} <= set(available())
+    config = import_config(
+        Path(__file__).resolve().parents[1] / "experiments" / "study" / "config.py"
+    )
+    assert {r.policy for r in config.REGIMES.values()} <= set(available())
 
 
 @pytest.mark.parametrize("name", MT10)

@@ -12,6 +12,7 @@ import dataclasses
 import importlib
 import json
 import re
+from pathlib import Path
 
 import pytest
 
@@ -25,6 +26,8 @@ PARSERS = [(name,) for name in cli.COMMANDS] + [
 ]
 
 REACH = "metaworld/reach-v3"
+#: The study's configuration (``geoaac-gym study --config``).
+STUDY_CONFIG = str(Path(__file__).resolve().parents[1] / "experiments" / "study" / "config.py")
 
 
 def command_parser(*names: str) -> argparse.ArgumentParser:
@@ -136,6 +139,7 @@ def test_required_options():
     assert options(command_parser("eval"))["--out"].required
     assert options(command_parser("compare"))["--out"].default == "runs/compare"
     assert options(command_parser("evaluate-policy"))["--out"].required
+    assert options(command_parser("study"))["--config"].required
 
 
 # --- options derived from the config dataclasses -----------------------------------------------
@@ -283,7 +287,7 @@ BAD = [
      "argument --time-sampling: invalid choice"),
     (["analyze", "calibration", "--out", "{tmp}", "--samples", "2"],
      "--samples must be an integer >= 3, got 2"),
-    (["study", "--workers", "0"], "--workers must be an integer >= 1, got 0"),
+    (["study", "--config", STUDY_CONFIG, "--workers", "0"], "--workers must be an integer >= 1, got 0"),
     (["evaluate-experts", "--episodes", "0"], "--episodes must be an integer >= 1, got 0"),
     (["evaluate-policy", "p", "--task", REACH, "--out", "{tmp}/r.json", "--horizons", "0"],
      "--horizons must be an integer >= 1, got 0"),
@@ -307,7 +311,9 @@ BAD = [
      "robotics/FetchPickAndPlace-v4: --policy fetch"),
     (["collect", "--suite", "mt10", "--out", "{tmp}"], "Did you mean metaworld-mt10?"),
     (["analyze", "calibration", "--suite", "Fetch", "--out", "{tmp}"], "Did you mean fetch?"),
-    (["study", "shift-02"], "REGIME shift-02: unknown regime. Did you mean shift-0.2"),
+    (["study", "--config", STUDY_CONFIG, "shift-02"], "REGIME shift-02: unknown regime. Did you mean shift-0.2"),
+    (["study", "--config", "{tmp}/study.py", "--list"], "out/study.py: no such file (a Python file"),
+    (["study", "--list"], "the following arguments are required: --config"),
     (["train-sac-expert", "--env", "Reacher-v5", "--steps", "0"], "--steps must be an integer >= 1"),
     (["train-sac-expert", "--env", "Walker-v5", "--steps", "10"], "argument --env: invalid choice"),
 ]  # fmt: skip

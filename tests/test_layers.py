@@ -31,7 +31,7 @@ ALLOWED = {
     "policies": {"core", "policies"},
     "harness": {"core", "envs", "policies", "harness"},
     "cli": set(LAYERS),
-    "script": {"core", "envs", "policies", "harness"},  # examples/, benchmarks/
+    "script": {"core", "envs", "policies", "harness"},  # examples/, benchmarks/, experiments/
 }
 
 
@@ -67,12 +67,16 @@ def package_sources(root: Path = ROOT) -> dict[str, str]:
 
 
 def script_sources(root: Path = ROOT) -> dict[str, str]:
-    """The scripts (``examples/``, ``benchmarks/``): they may use the package, never ``_private`` names."""
-    return {
+    """The scripts (``examples/``, ``benchmarks/``, ``experiments/``): they may use the
+    package, never ``_private`` names."""
+    scripts = {
         f"{folder}.{path.stem}": path.read_text()
         for folder in ("examples", "benchmarks")
         for path in sorted((root / folder).glob("*.py"))
     }
+    for path in sorted((root / "experiments").rglob("*.py")):
+        scripts[".".join(path.relative_to(root).with_suffix("").parts)] = path.read_text()
+    return scripts
 
 
 def _imports(module: str, source: str, is_package: bool) -> Iterator[tuple[str, str | None, int]]:

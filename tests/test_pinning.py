@@ -3,10 +3,11 @@
 Each test here kills mutants a mutation pass over the harness found surviving: the episode
 seeds and policy noise of :func:`evaluate` (a committed golden record), ``stop_on_success``
 and "any step successful" (a stub env that succeeds mid-episode), the record order with
-batched envs, the resume rules of a sweep (duplicates, re-emitted keys, fsync before an episode
-is reported, a changed checkpoint, ``stop_on_success`` passed through), the study's packing
-(no gzip timestamp, temp + rename) and summary (wins / losses / p), collect's durable writes,
-the async wrapper's queue across ``reset`` and a Pareto rival at exactly equal cost.
+batched envs, a sweep record's fields in their order, the resume rules of a sweep
+(duplicates, re-emitted keys, fsync before an episode is reported, a changed checkpoint,
+``stop_on_success`` passed through), the study's packing (no gzip timestamp, temp + rename)
+and summary (wins / losses / p), collect's durable writes, the async wrapper's queue across
+``reset`` and a Pareto rival at exactly equal cost.
 
 They use public entry points only; where a fault is injected it is at the ``os`` level
 (``os.fsync``, ``os.replace``), so that the tests survive functions moving between modules.
@@ -38,7 +39,7 @@ from geoaac_gym.envs.collect import CollectConfig, collect
 from geoaac_gym.harness import evaluation
 from geoaac_gym.harness.evaluation import TIMING_FIELDS, evaluate
 from geoaac_gym.harness.report import pareto_positions
-from geoaac_gym.harness.study import pack_episodes, unpack_episodes, write_summary
+from geoaac_gym.harness.study import import_config, pack_episodes, unpack_episodes, write_summary
 from geoaac_gym.harness.sweep import SweepSpec, run_sweep
 
 TASK = "metaworld/reach-v3"
@@ -276,6 +277,44 @@ def test_each_episode_is_fsynced_before_it_is_reported(tmp_path, checkpoint, stu
     assert len(episodes) == 3 and unsynced == []
 
 
+def test_a_sweep_record_is_its_method_then_its_episode(tmp_path, checkpoint, stub_env):
+    """An ``episodes.jsonl`` line: task, the label, the method's typed fields, the record."""
+    run_sweep(sweep_spec(checkpoint, episodes=1), tmp_path / "run")
+    (line,) = (tmp_path / "run" / "episodes.jsonl").read_text().splitlines()
+    record = json.loads(line)
+    assert list(record) == [
+        "task",
+        "method",
+        "method_base",
+        "method_kind",
+        "method_family",
+        "method_options",
+        "method_control_of",
+        "samples_per_decision",
+        "episode",
+        "seed",
+        "success",
+        "episode_return",
+        "length",
+        "inferences",
+        "horizons",
+        "seconds",
+        "diagnostics",
+        "phases",
+        "policy_seconds",
+    ]
+    assert {k: record[k] for k in list(record)[:8]} == {
+        "task": TASK,
+        "method": "fixed-4",
+        "method_base": "fixed",
+        "method_kind": "fixed",
+        "method_family": "fixed",
+        "method_options": {"h": 4},
+        "method_control_of": None,
+        "samples_per_decision": 0,
+    }
+
+
 def test_resume_refuses_a_changed_checkpoint_config(tmp_path, checkpoint, stub_env):
     ckpt = Path(shutil.copytree(checkpoint, tmp_path / "ckpt"))
     run_dir = tmp_path / "run"
@@ -369,7 +408,10 @@ def test_summary_reports_pooled_wins_losses_and_exact_p(tmp_path):
                         "inferences": len(horizons[method]), "length": 16,
                     }  # fmt: skip
                     f.write(json.dumps(record) + "\n")
-    write_summary(tmp_path / "results")
+    config = import_config(
+        Path(__file__).resolve().parents[1] / "experiments" / "study" / "config.py"
+    )
+    write_summary(config.STUDY, tmp_path / "results")
     rows = json.loads((tmp_path / "results" / "summary.json").read_text())
     assert [r["regime"] for r in rows] == ["clean"]
     methods = rows[0]["methods"]

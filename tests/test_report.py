@@ -330,9 +330,45 @@ def test_control_of_reads_the_of_option_brackets_and_all() -> None:
 
     assert control_of("shuffled[of=ms]") == "ms"
     assert control_of("shuffled[of=geoaac[alpha=8.0,k_min=6]]") == "geoaac[alpha=8.0,k_min=6]"
-    assert control_of("shuffled[bins=3,of=sa[attention_step=1],seed=2]") == "sa[attention_step=1]"
-    assert control_of("shuffled") is None and control_of("ms") is None
-    assert control_of("geoaac[of=ms]") is None  # not a control
+    # a name with the horizon counts: the counts are not part of the control's identity
+    assert (
+        control_of("shuffled[horizons=4:3/12:1,of=sa[attention_step=1]]") == "sa[attention_step=1]"
+    )
+    assert control_of("ms") is None
+    assert control_of("geoaac[of=ms]") is None  # not a control: an option GeoAAC does not take
+
+
+def test_records_without_method_fields_get_their_labels_and_records_with_them_keep_theirs(
+    tmp_path: Path,
+) -> None:
+    """Old records get the fields from their label; a record's own fields are what the report
+    reads (a user's rule not installed here, recorded as a learned rule of ours with its
+    control, is marked, ordered, costed and tested as such)."""
+    from geoaac_gym.harness.report import baseline_comparisons, display_name, method_specs
+    from geoaac_gym.selectors import MethodKind, MethodSpec
+    from geoaac_gym.selectors.methods import RECORD_FIELDS
+
+    old = load_episodes(_write(tmp_path / "old.jsonl", _episodes()))
+    assert all(key in e for e in old for key in RECORD_FIELDS)
+    assert {e["method"]: e["samples_per_decision"] for e in old} == {
+        "geoaac": 0, "ms": 20, "fixed-8": 0,
+    }  # fmt: skip
+    rule = MethodSpec(label="mypkg.rules:Mine[k=2]", base="mypkg.rules:Mine",
+                      options=(("k", 2),), kind=MethodKind.LEARNED, samples_per_decision=3)  # fmt: skip
+    control = MethodSpec(label="zz-null", base="zz-null", kind=MethodKind.CONTROL,
+                         control_of=rule.label)  # fmt: skip
+    eps = _baseline_episodes()
+    eps += [dict(e, method=spec.label, **spec.record_fields())
+            for spec in (rule, control) for e in eps if e["method"] == "geoaac"]  # fmt: skip
+    eps = load_episodes(_write(tmp_path / "new.jsonl", eps))
+    specs = method_specs(eps)
+    assert specs[rule.label] == rule and specs["ms"].samples_per_decision == 20
+    assert display_name(specs[rule.label]) == "mypkg.rules:Mine[k=2] (ours)"
+    assert display_name("mypkg.rules:Mine[k=2]") == "mypkg.rules:Mine[k=2]"  # the label alone
+    assert method_summaries(eps)[rule.label]["samples_per_decision"] == 3
+    rows = [r for r in baseline_comparisons(eps)["rows"] if r["method"] == rule.label]
+    assert {r["family"] for r in rows} == {"learned"}
+    assert [r["roles"] for r in rows if r["baseline"] == "zz-null"] == [["own control"]]
 
 
 # ----------------------------------------------------------------------------- paired tests
@@ -595,15 +631,18 @@ def test_report_section_against_the_best_fixed_horizon() -> None:
     assert "| shuffled[of=geoaac] (control) | 10.0 [" in md
 
 
-def test_study_summary_tests_against_baselines_and_shows_the_cost(tmp_path, monkeypatch) -> None:
+def test_study_summary_tests_against_baselines_and_shows_the_cost(tmp_path) -> None:
     """``write_summary``: per regime and adaptive method the lines against the best fixed
     horizon (named), fixed-8 and its own control with raw and Holm p (numbers of
     test_baseline_comparisons_by_hand), the methods the episodes hold (in report order, kinds
     marked), policy samples (MS: 9 inferences x 20) and measured policy seconds per episode."""
     import dataclasses
 
-    from geoaac_gym.harness import study
+    from geoaac_gym.harness.study import import_config, write_summary
 
+    config = import_config(
+        Path(__file__).resolve().parents[1] / "experiments" / "study" / "config.py"
+    )
     evaluation = [dict(e) for e in _baseline_episodes()]
     for e in evaluation:
         if e["method"] == "ms":
@@ -616,11 +655,11 @@ def test_study_summary_tests_against_baselines_and_shows_the_cost(tmp_path, monk
     )
     _write(tmp_path / "tuning-hold-4" / "episodes.jsonl", tuning)
     regimes = {
-        "clean": dataclasses.replace(study.REGIMES["clean"], episodes=10),
-        "tuning-hold-4": dataclasses.replace(study.REGIMES["tuning-hold-4"], episodes=10),
+        "clean": dataclasses.replace(config.REGIMES["clean"], episodes=10),
+        "tuning-hold-4": dataclasses.replace(config.REGIMES["tuning-hold-4"], episodes=10),
     }
-    monkeypatch.setattr(study, "REGIMES", regimes)
-    text = study.write_summary(tmp_path).read_text()
+    study = dataclasses.replace(config.STUDY, regimes=regimes)
+    text = write_summary(study, tmp_path).read_text()
     lines = text.splitlines()
     assert (
         "| regime | fixed-4 | fixed-8 | fixed-16 | ms | geoaac | phase-reference[near=4] (privileged) | shuffled[of=geoaac] (control) |"
@@ -1129,6 +1168,7 @@ def test_cost_benefit_numbers_the_points_when_names_would_sit_far_from_them(tmp_
     """Few points (8), but on top of each other (x 10.000 to 10.007 on an axis 1 wide): their
     names cannot all sit near their points, so the points are numbered."""
     from geoaac_gym.harness.report.plots import _cost_benefit, _groups, cost_benefit_figure
+    from geoaac_gym.harness.report.records import label_specs
     from geoaac_gym.harness.stats import wilson_interval
 
     summaries = {
@@ -1136,7 +1176,8 @@ def test_cost_benefit_numbers_the_points_when_names_would_sit_far_from_them(tmp_
                              "mean_inferences": 10.0 + 0.001 * k, "adaptive": True}
         for k in range(8)
     }  # fmt: skip
-    _, clean = _cost_benefit(summaries, _groups(summaries), numbered=False)
+    specs = label_specs(summaries)
+    _, clean = _cost_benefit(summaries, _groups(summaries, specs), numbered=False, specs=specs)
     assert not clean
     assert list(_key(cost_benefit_figure(summaries)).values()) == [[m] for m in summaries]
 

@@ -36,14 +36,14 @@ COMMITTED_ROOT = "/work/main"
 EVALUATION_REGIMES = (
     "clean", "hold-4", "async-4", "multimodal", "multimodal-hold-4", "fetch", "shift-0.2",
     "shift-0.3", "shift-0.4",
-)  # fmt: skip
+)  # fmt: skip  # the regimes as a paragraph
 #: The regime whose figures are drawn (the smallest).
 DRAWN = "fetch"
 COMPARED = ("report.md", "table.csv", "comparisons.csv")
 
 
 def _figure_paths(
-    out: Path, episodes: Any, summaries: Any, by_primitive: dict[str, Any]
+    out: Path, episodes: Any, summaries: Any, by_primitive: dict[str, Any], **_: Any
 ) -> dict[str, Path]:
     """The paths :func:`~geoaac_gym.harness.report.plots.write_plots` returns, undrawn."""
     names = ["success", "cost_benefit", "horizon_over_time", "horizon_distribution"]

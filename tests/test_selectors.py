@@ -662,9 +662,9 @@ def test_make_selector_kwargs_instances_and_errors():
     with pytest.raises(ValueError, match="selector kwargs"):
         make_selector(selector, run_length=2)
     with pytest.raises(
-        ValueError, match=r"unknown selector 'pace'; expected one of fixed-<h>, geoaac"
+        ValueError, match=r"unknown selector 'nope'; expected one of fixed-<h>, geoaac"
     ):
-        make_selector("pace")
+        make_selector("nope")
     with pytest.raises(ValueError, match="h must be an integer >= 1"):
         make_selector("fixed-0")
     with pytest.raises(ValueError, match="must be a name or a HorizonSelector"):
@@ -836,4 +836,4 @@ def test_an_option_of_the_wrong_type_names_the_option_and_the_type():
     with pytest.raises(
         ValueError, match=r"your own HorizonSelector subclass as 'package\.module:Class'"
     ):
-        make_selector("pace")
+        make_selector("nope")

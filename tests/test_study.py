@@ -1,4 +1,8 @@
-"""``geoaac_gym.harness.study``: regimes, packing, resume/extend, the summary and the CLI."""
+"""``geoaac_gym.harness.study`` and the study of ``experiments/study/``: regimes, packing,
+resume/extend, the summary, the CLI and the runner.
+
+The study's configuration is not installed: it is imported by path, as ``geoaac-gym study
+--config`` imports it (:func:`~geoaac_gym.harness.study.import_config`)."""
 
 from __future__ import annotations
 
@@ -7,6 +11,8 @@ import dataclasses
 import gzip
 import json
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -18,16 +24,22 @@ from geoaac_gym.harness import rundir, study
 from geoaac_gym.harness.evaluation import TIMING_FIELDS
 from geoaac_gym.harness.rundir import spec_extends
 from geoaac_gym.harness.study import (
-    REGIMES,
-    STUDY_METHODS,
     Regime,
+    import_config,
     pack_episodes,
     run_regime,
     unpack_episodes,
 )
+from geoaac_gym.harness.study_tuning import median_chunk_motion, tuned_configurations
+from geoaac_gym.selectors import method_spec
 
 TASK = "metaworld/reach-v3"
-RESULTS = Path(__file__).resolve().parents[1] / "results" / "study"
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / "experiments" / "study" / "config.py"
+config = import_config(CONFIG)
+REGIMES, STUDY_METHODS = config.REGIMES, config.STUDY_METHODS
+RESULTS = ROOT / "results" / "study"
+assert config.RESULTS == RESULTS  # resolved from the configuration's place, not the cwd
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -40,9 +52,37 @@ def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def tiny(checkpoint: Path, selectors=("fixed-4", "geoaac"), name="tiny") -> Regime:
     return Regime(
-        name, str(checkpoint), TASK, "a test regime",
-        selectors=tuple(selectors), episodes=3, seed=21, num_envs=2,
-    )  # fmt: skip
+        name,
+        str(checkpoint),
+        TASK,
+        "a test regime",
+        selectors=tuple(selectors),
+        episodes=3,
+        seed=21,
+        num_envs=2,
+        reference="geoaac",
+        kind="evaluation",
+    )
+
+
+def tiny_config(tmp_path: Path, regime: Regime) -> Path:
+    """A configuration file of the one regime ``regime``, with the study's summary template
+    and its results in ``tmp_path / "results"``; its module name is the test's own."""
+    path = tmp_path / f"study_{tmp_path.name}.py"
+    path.write_text(
+        "from experiments.study.summary import PREVIEW_UNTIL, render_summary\n"
+        "from geoaac_gym.harness.study import Regime, Study\n\n"
+        f"REGIME = Regime(**{dataclasses.asdict(regime)!r})\n"
+        f"STUDY = Study({{REGIME.name: REGIME}}, {str(tmp_path / 'results')!r}, "
+        "render_summary, PREVIEW_UNTIL)\n"
+    )
+    return path
+
+
+def configurations(selectors, family: str) -> list[str]:
+    """The selectors that configure ``family``'s selector with options."""
+    specs = [method_spec(s) for s in selectors]
+    return [s.label for s in specs if s.base == family and s.options]
 
 
 def test_every_committed_regime_matches_its_definition():
@@ -67,15 +107,10 @@ def test_regimes_share_methods_seeds_and_tuning_budget():
         if r.kind != "evaluation":  # apart from the demonstrations and the evaluation
             assert r.seed >= 5000, r.name
     tuning = REGIMES["tuning-hold-4"]
-    budget = {
-        m: sum(s.startswith(m + "[") for s in tuning.selectors) for m in ("geoaac", "ms", "sa")
-    }
+    budget = {m: len(configurations(tuning.selectors, m)) for m in ("geoaac", "ms", "sa")}
     assert budget == {"geoaac": 8, "ms": 8, "sa": 8}
     second = REGIMES["tuning-async-4"]
-    budget = {
-        m: sum(s.startswith(m + "[") for s in second.selectors)
-        for m in ("geoaac", "ms", "sa", "phase-reference")
-    }
+    budget = {m: len(configurations(second.selectors, m)) for m in config.TUNED_FAMILIES}
     assert budget == {"geoaac": 6, "ms": 6, "sa": 6, "phase-reference": 6}
     for regime in (tuning, second):
         labels = regime.spec().methods
@@ -84,7 +119,7 @@ def test_regimes_share_methods_seeds_and_tuning_budget():
     from geoaac_gym.selectors import make_selector
 
     for family in ("geoaac", "ms", "sa"):
-        grid = [make_selector(s) for s in second.selectors if s.startswith(family + "[")]
+        grid = [make_selector(s) for s in configurations(second.selectors, family)]
         assert any(not s.label_options for s in grid), family
     assert REGIMES["fetch"].spec().tasks[0] == "robotics/FetchReach-v4"
 
@@ -97,16 +132,21 @@ def test_pack_is_canonical_and_byte_stable_and_unpack_keeps_a_newer_file(tmp_pat
     )
     records = [
         {"task": t, "method": m, "episode": i, "success": True}
-        for t in ("a", "b") for m in ("fixed-4", "geoaac") for i in (1, 0)
-    ]  # fmt: skip
+        for t in ("a", "b")
+        for m in ("fixed-4", "geoaac")
+        for i in (1, 0)
+    ]
     plain = run_dir / rundir.EPISODES_FILE
     plain.write_text("".join(json.dumps(r) + "\n" for r in records) + '{"torn')
     packed = pack_episodes(run_dir)
     assert not plain.exists()
     lines = [json.loads(x) for x in gzip.decompress(packed.read_bytes()).splitlines()]
     assert [(e["task"], e["method"], e["episode"]) for e in lines][:4] == [
-        ("b", "geoaac", 0), ("b", "geoaac", 1), ("b", "fixed-4", 0), ("b", "fixed-4", 1),
-    ]  # fmt: skip
+        ("b", "geoaac", 0),
+        ("b", "geoaac", 1),
+        ("b", "fixed-4", 0),
+        ("b", "fixed-4", 1),
+    ]
     first = packed.read_bytes()
     unpack_episodes(run_dir)
     assert plain.exists()
@@ -163,12 +203,18 @@ def test_run_regime_resumes_extends_and_reports(tmp_path, checkpoint, monkeypatc
     assert len((results / "timings.jsonl").read_text().splitlines()) == 3  # nothing ran: no line
 
 
+def packed_by_key(run_dir: Path) -> dict:
+    """The packed episodes of ``run_dir`` by key (a key twice is an error)."""
+    episodes = rundir.read_episodes(run_dir / rundir.PACKED_FILE, duplicates="error")
+    return {rundir.episode_key(e): e for e in episodes}
+
+
 def test_rerun_drops_a_method_once_resumes_and_logs(tmp_path, checkpoint, monkeypatch):
     results = tmp_path / "results"
     regime = tiny(checkpoint, selectors=("fixed-4", "geoaac", "geoaac[k_min=2]"))
     first = run_regime(regime, results)
     run_dir = results / "tiny"
-    before = {rundir.episode_key(e): e for e in rundir.read_episodes(run_dir / rundir.PACKED_FILE, duplicates="error")}  # fmt: skip
+    before = packed_by_key(run_dir)
     with pytest.raises(ValueError, match="--rerun ms: regime tiny has no method 'ms'"):
         run_regime(regime, results, rerun=["ms"])
     # interrupted after the first rerun unit: kept; the same command resumes, never drops twice
@@ -183,7 +229,7 @@ def test_rerun_drops_a_method_once_resumes_and_logs(tmp_path, checkpoint, monkey
     assert not (run_dir / rundir.RERUN_FILE).exists()
     log = [json.loads(x) for x in (run_dir / rundir.RERUNS_FILE).read_text().splitlines()]
     assert [(x["methods"], x["dropped"]) for x in log] == [(["geoaac", "geoaac[k_min=2]"], 6)]
-    after = {rundir.episode_key(e): e for e in rundir.read_episodes(run_dir / rundir.PACKED_FILE, duplicates="error")}  # fmt: skip
+    after = packed_by_key(run_dir)
     strip = lambda e: {k: v for k, v in e.items() if k not in TIMING_FIELDS}  # noqa: E731
     assert {k: strip(e) for k, e in after.items()} == {k: strip(e) for k, e in before.items()}
 
@@ -197,14 +243,12 @@ def _snapshot(root: Path) -> dict[str, tuple[bytes, int]]:
     }
 
 
-def test_a_complete_regime_is_left_byte_identical(tmp_path, checkpoint, monkeypatch, capsys):
-    """Issue 13, item 8: rerunning a complete regime runs nothing and rewrites nothing
-    (``run.json`` keeps the commit and commands that produced the episodes)."""
+def test_a_complete_regime_is_left_byte_identical(tmp_path, checkpoint, capsys):
+    """Rerunning a complete regime runs nothing and rewrites nothing (``run.json`` keeps the
+    commit and commands that produced the episodes)."""
     results = tmp_path / "results"
     regime = tiny(checkpoint, selectors=STUDY_METHODS[:1] + ("geoaac",), name="clean")
-    monkeypatch.setitem(REGIMES, "clean", regime)
-    monkeypatch.setattr(study, "STUDY_METHODS", regime.selectors)
-    args = ["study", "clean", "--results", str(results), "--quiet"]
+    args = ["study", "--config", str(tiny_config(tmp_path, regime)), "clean", "--quiet"]
     assert main(args) == 0
     assert "clean: 6 episodes (6 run now" in capsys.readouterr().out
     before = _snapshot(results)
@@ -227,7 +271,6 @@ def test_a_complete_regime_is_left_byte_identical(tmp_path, checkpoint, monkeypa
     assert now["clean/episodes.jsonl.gz"] == before["clean/episodes.jsonl.gz"]
     assert (results / "clean" / "report" / "report.md").exists()
     bigger = dataclasses.replace(regime, episodes=4)
-    monkeypatch.setitem(REGIMES, "clean", bigger)
     assert study.complete_episodes(results / "clean", bigger.spec()) is None
     with pytest.raises(ValueError, match="other settings"):  # the sweep says what is wrong
         run_regime(bigger, results)
@@ -241,7 +284,7 @@ def test_the_committed_regime_is_left_byte_identical(tmp_path):
         pytest.skip(f"the {name} regime is not committed")
     shutil.copytree(RESULTS / name, tmp_path / name)
     before = _snapshot(tmp_path)
-    result = run_regime(name, tmp_path, command=["geoaac-gym", "study", name])
+    result = run_regime(REGIMES[name], tmp_path, command=["geoaac-gym", "study", name])
     after = _snapshot(tmp_path)
     assert sorted(after) == sorted(before)
     assert [path for path in before if after[path] != before[path]] == []
@@ -249,14 +292,17 @@ def test_the_committed_regime_is_left_byte_identical(tmp_path):
     assert result["episodes"] == REGIMES[name].spec().total_episodes
 
 
-def test_summary_and_cli(tmp_path, checkpoint, monkeypatch, capsys):
-    results = tmp_path / "results"
+def test_summary_and_cli(tmp_path, checkpoint, capsys):
+    results = tmp_path / "elsewhere"
     regime = tiny(checkpoint, selectors=STUDY_METHODS[:2] + ("geoaac",), name="clean")
-    monkeypatch.setitem(REGIMES, "clean", regime)
-    monkeypatch.setattr(study, "STUDY_METHODS", regime.selectors)
-    assert main(["study", "clean", "--results", str(results), "--quiet"]) == 0
+    path = tiny_config(tmp_path, regime)
+    assert (
+        main(["study", "--config", str(path), "clean", "--results", str(results), "--quiet"]) == 0
+    )
     out = capsys.readouterr().out
     assert "clean: 9 episodes (9 run now" in out and "summary ->" in out
+    assert "## Mean success" in out and "GeoAAC against" not in out  # the preview
+    assert not (tmp_path / "results").exists()  # --results, not the configuration's
     summary = json.loads((results / "summary.json").read_text())
     assert [r["regime"] for r in summary] == ["clean"]
     assert set(summary[0]["methods"]) == {"fixed-1", "fixed-2", "geoaac"}
@@ -272,22 +318,63 @@ def test_summary_and_cli(tmp_path, checkpoint, monkeypatch, capsys):
     for method, row in pooled.items():
         mine = summary[0]["methods"][method]
         assert (mine["wins"], mine["losses"], mine["p_value"]) == (
-            row["wins"], row["losses"], row["p_value"],
-        )  # fmt: skip
+            row["wins"],
+            row["losses"],
+            row["p_value"],
+        )
     assert summary[0]["methods"]["geoaac"]["wins"] is None
     text = (results / "summary.md").read_text()
     assert "| `clean` |" in text and "GeoAAC against each method" in text
-    assert main(["study", "--summary", "--results", str(results)]) == 0
+    assert main(["study", "--config", str(path), "--summary", "--results", str(results)]) == 0
 
 
-def test_cli_errors_and_list(capsys):
+def test_cli_errors_and_list(tmp_path, capsys):
     assert main(["study"]) == 2
+    assert "the following arguments are required: --config" in capsys.readouterr().err
+    assert main(["study", "--config", str(tmp_path / "nope.py"), "--list"]) == 2
+    assert f"--config {tmp_path / 'nope.py'}: no such file" in capsys.readouterr().err
+    (tmp_path / "empty_study.py").write_text("STUDY = 3\n")
+    assert main(["study", "--config", str(tmp_path / "empty_study.py"), "--list"]) == 2
+    err = capsys.readouterr().err
+    assert (
+        "empty_study.py defines no STUDY (a geoaac_gym.harness.study.Study); its STUDY is of type int"
+        in err
+    )
+    assert main(["study", "--config", str(CONFIG)]) == 2
     assert "name a REGIME" in capsys.readouterr().err
-    assert main(["study", "clean", "nope"]) == 2
+    assert main(["study", "--config", str(CONFIG), "clean", "nope"]) == 2
     assert "REGIME nope: unknown regime" in capsys.readouterr().err
-    assert main(["study", "--list"]) == 0
+    assert main(["study", "--config", str(CONFIG), "--list"]) == 0
     out = capsys.readouterr().out
     assert "'geoaac[k_min=2,alpha=1.5]'" in out and "--suite metaworld-mt10@shift-0.3" in out
+    assert f"--out {RESULTS / 'clean'}" in out
+
+
+def test_a_config_is_imported_once_under_its_module_name(tmp_path):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    for folder in ("a", "b"):
+        (tmp_path / folder / f"clash_{tmp_path.name}.py").write_text("STUDY = None\n")
+    assert import_config(tmp_path / "a" / f"clash_{tmp_path.name}.py").STUDY is None
+    with pytest.raises(ValueError, match="imports as the module 'clash_.*', which is .*a/clash"):
+        import_config(tmp_path / "b" / f"clash_{tmp_path.name}.py")
+    with pytest.raises(ValueError, match="not a Python file"):
+        import_config(ROOT / "README.md")
+    assert import_config(CONFIG) is sys.modules["experiments.study.config"]
+
+
+def test_the_runner_is_the_command_with_the_study_config_from_anywhere(tmp_path):
+    """``python experiments/study/run.py --list`` from another directory: the study's regimes,
+    their results at the repository's ``results/study``."""
+    done = subprocess.run(
+        [sys.executable, str(ROOT / "experiments" / "study" / "run.py"), "--list"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    assert done.stdout.startswith("clean: MT10, no perturbation\n")
+    assert f"--out {RESULTS / 'scale-fetch'}" in done.stdout
 
 
 @pytest.mark.slow
@@ -307,7 +394,7 @@ def test_committed_episodes_reproduce(name):
     methods = regime.spec().methods
     chosen = {}
     for e in episodes:  # per adaptive method, its first episode in the file
-        if not e["method"].startswith("fixed-") and e["method"] in methods:
+        if not method_spec(e["method"]).kind.is_fixed and e["method"] in methods:
             chosen.setdefault(e["method"], e)
     for method, saved in list(chosen.items())[:4]:
         selector = regime.selectors[methods.index(method)]
@@ -330,10 +417,18 @@ def test_committed_episodes_reproduce(name):
 
 def _episode(method, episode, success, inferences=10, motion=()):
     return {
-        "task": TASK, "method": method, "episode": episode, "seed": episode, "success": success,
-        "episode_return": 0.0, "length": 100, "inferences": inferences, "horizons": [8],
-        "seconds": 0.1, "diagnostics": {"motion": list(motion)} if motion else {},
-    }  # fmt: skip
+        "task": TASK,
+        "method": method,
+        "episode": episode,
+        "seed": episode,
+        "success": success,
+        "episode_return": 0.0,
+        "length": 100,
+        "inferences": inferences,
+        "horizons": [8],
+        "seconds": 0.1,
+        "diagnostics": {"motion": list(motion)} if motion else {},
+    }
 
 
 def test_tuned_configurations_take_the_best_then_the_cheaper_then_the_first(tmp_path):
@@ -348,7 +443,7 @@ def test_tuned_configurations_take_the_best_then_the_cheaper_then_the_first(tmp_
         rows += [_episode("phase-reference[far=8,near=4]", i, True)]
     path = tmp_path / "episodes.jsonl"
     path.write_text("".join(json.dumps(r) + "\n" for r in rows))
-    assert study.tuned_configurations(path) == {
+    assert tuned_configurations(path, config.TUNED_FAMILIES) == {
         "geoaac": "geoaac[k_min=2]",
         "ms": "ms[move_threshold=1.0]",
         "sa": "sa[attention_step=1]",
@@ -356,12 +451,12 @@ def test_tuned_configurations_take_the_best_then_the_cheaper_then_the_first(tmp_
     }
     with pytest.raises(ValueError, match="holds no configuration of sa"):
         path.write_text(
-            "".join(json.dumps(r) + "\n" for r in rows if not r["method"].startswith("sa"))
+            "".join(json.dumps(r) + "\n" for r in rows if method_spec(r["method"]).family != "sa")
         )
-        study.tuned_configurations(path)
+        tuned_configurations(path, config.TUNED_FAMILIES)
 
 
-def test_motion_scale_is_the_median_motion_of_the_methods_decisions(tmp_path):
+def test_median_chunk_motion_is_the_median_motion_of_the_methods_decisions(tmp_path):
     rows = [
         _episode("geoaac", 0, True, motion=(1.0, 20.0)),
         _episode("geoaac", 1, True, motion=(4.04,)),
@@ -369,33 +464,33 @@ def test_motion_scale_is_the_median_motion_of_the_methods_decisions(tmp_path):
     rows += [_episode("fixed-8", 0, True)]
     path = tmp_path / "episodes.jsonl"
     path.write_text("".join(json.dumps(r) + "\n" for r in rows))
-    assert study.motion_scale(path, "geoaac") == 4.0  # median of 1, 4.04, 20, rounded
+    assert median_chunk_motion(path, "geoaac") == 4.0  # median of 1, 4.04, 20, rounded
     with pytest.raises(ValueError, match="no decision of 'fixed-8' with its motion M"):
-        study.motion_scale(path, "fixed-8")
+        median_chunk_motion(path, "fixed-8")
 
 
 def test_the_motion_scales_are_the_committed_tuning_seeds_medians():
-    for policy, (regime, method) in study.MOTION_SCALE_SOURCES.items():
+    for policy, (regime, method) in config.MOTION_SCALE_SOURCES.items():
         if not (RESULTS / regime / rundir.PACKED_FILE).exists():
             pytest.skip(f"{regime} is not committed")
-        assert study.motion_scale(RESULTS / regime, method) == study.MOTION_SCALES[policy]
+        assert median_chunk_motion(RESULTS / regime, method) == config.MOTION_SCALES[policy]
         assert REGIMES[regime].seed >= 5000  # tuning seeds, never the evaluation's
 
 
 def test_the_tuned_configurations_are_the_committed_tuning_runs_choice():
     if not (RESULTS / "tuning-async-4" / rundir.PACKED_FILE).exists():
         pytest.skip("tuning-async-4 is not committed")
-    assert study.tuned_configurations(RESULTS / "tuning-async-4") == study.TUNED
+    assert tuned_configurations(RESULTS / "tuning-async-4", config.TUNED_FAMILIES) == config.TUNED
     for regime in REGIMES.values():  # a tuned default is not run again under another label
         if regime.kind == "evaluation":
             assert "ms[move_threshold=3.0]" not in regime.selectors
-            assert study.TUNED["phase-reference"] in regime.selectors
+            assert config.TUNED["phase-reference"] in regime.selectors
 
 
 def test_every_evaluation_regime_runs_the_learned_rule_its_control_and_its_ablation():
     from geoaac_gym.selectors import make_selector
 
-    rule, ablation = study.LEARNED
+    rule, ablation = config.LEARNED
     for regime in REGIMES.values():
         if regime.kind == "evaluation":
             assert regime.selectors[-3:] == (rule, f"shuffled[of={rule}]", ablation)
@@ -411,6 +506,6 @@ def test_the_summary_is_rebuilt_byte_for_byte_from_the_committed_episodes(tmp_pa
     for name in REGIMES:
         if (RESULTS / name).is_dir():
             (tmp_path / name).symlink_to(RESULTS / name, target_is_directory=True)
-    study.write_summary(tmp_path)
+    study.write_summary(config.STUDY, tmp_path)
     for name in ("summary.md", "summary.json"):
         assert (tmp_path / name).read_bytes() == (RESULTS / name).read_bytes(), name

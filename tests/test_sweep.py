@@ -21,7 +21,8 @@ from geoaac_gym.harness.evaluation import TIMING_FIELDS, evaluate
 from geoaac_gym.harness.rundir import read_episodes
 from geoaac_gym.harness.sweep import SweepSpec, run_sweep, work_units
 from geoaac_gym.policies import load
-from geoaac_gym.selectors import RECORD_FIELDS, method_spec
+from geoaac_gym.selectors import method_spec
+from geoaac_gym.selectors.methods import RECORD_FIELDS
 
 TASK = "metaworld/reach-v3"
 SELECTORS = ["fixed-4", "geoaac"]
@@ -260,6 +261,23 @@ def test_other_spec_is_refused_and_overwrite_starts_afresh(tmp_path, checkpoint,
     assert run["spec"] == other.to_dict()
 
 
+def test_records_carry_the_method_fields_and_old_runs_resume(tmp_path, checkpoint, reference):
+    run_dir = tmp_path / "run"
+    full = run_sweep(make_spec(checkpoint), run_dir)
+    for episode in full:
+        spec = method_spec(episode["method"])
+        assert {k: episode[k] for k in RECORD_FIELDS} == spec.record_fields()
+    assert [e["method_kind"] for e in full] == ["fixed"] * EPISODES + ["adaptive"] * EPISODES
+    # An older run's records lack the fields: it resumes as it is, its lines left untouched.
+    old = [{k: v for k, v in e.items() if k not in RECORD_FIELDS} for e in full[1:]]
+    path = run_dir / rundir.EPISODES_FILE
+    path.write_text("".join(json.dumps(e) + "\n" for e in old))
+    before = path.read_bytes()
+    episodes = run_sweep(make_spec(checkpoint), run_dir)
+    assert path.read_bytes().startswith(before)
+    assert episodes[1:] == old and strip(episodes) == strip([full[0], *old])
+
+
 def test_adding_selectors_extends_a_run_in_place(tmp_path, checkpoint, reference, monkeypatch):
     run_dir = tmp_path / "run"
     run_sweep(make_spec(checkpoint, selectors=["fixed-4"]), run_dir, command=["first"])
@@ -434,16 +452,16 @@ def test_a_unit_passes_the_spec_to_evaluate(monkeypatch, checkpoint):
     monkeypatch.setattr(evaluation, "evaluate", fake)
     spec = make_spec(checkpoint, num_envs=3, stop_on_success=False, seed=7)
     unit = sweep.WorkUnit(TASK, "fixed-4", "fixed-4", (4, 2))
+    fields = method_spec("fixed-4").record_fields()
     seen = []
     episodes = backends.run_unit("POLICY", spec, unit, on_episode=seen.append)
     assert (
         episodes
         == seen
         == [
-            {"task": TASK, "method": "fixed-4", **method_spec("fixed-4").record_fields(),
-             "episode": i, "success": False}
+            {"task": TASK, "method": "fixed-4", **fields, "episode": i, "success": False}
             for i in (4, 2)
-        ]  # fmt: skip
+        ]
     )
     ((policy, task, selector, kwargs),) = calls
     assert (policy, task, selector) == ("POLICY", TASK, "fixed-4")

@@ -54,7 +54,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     ),
     "study": (
         "geoaac_gym.cli.study",
-        "the study: every selector in every regime (results/study), resumable, with a summary",
+        "a study of a configuration file (--config): its regimes' sweeps, resumable, with a summary",
     ),
     "report": (
         "geoaac_gym.cli.report",
@@ -79,6 +79,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train-horizon": (
         "geoaac_gym.cli.train_horizon",
         "train a horizon rule with Stable-Baselines3 PPO and export it for learned[path=DIR]",
+    ),
+    "pace-thresholds": (
+        "geoaac_gym.cli.pace_thresholds",
+        "calibrate the pace selector's threshold of each task from its demonstrations",
     ),
 }
 

@@ -55,6 +55,13 @@ class Slot:
     started: float = 0.0
     policy_seconds: float = 0.0
 
+    @property
+    def generator(self) -> np.random.Generator:
+        """The episode's noise generator (:meth:`EpisodeBook.next_episode` sets it)."""
+        if self.rng is None:
+            raise RuntimeError("a slot has no noise generator before its first episode")
+        return self.rng
+
 
 @dataclasses.dataclass
 class RolloutSettings:
@@ -139,7 +146,7 @@ class EpisodeBook:
             num_samples=self.num_samples,
             record_attention=self.record_attention,
             attention_step=self.attention_step,
-            rngs=[s.rng for s in slots],
+            rngs=[s.generator for s in slots],
             **guidance,
         )
         share = (time.perf_counter() - started) / len(slots)

@@ -10,8 +10,9 @@ its perturbation (``@shift-0.3``, ``@delay-4``, ...), the selectors and a seed r
 writes its report; a regime that is complete already is left byte for byte as it is
 (nothing runs, ``run.json`` keeps the commit that produced the episodes;
 :func:`complete_episodes`); ``rerun`` runs a method's episodes again after a fix to its rule.
-:func:`write_summary` rebuilds the summary from what is
-there. Each regime directory holds::
+:func:`write_summary` rebuilds the summary from what is there (the study's template renders
+it; :mod:`geoaac_gym.harness.report.study_tables` has its tables). Each regime directory
+holds::
 
     run.json             the sweep's spec, every command that wrote to it, versions, commit
     episodes.jsonl.gz    one JSON line per episode, in canonical order (task, method, episode),
@@ -69,6 +70,7 @@ __all__ = [
     "Regime",
     "Study",
     "complete_episodes",
+    "import_config",
     "load_study",
     "pack_episodes",
     "regime_summary",
@@ -120,7 +122,7 @@ class Regime:
         return SweepSpec(
             policy=self.policy,
             tasks=resolve_tasks(*self._suites_and_tasks()),
-            selectors=list(self.selectors),
+            selectors=self.selectors,
             episodes=self.episodes,
             seed=self.seed,
             num_envs=self.num_envs,
@@ -139,7 +141,15 @@ class Regime:
         for selector in self.selectors:
             command += ["--selector", selector]
         command += ["--episodes", str(self.episodes), "--seed", str(self.seed)]
-        return [*command, "--num-envs", str(self.num_envs), "--block-size", str(self.num_envs), "--out", str(out)]  # fmt: skip
+        return [
+            *command,
+            "--num-envs",
+            str(self.num_envs),
+            "--block-size",
+            str(self.num_envs),
+            "--out",
+            str(out),
+        ]
 
 
 #: A study's summary template: ``(study, rows) -> markdown``, ``rows`` the
@@ -170,42 +180,37 @@ class Study:
             if key != regime.name:
                 raise ValueError(f"regimes: the key {key!r} holds the regime {regime.name!r}")
 
-    def regime(self, name: str) -> Regime:
-        """The regime ``name``; ``ValueError`` naming the regimes if there is none."""
-        if name not in self.regimes:
-            raise ValueError(
-                f"unknown regime {name!r}; expected one of {', '.join(self.regimes)}"
-            )
-        return self.regimes[name]
-
 
 def load_study(path: str | Path) -> Study:
-    """The :class:`Study` that the configuration file ``path`` defines as ``STUDY``.
-
-    The file is imported as Python would import it: in a package (its folder holds an
-    ``__init__.py``) under its dotted name, the folder above the outermost package put on
-    ``sys.path``; else under its file name, its folder on ``sys.path``. So it may import
-    the other modules of its package (its summary template) by their names.
+    """The :class:`Study` that the configuration file ``path`` defines as ``STUDY``
+    (imported by :func:`import_config`).
 
     Raises:
-        ValueError: no such ``.py`` file, a module of its name that is another file, or no
-            ``STUDY`` :class:`Study` in it.
+        ValueError: as :func:`import_config`, or no ``STUDY`` :class:`Study` in the file.
     """
-    file = Path(path).resolve()
-    if file.suffix != ".py" or not file.is_file():
-        raise ValueError(f"{path}: no such file (a Python file that defines STUDY)")
-    module = _import_file(file)
+    module = import_config(path)
     study = getattr(module, "STUDY", None)
     if not isinstance(study, Study):
-        raise ValueError(
-            f"{path} defines no STUDY (a geoaac_gym.harness.study.Study), got "
-            f"{type(study).__name__}"
-        )
+        found = f"; its STUDY is of type {type(study).__name__}" if hasattr(module, "STUDY") else ""
+        raise ValueError(f"{path} defines no STUDY (a geoaac_gym.harness.study.Study){found}")
     return study
 
 
-def _import_file(file: Path) -> ModuleType:
-    """The module of ``file`` (a resolved ``.py`` path), imported by its dotted name."""
+def import_config(path: str | Path) -> ModuleType:
+    """The module of the configuration file ``path``, imported as Python imports a module:
+    in a package (its folder holds an ``__init__.py``) under its dotted name, the folder
+    above the outermost package put on ``sys.path``; else under its file name, its folder
+    on ``sys.path``. So it may import the other modules of its package by their names.
+
+    Raises:
+        ValueError: no such file, not a ``.py`` file, or a module of its name imported
+            already from another file.
+    """
+    file = Path(path).resolve()
+    if not file.is_file():
+        raise ValueError(f"{path}: no such file (a Python file that defines STUDY)")
+    if file.suffix != ".py":
+        raise ValueError(f"{path}: not a Python file (.py) that defines STUDY")
     parts, folder = [file.stem], file.parent
     while (folder / "__init__.py").is_file():
         parts.insert(0, folder.name)
@@ -216,9 +221,7 @@ def _import_file(file: Path) -> ModuleType:
     module = importlib.import_module(name)
     found = Path(module.__file__ or "").resolve()
     if found != file:
-        raise ValueError(
-            f"{file} imports as the module {name!r}, which is {found}: rename one of them"
-        )
+        raise ValueError(f"{path} imports as the module {name!r}, which is {found}: rename one")
     return module
 
 
@@ -269,7 +272,9 @@ def run_regime(
             "report": report,
             "complete": True,
         }
-    episodes, ran, seconds = _run_sweep(regime, spec, Path(results), quiet, backend, workers, command)  # fmt: skip
+    episodes, ran, seconds = _run_sweep(
+        regime, spec, Path(results), quiet, backend, workers, command
+    )
     if complete_episodes(run_dir, spec) is not None:
         finish_rerun(run_dir)
     present = {e["method"] for e in episodes}
@@ -306,9 +311,14 @@ def _run_sweep(
     episodes: list[dict[str, Any]] = []
     try:
         episodes = run_sweep_with_bar(
-            spec, run_dir, quiet=quiet, backend=backend, workers=workers,
-            block_size=regime.num_envs, command=command,
-        )  # fmt: skip
+            spec,
+            run_dir,
+            quiet=quiet,
+            backend=backend,
+            workers=workers,
+            block_size=regime.num_envs,
+            command=command,
+        )
     finally:
         seconds = time.time() - started
         ran = _count_lines(run_dir / EPISODES_FILE) - before
@@ -453,8 +463,13 @@ def regime_summary(run_dir: Path, regime: Regime) -> dict[str, Any] | None:
     expected = len(table["tasks"]) * regime.episodes
     methods = {
         method: _method_row(
-            method, s, table["overall"][method], expected, positions.get(method, {}), tests.get(method, {})
-        )  # fmt: skip
+            method,
+            s,
+            table["overall"][method],
+            expected,
+            positions.get(method, {}),
+            tests.get(method, {}),
+        )
         for method, s in summaries.items()
     }
     by_primitive = {

@@ -55,9 +55,11 @@ def median_chunk_motion(run_dir: str | Path, method: str) -> float:
     from geoaac_gym.harness.report import load_episodes
 
     motion = [
-        m for e in load_episodes(run_dir) if e["method"] == method
+        m
+        for e in load_episodes(run_dir)
+        if e["method"] == method
         for m in e["diagnostics"].get("motion", [])
-    ]  # fmt: skip
+    ]
     if not motion:
         raise ValueError(f"{run_dir} holds no decision of {method!r} with its motion M")
     return round(float(np.median(motion)), 1)

@@ -6,6 +6,8 @@ One file per selector, all of the same shape (:class:`HorizonSelector`):
 * :class:`GeoAAC` — the geometry of the denoising trajectory (the paper);
 * :class:`MultiSample` — MS, entropy of N stochastic chunks;
 * :class:`SelfAttention` — SA, the action self-attention soft pointer;
+* :class:`Pace` — ``pace[threshold=...]``, PACE: the chunk's first slow point, with the
+  task's threshold (``geoaac-gym pace-thresholds``); its delta mode is ours;
 * :class:`GeoAACLatency`, :class:`GeoAACScaled` — variants of ours (not the paper's): GeoAAC
   on the executable part of the chunk under async latency; GeoAAC with its motion scale on
   the suite's scale;
@@ -67,6 +69,7 @@ from geoaac_gym.selectors.learned import LearnedHorizon
 from geoaac_gym.selectors.methods import MethodKind, MethodSpec
 from geoaac_gym.selectors.multisample import MultiSample
 from geoaac_gym.selectors.names import parse_selector_name
+from geoaac_gym.selectors.pace import Pace
 from geoaac_gym.selectors.self_attention import SelfAttention
 from geoaac_gym.selectors.temporal_ensemble import TemporalEnsemble
 
@@ -82,6 +85,7 @@ __all__ = [
     "MethodKind",
     "MethodSpec",
     "MultiSample",
+    "Pace",
     "PrivilegedSelector",
     "SelfAttention",
     "Shuffled",
@@ -98,7 +102,7 @@ __all__ = [
 SELECTOR_NAMES = (
     "fixed-<h>", "geoaac", "geoaac-uncorrected", "geoaac-nomotion", "ms", "sa",
     "geoaac-latency", "geoaac-scaled[alpha=<M scale>]", "shuffled[of=<method>]",
-    "learned[path=<export dir>]", "temporal-ensemble",
+    "learned[path=<export dir>]", "temporal-ensemble", "pace[threshold=<task threshold>]",
 )  # fmt: skip
 
 #: The entry-point group in which installed packages declare selectors (name -> class).
@@ -115,6 +119,7 @@ _NAMED: dict[str, tuple[type[HorizonSelector], dict[str, Any]]] = {
     "shuffled": (Shuffled, {}),
     "learned": (LearnedHorizon, {}),
     "temporal-ensemble": (TemporalEnsemble, {}),
+    "pace": (Pace, {}),
 }
 
 

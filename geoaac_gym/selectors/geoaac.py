@@ -220,8 +220,9 @@ class GeoAACLatency(GeoAAC):
 class GeoAACScaled(GeoAAC):
     """Ours, not the paper's: GeoAAC with the motion scale alpha of Eq. 12 set on the suite's
     own scale, the median chunk motion M that the paper's rule sees on tuning seeds
-    (``geoaac_gym.harness.study.motion_scale``), rather than a constant. ``alpha`` has no
-    default: the value is part of the label (``geoaac-scaled[alpha=14.9]``) and of the run."""
+    (``geoaac_gym.harness.study_tuning.median_chunk_motion``), rather than a constant.
+    ``alpha`` has no default: the value is part of the label (``geoaac-scaled[alpha=14.9]``)
+    and of the run."""
 
     name = "geoaac-scaled"
     kind = MethodKind.OURS

@@ -39,8 +39,9 @@ class TemporalEnsemble(HorizonSelector):
     Args:
         coeff: k in ``w_i = exp(-k · i)``, any finite number (ACT's value, 0.01, by default).
 
-    Diagnostics: ``averaged``, how many predictions the first executed action averages;
-    ``shift``, the L2 distance between it and the newest chunk's own action for that time.
+    Diagnostics: ``averaged``, how many predictions the decision's first action from its
+    chunk (index 0; d under async) averages; ``shift``, the L2 distance between that action
+    and the newest chunk's own action for the same time.
 
     Example (1-D actions, H = 3, k = ln 2: weights 1, ½, ¼):
         >>> import math

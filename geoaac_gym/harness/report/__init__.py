@@ -21,8 +21,17 @@ episode with McNemar's exact test rather than as two independent proportions.
   ``horizon_distribution.png`` and, when the records carry motion primitives
   (:mod:`geoaac_gym.harness.phases`), ``horizon_by_primitive.png`` (the paper's Fig. 4 analogue).
 
-The package: :mod:`~geoaac_gym.harness.report.tables` (loading, tables, paired tests, cost,
-CSV files), :mod:`~geoaac_gym.harness.report.markdown` (the text of ``report.md``) and
+What the report says about a method (its kind, mark, order, control, cost per decision)
+comes from its :class:`~geoaac_gym.selectors.MethodSpec`: the fields its records carry, or
+for records without them (older runs) its label's, one ``{label: spec}`` map per run
+(:func:`~geoaac_gym.harness.report.records.method_specs`).
+
+The package: :mod:`~geoaac_gym.harness.report.records` (loading the episodes and their
+methods' specs), :mod:`~geoaac_gym.harness.report.taxonomy` (kinds, marks, order),
+:mod:`~geoaac_gym.harness.report.tables` (the success table, its text and CSV),
+:mod:`~geoaac_gym.harness.report.summaries` (cost, trade-off position, horizons per
+primitive), :mod:`~geoaac_gym.harness.report.comparisons` (the paired tests and their CSV),
+:mod:`~geoaac_gym.harness.report.markdown` (the text of ``report.md``) and
 :mod:`~geoaac_gym.harness.report.plots` (the figures). Matplotlib is imported only when
 plotting, so ``import geoaac_gym.harness.report`` stays cheap.
 
@@ -38,32 +47,38 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from geoaac_gym.harness.report.markdown import markdown_report
-from geoaac_gym.harness.report.plots import write_plots
-from geoaac_gym.harness.report.tables import (
+from geoaac_gym.harness.report.comparisons import (
     LEARNED_FAMILY,
     POOLED,
     baseline_comparisons,
     best_fixed,
-    control_of,
-    display_name,
-    format_summary,
-    format_table,
     holm_family,
+    paired_comparisons,
+    write_comparisons_csv,
+)
+from geoaac_gym.harness.report.markdown import markdown_report
+from geoaac_gym.harness.report.plots import write_plots
+from geoaac_gym.harness.report.records import load_episodes, method_specs
+from geoaac_gym.harness.report.summaries import (
     horizon_episode,
     horizon_histogram,
-    is_adaptive,
-    is_fixed,
-    load_episodes,
-    method_kind,
-    method_order,
     method_summaries,
-    paired_comparisons,
     pareto_positions,
     primitive_horizons,
+)
+from geoaac_gym.harness.report.tables import (
+    format_summary,
+    format_table,
     success_table,
-    write_comparisons_csv,
     write_table_csv,
+)
+from geoaac_gym.harness.report.taxonomy import (
+    control_of,
+    display_name,
+    is_adaptive,
+    is_fixed,
+    method_kind,
+    method_order,
 )
 from geoaac_gym.harness.rundir import REPORT_DIR, episodes_path
 from geoaac_gym.harness.stats import holm, mcnemar_exact
@@ -87,6 +102,7 @@ __all__ = [
     "mcnemar_exact",
     "method_kind",
     "method_order",
+    "method_specs",
     "method_summaries",
     "paired_comparisons",
     "pareto_positions",
@@ -130,22 +146,26 @@ def write_report_from_episodes(
     ``source``, the run directory or its episodes file."""
     source = Path(source)
     run_dir = source if source.is_dir() else source.parent
-    comparisons = None if reference is None else paired_comparisons(episodes, reference)
+    specs = method_specs(episodes)
+    comparisons = (
+        None if reference is None else paired_comparisons(episodes, reference, specs=specs)
+    )
     out = Path(out_dir) if out_dir is not None else run_dir / REPORT_DIR
     out.mkdir(parents=True, exist_ok=True)
-    table = success_table(episodes)
-    summaries = method_summaries(episodes)
+    table = success_table(episodes, specs=specs)
+    summaries = method_summaries(episodes, specs=specs)
     paths: dict[str, Path] = {"table": out / "table.csv"}
     write_table_csv(paths["table"], table)
     if comparisons is not None:
         paths["comparisons"] = out / "comparisons.csv"
         write_comparisons_csv(paths["comparisons"], comparisons)
-    plots = write_plots(out, episodes, summaries, primitive_horizons(episodes))
+    by_primitive = primitive_horizons(episodes, specs=specs)
+    plots = write_plots(out, episodes, summaries, by_primitive, specs=specs)
     paths.update(plots)
     paths["report"] = out / "report.md"
     text = markdown_report(
         episodes_path(source), run_dir, episodes, table, comparisons, reference, summaries,
-        plots, out,
-    )  # fmt: skip
+        plots, out, specs=specs,
+    )  # fmt: skip  # the arguments in two lines, not nine
     paths["report"].write_text(text, encoding="utf-8")
     return paths

@@ -4,20 +4,17 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from geoaac_gym.harness.report.tables import (
-    BEST_FIXED,
-    POOLED,
-    baseline_comparisons,
-    display_name,
-    pareto_positions,
-    percent,
-    primitive_horizons,
-)
+from geoaac_gym.harness.report.comparisons import BEST_FIXED, POOLED, baseline_comparisons
+from geoaac_gym.harness.report.records import method_specs
+from geoaac_gym.harness.report.summaries import pareto_positions, primitive_horizons
+from geoaac_gym.harness.report.tables import percent
+from geoaac_gym.harness.report.taxonomy import display_name
 from geoaac_gym.harness.rundir import RUN_FILE
+from geoaac_gym.selectors import MethodSpec
 
 __all__ = ["markdown_report"]
 
@@ -32,19 +29,25 @@ def markdown_report(
     summaries: dict[str, dict[str, Any]],
     plots: dict[str, Path],
     out_dir: Path,
+    *,
+    specs: Mapping[str, MethodSpec] | None = None,
 ) -> str:
     """``report.md`` of a run: header, success table, every adaptive method against the best
     fixed horizon, fixed-8 and its own control (Holm-adjusted), paired comparisons against
     the reference (unless ``comparisons`` is ``None``), cost, trade-off position, horizon per
-    primitive, plots (their paths relative to ``out_dir``)."""
+    primitive, plots (their paths relative to ``out_dir``). ``specs``: the run's (default
+    :func:`~geoaac_gym.harness.report.records.method_specs` of ``episodes``)."""
+    specs = method_specs(episodes) if specs is None else specs
+    names = {m: display_name(spec) for m, spec in specs.items()}
     lines = _header(source, run_dir, episodes, table)
-    lines += _success_section(table)
-    lines += _baselines_section(baseline_comparisons(episodes, summaries), summaries)
+    lines += _success_section(table, names)
+    baselines = baseline_comparisons(episodes, summaries, specs=specs)
+    lines += _baselines_section(baselines, summaries, names)
     if comparisons is not None:
-        lines += _comparisons_section(comparisons, reference)
-    lines += _cost_section(summaries)
-    lines += _pareto_section(summaries)
-    lines += _primitive_section(episodes)
+        lines += _comparisons_section(comparisons, reference, names)
+    lines += _cost_section(summaries, names)
+    lines += _pareto_section(pareto_positions(summaries, specs=specs), summaries, names)
+    lines += _primitive_section(primitive_horizons(episodes, specs=specs), names)
     lines += _plots_section(plots, out_dir)
     return "\n".join(lines).rstrip() + "\n"
 
@@ -63,10 +66,10 @@ def _header(
     return lines + _run_header(run_dir)
 
 
-def _success_section(table: dict[str, Any]) -> list[str]:
+def _success_section(table: dict[str, Any], names: Mapping[str, str]) -> list[str]:
     methods = table["methods"]
     lines = ["", "## Success rate (%)", ""]
-    lines += _markdown_table(["task", *map(display_name, methods)], _md_success_rows(table))
+    lines += _markdown_table(["task", *(names[m] for m in methods)], _md_success_rows(table))
     lines += [
         "",
         "Cells: success rate in % (successes/episodes); the best method of each row in bold "
@@ -77,7 +80,7 @@ def _success_section(table: dict[str, Any]) -> list[str]:
     if partial:
         lines += [
             "",
-            f"† {', '.join(map(display_name, partial))}: the mean of fewer tasks than the others (not ranked).",
+            f"† {', '.join(names[m] for m in partial)}: the mean of fewer tasks than the others (not ranked).",
         ]
     unequal = [t for t in table["tasks"] if len({c["n"] for c in table["cells"][t].values()}) > 1]
     missing = [t for t in table["tasks"] if len(table["cells"][t]) < len(methods)]
@@ -91,7 +94,9 @@ def _success_section(table: dict[str, Any]) -> list[str]:
     return lines
 
 
-def _comparisons_section(comparisons: list[dict[str, Any]], reference: str | None) -> list[str]:
+def _comparisons_section(
+    comparisons: list[dict[str, Any]], reference: str | None, names: Mapping[str, str]
+) -> list[str]:
     lines = ["", f"## Paired comparisons: `{reference}` against each method", ""]
     lines += [
         "Episodes paired on (task, episode), i.e. the same initial state. **wins**: "
@@ -109,7 +114,7 @@ def _comparisons_section(comparisons: list[dict[str, Any]], reference: str | Non
         header,
         (
             [
-                display_name(r["method"]),
+                names[r["method"]],
                 "**pooled**" if r["task"] == POOLED else f"`{r['task']}`",
                 str(r["pairs"]),
                 str(r["wins"]),
@@ -123,11 +128,13 @@ def _comparisons_section(comparisons: list[dict[str, Any]], reference: str | Non
     )
 
 
-def _baselines_section(baselines: dict[str, Any], summaries: dict[str, Any]) -> list[str]:
+def _baselines_section(
+    baselines: dict[str, Any], summaries: dict[str, Any], names: Mapping[str, str]
+) -> list[str]:
     rows, best = baselines["rows"], baselines["best_fixed"]
     if not rows:
         return []
-    lines = ["", "## Adaptive methods against the best fixed horizon, fixed-8 and their own control", ""]  # fmt: skip
+    lines = ["", "## Adaptive methods against the best fixed horizon, fixed-8 and their own control", ""]  # fmt: skip  # the heading whole
     if best is not None:
         s = summaries[best]
         lines += [
@@ -143,8 +150,8 @@ def _baselines_section(baselines: dict[str, Any], summaries: dict[str, Any]) -> 
          "wins / losses", "p", "p (Holm)"],
         (
             [
-                display_name(r["method"]),
-                _against(r),
+                names[r["method"]],
+                _against(r, names),
                 str(r["pairs"]),
                 _rate(r["method_rate"]),
                 _rate(r["baseline_rate"]),
@@ -154,7 +161,7 @@ def _baselines_section(baselines: dict[str, Any], summaries: dict[str, Any]) -> 
             ]
             for r in rows
         ),
-    )  # fmt: skip
+    )  # fmt: skip  # the header in two lines
     return lines + [
         "",
         "Episodes paired on (task, episode), pooled over tasks. **wins**: the method succeeded "
@@ -172,7 +179,7 @@ def _baselines_section(baselines: dict[str, Any], summaries: dict[str, Any]) -> 
 
 def _families(rows: list[dict[str, Any]]) -> str:
     """``one family`` or ``families: second round 20 tests, learned 12`` (the learned rules'
-    tests are a family of their own: :func:`~geoaac_gym.harness.report.holm_family`)."""
+    tests are a family of their own: :func:`~geoaac_gym.harness.report.comparisons.holm_family`)."""
     counts: dict[str, int] = {}
     for r in rows:
         if not math.isnan(r["p_value"]):
@@ -182,7 +189,7 @@ def _families(rows: list[dict[str, Any]]) -> str:
     return "families: " + ", ".join(f"{name} {n} tests" for name, n in counts.items())
 
 
-def _against(row: dict[str, Any]) -> str:
+def _against(row: dict[str, Any], names: Mapping[str, str]) -> str:
     roles = row["roles"]
     if roles == [BEST_FIXED]:
         return f"best fixed: {row['baseline']}"
@@ -190,14 +197,14 @@ def _against(row: dict[str, Any]) -> str:
         return f"best fixed = {row['baseline']}"
     if row["baseline"] in roles:
         return row["baseline"]
-    return f"{', '.join(roles)}: {display_name(row['baseline'])}"
+    return f"{', '.join(roles)}: {names[row['baseline']]}"
 
 
 def _rate(rate: float) -> str:
     return "—" if math.isnan(rate) else percent(rate)
 
 
-def _cost_section(summaries: dict[str, dict[str, Any]]) -> list[str]:
+def _cost_section(summaries: dict[str, dict[str, Any]], names: Mapping[str, str]) -> list[str]:
     lines = ["", "## Cost per method (pooled over tasks)", ""]
     lines += _markdown_table(
         [
@@ -213,7 +220,7 @@ def _cost_section(summaries: dict[str, dict[str, Any]]) -> list[str]:
         ],
         (
             [
-                display_name(m),
+                names[m],
                 f"{percent(s['rate'])} [{percent(s['ci95'][0])}, {percent(s['ci95'][1])}]",
                 f"{s['mean_inferences']:.2f}",
                 str(s["samples_per_decision"]),
@@ -246,8 +253,11 @@ def _policy_seconds(summary: dict[str, Any]) -> str:
     return f"{seconds:.3f}" + (" †" if partial else "")
 
 
-def _pareto_section(summaries: dict[str, dict[str, Any]]) -> list[str]:
-    positions = pareto_positions(summaries)
+def _pareto_section(
+    positions: dict[str, dict[str, Any]],
+    summaries: dict[str, dict[str, Any]],
+    names: Mapping[str, str],
+) -> list[str]:
     if not positions:
         return []
     lines = ["", "## Against the fixed-horizon trade-off", ""]
@@ -255,7 +265,7 @@ def _pareto_section(summaries: dict[str, dict[str, Any]]) -> list[str]:
         ["method", "success %", "inferences / episode", "position", "rival fixed-h"],
         (
             [
-                display_name(m),
+                names[m],
                 percent(summaries[m]["rate"]),
                 f"{summaries[m]['mean_inferences']:.2f}",
                 p["position"],
@@ -275,22 +285,23 @@ def _pareto_section(summaries: dict[str, dict[str, Any]]) -> list[str]:
     ]
 
 
-def _primitive_section(episodes: Sequence[dict[str, Any]]) -> list[str]:
-    by_primitive = primitive_horizons(episodes)
+def _primitive_section(
+    by_primitive: dict[str, dict[str, dict[str, Any]]], names: Mapping[str, str]
+) -> list[str]:
     if not by_primitive:
         return []
     from geoaac_gym.harness.phases import PRIMITIVES
 
-    names = [p for p in PRIMITIVES if any(p in v for v in by_primitive.values())]
+    shown = [p for p in PRIMITIVES if any(p in v for v in by_primitive.values())]
     lines = ["", "## Mean horizon per motion primitive", ""]
     lines += _markdown_table(
-        ["method", *names],
+        ["method", *shown],
         (
             [
-                display_name(m),
+                names[m],
                 *(
                     f"{v[p]['mean_horizon']:.2f} ({v[p]['share']:.0%})" if p in v else "—"
-                    for p in names
+                    for p in shown
                 ),
             ]
             for m, v in by_primitive.items()

@@ -8,26 +8,25 @@ labels placed before it and of every marker (a leader line joins a label set fur
 Where names cannot all be set so — more than :data:`NAMED_POINTS` points, or a name that
 would overlap another or sit far from its point — every point gets a number instead, placed
 the same way, and a key beside the panels names them. The marker says the method's kind
-(:func:`~geoaac_gym.harness.report.tables.method_kind`): fixed horizons gray squares, adaptive
+(:func:`~geoaac_gym.harness.report.taxonomy.method_kind`): fixed horizons gray squares, adaptive
 rules circles, our variants diamonds, shuffled controls crosses in the colour of the method
-they shuffle, the privileged reference a star.
+they shuffle, the privileged reference a star. The figures read each method's kind and
+control from the run's ``{label: spec}`` map (``specs``; by default the records' in
+:func:`write_plots`, the labels' elsewhere).
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from geoaac_gym.harness.plotting import new_figure, save_figure
-from geoaac_gym.harness.report.tables import (
-    control_of,
-    display_name,
-    horizon_episode,
-    is_fixed,
-    method_kind,
-)
+from geoaac_gym.harness.report.records import label_specs, method_specs
+from geoaac_gym.harness.report.summaries import horizon_episode
+from geoaac_gym.harness.report.taxonomy import display_name, method_kind
+from geoaac_gym.selectors import MethodSpec
 
 __all__ = [
     "cost_benefit_figure",
@@ -47,7 +46,7 @@ FIXED_COLOR = "tab:gray"
 _COLORS = (
     "tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink",
     "tab:olive", "tab:cyan",
-)  # fmt: skip
+)  # fmt: skip  # a palette, not one colour a line
 _LABEL_SIZE = 8
 #: The marker of each method kind in the cost-benefit figure.
 MARKERS = {"fixed": "s", "adaptive": "o", "ours": "D", "control": "X", "privileged": "*"}
@@ -58,20 +57,28 @@ _FAR_LABEL = 42.0
 #: Entries of a one-column key (the figure's height holds about 30 at the key's size).
 _KEY_ROWS = 28
 
+_Specs = Mapping[str, MethodSpec]
+
 
 def write_plots(
     out: Path,
     episodes: Sequence[dict[str, Any]],
     summaries: dict[str, dict[str, Any]],
     by_primitive: dict[str, dict[str, dict[str, Any]]],
+    *,
+    specs: _Specs | None = None,
 ) -> dict[str, Path]:
     """Draw the report's figures into ``out``: ``{name: path}`` (``horizon_by_primitive``
-    only when ``by_primitive`` holds something)."""
+    only when ``by_primitive`` holds something). ``specs``: the run's (default
+    :func:`~geoaac_gym.harness.report.records.method_specs` of ``episodes``)."""
+    run = label_specs(summaries, method_specs(episodes) if specs is None else specs)
     plots = {
-        "success": save_figure(success_figure(summaries), out / "success.png"),
-        "cost_benefit": save_figure(cost_benefit_figure(summaries), out / "cost_benefit.png"),
+        "success": save_figure(success_figure(summaries, specs=run), out / "success.png"),
+        "cost_benefit": save_figure(
+            cost_benefit_figure(summaries, specs=run), out / "cost_benefit.png"
+        ),
         "horizon_over_time": save_figure(
-            horizon_over_time_figure(episodes, summaries), out / "horizon_over_time.png"
+            horizon_over_time_figure(episodes, summaries, specs=run), out / "horizon_over_time.png"
         ),
         "horizon_distribution": save_figure(
             horizon_distribution_figure(summaries), out / "horizon_distribution.png"
@@ -79,7 +86,9 @@ def write_plots(
     }
     if by_primitive:
         plots["horizon_by_primitive"] = _plot_primitive_horizons(
-            out / "horizon_by_primitive.png", by_primitive, method_colors(list(summaries))
+            out / "horizon_by_primitive.png",
+            by_primitive,
+            method_colors(list(summaries), specs=run),
         )
     return plots
 
@@ -100,8 +109,9 @@ def _percent_axis(axis: Any) -> None:
     axis.set_major_formatter(FuncFormatter(label))
 
 
-def success_figure(summaries: dict[str, dict[str, Any]]) -> Any:
+def success_figure(summaries: dict[str, dict[str, Any]], *, specs: _Specs | None = None) -> Any:
     """Success per method, pooled over tasks, with its Wilson 95 % interval."""
+    run = label_specs(summaries, specs)
     methods = list(summaries)
     rates = [summaries[m]["rate"] for m in methods]
     # max(0, ...): at a rate of exactly 0 or 1 the interval's end can round to just inside it.
@@ -109,7 +119,7 @@ def success_figure(summaries: dict[str, dict[str, Any]]) -> Any:
     high = [max(0.0, summaries[m]["ci95"][1] - r) for m, r in zip(methods, rates, strict=True)]
     fig = new_figure(max(4.0, 0.9 * len(methods) + 2), 4.0)
     ax = fig.add_subplot()
-    colors = [FIXED_COLOR if is_fixed(m) else "tab:blue" for m in methods]
+    colors = [FIXED_COLOR if run[m].kind.is_fixed else "tab:blue" for m in methods]
     ax.bar(range(len(methods)), rates, yerr=[low, high], capsize=4, color=colors)
     ax.set_xticks(range(len(methods)), methods, rotation=30, ha="right")
     ax.set_ylim(0, 1.05)
@@ -123,19 +133,22 @@ def success_figure(summaries: dict[str, dict[str, Any]]) -> Any:
 # ----------------------------------------------------------------------------- cost-benefit
 
 
-def method_colors(methods: Sequence[str]) -> dict[str, str]:
+def method_colors(methods: Sequence[str], *, specs: _Specs | None = None) -> dict[str, str]:
     """Gray for the fixed horizons, a colour of its own for each other method (in order),
     a shuffled control the colour of the method it shuffles (when that one is drawn too):
     the same in every figure of a report."""
-    own = [m for m in methods if not is_fixed(m) and control_of(m) not in methods]
+    run = label_specs(methods, specs)
+    # the controls of a drawn method: the method each shuffles
+    sources = {m: of for m, s in run.items() if (of := s.control_of) is not None and of in run}
+    own = [m for m in methods if not run[m].kind.is_fixed and m not in sources]
     colors = {m: _COLORS[i % len(_COLORS)] for i, m in enumerate(own)}
     return {
-        m: FIXED_COLOR if is_fixed(m) else colors.get(m) or colors[control_of(m)]  # type: ignore[index]
+        m: FIXED_COLOR if run[m].kind.is_fixed else colors.get(m) or colors[sources[m]]
         for m in methods
     }
 
 
-def method_marker(method: str) -> str:
+def method_marker(method: str | MethodSpec) -> str:
     """The cost-benefit marker of a method: its kind's (:data:`MARKERS`)."""
     return MARKERS[method_kind(method)]
 
@@ -145,13 +158,14 @@ def _interval(s: dict[str, Any]) -> tuple[float, float]:
 
 
 def zoom_region(
-    summaries: dict[str, dict[str, Any]],
+    summaries: dict[str, dict[str, Any]], *, specs: _Specs | None = None
 ) -> tuple[tuple[float, float], tuple[float, float]] | None:
     """The zoom panel's ``(xlim, ylim)``: around the methods that are not fixed horizons (in
     inferences per episode, padded for their labels), and high enough for the whole 95 %
     interval of every method whose point falls in that x-range, fixed horizons included.
     ``None`` without such methods, or when the region would hold every method anyway."""
-    others = [s for m, s in summaries.items() if not is_fixed(m)]
+    run = label_specs(summaries, specs)
+    others = [s for m, s in summaries.items() if not run[m].kind.is_fixed]
     if not others:
         return None
     xs = [s["mean_inferences"] for s in others]
@@ -167,10 +181,12 @@ def zoom_region(
     return (x0, x1), (y0 - 0.1 * span, y1 + 0.15 * span)
 
 
-def _groups(summaries: dict[str, dict[str, Any]]) -> list[tuple[list[str], dict[str, Any], str]]:
+def _groups(
+    summaries: dict[str, dict[str, Any]], specs: _Specs
+) -> list[tuple[list[str], dict[str, Any], str]]:
     """One ``(methods, summary, colour)`` per distinct point: methods with the same cost and
     success (fixed-1, fixed-2 and fixed-4 when latency bounds them alike) share a label."""
-    colors = method_colors(list(summaries))
+    colors = method_colors(list(summaries), specs=specs)
     by_point: dict[tuple[float, float, float, float], list[str]] = {}
     for m, s in summaries.items():
         key = (s["mean_inferences"], s["rate"], *_interval(s))
@@ -178,7 +194,9 @@ def _groups(summaries: dict[str, dict[str, Any]]) -> list[tuple[list[str], dict[
     return [(ms, summaries[ms[0]], colors[ms[0]]) for ms in by_point.values()]
 
 
-def cost_benefit_figure(summaries: dict[str, dict[str, Any]]) -> Any:
+def cost_benefit_figure(
+    summaries: dict[str, dict[str, Any]], *, specs: _Specs | None = None
+) -> Any:
     """Success (Wilson 95 % interval) against policy inferences per episode, one labelled
     point per method, the fixed horizons joined by a gray line. Left: every method (the cost
     axis logarithmic when it spans a factor of 4 or more); right, when the methods other
@@ -187,25 +205,27 @@ def cost_benefit_figure(summaries: dict[str, dict[str, Any]]) -> Any:
     the overview; methods at the very same point share a label. The labels are the methods'
     names where every name finds a place of its own near its point (at most
     :data:`NAMED_POINTS` points), else numbers, named by a key at the right."""
-    groups = _groups(summaries)
+    run = label_specs(summaries, specs)
+    groups = _groups(summaries, run)
     if len(groups) <= NAMED_POINTS:
-        fig, clean = _cost_benefit(summaries, groups, numbered=False)
+        fig, clean = _cost_benefit(summaries, groups, numbered=False, specs=run)
         if clean:
             return fig
-    return _cost_benefit(summaries, groups, numbered=True)[0]
+    return _cost_benefit(summaries, groups, numbered=True, specs=run)[0]
 
 
 def _cost_benefit(
     summaries: dict[str, dict[str, Any]],
     groups: list[tuple[list[str], dict[str, Any], str]],
     numbered: bool,
+    specs: _Specs,
 ) -> tuple[Any, bool]:
     """The figure of :func:`cost_benefit_figure`, named or numbered, and whether every
     label found a place clear of the others and near its point."""
-    colors = method_colors(list(summaries))
-    zoom = zoom_region(summaries)
+    colors = method_colors(list(summaries), specs=specs)
+    zoom = zoom_region(summaries, specs=specs)
     panels = 2 if zoom else 1
-    names = [", ".join(map(display_name, ms)) for ms, _, _ in groups]
+    names = [", ".join(display_name(specs[m]) for m in ms) for ms, _, _ in groups]
     key_width = _key_width(names) if numbered else 0.0
     fig = new_figure((12.0 if zoom else 7.0) + key_width, 4.6)
     if numbered:
@@ -215,7 +235,7 @@ def _cost_benefit(
     else:
         axes = list(fig.subplots(1, 2)) if zoom else [fig.add_subplot()]
     full = axes[0]
-    _draw_cost_benefit(full, summaries, colors)
+    _draw_cost_benefit(full, summaries, colors, specs)
     xs = [s["mean_inferences"] for s in summaries.values()]
     x_low, x_high = min(xs), max(xs)
     y_low = min(_interval(s)[0] for s in summaries.values())
@@ -246,7 +266,7 @@ def _cost_benefit(
 
         (x0, x1), (y0, y1) = zoom
         right = axes[1]
-        _draw_cost_benefit(right, summaries, colors)
+        _draw_cost_benefit(right, summaries, colors, specs)
         right.set_xlim(x0, x1)
         right.set_ylim(y0, y1)
         right.set_xlabel("policy inferences per episode")
@@ -256,9 +276,9 @@ def _cost_benefit(
         in_zoom = {
             m for m, s in summaries.items()
             if x0 <= s["mean_inferences"] <= x1 and y0 <= s["rate"] <= y1
-        }  # fmt: skip
+        }  # fmt: skip  # the condition on a line of its own
     if numbered:
-        _draw_key(key_ax, groups, names)
+        _draw_key(key_ax, groups, names, specs)
     fig.tight_layout()  # the final layout first: labels are placed in display coordinates
     points = [
         (str(k + 1) if numbered else name, s["mean_inferences"], s["rate"], color, *_interval(s))
@@ -283,30 +303,33 @@ def _key_width(names: Sequence[str]) -> float:
     return columns * (0.055 * longest + 0.4)
 
 
-def _draw_key(ax: Any, groups: list[tuple[list[str], Any, str]], names: Sequence[str]) -> None:
+def _draw_key(
+    ax: Any, groups: list[tuple[list[str], Any, str]], names: Sequence[str], specs: _Specs
+) -> None:
     """The key of numbered points: marker, number and name(s) of each, in report order."""
     from matplotlib.lines import Line2D
 
     handles = [
-        Line2D([], [], linestyle="none", marker=method_marker(ms[0]), color=color,
-               markersize=9 if method_marker(ms[0]) == "*" else 6,
+        Line2D([], [], linestyle="none", marker=method_marker(specs[ms[0]]), color=color,
+               markersize=9 if method_marker(specs[ms[0]]) == "*" else 6,
                label=f"{k + 1}  {name}")
         for k, ((ms, _, color), name) in enumerate(zip(groups, names, strict=True))
-    ]  # fmt: skip
+    ]  # fmt: skip  # one handle's arguments together
     ax.set_axis_off()
     ax.legend(
         handles=handles, loc="center left", bbox_to_anchor=(0.0, 0.5), frameon=False,
         fontsize=_LABEL_SIZE - 0.5, ncol=1 if len(handles) <= _KEY_ROWS else 2,
         handletextpad=0.3, labelspacing=0.35, borderaxespad=0.0, title="key",
         title_fontsize=_LABEL_SIZE,
-    )  # fmt: skip
+    )  # fmt: skip  # the legend's options in four lines, not twelve
 
 
 def _draw_cost_benefit(
-    ax: Any, summaries: dict[str, dict[str, Any]], colors: dict[str, str]
+    ax: Any, summaries: dict[str, dict[str, Any]], colors: dict[str, str], specs: _Specs
 ) -> None:
     fixed = sorted(
-        (m for m in summaries if is_fixed(m)), key=lambda m: summaries[m]["mean_inferences"]
+        (m for m in summaries if specs[m].kind.is_fixed),
+        key=lambda m: summaries[m]["mean_inferences"],
     )
     if len(fixed) > 1:  # the fixed-h trade-off curve, against which the others are read
         ax.plot(
@@ -324,9 +347,9 @@ def _draw_cost_benefit(
             x,
             y,
             yerr=[[y - low], [high - y]],
-            fmt=method_marker(m),
+            fmt=method_marker(specs[m]),
             color=colors[m],
-            markersize=8 if method_marker(m) == "*" else 5,
+            markersize=8 if method_marker(specs[m]) == "*" else 5,
             capsize=3,
             alpha=0.9,
             zorder=2,
@@ -350,8 +373,9 @@ def _candidates() -> list[tuple[str, float, float, str, str]]:
     """Label positions, nearest first: ``(anchor, dx, dy, ha, va)``, offsets in points from
     the point (``anchor`` ``"point"``) or from the top or bottom end of its interval."""
     diagonal = ((1, 1), (1, -1), (-1, 1), (-1, -1))
+    out: list[tuple[str, float, float, str, str]]
     out = [("point", 4 * ux, 3 * uy, "left" if ux > 0 else "right", "bottom" if uy > 0 else "top")
-           for ux, uy in diagonal]  # fmt: skip
+           for ux, uy in diagonal]  # fmt: skip  # one position a line
     out += [("top", 0, 2, "center", "bottom"), ("bottom", 0, -2, "center", "top")]
     out += [("point", 6, 0, "left", "center"), ("point", -6, 0, "right", "center")]
     directions = (*diagonal, (1, 0), (-1, 0), (0, 1), (0, -1))
@@ -410,7 +434,7 @@ def _place(
         best = None
         for rank, (anchor, dx, dy, ha, va) in enumerate(_candidates()):
             probe = ax.annotate(label, anchors[anchor], xytext=(dx, dy), textcoords="offset points",
-                                ha=ha, va=va, fontsize=_LABEL_SIZE)  # fmt: skip
+                                ha=ha, va=va, fontsize=_LABEL_SIZE)  # fmt: skip  # a probe in two lines
             box = label_box(probe, renderer).padded(1.0)
             probe.remove()
             inside = frame.x0 <= box.x0 and box.x1 <= frame.x1
@@ -436,7 +460,7 @@ def _place(
             fontsize=_LABEL_SIZE, color=color,
             arrowprops={"arrowstyle": "-", "color": color, "lw": 0.6, "shrinkA": 1, "shrinkB": 4}
             if far else None,
-        )  # fmt: skip
+        )  # fmt: skip  # the leader line's options together
         placed.append(label_box(text, renderer).padded(1.0))
         labels.append(text)
     return labels, clean
@@ -453,7 +477,10 @@ def _distance(box: Any, other: Any) -> float:
 
 
 def horizon_over_time_figure(
-    episodes: Sequence[dict[str, Any]], summaries: dict[str, dict[str, Any]]
+    episodes: Sequence[dict[str, Any]],
+    summaries: dict[str, dict[str, Any]],
+    *,
+    specs: _Specs | None = None,
 ) -> Any:
     """The horizons each adaptive method chose along one episode that all of them ran: the
     one whose length, averaged over those methods, is the median (:func:`horizon_episode`)."""
@@ -466,7 +493,7 @@ def horizon_over_time_figure(
         ax.set_axis_off()
         return fig
     task, i, records = chosen
-    colors = method_colors(list(summaries))
+    colors = method_colors(list(summaries), specs=specs)
     seed = next((e["seed"] for e in records.values() if "seed" in e), None)
     for m, e in records.items():
         if not e["horizons"]:

@@ -22,16 +22,16 @@ from geoaac_gym.harness.report import display_name
 
 __all__ = [
     "baseline_lines",
+    "baseline_tests_by_role",
     "cost_cell",
     "method_table",
+    "paired_cell",
     "position_cell",
     "primitive_lines",
     "regime_lines",
     "samples_cell",
     "seconds_cell",
     "success_cell",
-    "test_cell",
-    "tests_by_role",
     "vs_cell",
     "vs_fixed_cells",
 ]
@@ -51,7 +51,9 @@ def method_table(rows: Sequence[Row], methods: Sequence[str], cell: Cell) -> lis
     return lines
 
 
-def tests_by_role(row: Row, family: str | None = None) -> dict[str, dict[str, dict[str, Any]]]:
+def baseline_tests_by_role(
+    row: Row, family: str | None = None
+) -> dict[str, dict[str, dict[str, Any]]]:
     """``{method: {role: test}}`` of a row's baseline tests (of one Holm ``family`` only, if
     given); a test in several roles (best fixed and fixed-8) is listed under each."""
     tests: dict[str, dict[str, dict[str, Any]]] = {}
@@ -70,7 +72,7 @@ def baseline_lines(rows: Sequence[Row]) -> list[str]:
         "|---|---|---|---|---|---|",
     ]
     for row in rows:
-        for method, mine in tests_by_role(row).items():
+        for method, mine in baseline_tests_by_role(row).items():
             cells = [*vs_fixed_cells(mine), vs_cell(mine.get("own control"))]
             success = success_cell(row["methods"][method])
             lines.append(
@@ -148,7 +150,7 @@ def success_cell(m: dict[str, Any]) -> str:
     return f"{100 * m['mean_success']:.1f}" + ("" if m["complete"] else "*")
 
 
-def test_cell(m: dict[str, Any]) -> str:
+def paired_cell(m: dict[str, Any]) -> str:
     """The pooled paired test against the regime's reference: wins / losses and p."""
     if m["wins"] is None:
         return "—"

@@ -55,7 +55,7 @@ def method_kind(method: str | MethodSpec) -> str:
     """What a method is, as the report groups it (one of :data:`KINDS`): its
     :class:`~geoaac_gym.selectors.MethodKind`, the learned rules counted as ``"ours"``.
 
-    >>> [method_kind(m) for m in ("fixed-8", "shuffled[of=ms]", "phase-reference[early=4]",
+    >>> [method_kind(m) for m in ("fixed-8", "shuffled[of=ms]", "phase-reference[near=4]",
     ...                           "geoaac-scaled[alpha=15.0]", "learned[path=mt10]",
     ...                           "geoaac[k_min=6]")]
     ['fixed', 'control', 'privileged', 'ours', 'ours', 'adaptive']
