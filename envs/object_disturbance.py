@@ -1,22 +1,11 @@
-"""The :class:`ObjectDisturbance` wrapper: the task object jumps mid-episode.
-
-One of the perturbations of :mod:`geoaac_gym.envs.perturbations` (spec
-``disturb-<prob>-<magnitude>``); see there for how its generator is seeded.
-:data:`OBJECT_DISTURBANCE_METAWORLD_TASKS` lists the MetaWorld tasks it can displace.
-
->>> import gymnasium as gym
->>> env = ObjectDisturbance(gym.make("Pusher-v5"), prob=1.0, magnitude=0.05)
->>> _ = env.reset(seed=0)
->>> _, _, _, _, info = env.step(env.action_space.sample())
->>> info["disturbed"], round(float(np.linalg.norm(info["disturbance"])), 6)
-(True, 0.05)
-"""
+"""The :class:`ObjectDisturbance` wrapper (spec ``disturb-<prob>-<magnitude>`` of
+:mod:`geoaac_gym.envs.perturbations`): the task object jumps mid-episode."""
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, cast
+from typing import Any, SupportsFloat, cast
 
 import gymnasium as gym
 import mujoco
@@ -149,33 +138,38 @@ def _disturbance_handle(env: gym.Env) -> _PlanarHandle:
     )
 
 
-class ObjectDisturbance(gym.Wrapper, gym.utils.RecordConstructorArgs):
-    """The task object jumps mid-episode: tests closed-loop recovery.
+class ObjectDisturbance(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructorArgs):
+    """Moves the task object by ``magnitude`` metres, with probability ``prob`` per step.
 
-    At the start of every ``step`` (before the action is applied), with probability ``prob``
-    the task object is moved by a planar (world xy) offset of norm exactly ``magnitude`` metres
-    in a uniformly random direction: its position coordinates in ``qpos`` are changed (height,
-    orientation and velocities are kept) and ``mj_forward`` is called; then the inner ``step``
-    runs as usual, so the returned observation shows the displaced object after one step of
-    physics. Collisions are not checked: a jump can land the object in a wall or off the table.
-    ``info["disturbance"]`` is the offset applied at that step (``[0, 0]`` when none) and
-    ``info["disturbed"]`` whether it fired (both also set at reset, to zero/False).
+    At the start of a ``step``, before the action, the object's planar (world xy) position is
+    moved by an offset of norm ``magnitude`` in a uniformly random direction (height,
+    orientation and velocities kept); the inner ``step`` then runs as usual. Collisions are
+    not checked: a jump can land the object in a wall or off the table. ``info["disturbance"]``
+    is the offset applied at that step (``[0, 0]`` when none) and ``info["disturbed"]``
+    whether it fired (set at reset too). ``prob = 0`` gives the unwrapped episode.
 
-    Each step draws two numbers from the wrapper's own generator (see :mod:`~geoaac_gym.envs.perturbations`),
-    whether or not it fires, so episodes are reproducible and ``prob = 0`` never displaces
-    anything (the episode equals the unwrapped one).
-
-    The object, per family: MetaWorld -- the tasks of :data:`OBJECT_DISTURBANCE_METAWORLD_TASKS`
-    (free objects, and the plate on its x/y slides); Fetch Push/PickAndPlace/Slide -- the block
-    (``object0:joint``); Pusher-v5 -- the cylinder (``obj_slidex``/``obj_slidey``);
-    Reacher-v5 -- the target (``target_x``/``target_y``; their joint range is +-0.27 m). Envs
-    with nothing to displace (FetchReach, articulated MetaWorld tasks, ...) raise a ValueError
-    ``"ObjectDisturbance: <task> has no free object to displace"`` at construction.
+    The object: the MetaWorld tasks of :data:`OBJECT_DISTURBANCE_METAWORLD_TASKS`; Fetch
+    Push/PickAndPlace/Slide's block; Pusher-v5's cylinder; Reacher-v5's target.
 
     Args:
         env: an env whose ``unwrapped`` is a supported base env with a movable object.
         prob: the probability, per step, of a displacement (``0 <= prob <= 1``).
         magnitude: the displacement's length in metres (``>= 0``).
+
+    Raises:
+        ValueError: the env has nothing to displace (FetchReach, articulated MetaWorld tasks,
+            ...) or is not supported.
+
+    Example:
+        >>> import gymnasium as gym
+        >>> env = ObjectDisturbance(gym.make("Pusher-v5"), prob=1.0, magnitude=0.05)
+        >>> _ = env.reset(seed=0)
+        >>> _, _, _, _, info = env.step(env.action_space.sample())
+        >>> info["disturbed"], round(float(np.linalg.norm(info["disturbance"])), 6)
+        (True, 0.05)
+
+    Change logs:
+        * v0.2.0 - Initially added.
     """
 
     def __init__(self, env: gym.Env, prob: float, magnitude: float) -> None:
@@ -187,17 +181,19 @@ class ObjectDisturbance(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._handle = _disturbance_handle(env)
         self._rng: np.random.Generator | None = None
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
         obs, info = self.env.reset(seed=seed, options=options)
         self._rng = derived_rng(self.env, SALT_DISTURB, seed)
         info = dict(info)
         info["disturbance"], info["disturbed"] = np.zeros(2), False
         return obs, info
 
-    def step(self, action: Any):
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         if self._rng is None:
             self._rng = derived_rng(self.env, SALT_DISTURB, None)
-        fire, turn = self._rng.random(2)
+        fire, turn = self._rng.random(2)  # drawn whether or not it fires: reproducible episodes
         offset = np.zeros(2)
         disturbed = bool(fire < self.prob)
         if disturbed:

@@ -1,10 +1,5 @@
 """What the perturbation wrappers share: the family of a base env, its task's name, and the
-wrappers' own generators.
-
-The families are those :mod:`geoaac_gym.envs.perturbations` supports (:data:`SUPPORTED_FAMILIES`),
-recognised by the type of ``env.unwrapped`` without importing any simulator package. Each
-wrapper draws from a generator of its own, :func:`derived_rng`: fixed by the state of the base
-env's generator (read, never drawn from), the ``seed`` of the reset and the wrapper's salt.
+wrappers' own generators (:func:`derived_rng`).
 
 >>> import gymnasium as gym
 >>> env = gym.make("Reacher-v5")
@@ -48,7 +43,7 @@ SUPPORTED_FAMILIES = "MetaWorld v3 Sawyer tasks, Fetch*-v4 (mujoco bindings), Re
 
 def _module_class(module: str, name: str) -> type | None:
     # A base env of a family can only exist if the family's module was imported: look the
-    # class up without importing (importing metaworld / gymnasium_robotics costs ~0.5 s).
+    # class up without importing it (metaworld and gymnasium_robotics are slow to import).
     mod = sys.modules.get(module)
     return getattr(mod, name, None) if mod is not None else None
 
@@ -108,7 +103,8 @@ def _state_ints(state: Any) -> Iterator[int]:
 
 
 def derived_rng(env: gym.Env, salt: int, seed: int | None) -> np.random.Generator:
-    """A generator fixed by the base env's generator state (read, never drawn from) and ``seed``."""
+    """A generator fixed by the base env's generator state (read, never drawn from), the reset
+    ``seed`` and the wrapper's ``salt``."""
     state = env.unwrapped.np_random.bit_generator.state
     entropy = [salt, 0 if seed is None else 1, 0 if seed is None else int(seed) % (1 << 64)]
     return np.random.default_rng(np.random.SeedSequence(entropy + list(_state_ints(state))))

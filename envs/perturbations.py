@@ -1,44 +1,22 @@
-"""Perturbation wrappers: out-of-range initial positions, mid-episode object pushes, noise.
+"""Perturbation wrappers and the spec strings that name them.
 
-Four :class:`gymnasium.Wrapper` classes, each with one strength parameter, that work on top of
-any wrapper stack whose ``env.unwrapped`` is one of the supported base envs:
+* :class:`PositionShift` (``shift-<level>``): the object and goal start outside the training
+  range;
+* :class:`ObjectDisturbance` (``disturb-<prob>-<magnitude>``): the task object jumps
+  mid-episode;
+* :class:`ObservationNoise` (``obsnoise-<std>``): Gaussian noise on what the agent observes;
+* :class:`ActionNoise` (``actnoise-<std>``): Gaussian noise on the executed action.
 
-* :class:`PositionShift` (``level``) -- where the object and goal start: outside the training
-  range, in a band whose width is set by ``level`` (the analogue of LIBERO-Pro's
-  Shift-0.2/0.3/0.4); family-specific, see the class docstring.
-* :class:`ObjectDisturbance` (``prob``, ``magnitude``) -- the task object's position
-  mid-episode: each step, with probability ``prob``, a planar jump of ``magnitude`` metres.
-* :class:`ObservationNoise` (``std``) -- the observation the agent sees: ``+ N(0, std^2)``.
-* :class:`ActionNoise` (``std``) -- the action the env executes:
-  ``clip(a + N(0, std^2), low, high)``.
+The first two need a supported base env
+(:data:`~geoaac_gym.envs.perturbation_common.SUPPORTED_FAMILIES`, recognised by the type of
+``env.unwrapped``); the noise wrappers work on any env with a Box observation (or a dict one
+with an ``"observation"`` key) and a Box action space. No wrapper draws from the base env's
+generator: each derives its own at every reset from that generator's state and the reset's
+``seed``, so whatever seeds the base env also fixes the perturbation.
 
-Supported base envs (found by the type of ``env.unwrapped``): MetaWorld v3 Sawyer tasks
-(``metaworld.sawyer_xyz_env.SawyerXYZEnv``), Gymnasium-Robotics Fetch with the ``mujoco``
-bindings (``MujocoFetchEnv``: FetchReach/Push/PickAndPlace/Slide-v4), Gymnasium MuJoCo
-``Reacher-v5`` and ``Pusher-v5``. The noise wrappers work on any env with a Box observation
-(or a dict observation with an ``"observation"`` key) / a Box action space.
-
-**Reproducibility.** No wrapper draws from the base env's generator, so the base env's own
-random stream (initial arm pose, velocities, ...) is what it would be without the wrapper
-(the one exception: MetaWorld's PositionShift maps the Sawyer env's own position draws, and
-a task's rejection loop may then draw a different number of times). Each wrapper's own
-generator is re-derived at every reset from the state of ``env.unwrapped.np_random`` during
-or right after the base env's reset (read, never drawn from), and from the ``seed`` passed
-to ``reset``, if any. Hence whatever seeds the base env (``reset(seed=s)`` for Gymnasium
-envs; ``env.unwrapped.seed(s)`` with ``seeded_rand_vec=True`` for MetaWorld, as
-:class:`~geoaac_gym.envs.registry.MetaWorldSeeding` does) also fixes the perturbation: the
-same seed gives the same perturbed episode, on a fresh or a reused env.
-
-**Variant names.** :func:`parse_perturbation` turns a spec string into a callable
-``env -> wrapped env``; the registry uses it for task names such as
-``metaworld/push-v3@shift-0.3`` (several specs are joined with ``@`` there; here
-:func:`apply_perturbations` takes a list, or a ``+``-joined string). Valid forms:
-
-* ``shift-<level>`` -- :class:`PositionShift` (``level >= 0``), e.g. ``shift-0.3``;
-* ``disturb-<prob>-<magnitude>`` -- :class:`ObjectDisturbance` (``0 <= prob <= 1``,
-  ``magnitude >= 0`` metres), e.g. ``disturb-0.02-0.05``;
-* ``obsnoise-<std>`` -- :class:`ObservationNoise` (``std >= 0``), e.g. ``obsnoise-0.01``;
-* ``actnoise-<std>`` -- :class:`ActionNoise` (``std >= 0``), e.g. ``actnoise-0.1``.
+:func:`parse_perturbation` turns one spec into a callable ``env -> wrapped env``; task names
+join specs with ``@`` (``metaworld/push-v3@shift-0.3``), :func:`apply_perturbations` takes a
+list or a ``+``-joined string.
 
 >>> import gymnasium as gym
 >>> import numpy as np

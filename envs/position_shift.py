@@ -1,15 +1,6 @@
-"""The :class:`PositionShift` wrapper: initial object and goal positions outside the training
-range, in a band whose width is set by ``level``.
-
-One of the perturbations of :mod:`geoaac_gym.envs.perturbations` (spec ``shift-<level>``);
-see there for the supported envs and how its generator is seeded.
-
->>> import gymnasium as gym
->>> env = PositionShift(gym.make("Reacher-v5"), 0.3)
->>> _ = env.reset(seed=0)
->>> bool(np.linalg.norm(env.unwrapped.data.qpos[2:4]) > 0.2)  # target outside the r=0.2 disk
-True
-"""
+"""The :class:`PositionShift` wrapper (spec ``shift-<level>`` of
+:mod:`geoaac_gym.envs.perturbations`): initial object and goal positions outside the training
+range."""
 
 from __future__ import annotations
 
@@ -70,51 +61,42 @@ def _outer(env: gym.Env) -> Iterator[gym.Env]:
 # --- PositionShift -------------------------------------------------------------------------
 
 
-class PositionShift(gym.Wrapper, gym.utils.RecordConstructorArgs):
-    """Initial object and goal positions drawn outside the training range, by ``level``.
+class PositionShift(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructorArgs):
+    """Draws the initial object and goal positions outside the training range, by ``level``.
 
-    ``level = 0`` is the unwrapped env, bit for bit (the wrapper does nothing). For
-    ``level > 0`` every randomised coordinate is drawn uniformly from the band just outside its
-    training interval -- below or above it with probability 1/2 each -- so that the point lies
-    outside the training range in *every* randomised coordinate. Per family:
+    Every randomised coordinate is drawn uniformly from the band just outside its training
+    interval, below or above it with probability 1/2 each, the band ``level`` times the
+    interval's width wide. ``level = 0`` is the unwrapped env, bit for bit. Per family:
 
-    * **MetaWorld** (``rand_vec`` uniform on ``_random_reset_space = [low, high]``): each
-      coordinate of positive width ``w = high - low`` is drawn from
-      ``[low - level*w, low) U [high, high + level*w]``; the z coordinate of each xyz triple
-      only from the band above (below the training range is the table, or under it); zero-width
-      coordinates stay as they are. The draw is MetaWorld's own: the task's
-      ``_get_state_rand_vec`` is called as usual (same generator, same draws per call) and
-      its uniform result ``u`` is mapped through ``t = (u - low) / w`` onto the band, so the
-      task's own rejection loops (e.g. push: goal at least 0.15 m from the object) apply to
-      the shifted positions, and the rest of the reset is untouched. Objects, goals and
-      articulated fixtures (doors, drawers, ...) are all moved this way, as each task derives
-      them from ``rand_vec``. Goal coordinates in the observation are no longer clipped to
-      the training goal box (the Sawyer env clips observations to its ``goal_space``).
-      With a frozen task (``_freeze_rand_vec=True``) the task's fixed vector is mapped the
-      same way; if the task rejects it, further candidates come from a generator seeded by it.
-    * **Fetch** (object offset from the initial gripper position uniform on
-      ``[-obj_range, obj_range]^2``, goal offset on ``[-target_range, target_range]`` per axis):
-      each planar offset coordinate of the object and of the goal gets
-      ``|offset| in [range, (1 + level) * range]`` with a random sign, then is clipped to the
-      table top (less 2.5 cm); heights are as the env draws them (table height, or in the air
-      for PickAndPlace/Reach). FetchReach has no object: only its goal moves.
-    * **Reacher-v5** (target uniform in the disk of radius 0.2): the target is drawn
-      uniformly (by area, uniform angle) from the annulus
-      ``0.2 <= r <= min(0.2 * (1 + level), 0.21)``; 0.21 m is the arm's reach, so levels above
-      0.05 all give the ring [0.2, 0.21].
-    * **Pusher-v5** (``cylinder_pos`` uniform on ``[-0.3, 0] x [-0.2, 0.2]``, in the env's
-      own coordinates; the goal is fixed at the origin, so it is not shifted): each of the two
-      coordinates from the band ``level * width`` wide just outside its interval.
+    * **MetaWorld**: every coordinate of ``_random_reset_space`` with a positive width; a z
+      coordinate only from the band above (below is the table). The task's own draw is mapped
+      onto the band, so its rejection loops (push: goal 0.15 m from the object) still apply;
+      goal coordinates in the observation are no longer clipped to the training goal box.
+    * **Fetch**: each planar offset of the object and of the goal from the initial gripper
+      position, ``|offset|`` in ``[range, (1 + level) * range]``, clipped to the table top
+      (less 2.5 cm). FetchReach has no object: only its goal moves.
+    * **Reacher-v5**: the target from the annulus ``0.2 <= r <= min(0.2 * (1 + level), 0.21)``
+      (0.21 m is the arm's reach).
+    * **Pusher-v5**: the cylinder's two coordinates (the goal is fixed, so it is not moved).
 
-    For Fetch/Reacher/Pusher the base env draws its positions as usual (so its generator and
-    everything else it draws -- arm pose, velocities -- is unchanged) and the wrapper then
-    overwrites the object/goal, inside the base env's reset, with a draw from its own
-    generator (see :mod:`~geoaac_gym.envs.perturbations`), so every wrapper in between sees the shifted state.
-    Large levels can put objects out of the arm's reach; ``level`` is not capped.
+    For Fetch, Reacher and Pusher the base env draws its positions as usual and the wrapper
+    overwrites them inside the base env's reset, from a generator of its own; MetaWorld's
+    draws are the Sawyer env's own, mapped (a rejection loop may then draw a different number
+    of times). ``level`` is not capped: large levels can put objects out of the arm's reach.
 
     Args:
-        env: an env whose ``unwrapped`` is a supported base env.
-        level: the width of the shift band, as a fraction of the training range (see above).
+        env: an env whose ``unwrapped`` is a supported base env (one PositionShift per stack).
+        level: the width of the shift band, as a fraction of the training range (``>= 0``).
+
+    Example:
+        >>> import gymnasium as gym
+        >>> env = PositionShift(gym.make("Reacher-v5"), 0.3)
+        >>> _ = env.reset(seed=0)
+        >>> bool(np.linalg.norm(env.unwrapped.data.qpos[2:4]) > 0.2)  # outside the r=0.2 disk
+        True
+
+    Change logs:
+        * v0.2.0 - Initially added.
     """
 
     def __init__(self, env: gym.Env, level: float) -> None:
@@ -135,7 +117,9 @@ class PositionShift(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     # -- reset --------------------------------------------------------------------------
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
         if self.level == 0:
             return self.env.reset(seed=seed, options=options)
         base = self.env.unwrapped
@@ -167,6 +151,8 @@ class PositionShift(gym.Wrapper, gym.utils.RecordConstructorArgs):
         calls = [0]
 
         def shifted_rand_vec() -> np.ndarray:
+            # A frozen task's fixed vector is mapped the same way; once the task rejects it,
+            # further candidates come from a generator seeded by it.
             frozen = bool(base._freeze_rand_vec)
             u = np.asarray(sample(base), dtype=np.float64)
             if frozen and calls[0] > 0:  # the task rejected the mapped frozen vector

@@ -20,13 +20,9 @@ Example — the whole rule on a trace whose later actions vary more across denoi
 >>> k50
 6
 
-Numerics. Every reduction runs in one fixed order whatever the leading axes (sums of
-squares in the order of ``np.einsum``'s float64 kernel, prefix sums and products in index
-order), so one trace gives bit for bit what it gives inside a batch. Squares never overflow
-or underflow silently: a trace (or a vector of actions) whose squares would leave float64's
-normal range is scaled by a power of two first, which is exact, so the result is what the
-equations give at any magnitude of the input (see :func:`prefix_geometry` for what that
-means for Ũ's scale invariance). NaN or infinity in an input is a :class:`ValueError`.
+One trace gives bit for bit what it gives inside a batch, and the results are exact at any
+magnitude of the input (``docs/method.md``, Magnitude). NaN or infinity in an input is a
+:class:`ValueError`.
 """
 
 from __future__ import annotations
@@ -226,17 +222,8 @@ def prefix_geometry(
     """Eq. 3 (``weights=None``) or Eq. 5 (``weights=temporal_weights(T)``): the profile (..., H).
 
     ``U_k = T · Σ_t w_t b_k^(t) / (Σ_{t=0}^{T-1} ‖v^(t)_{1:k}‖ + ε)``. With T = 1 there is no
-    transition and the profile is all zeros (no geometry). The per-transition factors
-    ``T · w_t / (|Δτ_t| + ε)`` are applied to the (..., T-1, H) prefix norms, not to the trace.
-
-    Scale: numerator and denominator are both proportional to the velocities, so
-    ``Ũ(c·v) = N / (S + ε/c)`` with N, S those of v: scale-free up to the ε of the
-    denominator, which matters only where S is within a few orders of magnitude of ε (a
-    trace at ~1e-6 and below, in the velocity's units, is dominated by it, as the equation
-    says). The value is computed as written at any magnitude: a trace whose squares would
-    overflow (|v| above ~1e154) or underflow is scaled by a power of two 2^-e first,
-    exactly, and ε/2^e takes ε's place, so ``c·v`` for any c up to 1e300 gives v's profile
-    within rounding and ε, and every other trace keeps its bits.
+    transition and the profile is all zeros (no geometry). Scale-free up to ε:
+    ``Ũ(c·v) = N / (S + ε/c)`` with N, S those of v, at any magnitude.
 
     >>> v = np.zeros((2, 1, 1)); v[1] = 1.0      # T=2, dτ=1/2: b = 2, Σ‖v‖ = 1
     >>> prefix_geometry(v, eps=0.0)              # 2 · 2 / 1
@@ -330,8 +317,7 @@ def cumulative_evidence(evidence: np.ndarray) -> np.ndarray:
 
 def _boundary_1d(profile: np.ndarray, eps: float) -> tuple[int, float, np.ndarray]:
     """:func:`boundary` for one profile in plain floats: the same IEEE operations in the
-    same order as the vectorised path (hence bit-identical results), without its ~20 NumPy
-    calls on 16 numbers."""
+    same order as the vectorised path, hence bit-identical results."""
     values = profile.tolist()
     horizon = len(values)
     running, total, prev = [0.0], 0.0, values[0]

@@ -1,11 +1,10 @@
 """Real-time chunking's guidance, as pure functions (Black, Galliker and Levine 2025,
 "Real-Time Execution of Action Chunking Flow Policies", Sec. 4 and Algorithm 1).
 
-Under an inference delay of d control steps, the next chunk is generated while the previous
-one keeps running: its first d actions are *committed* (they run whatever the new chunk
-says), and the previous chunk's later actions are what the robot was about to do. RTC
-generates the new chunk by inpainting: at every denoising step the velocity is corrected so
-that the one-step estimate of the final chunk moves towards the previous chunk's tail,
+Under an inference delay of d control steps the next chunk is generated while the previous
+one runs its first d (*committed*) actions. RTC generates the new chunk by inpainting: at
+every denoising step the velocity is corrected so that the one-step estimate of the final
+chunk moves towards the previous chunk's tail,
 
     Â¹ = A^τ + (1 − τ)·v(A^τ, τ)                       (the chunk the flow would end at)
     v_guided = v + min(β, (1 − τ)/τ · 1/r_τ²) · (Y − Â¹)ᵀ diag(W) ∂Â¹/∂A^τ,
@@ -51,9 +50,8 @@ class RTCOptions:
             weighs 1) or ``"zeros"`` (only the committed actions: hard inpainting).
         jacobian: ``"network"`` (the paper's: the vector–Jacobian product through the
             velocity network, one backward pass per step) or ``"identity"`` (∂Â¹/∂A^τ taken
-            as the identity, so the correction is the weighted error W ⊙ (Y − Â¹): no
-            backward pass; what LeRobot 0.6.1's ``RTCProcessor`` computes, since it
-            evaluates v before it asks for the gradient).
+            as the identity: the correction is the weighted error W ⊙ (Y − Â¹), as LeRobot's
+            ``RTCProcessor`` computes it).
     """
 
     max_guidance_weight: float = 5.0

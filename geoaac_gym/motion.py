@@ -5,10 +5,8 @@ quaternion helpers they use; MS's prefix movement (``docs/method.md``) beside th
 :class:`~geoaac_gym.types.ActionLayout` (which dims translate, which rotate, the gripper).
 Each function takes one chunk or a batch: leading axes are carried through.
 
-Numerics. Sums run in a fixed order whatever the leading axes, so one chunk gives bit for bit
-what it gives inside a batch; a motion whose squares would overflow or underflow is
-recomputed with every vector scaled by a power of two first (exact). These functions are
-importable from :mod:`geoaac_gym.geometry` too.
+One chunk gives bit for bit what it gives inside a batch, and the motions are exact at any
+magnitude. These functions are importable from :mod:`geoaac_gym.geometry` too.
 
 >>> from geoaac_gym.types import ActionLayout
 >>> motion_lower_bound(chunk_motion(np.zeros((16, 7)), ActionLayout()), 16, 4, 3.0)
@@ -22,6 +20,8 @@ from functools import lru_cache
 from typing import Any
 
 import numpy as np
+
+from geoaac_gym.types import ActionLayout
 
 __all__ = [
     "axis_angle_to_quaternion",
@@ -157,15 +157,14 @@ def _motion_in_range(motion: np.ndarray) -> bool:
 
 
 def _net(deltas: np.ndarray) -> np.ndarray:
-    """``Σ_k deltas[..., k, :]`` over the H axis of (..., H, n). For n >= 2 NumPy adds along
-    H one k at a time, as the last row of a cumsum does (that is faster for a batch, the
-    same bits); a single dim (n = 1) is summed pairwise, alone and in a batch alike."""
+    """``Σ_k deltas[..., k, :]`` over the H axis of (..., H, n), in the same order alone and
+    in a batch: for n >= 2 one k at a time (a cumsum's last row), n = 1 pairwise."""
     if deltas.shape[-1] == 1:
         return deltas.sum(axis=-2)
     return np.cumsum(deltas, axis=-2)[..., -1, :]
 
 
-def _chunk_motion(actions: np.ndarray, layout: Any, safe: bool) -> np.ndarray:
+def _chunk_motion(actions: np.ndarray, layout: ActionLayout, safe: bool) -> np.ndarray:
     motion: Any = 0.0
     if layout.translation:
         motion = _norms(_net(_dims(actions, layout.translation)), safe)
@@ -176,19 +175,12 @@ def _chunk_motion(actions: np.ndarray, layout: Any, safe: bool) -> np.ndarray:
     return motion
 
 
-def chunk_motion(actions: np.ndarray, layout: Any) -> np.ndarray | float:
+def chunk_motion(actions: np.ndarray, layout: ActionLayout) -> np.ndarray | float:
     """Eq. 11's M(A): net translation plus net rotation angle of a chunk of delta actions.
 
-    ``M = ‖Σ_k a_k[trans]‖ + angle(R(a_H[rot]) ⋯ R(a_1[rot]))``; the gripper never counts.
-    ``actions`` (..., H, D); ``layout`` an :class:`~geoaac_gym.types.ActionLayout`.
+    ``M = ‖Σ_k a_k[trans]‖ + angle(R(a_H[rot]) ⋯ R(a_1[rot]))`` of ``actions`` (..., H, D);
+    the gripper never counts. M is in the actions' own units (Eq. 12 compares it with α).
 
-    Scale: M is in the actions' own units (Eq. 12 compares it with α), so it is not
-    scale-free, nor meant to be: doubling the actions doubles the translation, and the
-    rotation angle is proportional to nothing. It is exact at any magnitude, though: no
-    norm overflows or underflows (the net translation of actions at 1e300 is ~1e300, not
-    infinity).
-
-    >>> from geoaac_gym.types import ActionLayout
     >>> a = np.zeros((2, 7)); a[:, 0] = [3.0, 1.0]; a[:, 1] = [0.0, 3.0]   # net (4, 3, 0)
     >>> a[:, 5] = [0.5, 0.25]                                               # about z: 0.75 rad
     >>> float(chunk_motion(a, ActionLayout(rotation=(3, 4, 5))))
@@ -206,7 +198,7 @@ def chunk_motion(actions: np.ndarray, layout: Any) -> np.ndarray | float:
     return float(motion) if motion.ndim == 0 else motion
 
 
-def _prefix_motion(actions: np.ndarray, layout: Any, safe: bool) -> np.ndarray:
+def _prefix_motion(actions: np.ndarray, layout: ActionLayout, safe: bool) -> np.ndarray:
     motion = np.zeros(actions.shape[:-1])
     if layout.translation:
         motion = motion + _norms(np.cumsum(_dims(actions, layout.translation), axis=-2), safe)
@@ -222,15 +214,13 @@ def _prefix_motion(actions: np.ndarray, layout: Any, safe: bool) -> np.ndarray:
     return motion
 
 
-def prefix_motion(actions: np.ndarray, layout: Any, toggle_weight: float = 0.2) -> np.ndarray:
+def prefix_motion(actions: np.ndarray, layout: ActionLayout, toggle_weight: float = 0.2) -> np.ndarray:
     """MS's movement of every prefix (``docs/method.md``, MS step 4): (..., H), entry k-1 for prefix k.
 
     ``m_k = ‖Σ_{i≤k} a_i[trans]‖ + angle(R(a_k) ⋯ R(a_1)) + toggle_weight · 1[the gripper,
-    binarised at 0, toggles at least once within a_1..a_k]``: an indicator, as the authors'
-    ``0.2 * int(any(diff(g[:k])))``, so two toggles add ``toggle_weight`` once. In action
-    units, like :func:`chunk_motion` (MS compares it with a threshold), exact at any magnitude.
+    binarised at 0, toggles at least once within a_1..a_k]``: two toggles add
+    ``toggle_weight`` once. In action units, like :func:`chunk_motion`.
 
-    >>> from geoaac_gym.types import ActionLayout
     >>> a = np.array([[1.0, 0, 0, 1], [1.0, 0, 0, -1], [0.0, 0, 0, 1]])
     >>> prefix_motion(a, ActionLayout(gripper=3))     # 1, 2 + 0.2, 2 + 0.2 (toggled: once)
     array([1. , 2.2, 2.2])

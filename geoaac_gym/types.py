@@ -170,11 +170,8 @@ class ChunkPrediction:
             (openpi/LeRobot); ``None`` means ``t / T``. Only ``|Δτ|`` is ever used.
         samples: (N, H, D) stochastic chunks for the same observation (for MS).
         attention: (H, H) post-softmax action-to-action self-attention (for SA).
-        noise: (H, D) the point the integration started from (x at the first evaluation), in
-            the units of ``actions``; with it the trace can be checked: an Euler sampler gives
-            ``actions == noise + sum_t dτ_t velocities[t]`` with the signed steps
-            ``dτ_t = τ_{t+1} - τ_t`` and ``τ_T`` the data end (1 ascending, 0 descending), see
-            :func:`geoaac_gym.policies.reintegrate`. No selector needs it.
+        noise: (H, D) the point the integration started from, in the units of ``actions``
+            (to check the trace: :func:`geoaac_gym.policies.reintegrate`). No selector reads it.
 
     Example:
         >>> import numpy as np
@@ -510,14 +507,16 @@ class Decision:
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class ActionPrefix:
-    """What the previous chunk still had to run when the next generation starts: real-time
-    chunking's prefix (see :mod:`geoaac_gym.guidance`).
+    """What the previous chunk still runs when the next generation starts: real-time
+    chunking's prefix (:mod:`geoaac_gym.guidance`).
 
-    ``actions`` (L, D), in env units, are the previous chunk's actions from the decision
-    boundary on, aligned with the new chunk's indices 0 … L−1; the first ``committed`` (d) of
-    them run while the new chunk is computed, whatever it says. A wrapper with
-    ``delay_mode="rtc"`` offers it as :attr:`ChunkedExecutionWrapper.prefix`; a policy that
-    supports guidance takes it as ``predict(..., prefix=...)``.
+    Args:
+        actions: (L, D), in env units, the previous chunk's actions from the decision boundary
+            on, aligned with the new chunk's indices 0 … L−1.
+        committed: d, how many of them run while the new chunk is computed, whatever it says.
+
+    A wrapper with ``delay_mode="rtc"`` offers it as :attr:`ChunkedExecutionWrapper.prefix`; a
+    guided policy takes it as ``predict(..., prefix=...)``.
 
     >>> ActionPrefix(np.zeros((5, 4)), committed=2).actions.shape
     (5, 4)

@@ -176,7 +176,7 @@ def test_dart_labels_are_the_clean_expert_actions_and_speed_scales_translation(t
 def test_relative_out_from_another_working_directory_collects_resumes_and_trains(
     tmp_path, monkeypatch
 ):
-    """``collect --out data/mt10`` as the README writes it: relative to the working directory.
+    """``collect --out data/mt10`` as the user guide writes it: relative to the working directory.
 
     Minari mishandles a relative ``MINARI_DATASETS_PATH`` (the first task's dataset failed with
     a doubled ``.../data/data/mt10/...`` path); the path is made absolute once, in ``collect``.

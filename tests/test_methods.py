@@ -156,3 +156,20 @@ def test_a_privileged_reference_reads_the_simulator_through_its_probe_only():
     step = env.decision_step()
     assert isinstance(step.privileged, float) and step.privileged > 0.06
     assert not any(isinstance(v, gym.Env) for v in vars(env.selector).values())
+
+
+def test_samples_per_decision_is_the_specs_and_old_style_settings_still_work():
+    from geoaac_gym.selectors import MultiSample
+
+    assert MultiSample(num_samples=8).samples_per_decision == 8 == MultiSample(num_samples=8).num_samples
+    with pytest.warns(DeprecationWarning, match="override the classmethod _samples"):
+
+        class Sampler(HorizonSelector):
+            name = "sampler"
+            required_fields = ("samples",)
+            samples_per_decision = 5
+
+            def _select(self, pred, layout, step):
+                return Decision(1)
+
+    assert Sampler().samples_per_decision == 5 == Sampler.describe({}).samples_per_decision

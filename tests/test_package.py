@@ -56,6 +56,27 @@ def test_readme_usage_example_runs():
     assert len([line for line in lines if line.strip()]) >= 1
 
 
+def test_readme_strategy_table_names_every_selector():
+    """Each name of ``SELECTOR_NAMES`` (its base, before any options) has a row."""
+    from geoaac_gym.selectors import SELECTOR_NAMES
+
+    readme = (ROOT / "README.md").read_text()
+    section = readme.split("## Strategies", 1)[1].split("\n## ", 1)[0]
+    first_cells = re.findall(r"^\| (.+?) \|", section, flags=re.M)
+    named = {n.split("[")[0] for cell in first_cells for n in re.findall(r"`([^`]+)`", cell)}
+    missing = [n for n in SELECTOR_NAMES if n.split("[")[0] not in named]
+    assert not missing, f"the README's strategy table lacks {missing}"
+
+
+@pytest.mark.parametrize("page", ["README.md", "docs/guide.md"])
+def test_relative_links_resolve(page):
+    """Every relative link of the README and the user guide names a file or folder."""
+    path = ROOT / page
+    targets = re.findall(r"\]\(([^)#:]+)(?:#[^)]*)?\)", path.read_text())
+    missing = [t for t in targets if not (path.parent / t).exists()]
+    assert targets and not missing, f"{page} links to missing {missing}"
+
+
 @pytest.mark.parametrize("selector", ["fixed-4", "geoaac", "ms", "sa"])
 def test_example_script_runs_every_selector(selector):
     out = subprocess.run(

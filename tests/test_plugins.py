@@ -208,16 +208,17 @@ def test_cli_names_a_module_that_cannot_be_imported(checkpoint, tmp_path, capsys
     assert "cannot import module 'no_such_plugin_module'" in err and "Traceback" not in err
 
 
-def test_readme_selector_example_runs(tmp_path, monkeypatch, capsys):
-    readme = (ROOT / "README.md").read_text()
-    section = readme.split("## Writing a horizon selector", 1)[1].split("\n## ", 1)[0]
+def test_guide_selector_example_runs(tmp_path, monkeypatch, capsys):
+    """The user guide's ``my_rules.py`` example, saved and run as the guide says."""
+    guide = (ROOT / "docs" / "guide.md").read_text()
+    section = guide.split("## Writing a horizon selector", 1)[1].split("\n## ", 1)[0]
     module, usage = re.findall(r"```python\n(.*?)```", section, flags=re.S)[:2]
     assert module.startswith("# my_rules.py")
     (tmp_path / "my_rules.py").write_text(module)
     monkeypatch.syspath_prepend(str(tmp_path))
     monkeypatch.delitem(sys.modules, "my_rules", raising=False)
     try:
-        exec(compile(usage, "README.md", "exec"), {})
+        exec(compile(usage, "docs/guide.md", "exec"), {})
     finally:
         sys.modules.pop("my_rules", None)
     assert capsys.readouterr().out.split() == ["10", "confident[ratio=1.5]", "confident[ratio=1.5]"]

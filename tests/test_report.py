@@ -1235,16 +1235,16 @@ def test_horizon_over_time_title_explains_the_episode_and_fits(tmp_path: Path) -
     assert _inside(ax.get_legend().get_window_extent(renderer), fig.bbox)
 
 
-def test_the_readme_run_directory_layout_lists_every_report_file() -> None:
-    """The README's RUN_DIR/ block names each file write_report can write."""
+def test_the_guide_run_directory_layout_lists_every_report_file() -> None:
+    """The user guide's RUN_DIR/ block names each file write_report can write."""
     import inspect
 
     from geoaac_gym.harness.report import plots
 
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    layout = readme.split("RUN_DIR/\n", 1)[1].split("```", 1)[0]
+    guide = (Path(__file__).resolve().parents[1] / "docs" / "guide.md").read_text()
+    layout = guide.split("RUN_DIR/\n", 1)[1].split("```", 1)[0]
     names = ["report.md", "table.csv", "comparisons.csv"]
     names += re.findall(r'out / "(\w+\.png)"', inspect.getsource(plots.write_plots))
     assert "horizon_by_primitive.png" in names
     missing = [n for n in names if n not in layout]
-    assert not missing, f"README's run-directory layout lacks {missing}"
+    assert not missing, f"docs/guide.md's run-directory layout lacks {missing}"

@@ -111,11 +111,11 @@ def evaluation_methods(policy: str, suite: str) -> tuple[str, ...]:
     would run the same rule again under another label); then the learned rules
     (:data:`LEARNED`) with the first one's shuffled control."""
     from geoaac_gym.selectors import make_selector
-    from geoaac_gym.tasks import split_latency, split_name
+    from geoaac_gym.tasks import TaskName
 
     ours = [f"geoaac-scaled[alpha={MOTION_SCALES[policy]}]"]
-    latency = split_latency(split_name(suite)[1])[1]
-    if latency.get("delay_mode") in ("async", "rtc"):
+    latency = TaskName.parse(suite).latency
+    if latency is not None and latency.mode in ("async", "rtc"):
         ours.append("geoaac-latency")
     tuned = [
         name

@@ -47,16 +47,17 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from geoaac_gym.execution import DecisionStep
 from geoaac_gym.harness.evaluation import env_kwargs
 from geoaac_gym.make import HORIZON_ENV_ID, make
 from geoaac_gym.policies.base import check_policy
-from geoaac_gym.execution import DecisionStep
 from geoaac_gym.seeding import episode_seed, policy_rng
 from geoaac_gym.selectors.base import HorizonSelector
 from geoaac_gym.selectors.learned import feature_size, horizon_features
 from geoaac_gym.types import ActionLayout, ChunkPrediction, Decision
 from geoaac_gym.utils.observations import stack_observations
 from geoaac_gym.utils.validation import check_int, check_number
+from geoaac_gym.wrappers import ChunkedExecutionWrapper
 
 __all__ = ["HORIZON_ENV_ID", "HorizonSelectionEnv"]
 
@@ -136,9 +137,10 @@ class HorizonSelectionEnv(gym.Env):
             selector=_AgentChoice(),
             **env_kwargs(policy, task, max_episode_steps=max_task_steps),
         )
-        self.max_steps = self.chunked.context.max_episode_steps
-        if self.max_steps is None:
+        limit = self.chunked.context.max_episode_steps
+        if limit is None:
             raise ValueError(f"task {task!r} has no episode limit (max_episode_steps)")
+        self.max_steps: int = limit
         self.chunk_size = self.chunked.chunk_size
         self.action_space = spaces.Discrete(self.chunk_size)
         size = feature_size(self.chunk_size)
@@ -161,6 +163,8 @@ class HorizonSelectionEnv(gym.Env):
     # --- the features -----------------------------------------------------------------------
 
     def _features(self) -> np.ndarray:
+        if self._pred is None:
+            raise RuntimeError("HorizonSelectionEnv: call reset() before step()")
         return horizon_features(
             self._pred,
             self.chunked.layout,
@@ -256,7 +260,8 @@ class HorizonSelectionEnv(gym.Env):
         return self._features(), float(reward), terminated, truncated, out
 
     def close(self) -> None:
-        if getattr(self, "chunked", None) is not None:
-            self.chunked.close()
-            self.chunked = None
+        chunked: ChunkedExecutionWrapper | None = getattr(self, "chunked", None)
+        if chunked is not None:
+            chunked.close()
+            del self.chunked
         super().close()

@@ -10,8 +10,8 @@ The run directory (:mod:`geoaac_gym.harness.rundir`) holds ``run.json`` (the spe
 command of the latest run and every earlier one, package versions, git commit, the
 checkpoint's fingerprint, started/updated times, episodes done), ``episodes.jsonl`` (one
 JSON object per finished episode, in the order they finished: ``{"task", "method"`` (the
-selector's label), the method's typed fields (``"method_kind", "method_family",
-"method_options", ..., "samples_per_decision"``:
+selector's label), the method's typed fields (``"method_base", "method_kind", ...,
+"samples_per_decision"``:
 :meth:`~geoaac_gym.selectors.MethodSpec.record_fields`), ``"episode", "seed", "success",
 "episode_return", "length", "inferences", "horizons", "seconds", ...}``, the fields of
 :meth:`EpisodeRecord.to_dict`) and ``.lock``, held (``flock``) while a sweep runs, so two

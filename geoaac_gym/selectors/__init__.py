@@ -103,7 +103,7 @@ SELECTOR_NAMES = (
     "fixed-<h>", "geoaac", "geoaac-uncorrected", "geoaac-nomotion", "ms", "sa",
     "geoaac-latency", "geoaac-scaled[alpha=<M scale>]", "shuffled[of=<method>]",
     "learned[path=<export dir>]", "temporal-ensemble", "pace[threshold=<task threshold>]",
-)  # fmt: skip
+)  # fmt: skip - a table of names, several a line
 
 #: The entry-point group in which installed packages declare selectors (name -> class).
 ENTRY_POINT_GROUP = "geoaac_gym.selectors"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import abc
+import dataclasses
 import functools
 import inspect
 import warnings
@@ -201,8 +202,6 @@ class HorizonSelector(abc.ABC):
     #: Constructor options the base label already shows (Fixed's ``h`` in ``"fixed-8"``),
     #: left out of the label's ``[...]``.
     base_label_options: ClassVar[tuple[str, ...]] = ()
-    #: Stochastic chunks per decision the policy must draw (MS: N; others: none).
-    samples_per_decision: int = 0
     #: Policy inferences per decision.
     inferences_per_decision: ClassVar[int] = 1
     #: ``True`` when a decision depends on state kept between the decisions of an episode
@@ -260,8 +259,24 @@ class HorizonSelector(abc.ABC):
 
     @classmethod
     def _samples(cls, options: Mapping[str, Any]) -> int:
-        """Stochastic chunks per decision with these options."""
-        return int(cls.samples_per_decision)
+        """Stochastic chunks per decision the policy must draw with these options (MS: N);
+        none by default. Override it in a strategy that reads ``samples``."""
+        return 0
+
+    @property
+    def samples_per_decision(self) -> int:
+        """Stochastic chunks per decision the policy must draw (:attr:`spec`'s)."""
+        return self.spec.samples_per_decision
+
+    @samples_per_decision.setter
+    def samples_per_decision(self, value: int) -> None:
+        warnings.warn(
+            "setting samples_per_decision on a selector is deprecated: override the "
+            "classmethod _samples(options)",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        self.__dict__["_spec"] = dataclasses.replace(self.spec, samples_per_decision=int(value))
 
     @property
     def label_options(self) -> dict[str, Any]:
@@ -398,6 +413,16 @@ _FIRST = DecisionStep()
 def _adapt_old_hooks(cls: type) -> None:
     """Accept selectors written for 0.5 (``keeps_state``, ``_select(pred, layout)``,
     ``_select_batch(batch, layout)``, ``reset()``), with a :class:`DeprecationWarning`."""
+    samples = cls.__dict__.get("samples_per_decision")
+    if isinstance(samples, int):
+        warnings.warn(
+            f"{cls.__name__}.samples_per_decision = {samples} is deprecated: override the "
+            "classmethod _samples(options)",
+            DeprecationWarning,
+            stacklevel=4,
+        )
+        delattr(cls, "samples_per_decision")
+        setattr(cls, "_samples", classmethod(lambda c, options: samples))  # noqa: B010 - a hook
     if "keeps_state" in cls.__dict__:
         warnings.warn(
             f"{cls.__name__}.keeps_state is deprecated: declare stateful = True",

@@ -168,7 +168,7 @@ class MultiSample(HorizonSelector):
                 f"weights must be three finite numbers (pos, rot, grip), got {weights!r}"
             )
         self.move_threshold = float(move_threshold)
-        self.samples_per_decision = int(num_samples)
+        self.num_samples = int(num_samples)
         self.executed_sample = executed_sample
         w_pos, w_rot, w_grip = (float(w) for w in weights)
         self.weights = (w_pos, w_rot, w_grip)
@@ -179,7 +179,7 @@ class MultiSample(HorizonSelector):
         return int(options.get("num_samples", 20))
 
     def _missing_hint(self, missing: list[str]) -> str:
-        return f"draw N >= 2 chunks per observation (e.g. policy.predict(obs, num_samples={self.samples_per_decision}))"
+        return f"draw N >= 2 chunks per observation (e.g. policy.predict(obs, num_samples={self.num_samples}))"
 
     def check(self, pred) -> None:
         super().check(pred)
@@ -258,7 +258,7 @@ class MultiSample(HorizonSelector):
 
     def _repr_args(self) -> str:
         return (
-            f"move_threshold={self.move_threshold}, num_samples={self.samples_per_decision}, "
+            f"move_threshold={self.move_threshold}, num_samples={self.num_samples}, "
             f"executed_sample={self.executed_sample!r}"
         )
 

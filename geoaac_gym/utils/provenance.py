@@ -14,7 +14,7 @@ __all__ = ["BASE_DISTRIBUTIONS", "git_commit", "versions"]
 BASE_DISTRIBUTIONS = (
     "geoaac-gym", "gymnasium", "gymnasium-robotics", "metaworld", "mujoco", "numpy",
     "minari", "h5py",
-)  # fmt: skip
+)  # fmt: skip - a table of names, several a line
 
 
 def versions(*extra: str) -> dict[str, str]:
