@@ -1,25 +1,13 @@
 """Expert demonstrations in Minari's format: ``geoaac-gym collect`` and its loader.
 
-``geoaac-gym collect --suite metaworld-mt10 --episodes 50 --out DIR`` runs the expert of every
-task (:func:`geoaac_gym.envs.experts.expert_for`) on seeded episodes and writes, per task, a
-Minari dataset (Farama's format for offline RL/IL datasets, HDF5 storage) under
-``DIR/datasets``; :func:`load_demonstrations` reads them back as dicts of NumPy arrays (the
-Minari side, dataset names, building and loading, is :mod:`geoaac_gym.envs.datasets`; its
-names are re-exported here). The layout, the diversity options and resuming are described in
-``envs/DEMONSTRATIONS.md``; in short:
-
-* episode ``i`` of a task is reset with ``episode_seed(seed, i)``; attempts that fail (and
-  are dropped) still use up their index, so a run is a pure function of its options;
-* only successful episodes are kept unless ``include_failures`` is set;
-* every finished episode is written at once (``DIR/staging/<task>/ep_<i>.npz``, via a
-  temporary file and a rename), so a run that is interrupted resumes where it stopped: a
-  rerun of the same command reuses the staged episodes and runs the missing ones;
-* optional diversity, off by default: DART-style noise (the executed action is the expert's
-  plus Gaussian noise, the recorded label is the expert's clean action) and a random
-  per-episode speed (scale of the translation part of the action);
-* optional multimodal demonstrations, off by default (``demo_style="multimodal"``, MetaWorld
-  only): each episode takes one of several distinct paths and may pause
-  (:mod:`geoaac_gym.envs.multimodal`); the strategy is stored per episode.
+:func:`collect` runs the expert of every task (:func:`geoaac_gym.envs.experts.expert_for`) on
+seeded episodes and writes one Minari dataset per task under ``DIR/datasets``;
+:func:`load_demonstrations` reads them back as dicts of NumPy arrays (the Minari side is
+:mod:`geoaac_gym.envs.datasets`, whose names are re-exported here). Episode ``i`` of a task is
+reset with ``episode_seed(seed, i)``, so a run is a pure function of its options; every
+finished episode is staged at once, so an interrupted run resumes where it stopped. Options
+(DART noise, a speed range, multimodal demonstrations), the layout on disk and resuming are
+described in ``envs/DEMONSTRATIONS.md``.
 
 >>> from geoaac_gym.envs.collect import dataset_id
 >>> dataset_id("metaworld/reach-v3")
@@ -61,6 +49,7 @@ from geoaac_gym.utils.provenance import git_commit, versions
 from geoaac_gym.utils.validation import check_int, check_number
 
 if TYPE_CHECKING:
+    from geoaac_gym.envs.experts import Expert
     from geoaac_gym.envs.multimodal import MultimodalExpert
 
 __all__ = [
@@ -181,7 +170,7 @@ def resolve_tasks(suites: Sequence[str] = (), tasks: Sequence[str] = ()) -> list
 # --- experts ---------------------------------------------------------------------------------
 
 
-def expert_for_task(task: str, demo_style: str = "expert") -> Any:
+def expert_for_task(task: str, demo_style: str = "expert") -> Expert:
     """The expert of ``task`` (a perturbation suffix is allowed): ``expert(obs) -> action``.
 
     :func:`geoaac_gym.envs.experts.expert_for` of the unperturbed task (the expert sees the
@@ -206,7 +195,7 @@ def expert_for_task(task: str, demo_style: str = "expert") -> Any:
     return expert_for(base)
 
 
-def _expert_name(expert: Any) -> str:
+def _expert_name(expert: Expert) -> str:
     return str(getattr(expert, "name", type(expert).__name__))
 
 
@@ -292,7 +281,7 @@ def run_episode(
         "seed": int(seed),
         "speed": speed,
     }
-    if multimodal:  # only then: expert-style episodes keep exactly their old keys
+    if multimodal:  # expert-style episodes have no strategy keys
         planned = cast("MultimodalExpert", expert)
         episode["strategy"] = str(planned.strategy)
         episode["strategy_info"] = json.dumps(planned.info())
@@ -394,7 +383,7 @@ def _check_staging(out: Path, task: str, task_cfg: dict[str, Any]) -> None:
     except ValueError:
         saved = {}
     if isinstance(saved, dict) and "format" in saved:
-        saved.setdefault("demo_style", "expert")  # staged before the option existed
+        saved.setdefault("demo_style", "expert")  # a config without demo_style: expert style
     if saved != task_cfg:
         diff = {k: (saved.get(k), v) for k, v in task_cfg.items() if saved.get(k) != v}
         raise CollectError(

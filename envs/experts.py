@@ -1,51 +1,16 @@
 """Expert policies for the tasks of ``geoaac_gym.envs``: scripted, or small NumPy MLPs.
 
-``expert_for(task)`` returns an :class:`Expert` for one of our task names:
+:func:`expert_for` returns an :class:`Expert` for one of our task names:
 
-* ``"metaworld/<name>-v3"`` (all 50 MetaWorld v3 tasks): MetaWorld's own scripted policies,
-  ``metaworld.policies.ENV_POLICY_MAP[name]().get_action(obs)``; stateless.
+* ``"metaworld/<name>-v3"`` (all 50 MetaWorld v3 tasks): MetaWorld's own scripted policy;
 * ``"robotics/FetchReach-v4"``, ``"robotics/FetchPush-v4"``,
-  ``"robotics/FetchPickAndPlace-v4"``: the scripted controllers below. They take the Fetch
-  *dict* observation (``observation``, ``achieved_goal``, ``desired_goal``), or the flat
-  ``concatenate([observation, desired_goal])`` that the registry's ``flat_obs=True`` gives.
-  ``FetchSlide`` has no expert: the puck has to be struck and slides on after contact, which
-  a position controller with 0.05 m steps cannot time reliably.
+  ``"robotics/FetchPickAndPlace-v4"``: the scripted controllers below, on the Fetch dict
+  observation or the flat ``[observation, desired_goal]`` of ``flat_obs=True``;
 * ``"mujoco/Reacher-v5"``, ``"mujoco/Pusher-v5"``: SAC actors trained by
-  :mod:`geoaac_gym.envs.train_sac_expert`, run here in NumPy from
-  ``experts_data/sac_<env>.npz`` (no torch, no Stable-Baselines3 at inference).
+  :mod:`geoaac_gym.envs.train_sac_expert`, run in NumPy from ``experts_data/sac_<env>.npz``.
 
-Measured success rates (50 seeded episodes per task) are in ``envs/EXPERTS.md``.
-
-Every expert maps one observation to one action (a float ``np.ndarray`` inside the env's
-action space), has a ``name`` and a ``reset()`` to call at the start of each episode (a
-no-op for the stateless ones).
-
-Fetch observation layout (``gymnasium_robotics/envs/fetch/fetch_env.py``, ``_get_obs`` and
-``generate_mujoco_observations``); positions in metres, velocities multiplied by
-``dt = 20 * 0.002 s``:
-
-====================  =========  ================================================
-``observation[...]``  Push/PnP   Reach (no object)
-====================  =========  ================================================
-grip position          0:3        0:3
-object position        3:6        --
-object - grip          6:9        --
-finger joints          9:11       3:5   (each finger 0 .. 0.05; block 0.025 half-width)
-object rotation        11:14      --    (Euler angles)
-object velocity        14:17      --    (relative to the grip)
-object angular vel.    17:20      --
-grip velocity          20:23      5:8
-finger velocities      23:25      8:10
-====================  =========  ================================================
-
-The Fetch action is ``(dx, dy, dz, gripper)`` in ``[-1, 1]``; the position part is scaled by
-0.05 m and applied to the mocap target, the gripper part opens (+1) or closes (-1) the
-fingers (ignored in Reach and Push, where the gripper is blocked). Success is
-``info["is_success"]``: the object (Reach: the grip) within 0.05 m of the goal.
-
-SAC success criteria (final state of an episode, deterministic actor), also stored in the
-checkpoint JSON: Reacher-v5 ``||fingertip - target|| < 0.02`` (``obs[8:10]``); Pusher-v5
-``||object - goal||_xy < 0.05``.
+The Fetch observation indices the controllers read, and each expert's success rate, are in
+``envs/EXPERTS.md``.
 """
 
 from __future__ import annotations
@@ -90,7 +55,7 @@ def metaworld_names() -> list[str]:
 class MetaWorldExpert:
     """MetaWorld's scripted policy for one task (stateless; reads the 39-d observation)."""
 
-    def __init__(self, env_name: str):
+    def __init__(self, env_name: str) -> None:
         from metaworld.policies import ENV_POLICY_MAP
 
         if env_name not in ENV_POLICY_MAP:
@@ -114,7 +79,9 @@ class MetaWorldExpert:
 # Fetch scripted controllers
 # ---------------------------------------------------------------------------------------
 
-_STEP = 0.05  # metres per unit action in the Fetch position control
+# Metres per unit action in the Fetch position control: the action's xyz part moves the mocap
+# target by 0.05 m per unit; its gripper part opens (+1) or closes (-1) the fingers.
+_STEP = 0.05
 
 
 def _move(grip: np.ndarray, target: np.ndarray, gain: float = 1.0) -> np.ndarray:
@@ -143,7 +110,7 @@ class FetchReachExpert:
 
     name = "scripted/FetchReach"
 
-    def __init__(self, gain: float = 2.0):
+    def __init__(self, gain: float = 2.0) -> None:
         self.gain = gain
 
     def reset(self) -> None:
@@ -171,7 +138,7 @@ class FetchPushExpert:
 
     name = "scripted/FetchPush"
 
-    def __init__(self, contact: float = 0.06, safe_height: float = 0.06):
+    def __init__(self, contact: float = 0.06, safe_height: float = 0.06) -> None:
         self.contact = contact
         self.safe_height = safe_height
 
@@ -226,7 +193,7 @@ class FetchPickAndPlaceExpert:
 
     name = "scripted/FetchPickAndPlace"
 
-    def __init__(self, hover: float = 0.08, close_steps: int = 4):
+    def __init__(self, hover: float = 0.08, close_steps: int = 4) -> None:
         self.hover = hover
         self.close_steps = close_steps
         self.reset()
@@ -282,7 +249,7 @@ class MLPActor:
     or a batch ``(n, obs_dim)``.
     """
 
-    def __init__(self, npz_path: str | Path, json_path: str | Path | None = None):
+    def __init__(self, npz_path: str | Path, json_path: str | Path | None = None) -> None:
         npz_path = Path(npz_path)
         with np.load(npz_path, allow_pickle=False) as f:
             self.arrays = {k: f[k].astype(np.float32) for k in f.files}

@@ -1,44 +1,13 @@
 """Multimodal scripted demonstrations: several distinct ways to do a MetaWorld task.
 
-MetaWorld's scripted experts (:class:`geoaac_gym.envs.experts.MetaWorldExpert`) always take
-the same path from the same state, so data collected from them is unimodal. Real
-demonstrations are not: people take different routes and pause. A policy that replans too
-often on multimodal data switches between modes mid-motion and dithers; that is what action
-chunking addresses, and what a horizon rule can only be told apart on with such data.
+:class:`MultimodalExpert` wraps the scripted expert of a MetaWorld task and, per episode,
+draws an :class:`EpisodePlan`: a path strategy of :data:`STRATEGIES` (``"direct"``, a detour
+to the left or right of the line to the expert's first approach point, or a ``"high"``
+approach) and, independently, pauses. The distributions are :class:`MultimodalParams`; the
+strategies, pauses and measured success rates are described in ``envs/DEMONSTRATIONS.md``
+("Multimodal demonstrations"). For ``geoaac-gym collect --demo-style multimodal``.
 
-:class:`MultimodalExpert` wraps the scripted expert of a MetaWorld task. At every episode
-start (:meth:`~MultimodalExpert.reset`) it draws an :class:`EpisodePlan` from its generator:
-
-* a path **strategy**, one of :data:`STRATEGIES`:
-
-  - ``"direct"`` — the scripted expert as is;
-  - ``"detour-left"`` / ``"detour-right"`` — first go to a via-point beside the straight line
-    from the hand to the expert's first approach point (at a fraction ``f`` of the way,
-    offset by ``m`` perpendicular to it in the xy plane, to the left or the right as seen
-    from the robot base looking along the line, height jittered), then hand over to the
-    expert; the via-point keeps out of the zone where an expert would skip its approach
-    (door-open: within 0.12 m of the handle it drops onto it from whatever side it is on);
-  - ``"high"`` — first go to a via-point over the end part of that line (fraction ``f``),
-    ``lift`` above the higher of the start and the approach point, i.e. approach at a
-    raised height, then hand over to the expert;
-
-* independently of the strategy, **pauses**: with probability ``pause_prob``, 1 or 2 pauses
-  of random length starting at random step indices, during which the action is zero deltas
-  with the last gripper command held (a person hesitating). A pause that falls within
-  ``pause_settle`` steps after the gripper command changed waits until then: pausing while
-  the fingers close would let them shut before the object is between them.
-
-While a via-point is followed the gripper command is the one the expert gives in that
-state (usually "open"); the via phase ends when the hand is within ``via_tolerance`` of the
-via-point or after ``via_max_steps`` moving steps, whichever comes first, so the expert
-always has time to finish. The parameters are :class:`MultimodalParams`; the plan of the
-current episode is :meth:`MultimodalExpert.info`. Measured success rates per strategy and
-task are in ``envs/DEMONSTRATIONS.md`` ("Multimodal demonstrations").
-
-Seeding: ``MultimodalExpert(task, seed)`` and ``reset(rng=seed)`` use :func:`plan_rng`
-(``SeedSequence([seed, 0x3D0DE])``), a stream of its own, so the plan of an episode depends
-on that seed alone; ``geoaac-gym collect --demo-style multimodal`` passes the episode's reset
-seed.
+An episode's plan depends on its seed alone (:func:`plan_rng`, a stream of its own).
 
 >>> expert = MultimodalExpert("metaworld/reach-v3", 7)
 >>> expert.reset()
@@ -97,18 +66,16 @@ def plan_rng(seed: int) -> np.random.Generator:
 
 @dataclasses.dataclass(frozen=True)
 class Approach:
-    """The scripted expert's first approach point, read from the observation.
-
-    ``obs[target] + (dx, dy, clearance)``: the point the policy in ``metaworld/policies``
-    moves the hand to before it descends or pushes (its ``_desired_pos`` first branch).
-    """
+    """The scripted expert's first approach point, ``obs[target] + (dx, dy, clearance)``: where
+    the policy in ``metaworld/policies`` moves the hand before it descends or pushes (its
+    ``_desired_pos`` first branch)."""
 
     target: tuple[int, int] = (4, 7)  #: obs slice of the object (4:7) or goal (36:39)
     offset: tuple[float, float] = (0.0, 0.0)  #: xy offset of the approach point
     clearance: float = 0.2  #: height of the approach point above the target
-    #: A detour via-point stays this far (xy) from ``obs[target] + keep_center``: where the
-    #: expert would skip its approach and descend at once (door-open: within 0.12 m of the
-    #: handle it drops onto it, from whichever side the hand is on).
+    #: A detour via-point stays this far (xy) from ``obs[target] + keep_center``, where the
+    #: expert would skip its approach and descend at once (door-open's drops onto the handle
+    #: within 0.12 m of it, from either side).
     keep_out: float = 0.0
     keep_center: tuple[float, float] = (0.0, 0.0)
 
@@ -301,6 +268,13 @@ def _as_rng(rng: np.random.Generator | int | None) -> np.random.Generator:
 class MultimodalExpert:
     """A MetaWorld scripted expert that takes one of several paths per episode, and pauses.
 
+    Call :meth:`reset` at every episode start (it draws the plan), then ``expert(obs)`` every
+    step from the reset's observation on: the via-point is placed from the first observation
+    and the step count times the pauses. Until the via-point is reached (within
+    ``via_tolerance``, or after ``via_max_steps`` moving steps) the hand heads for it with
+    the expert's gripper command, then the expert acts; a pause is zero deltas with the last
+    gripper command held. :meth:`info` describes the current episode.
+
     Args:
         task: ``"metaworld/<name>-v3"`` (a perturbation suffix is allowed) or ``"<name>-v3"``.
         rng: the plan generator: a ``numpy.random.Generator``, or an int seed (through
@@ -308,12 +282,6 @@ class MultimodalExpert:
         strategy: fix the strategy (one of :data:`STRATEGIES`); ``None``: draw it per episode
             (uniformly).
         params: the plan distributions; default :class:`MultimodalParams()`.
-
-    Call :meth:`reset` at every episode start (it draws the plan; ``reset(rng=...)`` first
-    replaces the generator), then ``expert(obs)`` every step, from the reset's observation
-    on: the via-point is placed from the first observation, and the step count times the
-    pauses. :meth:`info` describes the current episode (a first call or ``info()`` before
-    any ``reset()`` draws the plan then).
     """
 
     def __init__(
@@ -360,7 +328,8 @@ class MultimodalExpert:
         self._clear()
 
     def info(self) -> dict[str, Any]:
-        """The current episode's plan, JSON-ready: strategy, magnitudes, via-point, pauses."""
+        """The current episode's plan, JSON-ready: strategy, magnitudes, via-point, pauses
+        (before any :meth:`reset`, it draws the plan first)."""
         if self.plan is None:
             self.reset()
         plan = self.plan

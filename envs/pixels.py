@@ -1,24 +1,18 @@
-"""Camera images beside the state: the observations vision policies (LeRobot's) need.
+"""Camera images beside the state: the observations of vision policies (LeRobot's).
 
 :class:`PixelObservation` turns a MuJoCo env's state vector into LeRobot's gym-env
-observation, ``{"agent_pos": state, "pixels": {camera: (height, width, 3) uint8}}``. Build
-it with ``make_env(task, cameras=(...), image_size=(h, w))`` or ``geoaac_gym.make(...,
-cameras=...)``; :func:`camera_names` lists what an env offers:
+observation, ``{"agent_pos": state, "pixels": {camera: (height, width, 3) uint8}}``; build it
+with ``make_env(task, cameras=(...), image_size=(h, w))`` or ``geoaac_gym.make(...,
+cameras=...)``. :func:`camera_names` lists what an env offers:
 
-* MetaWorld: the Sawyer model's cameras, ``topview``, ``corner``, ``corner2``, ``corner3``,
-  ``corner4``, ``behindGripper``, ``gripperPOV``. LeRobot's MetaWorld env moves ``corner2``
-  to ``corner4``'s place (``model.cam_pos[2] = [0.75, 0.075, 0.7]``; the same orientation and
-  field of view): what its datasets call ``corner2`` is ``corner4`` here.
-* Fetch (Gymnasium-Robotics): ``head_camera_rgb``, ``gripper_camera_rgb``, ``lidar``,
-  ``external_camera_0`` (a view of the table from the front, target included).
-* every family: ``"default"``, the free camera the env renders ``render_mode="rgb_array"``
-  with (MuJoCo's default free camera plus the env's ``default_camera_config``; Fetch: the
-  table from the side).
+* MetaWorld: ``topview``, ``corner``, ``corner2``, ``corner3``, ``corner4``,
+  ``behindGripper``, ``gripperPOV``. LeRobot's MetaWorld env moves ``corner2`` to
+  ``corner4``'s place: what its datasets call ``corner2`` is ``corner4`` here.
+* Fetch: ``head_camera_rgb``, ``gripper_camera_rgb``, ``lidar``, ``external_camera_0``.
+* every family: ``"default"``, the free camera of ``render_mode="rgb_array"``.
 
 Frames are upright: a fixed camera whose image "up" points downwards in the world
-(MetaWorld's ``corner`` cameras come out upside down) is rotated by 180 degrees, as LeRobot
-does (``np.flip(image, (0, 1))``). Shadows are off (``model.vis.quality.shadowsize = 0``): a
-shadow map made a 224 x 224 software-rendered frame ~5x slower here.
+(MetaWorld's ``corner`` cameras) is turned by 180 degrees, as LeRobot does.
 """
 
 from __future__ import annotations
@@ -187,33 +181,32 @@ class LazyPixels(dict):
     def __ne__(self, other: object) -> bool:
         return not self == other
 
-    __hash__ = None  # type: ignore[assignment]
+    __hash__ = None
 
     def __repr__(self) -> str:
         shapes = {c: "pending" if v is _PENDING else v.shape for c, v in dict.items(self)}
         return f"LazyPixels({shapes})"
 
 
-class PixelObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
+class PixelObservation(
+    gym.Wrapper[dict[str, Any], Any, np.ndarray, Any], gym.utils.RecordConstructorArgs
+):
     """Adds camera images to a MuJoCo env's observation, in LeRobot's gym-env convention.
 
     The observation becomes ``{"agent_pos": obs, "pixels": {camera: image}}``: ``agent_pos``
-    the inner env's observation unchanged (the same array), each image a ``(height, width, 3)``
-    ``uint8`` RGB frame of that camera, upright (see :mod:`geoaac_gym.envs.pixels`). The
-    observation space is the matching ``Dict``.
+    the inner env's observation (the same array), each image a ``(height, width, 3)`` uint8
+    RGB frame, upright; the observation space is the matching ``Dict``. Frames are rendered
+    when first read (:class:`LazyPixels`), from the simulator state the observation was taken
+    in, so sub-steps whose observations nobody reads cost no frame. Unread frames are
+    rendered before the next ``reset`` and can no longer be after ``close``. Rendering is
+    headless (``MUJOCO_GL=egl`` unless set) and reproducible: the same seed and actions give
+    the same images.
 
-    Frames are rendered lazily (:class:`LazyPixels`): a step only copies the simulator state
-    (``mj_getState``, microseconds) and a frame is rendered from that copy when the
-    observation's pixels are first read. Under :class:`~geoaac_gym.ChunkedExecutionWrapper`
-    the sub-steps' observations are never read, so a decision costs one frame per camera,
-    whatever its horizon; an image always shows the state its observation was taken in, read
-    now or later (``return_substeps=True``). Unread frames of the episode are rendered before
-    the next ``reset`` (which may move objects in the model) and can no longer be rendered
-    after ``close``.
-
-    Rendering is headless (``MUJOCO_GL=egl`` unless set), with one ``mujoco.Renderer`` (all
-    cameras share the size) and one scratch ``MjData`` per env, both made on the first frame and
-    closed by ``close()``. Reproducible: the same seed and actions give bit-identical images.
+    Args:
+        env: a MuJoCo env (``env.unwrapped.model`` / ``.data``) with a ``Box`` observation space
+            (flatten dict observations first: ``make_env(..., flat_obs=True)``).
+        cameras: the camera names to render, at least one (:func:`camera_names`).
+        image_size: ``(height, width)`` of every frame.
 
     Example:
         >>> from geoaac_gym.envs import make_env
@@ -222,12 +215,6 @@ class PixelObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         >>> obs["agent_pos"].shape, obs["pixels"]["corner2"].shape, obs["pixels"]["corner2"].dtype
         ((39,), (96, 128, 3), dtype('uint8'))
         >>> env.close()
-
-    Args:
-        env: a MuJoCo env (``env.unwrapped.model`` / ``.data``) with a ``Box`` observation space
-            (flatten dict observations first: ``make_env(..., flat_obs=True)``).
-        cameras: the camera names to render, at least one (:func:`camera_names`).
-        image_size: ``(height, width)`` of every frame.
 
     Change logs:
         * v0.4.0 - Initially added.
@@ -261,7 +248,7 @@ class PixelObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         )
 
         model = _model(env)
-        model.vis.quality.shadowsize = 0  # before any renderer is made: no shadow map
+        model.vis.quality.shadowsize = 0  # before any renderer is made: a shadow map is slow
         height, width = size  # the offscreen buffer must hold the frame
         model.vis.global_.offwidth = max(int(model.vis.global_.offwidth), width)
         model.vis.global_.offheight = max(int(model.vis.global_.offheight), height)
@@ -270,6 +257,8 @@ class PixelObservation(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._state_size = mujoco.mj_stateSize(model, self._spec)
         self._views = {c: self._view(c) for c in cameras}
         self._turned = _upside_down(mujoco, model, cameras)
+        # One renderer (all cameras share the size) and one scratch MjData, made on the first
+        # frame and closed by close().
         self._renderer: Any = None
         self._scratch: Any = None
         # This episode's observations still referenced somewhere (LazyPixels is unhashable).

@@ -1,39 +1,30 @@
 """One name scheme for MetaWorld, Gymnasium-Robotics and Gymnasium MuJoCo tasks.
 
 A task is ``<family>/<env>``: ``metaworld/push-v3``, ``robotics/FetchPush-v4``,
-``mujoco/Pusher-v5``; a perturbed task appends ``@<perturbation>`` specs, e.g.
-``metaworld/push-v3@shift-0.3`` (see :mod:`geoaac_gym.envs.perturbations`). Suites name lists
-of tasks: ``metaworld-mt10``, ``metaworld-mt50``, ``fetch``, ``mujoco``, and take the same
-suffix: ``metaworld-mt10@shift-0.3``.
+``mujoco/Pusher-v5``; ``@<perturbation>`` specs may follow (``metaworld/push-v3@shift-0.3``,
+:mod:`geoaac_gym.envs.perturbations`). Suites name lists of tasks (``metaworld-mt10``,
+``metaworld-mt50``, ``fetch``, ``mujoco``) and take the same suffix.
 
-Every task built by :func:`make_env` has, whatever its family:
+Every env :func:`make_env` builds has, whatever its family:
 
-* ``info["success"]`` — a bool on every step (MetaWorld's float ``success``, Fetch's
-  ``is_success``; for Reacher/Pusher the criterion below);
-* exact seeding — ``reset(seed=s)`` starts from the same initial state every time. MetaWorld
-  ignores ``reset(seed=...)``: :class:`MetaWorldSeeding` re-seeds the Sawyer env's generator
-  and samples object/goal positions from it (``seeded_rand_vec``), as LeRobot had to;
+* ``info["success"]``, a bool on every step (:class:`SuccessInfo`);
+* exact seeding: ``reset(seed=s)`` starts from the same state every time
+  (:class:`MetaWorldSeeding` for MetaWorld, which ignores the seed);
 * an episode limit (MetaWorld 500, Fetch 50, Reacher 50, Pusher 100 steps by default);
-* an :class:`~geoaac_gym.types.ActionLayout` (:func:`task_layout`), carried by the env as
+* an :class:`~geoaac_gym.types.ActionLayout` (:func:`task_layout`), as
   ``env.get_wrapper_attr("action_layout")``, which ``ChunkedExecutionWrapper`` uses;
-* optional flat observations for dict-observation envs (Fetch): ``flat_obs=True`` gives
-  ``concatenate([obs["observation"], obs["desired_goal"]])``;
-* optional camera images: ``cameras=("corner2",)`` (and ``image_size=(height, width)``)
-  makes the observation ``{"agent_pos": <the state vector>, "pixels": {camera: uint8 image}}``,
-  LeRobot's convention (:class:`~geoaac_gym.envs.pixels.PixelObservation`, which lists the
-  cameras of each family; dict-observation tasks need ``flat_obs=True``).
+* optionally flat observations for dict-observation envs (Fetch): ``flat_obs=True`` gives
+  ``[observation, desired_goal]`` (:class:`FlattenGoalObservation`);
+* optionally camera images: ``cameras=("corner2",)`` (and ``image_size=(height, width)``)
+  gives ``{"agent_pos": state, "pixels": {camera: uint8 image}}`` observations
+  (:class:`~geoaac_gym.envs.pixels.PixelObservation`; dict-observation tasks need
+  ``flat_obs=True``).
 
-Action layouts:
-
-* MetaWorld and Fetch: xyz end-effector deltas (dims 0-2, translation) + gripper (dim 3).
-* Reacher-v5 (2 joint torques) and Pusher-v5 (7 joint torques): joint-torque tasks have no
-  Cartesian delta; every torque dim counts as "translation", so GeoAAC's and MS's motion
-  term M is the norm of the chunk's summed torque (how hard the chunk drives the arm), no
-  rotation, no gripper.
-
-Success for the torque tasks (Gymnasium defines none): Reacher-v5 — fingertip within 0.02 of
-the target; Pusher-v5 — object within 0.05 of the goal (both in metres, MuJoCo body
-positions).
+Action layouts: MetaWorld and Fetch have xyz end-effector deltas (dims 0-2) and a gripper
+(dim 3). Reacher-v5 (2 joint torques) and Pusher-v5 (7) count every torque dim as
+"translation", with no rotation and no gripper. Their success (Gymnasium defines none,
+:data:`SUCCESS_RADIUS`): Reacher-v5, the fingertip within 0.02 m of the target; Pusher-v5, the
+object within 0.05 m of the goal.
 
 >>> env = make_env("mujoco/Reacher-v5")
 >>> _ = env.reset(seed=0); _, _, _, _, info = env.step(env.action_space.sample())
@@ -44,7 +35,7 @@ positions).
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING, Any, Literal, cast
+from typing import TYPE_CHECKING, Any, Literal, SupportsFloat, cast
 
 import gymnasium as gym
 import numpy as np
@@ -89,7 +80,7 @@ __all__ = [
     "task_spec",
 ]
 
-# MetaWorld's corner cameras render upside down: their frames are flipped.
+# MetaWorld's corner cameras render upside down: their frames are turned by 180 degrees.
 _FLIPPED_CAMERAS = frozenset({"corner", "corner2", "corner3", "corner4"})
 
 # The render modes make_env accepts besides None.
@@ -126,11 +117,23 @@ def goal_distance(sim: Any, env_name: str) -> float:
     return float(np.linalg.norm((sim.get_body_com(first) - sim.get_body_com(second))[:2]))
 
 
-class SuccessInfo(gym.Wrapper, gym.utils.RecordConstructorArgs):
+class SuccessInfo(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructorArgs):
     """Sets ``info["success"]`` to a bool on every step, whatever the family reports.
 
-    ``criterion`` is ``"success"`` (MetaWorld's float), ``"is_success"`` (Fetch), or
-    ``"reacher"`` / ``"pusher"`` (distances measured in the MuJoCo model, see the module).
+    Args:
+        env: the env.
+        criterion: ``"success"`` (MetaWorld's float ``info["success"]``), ``"is_success"``
+            (Fetch's), or ``"reacher"`` / ``"pusher"`` (:func:`goal_distance` below
+            :data:`SUCCESS_RADIUS`; at reset too, where the others give ``False``).
+
+    Example:
+        >>> env = SuccessInfo(gym.make("Reacher-v5"), "reacher")
+        >>> _, info = env.reset(seed=0)
+        >>> info["success"]
+        False
+
+    Change logs:
+        * v0.2.0 - Initially added.
     """
 
     _CRITERIA = ("success", "is_success", "reacher", "pusher")
@@ -148,24 +151,39 @@ class SuccessInfo(gym.Wrapper, gym.utils.RecordConstructorArgs):
         env_name = "Reacher-v5" if self.criterion == "reacher" else "Pusher-v5"
         return goal_distance(self.env.unwrapped, env_name) < SUCCESS_RADIUS[env_name]
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
         obs, info = self.env.reset(seed=seed, options=options)
         info = dict(info)
         info["success"] = self._success(info) if self.criterion in ("reacher", "pusher") else False
         return obs, info
 
-    def step(self, action: Any):
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self.env.step(action)
         info = dict(info)
         info["success"] = self._success(info)
         return obs, reward, terminated, truncated, info
 
 
-class FlattenGoalObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
-    """Dict goal observations as one vector: ``[observation, desired_goal]`` (in this order).
+class FlattenGoalObservation(
+    gym.ObservationWrapper[np.ndarray, Any, dict[str, np.ndarray]],
+    gym.utils.RecordConstructorArgs,
+):
+    """Dict goal observations as one vector: ``[observation, desired_goal]``, in this order.
 
-    ``achieved_goal`` is left out: for Fetch it is a slice of ``observation`` already (the
-    object position, or the gripper position for FetchReach).
+    ``achieved_goal`` is left out: for Fetch it is a slice of ``observation`` already.
+
+    Args:
+        env: an env with a Dict observation space holding ``observation`` and ``desired_goal``.
+
+    Example:
+        >>> env = make_env("robotics/FetchReach-v4", flat_obs=True)
+        >>> env.observation_space.shape
+        (13,)
+
+    Change logs:
+        * v0.2.0 - Initially added.
     """
 
     def __init__(self, env: gym.Env) -> None:
@@ -189,14 +207,28 @@ class FlattenGoalObservation(gym.ObservationWrapper, gym.utils.RecordConstructor
         return np.concatenate([observation["observation"], observation["desired_goal"]])
 
 
-class MetaWorldSeeding(gym.Wrapper, gym.utils.RecordConstructorArgs):
+class MetaWorldSeeding(
+    gym.Wrapper[np.ndarray, np.ndarray, np.ndarray, np.ndarray], gym.utils.RecordConstructorArgs
+):
     """Makes ``reset(seed=s)`` reproducible on a MetaWorld Sawyer env.
 
-    The Sawyer env ignores ``reset(seed=...)`` and, by default, replays one frozen task. This
-    wrapper unfreezes it (``_freeze_rand_vec = False``, ``seeded_rand_vec = True``) so that the
-    object and goal positions are drawn from the env's own generator, and re-seeds that
-    generator on every ``reset(seed=s)``: the same seed gives the same initial state, and a
-    reset without a seed continues the generator.
+    The Sawyer env ignores ``reset(seed=...)`` and by default replays one frozen task. This
+    wrapper has it draw the object and goal positions from its own generator
+    (``seeded_rand_vec``) and re-seeds that generator at every ``reset(seed=s)``; a reset
+    without a seed continues the generator.
+
+    Args:
+        env: an env whose ``unwrapped`` is a MetaWorld Sawyer env.
+
+    Example:
+        >>> env = make_env("metaworld/reach-v3")
+        >>> first, _ = env.reset(seed=3)
+        >>> again, _ = env.reset(seed=3)
+        >>> bool(np.array_equal(first, again))
+        True
+
+    Change logs:
+        * v0.2.0 - Initially added.
     """
 
     def __init__(self, env: gym.Env) -> None:
@@ -210,16 +242,25 @@ class MetaWorldSeeding(gym.Wrapper, gym.utils.RecordConstructorArgs):
         sawyer._freeze_rand_vec = False
         sawyer.seeded_rand_vec = True
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
         if seed is not None:
             cast("SawyerXYZEnv", self.env.unwrapped).seed(int(seed))
         return self.env.reset(options=options)
 
 
-class FlipRender(gym.Wrapper, gym.utils.RecordConstructorArgs):
-    """Turns rendered frames by 180° (MetaWorld's corner cameras look with "up" at the floor:
-    flipping the rows alone would leave the picture mirrored; ``envs/pixels.py`` turns the
-    camera observations the same way)."""
+class FlipRender(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructorArgs):
+    """Turns rendered ``rgb_array`` frames by 180 degrees (for MetaWorld's corner cameras,
+    which look with "up" at the floor; the camera observations are turned the same way).
+
+    Args:
+        env: an env whose ``render`` returns one frame.
+
+    Change logs:
+        * v0.2.0 - Initially added.
+        * v0.4.0 - Frames are turned by 180 degrees, not only flipped upside down.
+    """
 
     def __init__(self, env: gym.Env) -> None:
         gym.utils.RecordConstructorArgs.__init__(self)
@@ -246,8 +287,8 @@ def _metaworld_env(
     env = env_cls(render_mode=render_mode, camera_name=camera, **kwargs)
     reset_space = env._random_reset_space
     assert reset_space is not None  # every MetaWorld v3 task sets it in __init__
-    # The task MT1 would set, without MT1's 50 resets (~1 s): goal observable, as in the
-    # MT benchmarks. Its rand_vec is a placeholder — MetaWorldSeeding draws the positions.
+    # The task MT1 would set, without MT1's 50 resets: goal observable, as in the MT
+    # benchmarks. Its rand_vec is a placeholder — MetaWorldSeeding draws the positions.
     task_kwargs = dict(env_dict.MT50_V3_ARGS_KWARGS[spec.env_name]["kwargs"])
     task_kwargs.pop("task_id", None)
     data = {
@@ -258,7 +299,7 @@ def _metaworld_env(
     }
     env.set_task(Task(env_name=spec.env_name, data=pickle.dumps(data)))  # our own bytes
     if render_mode is not None:
-        env.model.vis.quality.shadowsize = 0  # ~100 ms -> ~20 ms a frame (measured here)
+        env.model.vis.quality.shadowsize = 0  # no shadow map: much faster frames
     return env
 
 

@@ -1,22 +1,11 @@
-"""The privileged phase reference: a horizon schedule keyed on the simulator's task phase.
+"""The privileged phase reference: a horizon keyed on the simulator's task phase.
 
-Not a deployable rule and not the paper's: it reads the simulator's ground truth (where the
-gripper, the object and the goal are), which no policy-side rule can see, so that the study
-can say how much *any* phase-aware timing could gain in a regime. The phase is binary:
-
-* **contact** — the gripper is within ``radius`` (default 0.06 m, fixed before any run) of
-  the task's object: MetaWorld's first object (``_get_pos_objects()[:3]``: the puck, handle,
-  button, peg, ...), Fetch's ``object0``; for the reach tasks, which have no object to
-  handle, of the goal;
-* **free** — otherwise (approach, retreat, free-space motion).
-
-:class:`PhaseReference` runs ``near`` actions in contact and ``far`` otherwise; the study
-tunes the two values on its tuning seeds only. The distance is read at decision time, from
-the state the policy's observation came from; the chunk is never looked at.
-
-Registered as ``phase-reference`` in the ``geoaac_gym.selectors`` entry-point group, so
-``make_selector("phase-reference[near=4,far=12]")`` builds it although the core may not import
-this package.
+Not a deployable rule: :class:`PhaseReference` reads the simulator's ground truth (where the
+gripper, the object and the goal are), which no policy-side rule can see, and runs ``near``
+actions while the gripper is within ``radius`` of the task's object (the goal for reach
+tasks) and ``far`` otherwise. It bounds what any phase-aware timing could gain. Registered
+as ``phase-reference`` in the ``geoaac_gym.selectors`` entry-point group, so
+``make_selector("phase-reference[near=4,far=12]")`` builds it.
 
 >>> import geoaac_gym
 >>> env = geoaac_gym.make("metaworld/reach-v3", selector="phase-reference[near=4,far=12]")
@@ -58,7 +47,8 @@ def simulator_kind(env: gym.Env) -> str:
 def contact_distance(env: gym.Env) -> float:
     """Metres from the gripper to the task's object (the goal for reach tasks), read from the
     simulator of ``env`` (any wrapper of a MetaWorld or Gymnasium-Robotics Fetch env) after
-    its ``reset``."""
+    its ``reset``: MetaWorld's first object (``_get_pos_objects()[:3]``), Fetch's
+    ``object0``."""
     sim: Any = env.unwrapped  # a MetaWorld or Fetch env, read by duck typing
     if simulator_kind(env) == "metaworld":
         gripper = np.asarray(sim.tcp_center, dtype=np.float64)
@@ -76,13 +66,13 @@ def contact_distance(env: gym.Env) -> float:
 
 
 class PhaseReference(PrivilegedSelector):
-    """Privileged reference: ``near`` actions while the gripper is in contact range of the
-    object, ``far`` otherwise (the phase from the simulator, see the module docstring).
+    """Privileged reference: ``near`` actions while the gripper is within ``radius`` of the
+    object (:func:`contact_distance`, read at decision time), ``far`` otherwise.
 
     Args:
         near: the horizon in the contact phase.
-        far: the horizon in the free phase.
-        radius: the contact range in metres (default 0.06, fixed a priori, not tuned).
+        far: the horizon in the free phase (approach, retreat, free-space motion).
+        radius: the contact range in metres.
 
     Diagnostics: ``contact_distance`` (m) and ``contact`` (0/1).
     """
@@ -90,6 +80,7 @@ class PhaseReference(PrivilegedSelector):
     name = "phase-reference"
 
     def __init__(self, near: int = 4, far: int = 12, radius: float = 0.06) -> None:
+        # radius is fixed a priori, not tuned; the study tunes near and far on tuning seeds.
         self.near = check_int(near, "near", low=1)
         self.far = check_int(far, "far", low=1)
         self.radius = check_number(radius, "radius", 0.0, strict=True)

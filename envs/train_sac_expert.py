@@ -1,45 +1,26 @@
 """Train a Stable-Baselines3 SAC expert for a Gymnasium MuJoCo task and export its actor.
 
-This is the library side (export, verification, evaluation, saving); the command line that
-trains is ``geoaac-gym train-sac-expert`` (:mod:`geoaac_gym.cli.sac_expert`)::
+The library side (export, verification, evaluation, saving) of ``geoaac-gym train-sac-expert``
+(:mod:`geoaac_gym.cli.sac_expert`)::
 
     geoaac-gym train-sac-expert --env Reacher-v5 --steps 30000 --seed 0 --out envs/experts_data/
 
-What is saved (the only files meant for the repository):
-
-``<out>/sac_<env>.npz``
-    float32 weights of the *deterministic* SAC actor, loaded with ``allow_pickle=False``:
-    ``W0, b0, W1, b1, ...`` for the latent MLP (ReLU after every layer), ``W_mu, b_mu`` for
-    the mean layer, and ``action_low, action_high``. The deterministic action is
-    ``low + (tanh(mu(latent(obs))) + 1) / 2 * (high - low)``, which is what
-    ``model.predict(obs, deterministic=True)`` returns. Before saving, that NumPy forward pass
-    is checked against SB3 on a batch of observations (max abs error must be below 1e-5).
-``<out>/sac_<env>.json``
-    architecture, env id, training steps, seed, wall time, the final evaluation (mean return,
-    success rate over seeded episodes), the success criterion, and five observation / SB3
-    action pairs that tests compare the NumPy actor against.
-
-SB3's own ``.zip`` checkpoint contains pickles: it is written only to ``--ckpt-dir``
-(``/tmp/geoaac_sac`` by default) together with the replay buffer, so that a run can be
-continued with ``--resume``; it is never meant to be committed.
-
-Success criteria (measured on the final state of an episode, deterministic policy):
-
-* ``Reacher-v5`` (50 steps): ``||fingertip - target||_xy < 0.02``; ``obs[8:10]`` is
-  ``fingertip - target`` in the plane.
-* ``Pusher-v5`` (100 steps): ``||object - goal||_xy < 0.05`` from
-  ``env.unwrapped.get_body_com("object")`` and ``get_body_com("goal")``. The object starts
-  more than 0.17 from the goal, so 0.05 means it was really pushed there (the cylinder's
-  radius is about 0.05).
-
-Progress is printed by a small callback, :class:`PrintProgress` (SB3's ``progress_bar=True``
-needs rich, which is not a dependency of this project).
+It saves ``<out>/sac_<env>.npz``, the float32 weights of the deterministic actor
+(``W0, b0, W1, b1, ...`` of the ReLU MLP, ``W_mu, b_mu``, ``action_low, action_high``; loaded
+with ``allow_pickle=False`` by :class:`~geoaac_gym.envs.experts.MLPActor`), and
+``<out>/sac_<env>.json``: architecture, training settings, the final evaluation, the success
+criterion and five observation / SB3 action pairs the tests compare against. SB3's own
+``.zip`` holds pickles: it goes to ``--ckpt-dir`` only (with the replay buffer, for
+``--resume``), never to the repository. Success is the registry's criterion
+(:data:`~geoaac_gym.envs.registry.SUCCESS_RADIUS`) on an episode's final state.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -60,8 +41,11 @@ def final_distance(env_id: str, env: gym.Env, obs: np.ndarray) -> float:
     return goal_distance(env.unwrapped, env_id)
 
 
-def evaluate(env_id: str, act, episodes: int, seed0: int = 0) -> dict:
-    """Run ``act(obs) -> action`` for ``episodes`` episodes, reset with seeds ``seed0 + i``."""
+def evaluate(
+    env_id: str, act: Callable[[np.ndarray], np.ndarray], episodes: int, seed0: int = 0
+) -> dict[str, Any]:
+    """Run ``act(obs) -> action`` for ``episodes`` episodes, reset with seeds ``seed0 + i``:
+    mean and std of the return, success rate and mean final distance."""
     env = gym.make(env_id)
     returns, successes, dists = [], [], []
     for i in range(episodes):
@@ -86,8 +70,9 @@ def evaluate(env_id: str, act, episodes: int, seed0: int = 0) -> dict:
     }
 
 
-def export_actor(model) -> tuple[dict[str, np.ndarray], list[int]]:
-    """The deterministic actor's weights as float32 arrays, and the hidden sizes."""
+def export_actor(model: Any) -> tuple[dict[str, np.ndarray], list[int]]:
+    """The deterministic actor's weights of an SB3 SAC ``model`` as float32 arrays, and the
+    hidden sizes; a ``TypeError`` for an actor other than the plain MLP one."""
     import torch.nn as nn
 
     actor = model.actor
@@ -127,7 +112,7 @@ def numpy_actor(arrays: dict[str, np.ndarray], obs: np.ndarray) -> np.ndarray:
 class PrintProgress:
     """A tiny progress 'bar' as an SB3 callback: one line every ``every`` steps."""
 
-    def __new__(cls, total: int, every: int = 1000):
+    def __new__(cls, total: int, every: int = 1000) -> Any:
         from stable_baselines3.common.callbacks import BaseCallback
 
         class _Cb(BaseCallback):
@@ -156,8 +141,12 @@ class PrintProgress:
         return _Cb()
 
 
-def save_expert(model, env_id: str, out: Path, meta: dict, eval_episodes: int) -> dict:
-    """Verify the NumPy actor against SB3, evaluate it, write ``.npz`` + ``.json``."""
+def save_expert(
+    model: Any, env_id: str, out: Path, meta: dict[str, Any], eval_episodes: int
+) -> dict[str, Any]:
+    """Verify the NumPy actor against SB3 (a ``RuntimeError`` beyond 1e-5), evaluate it over
+    ``eval_episodes`` episodes and write ``sac_<env_id>.npz`` + ``.json`` to ``out``; returns
+    what the JSON holds. ``meta`` (training settings) is stored as is."""
     arrays, hidden = export_actor(model)
     rng = np.random.default_rng(0)
     env = gym.make(env_id)

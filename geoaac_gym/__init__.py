@@ -24,7 +24,7 @@ from geoaac_gym.tasks import register_tasks
 from geoaac_gym.types import ActionLayout, ChunkBatch, ChunkPrediction, Decision
 from geoaac_gym.wrappers import ChunkedExecutionWrapper
 
-__version__ = "0.5.0"
+__version__ = "0.6.0"
 
 __all__ = [
     "CHUNKED_ENV_ID",

@@ -10,32 +10,22 @@ objects, so that the same actions afterwards give bit-identical observations, re
         geoaac_gym.restore(env, snap)              # env and rng as they were at the snapshot
         ...                                        # run this continuation
 
-A snapshot holds, found by one walk of the chain (each wrapper, ``env.unwrapped``, and the
-selectors the layers hold):
+A snapshot holds, found by one walk of the chain (each wrapper, ``env.unwrapped`` and the
+``stateful`` selectors the layers hold):
 
-* the simulation: MuJoCo's integration state (``mj_getState`` with ``mjSTATE_INTEGRATION``:
-  time, qpos, qvel, act, warm start, controls, applied forces, mocap, ...), every other array
-  of ``data`` whose size the model fixes (the frames and forces of the last step, which an env
-  may read before its next ``mj_step``: Fetch sets its mocap from the gripper's ``xpos``), and
-  the model's parameter arrays (tasks move bodies and sites at reset; the asset arrays --
-  meshes, textures, BVH, height fields, skins, flexes -- are left out: no task changes them);
-* every layer's own attributes, deep-copied: the wrappers' (``TimeLimit``'s elapsed steps, the
-  perturbations' generators, the chunked wrapper's timeline: queued actions, held gripper,
-  counters, prefix, ``episode_seed``), the base env's (episode variables, targets,
-  ``np_random``, spaces) and those of a ``stateful`` selector; left out is what is structure,
-  not state: other layers and selectors, MuJoCo objects (model, data, renderers), Gymnasium's
-  renderers, modules, functions and :class:`~geoaac_gym.execution.ExecutionContext` (the
-  selector's bound context);
-* the states of generators outside the env, passed as ``rngs``.
+* the simulation: MuJoCo's integration state (``mj_getState``, ``mjSTATE_INTEGRATION``), every
+  other array of ``data`` whose size the model fixes, and the model's parameter arrays (not
+  its assets: meshes, textures, BVH, height fields, skins, flexes);
+* each layer's own attributes, deep-copied, less what is structure: other layers and
+  selectors, MuJoCo objects, renderers, modules, functions and the
+  :class:`~geoaac_gym.execution.ExecutionContext`;
+* the states of the generators passed as ``rngs``.
 
-:func:`restore` writes fresh copies of the attributes into the same layer and selector
-objects (removing attributes set since), the arrays into the same ``MjModel`` and ``MjData``
-and the generator states into the same generators: references to the env, its layers, its
-selector, ``data`` and ``model`` stay valid (references to attribute *values*, such as
-``env.unwrapped.np_random``, are replaced). Contacts and constraint rows (``data.contact``,
-``efc_*``) are recomputed for the restored state, as the next ``mj_step`` recomputes them;
-solver statistics, warnings and timers are not restored. A snapshot refers to its env
-weakly (to know the env it restores into): holding one does not keep the env alive.
+:func:`restore` writes fresh copies into the same objects (attributes set since are
+removed), so references to the env, its layers, its selector, ``data`` and ``model`` stay
+valid; references to attribute values (``env.unwrapped.np_random``) are replaced. Contacts
+and constraint rows are recomputed (``mj_forward``); solver statistics, warnings and timers
+are not restored. A snapshot refers to its env weakly.
 
 Example:
     >>> import numpy as np, geoaac_gym
@@ -313,6 +303,9 @@ def _save_physics(mujoco: Any, model: Any, data: Any) -> _Physics:
     mujoco.mj_getState(model, data, state, spec)
     return _Physics(
         state=state,
+        # More than the integration state: an env may read the last step's frames before its
+        # next mj_step (Fetch sets its mocap from the gripper's xpos); tasks move bodies and
+        # sites at reset, hence the model's parameter arrays.
         data={n: getattr(data, n).copy() for n in _array_fields(data, _DATA_ARENA)},
         model={n: getattr(model, n).copy() for n in _array_fields(model, _MODEL_ASSETS)},
     )

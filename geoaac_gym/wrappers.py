@@ -221,13 +221,9 @@ class ChunkedExecutionWrapper(
 
     @property
     def spec(self) -> gym.envs.registration.EnvSpec | None:  # type: ignore[override]  # an attribute in gym.Wrapper
-        """The spec ``gym.make(env.spec)`` rebuilds this env from.
-
-        A wrapper built by a registered entry point (``geoaac_gym/Chunked-v0``) *is* that
-        env: ``gym.make`` stored the registered spec on the innermost env, and that spec alone
-        (no inner wrappers, no extra ``additional_wrappers``) is what rebuilds it. Otherwise it
-        is the inner env's spec plus this wrapper, as for any Gymnasium wrapper.
-        """
+        """The spec ``gym.make(env.spec)`` rebuilds this env from: the registered spec for a
+        wrapper built by ``geoaac_gym/Chunked-v0``, else the inner env's spec plus this
+        wrapper, as for any Gymnasium wrapper."""
         if self._cached_spec is None and self._root_entry_points:
             own = self.env.unwrapped.spec
             if own is not None and any(own.entry_point == e for e in self._root_entry_points):
@@ -249,11 +245,9 @@ class ChunkedExecutionWrapper(
 
     @property
     def prefix(self) -> ActionPrefix | None:
-        """With ``delay_mode="rtc"``: what the last chunk still runs when the next one is
-        computed — its actions from the horizon on, clipped, the first d of them committed (the
-        queued ones) — for a policy to guide the next generation with
-        (``policy.predict(obs, prefix=env.prefix)``). ``None`` before the first chunk of an
-        episode and in the other modes."""
+        """With ``delay_mode="rtc"``: the last chunk's actions from the horizon on, clipped, the
+        first d of them committed, for ``policy.predict(obs, prefix=env.prefix)``. ``None``
+        before the first chunk of an episode and in the other modes."""
         return self._prefix
 
     def hold_action(self) -> np.ndarray:
@@ -328,16 +322,11 @@ class ChunkedExecutionWrapper(
     ) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         """Runs a chunk with a horizon decided already, without asking the selector.
 
-        :meth:`step` is ``selector.select(action, env.layout)`` followed by this: the same
-        validation of ``action``, the same sub-steps and the same ``info`` (whose
-        ``selector`` is still this wrapper's label, and whose ``diagnostics`` are the
-        decision's). It is the second half for callers that decide for many envs at once:
-        one :meth:`~geoaac_gym.selectors.HorizonSelector.select_batch` on the B predictions
-        of a round (what :func:`~geoaac_gym.harness.evaluation.evaluate` does with several
-        envs and a selector that keeps no per-episode state), then one call per env. The
-        decision must come from a selector configured as this wrapper's (and, for the
-        records to be :meth:`step`'s, from ``layout=env.layout``); a selector that keeps
-        per-episode state (``stateful``) must decide through :meth:`step`.
+        :meth:`step` is ``selector.select(action, env.layout)`` followed by this (the same
+        validation, sub-steps and ``info``), so a caller can decide for many envs with one
+        :meth:`~geoaac_gym.selectors.HorizonSelector.select_batch` and then run each. The
+        decision must come from a selector configured as this wrapper's, with
+        ``layout=env.layout``; a ``stateful`` selector must decide through :meth:`step`.
 
         Example:
             >>> import gymnasium as gym, numpy as np

@@ -1,48 +1,4 @@
-"""The policy protocol every evaluation uses.
-
-A chunk policy maps an observation to a :class:`~geoaac_gym.ChunkPrediction` (one
-generation: the chunk and, as the selectors need them, the velocity trace, samples and
-attention) and a batch of observations to a :class:`~geoaac_gym.ChunkBatch` in one pass.
-:class:`~geoaac_gym.policies.FlowMatchingPolicy` implements it; so can a user's policy, e.g.
-with the adapters of :mod:`geoaac_gym.policies.adapters`. ``isinstance(obj, ChunkPolicy)``
-checks the methods and attributes exist (not their signatures).
-
-Conventions:
-
-* ``predict(obs, *, task=None, num_samples=1, record_attention=False,
-  attention_step=3, rng=None)``: with ``num_samples=N > 1`` the N stochastic chunks are
-  returned as ``samples`` (N, H, D) and ``actions`` is sample 0; ``record_attention``
-  asks for the (H, H) action self-attention at ``attention_step`` (1-indexed);
-  ``rng`` is a ``numpy.random.Generator`` (or seed) for the noise.
-* ``predict_batch(obs (B, ...), *, tasks=None, ..., rngs=None)``: row b as
-  ``predict(obs[b], rng=rngs[b])`` would give it.
-* ``reset(seed=None)``: start an episode (stateful policies clear their state); a seed
-  reseeds the policy's own generator.
-* ``chunk_size`` (H) and ``action_dim`` (D) of the chunks it predicts;
-* ``tasks``: the task names a multi-task policy knows (``predict(task=...)`` takes one of
-  them), ``()`` for a single-task policy;
-* ``denoising_steps``: T, the number of velocity evaluations in ``pred.velocities`` (what the
-  wrapper's ``denoising_steps`` must match), or ``None`` for a policy that records no
-  velocity trace (a scripted expert).
-
-These are everything the harness reads of a policy besides its predictions, so it never
-has to guess with ``getattr`` — except one optional member:
-
-* ``make_kwargs``: a mapping of extra :func:`geoaac_gym.make` arguments the policy's
-  observations need, e.g. ``{"cameras": ("corner2",), "image_size": (224, 224)}`` for camera
-  images (observations then are ``{"agent_pos": state, "pixels": {camera: uint8 image}}``
-  dicts, batched key by key: :mod:`geoaac_gym.utils.observations`).
-  :func:`~geoaac_gym.harness.evaluation.env_kwargs` merges it into the env's arguments; it
-  may not set those the evaluation decides (``chunk_size``, ``layout``, ...: a ``ValueError``).
-
-and one optional argument:
-
-* ``prefixes`` of ``predict_batch`` (``prefix`` of ``predict``): one
-  :class:`~geoaac_gym.types.ActionPrefix` (or ``None``) per row, what the previous chunk
-  still runs; a policy that takes it guides the generation towards it (real-time chunking,
-  :mod:`geoaac_gym.guidance`) and records the guided velocities. The harness passes it only
-  under ``@rtc-<d>``, and refuses that regime for a policy without it.
-"""
+"""The policy protocol every evaluation uses: :class:`ChunkPolicy` and :func:`check_policy`."""
 
 from __future__ import annotations
 
@@ -61,7 +17,34 @@ POLICY_MEMBERS = ("chunk_size", "action_dim", "tasks", "denoising_steps", "predi
 
 @runtime_checkable
 class ChunkPolicy(Protocol):
-    """What :func:`geoaac_gym.harness.evaluation.evaluate` needs of a policy (see the module doc)."""
+    """What :func:`geoaac_gym.harness.evaluation.evaluate` needs of a policy.
+
+    A chunk policy maps an observation to a :class:`~geoaac_gym.ChunkPrediction` (the chunk
+    and, as the selectors need them, the velocity trace, samples and attention) and a batch
+    of observations to a :class:`~geoaac_gym.ChunkBatch` in one pass.
+    :class:`~geoaac_gym.policies.FlowMatchingPolicy` implements it; so can a user's policy,
+    e.g. with :mod:`geoaac_gym.policies.adapters`. ``isinstance(obj, ChunkPolicy)`` checks
+    that the members exist, not their signatures.
+
+    * ``predict(obs, ...)``: with ``num_samples=N > 1`` the N chunks are ``samples``
+      (N, H, D) and ``actions`` is sample 0; ``record_attention`` asks for the (H, H) action
+      self-attention at ``attention_step`` (1-indexed); ``rng`` is a generator (or seed)
+      for the noise.
+    * ``predict_batch(obs (B, ...), ..., rngs=None)``: row b as
+      ``predict(obs[b], rng=rngs[b])`` would give it.
+    * ``reset(seed=None)``: start an episode; a seed reseeds the policy's own generator.
+    * ``chunk_size`` (H) and ``action_dim`` (D) of its chunks; ``tasks``, the task names a
+      multi-task policy takes (``()`` for a single-task one); ``denoising_steps``, T of
+      ``pred.velocities`` (what the wrapper's ``denoising_steps`` must match), or ``None``
+      for a policy that records no velocity trace.
+
+    Optional: ``make_kwargs``, extra :func:`geoaac_gym.make` arguments its observations
+    need (``{"cameras": ("corner2",), "image_size": (224, 224)}``; not those the evaluation
+    decides, such as ``chunk_size``); and ``prefixes`` of ``predict_batch`` (``prefix`` of
+    ``predict``), one :class:`~geoaac_gym.types.ActionPrefix` or ``None`` per row, towards
+    which the generation is guided (real-time chunking, :mod:`geoaac_gym.guidance`), which
+    the ``@rtc-<d>`` regime needs.
+    """
 
     @property
     def chunk_size(self) -> int: ...

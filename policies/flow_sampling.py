@@ -1,23 +1,16 @@
 """The two samplers of the reference flow policy: :class:`FastSampler` and the reference loop.
 
-Sampling integrates T Euler steps ``x ← x + (1/T)·v(x, τ_t)`` with ``τ_t = t/T`` (the times
-the geometry assumes by default), from noise (τ = 0) to data (τ = 1). :func:`reference_sample`
+Both integrate T Euler steps ``x ← x + (1/T)·v(x, τ_t)`` at ``τ_t = t/T`` (the times the
+geometry assumes by default), from noise (τ = 0) to data (τ = 1). :func:`reference_sample`
 calls :meth:`~geoaac_gym.policies.flow_network.FlowActionHead.forward` T times, the readable
-definition; :func:`fast_sample` runs a :class:`FastSampler`, which computes what does not change
-across the T steps once (the conditioning, every block's adaLN modulation for all T flow times
-in one product, the time embeddings), folds ``1/sqrt(d_head)`` into the query weights and runs
-each step as ~25 plain tensor operations per block: 3-4x fewer milliseconds at B = 1
-(``benchmarks/bench_policy.py`` measures both in one run). The two agree to float32 rounding,
-amplified by the flow (``tests/test_fast_sampler.py``). With a
+definition; :func:`fast_sample` runs a :class:`FastSampler`, which does once what the T steps
+share. The two agree to float32 rounding, amplified by the flow. With a
 :class:`~geoaac_gym.policies.flow_guidance.Guide` every step's velocity is the guided one.
 
 **Batch invariance.** In the fast sampler every matrix product runs on fixed-size tiles, one
-(H, K) tile of action tokens or one (1, K) conditioning row per generation (a batched matrix
-product), so the BLAS kernel, and with it the rounding, of a generation's products does not
-depend on how many generations share the call. A row of ``predict_batch`` is therefore bit for
-bit ``predict`` of that observation with that generator, for any B, on a given CPU and torch
-build (tested with the bundled policies at B = 1...64). Across CPUs (AVX2 vs AVX-512, AMD vs
-Intel) the kernels differ and the float32 results agree only to rounding.
+(H, K) tile of action tokens or one (1, K) conditioning row per generation, so a row of
+``predict_batch`` is bit for bit ``predict`` of that observation with that generator, for any
+batch size, on a given CPU and torch build (other CPUs round float32 differently).
 """
 
 from __future__ import annotations
@@ -77,15 +70,16 @@ class FastSampler:
     product, its scale biases shifted by 1 (``x·(1 + scale)`` becomes ``x·scale'``);
     ``1/sqrt(d_head)`` folded into the query weights and the GELU's ½ into the second
     feed-forward weights. Per call: the conditioning once, all T x (L + 1) modulations in one
-    product, then per step and block ~25 tensor operations (the tanh GELU written out: torch's
-    fused one is several times slower on CPU at these sizes).
+    product, then the steps. Every product is a batched product over per-generation tiles
+    (see the module docstring).
 
-    Every product is a batched product over fixed tiles, one per generation: the (H, K) action
-    tokens, or the one conditioning row. A generation's rounding then does not depend on the
-    batch it is in (see the module docstring). The model's weights are copied when the sampler
-    is built: :meth:`~geoaac_gym.policies.modeling_flow.FlowMatchingPolicy.predict_batch`
-    rebuilds it when a parameter or buffer was updated in place (:meth:`is_current`).
-    Inputs and weights live on the model's device; the loop has no host synchronisation.
+    The weights are copied when the sampler is built: rebuild it when a parameter or buffer
+    changed in place (:meth:`is_current`), as
+    :meth:`~geoaac_gym.policies.modeling_flow.FlowMatchingPolicy.predict_batch` does. Inputs
+    and weights live on the model's device; the loop has no host synchronisation.
+
+    Args:
+        model: the velocity network whose weights the sampler copies.
     """
 
     def __init__(self, model: FlowActionHead) -> None:
@@ -250,7 +244,8 @@ class FastSampler:
             h = torch.addcmul(h, gate1, torch.baddbmm(proj_b, out, proj_w))
             a = torch.addcmul(shift2, nn.functional.layer_norm(h, (d,), eps=1e-6), scale2)
             u = torch.baddbmm(ff1_b, a, ff1_w)
-            # GELU(u) = ½u(1 + tanh(c(u + 0.044715u³))); the ½ is in ff2_w
+            # GELU(u) = ½u(1 + tanh(c(u + 0.044715u³))), written out (faster on CPU than
+            # torch's fused GELU at these sizes); the ½ is in ff2_w
             g = torch.addcmul(u, u * u, u, value=0.044715)
             if inplace:  # the same values; autograd (guidance) needs the copies
                 g = g.mul_(_GELU_C).tanh_().add_(1.0).mul_(u)
@@ -266,10 +261,8 @@ class FastSampler:
 def pad_rows(tensor: torch.Tensor, multiple: int = 4) -> torch.Tensor:
     """Pad the leading axis with zero rows up to a multiple of ``multiple``.
 
-    The reference sampler pads to 4: on some CPUs matrix products of fewer than 12 rows take
-    kernels whose rounding differs from the batched ones unless the row count is a multiple
-    of 4 (not on all: an AVX-512 Xeon differs from B = 9 on). The fast sampler pads to its
-    :attr:`FastSampler.row_multiple`.
+    The reference sampler pads to 4, which on some CPUs (not all) keeps a row's rounding
+    independent of its batch; the fast sampler pads to :attr:`FastSampler.row_multiple`.
     """
     extra = -tensor.shape[0] % multiple
     if not extra:

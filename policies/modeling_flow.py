@@ -1,19 +1,12 @@
-"""The reference flow-matching chunk policy (LeRobot's modeling split).
+"""The reference flow-matching chunk policy, :class:`FlowMatchingPolicy` (LeRobot's modeling split).
 
-:class:`FlowMatchingPolicy` is the user-facing object: ``predict(obs)`` returns a
-:class:`~geoaac_gym.ChunkPrediction` with the chunk, the velocity at every step, the flow
-times and the starting noise (all in action units), and on request N stochastic samples (MS)
-and the attention (SA). Noise comes from NumPy generators, so a prediction is a pure function
-of the observation, the weights and the generator's seed.
-
-Its parts, one module each: the velocity network :class:`FlowActionHead`
-(:mod:`geoaac_gym.policies.flow_network`: a small DiT-style transformer trained by rectified
-flow, τ = 0 noise, τ = 1 data); the two samplers of :data:`SAMPLERS`, ``"fast"`` (the default,
-:class:`FastSampler`) and ``"reference"`` (:meth:`FlowActionHead.forward` T times), which
-integrate T Euler steps at ``τ_t = t/T`` (:mod:`geoaac_gym.policies.flow_sampling`; with the
-fast one a row of ``predict_batch`` is bit for bit what ``predict`` gives); and real-time
-chunking's guidance towards an :class:`~geoaac_gym.ActionPrefix`
-(:mod:`geoaac_gym.policies.flow_guidance`).
+``predict(obs)`` returns a :class:`~geoaac_gym.ChunkPrediction` with the chunk, the velocity at
+every step, the flow times and the starting noise (all in action units), and on request N
+stochastic samples (MS) and the attention (SA). Noise comes from NumPy generators, so a
+prediction is a pure function of the observation, the weights and the generator's seed. The
+network is in :mod:`geoaac_gym.policies.flow_network`, the samplers in
+:mod:`geoaac_gym.policies.flow_sampling`, real-time chunking's guidance in
+:mod:`geoaac_gym.policies.flow_guidance`.
 """
 
 from __future__ import annotations

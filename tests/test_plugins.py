@@ -154,7 +154,7 @@ def test_entry_points_name_installed_selectors(plugin, monkeypatch):
 def test_unknown_names_list_plugins_or_say_none_are_installed(monkeypatch):
     fake_entry_points(monkeypatch)
     with pytest.raises(ValueError, match=r"entry-point group 'geoaac_gym\.selectors' \(none"):
-        make_selector("pace")
+        make_selector("no-such-rule")
 
 
 def test_evaluate_and_sweep_spec_take_module_class_names(plugin, checkpoint):

@@ -52,7 +52,6 @@ import difflib
 import importlib
 import importlib.metadata
 import inspect
-import re
 from pathlib import Path
 from typing import Any
 
@@ -68,7 +67,7 @@ from geoaac_gym.selectors.geoaac import GeoAAC, GeoAACLatency, GeoAACScaled
 from geoaac_gym.selectors.learned import LearnedHorizon
 from geoaac_gym.selectors.methods import MethodKind, MethodSpec
 from geoaac_gym.selectors.multisample import MultiSample
-from geoaac_gym.selectors.names import parse_selector_name
+from geoaac_gym.selectors.names import fixed_horizon, parse_selector_name
 from geoaac_gym.selectors.pace import Pace
 from geoaac_gym.selectors.self_attention import SelfAttention
 from geoaac_gym.selectors.temporal_ensemble import TemporalEnsemble
@@ -100,9 +99,18 @@ __all__ = [
 #: Names :func:`make_selector` understands ("fixed-<h>" for any h >= 1), besides
 #: ``"package.module:Class"`` and the installed plugins (:func:`plugin_selectors`).
 SELECTOR_NAMES = (
-    "fixed-<h>", "geoaac", "geoaac-uncorrected", "geoaac-nomotion", "ms", "sa",
-    "geoaac-latency", "geoaac-scaled[alpha=<M scale>]", "shuffled[of=<method>]",
-    "learned[path=<export dir>]", "temporal-ensemble", "pace[threshold=<task threshold>]",
+    "fixed-<h>",
+    "geoaac",
+    "geoaac-uncorrected",
+    "geoaac-nomotion",
+    "ms",
+    "sa",
+    "geoaac-latency",
+    "geoaac-scaled[alpha=<M scale>]",
+    "shuffled[of=<method>]",
+    "learned[path=<export dir>]",
+    "temporal-ensemble",
+    "pace[threshold=<task threshold>]",
 )  # fmt: skip - a table of names, several a line
 
 #: The entry-point group in which installed packages declare selectors (name -> class).
@@ -176,7 +184,7 @@ def _import_class(target: str, name: str) -> type[HorizonSelector]:
 
 def _unknown_selector(name: str, base: str, plugins: dict[str, Any]) -> ValueError:
     known = [
-        *(n.split("[")[0] for n in SELECTOR_NAMES[1:]),
+        *(parse_selector_name(n.replace("<", "").replace(">", ""))[0] for n in SELECTOR_NAMES[1:]),
         *(f"fixed-{h}" for h in (1, 2, 4, 8, 12, 16)),
         *plugins,
     ]
@@ -195,9 +203,9 @@ def _resolve(name: str, base: str) -> tuple[type[HorizonSelector], dict[str, Any
     if ":" in base:
         return _import_class(base, name), {}
     key = base.lower()
-    fixed = re.fullmatch(r"fixed-(\d+)", key)
-    if fixed:
-        return Fixed, {"h": int(fixed.group(1))}
+    fixed = fixed_horizon(key)
+    if fixed is not None:
+        return Fixed, {"h": fixed}
     if key == "fixed":
         return Fixed, {}
     if key in _NAMED:

@@ -115,8 +115,7 @@ def decisions(
     actions: Sequence[Any] | None = None,
 ) -> list[Decision]:
     """One :class:`Decision` per env from a batched path that has already checked its
-    horizons (Python ints in [1, H]): without the dataclass's ``__init__``, which would
-    cost about a fifth of a vectorised selector's budget per env."""
+    horizons (Python ints in [1, H]), built without the dataclass's validating ``__init__``."""
     new = object.__new__
     out = []
     for i, (horizon, diag) in enumerate(zip(horizons, diagnostics, strict=True)):
@@ -142,12 +141,10 @@ class HorizonSelector(abc.ABC):
       fields it reads besides ``actions`` (``"velocities"``, ``"samples"``, ``"attention"``):
       the wrapper's action space asks the policy for exactly these, and :meth:`select`
       refuses a prediction without them;
-    * implement :meth:`_select` ``(pred, layout, step) -> Decision``: ``pred`` is a validated
-      :class:`~geoaac_gym.types.ChunkPrediction` (float64 arrays: ``pred.actions`` (H, D),
-      ``pred.velocities`` (T, H, D), ...), ``layout`` the env's
-      :class:`~geoaac_gym.types.ActionLayout` (which dims are translation, rotation,
-      gripper), ``step`` the wrapper's :class:`~geoaac_gym.execution.DecisionStep` (decision
-      index, env steps so far, the previous chunk's tail); return a
+    * implement :meth:`_select` ``(pred, layout, step) -> Decision``: ``pred`` a validated
+      :class:`~geoaac_gym.types.ChunkPrediction` (float64 arrays), ``layout`` the env's
+      :class:`~geoaac_gym.types.ActionLayout`, ``step`` the wrapper's
+      :class:`~geoaac_gym.execution.DecisionStep`; return a
       :class:`~geoaac_gym.types.Decision`: the horizon, in ``[1, pred.horizon]``, and a dict
       of diagnostics (scalars are recorded per episode).
 
@@ -181,11 +178,8 @@ class HorizonSelector(abc.ABC):
         >>> Halfway(fraction=0.25).spec.kind
         <MethodKind.ADAPTIVE: 'adaptive'>
 
-    Saved in an importable module (``mypkg/rules.py``), it is a selector name everywhere one
-    is taken: ``make_selector("mypkg.rules:Halfway[fraction=0.25]")``, ``geoaac_gym.make``,
-    ``evaluate``, ``geoaac-gym eval/sweep/compare --selector 'mypkg.rules:Halfway[fraction=0.25]'``
-    (see :func:`~geoaac_gym.selectors.make_selector`; installed packages can also declare it
-    in the ``geoaac_gym.selectors`` entry-point group).
+    Saved in an importable module (``mypkg/rules.py``), ``"mypkg.rules:Halfway[fraction=0.25]"``
+    is a selector name wherever one is taken (:func:`~geoaac_gym.selectors.make_selector`).
     """
 
     #: The base of the label, and the name :func:`~geoaac_gym.selectors.make_selector` takes.
@@ -411,8 +405,9 @@ _FIRST = DecisionStep()
 
 
 def _adapt_old_hooks(cls: type) -> None:
-    """Accept selectors written for 0.5 (``keeps_state``, ``_select(pred, layout)``,
-    ``_select_batch(batch, layout)``, ``reset()``), with a :class:`DeprecationWarning`."""
+    """Accept the deprecated hooks (``samples_per_decision = N``, ``keeps_state``,
+    ``_select(pred, layout)``, ``_select_batch(batch, layout)``, ``reset()``), each with a
+    :class:`DeprecationWarning`."""
     samples = cls.__dict__.get("samples_per_decision")
     if isinstance(samples, int):
         warnings.warn(

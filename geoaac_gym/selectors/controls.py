@@ -1,11 +1,5 @@
-"""Null controls: rules that keep a method's horizons but throw away its timing.
-
-:class:`Shuffled` (``shuffled[of=<method>]``) ignores the chunk and draws each horizon from
-``<method>``'s empirical horizon distribution (its counts per horizon in the same regime and
-task, ``horizons=``). If a method's gain over it is nil, the method's *timing* carried no
-information: any rule with the same mix of horizons would do as well. Each draw is seeded by
-the episode's reset seed and the decision's index alone (:func:`~geoaac_gym.seeding.decision_rng`), so a control's episode i is paired with every method's episode i, two
-controls draw the same uniform numbers (comonotone), and a rerun gives the same horizons.
+"""Null controls: rules that keep a method's horizons but throw away its timing
+(``docs/method.md``, Controls).
 
 >>> import numpy as np
 >>> from geoaac_gym import ChunkPrediction
@@ -73,15 +67,19 @@ def format_horizon_counts(horizons: Iterable[int]) -> str:
 class Shuffled(HorizonSelector):
     """The null control of method ``of``: horizons drawn from its distribution, at random times.
 
+    It never reads the chunk. With ``u = decision_rng(seed, decision).random()``
+    (:func:`~geoaac_gym.seeding.decision_rng`: the episode's seed and the decision's index
+    alone), the horizon is the smallest h of ``horizons`` whose cumulative share exceeds u:
+    the inverse CDF of the counts, so episodes are paired across methods and controls.
+
     Args:
         of: the label of the method whose horizons it draws (part of the label).
         horizons: that method's horizon counts, ``"h:count/..."`` or a mapping (not part of
             the label: within a regime the control of ``of`` is one rule). Sweeps and the
             study fill it per task from ``of``'s episodes in the same run directory.
 
-    The episode's seed comes from :meth:`reset` (the wrapper passes its reset seed; without
-    one the selector counts its own episodes from 0), the decision's index from each
-    decision's ``step``. Diagnostics: ``draw``, the uniform number.
+    The seed is the one :meth:`reset` gets (without one, the selector's own episode count
+    from 0); the decision's index is ``step.decision``. Diagnostics: ``draw``, u.
     """
 
     name = "shuffled"

@@ -24,21 +24,15 @@ _NO_MOTION = {"k_motion": math.nan, "motion": math.nan, "q": math.nan}
 class GeoAAC(HorizonSelector):
     """Geometry-aware adaptive action chunking, exactly as ``docs/method.md`` fixes it.
 
-    From the velocity trace of the generation: the prefix profile Ũ (Eqs. 2-6), the median
-    of the cumulative positive relative growth k50 (Eqs. 7-10), and the motion-aware lower
-    bound k_motion (Eqs. 11-13); the horizon is ``max(k50, k_motion)`` (Eq. 13).
+    From the velocity trace: the prefix profile Ũ (Eqs. 2-6); k50 = ⌊k̂ + ½⌋, where the
+    cumulative positive relative growth F of Ũ crosses ½ (Eqs. 7-10); the motion bound
+    ``k_motion = ⌊k_min + (1 - q)(H - k_min) + ½⌋`` with ``q = min(M / α, 1)`` (Eqs. 11-13).
+    The horizon is ``max(k50, k_motion)`` (Eq. 13); with T = 1 (no transition) it is H.
 
     Args:
         k_min: the shortest horizon the motion bound allows (Eq. 13), clamped to [1, H].
-            Default 4 = H/4 for the paper's H = 16: the paper's GR00T runs average 7.8-10.5
-            actions per chunk with fixed-8 the best fixed baseline, so a floor of 4 lets
-            GeoAAC go to half the best fixed horizon on fast motion but no further — below
-            4 the paper's own fixed-2/fixed-4 rows lose 2-45 points (Tables I, III).
-        alpha: the motion scale (Eq. 12) in the env's delta-action units. Default 3.0: the
-            movement threshold the MS authors use for the same kind of normalised delta
-            actions (``move_th = 3.0``), so both adaptive rules call "the chunk has moved"
-            at the same scale; a chunk whose net motion reaches α may be cut at k_min.
-            On MetaWorld/Fetch (actions in [-1, 1] per step) 3.0 is three full-speed steps.
+        alpha: the motion scale (Eq. 12) in the env's delta-action units: a chunk whose net
+            motion reaches α may be cut at k_min. ``docs/method.md`` gives the defaults' reasons.
         temporal_correction: use the stage weights w_t (Eq. 5); ``False`` gives U (Eq. 3),
             the paper's uncorrected ablation.
         motion_bound: apply ``max(k50, k_motion)``; ``False`` returns k50 (ablation).
@@ -134,7 +128,13 @@ class GeoAAC(HorizonSelector):
             chosen = np.maximum(k50, k_motion)
             motions, levels = np.asarray(motion).tolist(), np.asarray(q).tolist()
             rows = zip(
-                profile, cdf, k_hat.tolist(), k50.tolist(), k_motion.tolist(), motions, levels,
+                profile,
+                cdf,
+                k_hat.tolist(),
+                k50.tolist(),
+                k_motion.tolist(),
+                motions,
+                levels,
                 strict=True,
             )  # fmt: skip - one row per env
         else:
@@ -155,18 +155,14 @@ class GeoAAC(HorizonSelector):
 
 
 class GeoAACLatency(GeoAAC):
-    """Ours, not the paper's: GeoAAC that knows the inference latency.
+    """Ours, not the paper's: GeoAAC on the part of the chunk that runs under async latency.
 
-    Under async execution (``delay_mode`` ``"async"`` or ``"rtc"`` with a delay of d control
-    steps) the chunk's first d actions are never executed (they belong to time spent
-    computing it), and a horizon h runs actions d .. h + d - 1: the d after h are queued and
-    run while the next chunk is computed. The paper's rule reads the whole chunk and cuts at
-    its boundary k, so execution runs d actions past it. This variant computes the profile,
-    the boundary and the motion bound on the executable part a_{d+1..H} alone (H - d
-    actions) and returns its boundary k' as the horizon: execution then ends at action
-    d + k', the boundary of that part (the wrapper's clamp d + 1 <= h <= H - d still holds).
-    With no delay, or ``delay_mode="hold"`` (every action runs), it is :class:`GeoAAC`
-    exactly. The delay comes from the wrapper's context (:meth:`bind`); options as for GeoAAC.
+    With ``delay_mode`` ``"async"`` or ``"rtc"`` and a delay of d control steps (from the
+    wrapper's context, :meth:`bind`), the horizon is GeoAAC's decision on the executable part
+    ``a_{d+1..H}`` alone (the profile, k50 and the motion bound over its H - d actions), so
+    execution ends at action d + k', that part's boundary; the wrapper's clamp
+    ``d + 1 <= h <= H - d`` still applies. With no delay or ``delay_mode="hold"`` it is
+    :class:`GeoAAC` exactly. Options as for GeoAAC; ``docs/method.md`` gives the reasons.
 
     Diagnostics: GeoAAC's, over the executable part, and ``execution_start`` (d).
     """
@@ -218,11 +214,10 @@ class GeoAACLatency(GeoAAC):
 
 
 class GeoAACScaled(GeoAAC):
-    """Ours, not the paper's: GeoAAC with the motion scale alpha of Eq. 12 set on the suite's
-    own scale, the median chunk motion M that the paper's rule sees on tuning seeds
-    (``geoaac_gym.harness.study_tuning.median_chunk_motion``), rather than a constant.
-    ``alpha`` has no default: the value is part of the label (``geoaac-scaled[alpha=14.9]``)
-    and of the run."""
+    """Ours, not the paper's: GeoAAC with Eq. 12's α set to the suite's median chunk motion M
+    on tuning seeds (``geoaac_gym.harness.study_tuning.median_chunk_motion``). ``alpha`` has
+    no default: it is part of the label (``geoaac-scaled[alpha=14.9]``). Options as for
+    :class:`GeoAAC`."""
 
     name = "geoaac-scaled"
     kind = MethodKind.OURS

@@ -1,50 +1,16 @@
 """A learned horizon rule: a small MLP over the features of one generation, run in NumPy.
 
-The horizon is the action of an MDP (:class:`geoaac_gym.harness.horizon_env.HorizonSelectionEnv`:
-each step the policy predicts a chunk, the rule picks h, the wrapper executes it); a policy
-trained there (``geoaac-gym train-horizon``, SB3 PPO) is exported to a folder of two files
-and used here as the selector ``learned[path=DIR]``, with neither torch nor SB3.
+A rule trained on the horizon-selection MDP (``geoaac-gym train-horizon``, SB3 PPO) is
+exported to a folder (:func:`save_export`, :func:`load_export`; nothing is unpickled) and
+used as the selector ``learned[path=DIR]``, with neither torch nor SB3. The rule is
+``h = argmax(logits) + 1`` (the first of equal logits).
 
-**The features** (:func:`horizon_features`, the one owner of the vector: the env's
-observation and the selector's input are both this function's output), float32, every entry
-in [0, 1], ``2H + 6`` of them for a chunk of H actions:
-
-====================  =========================================================================
-index                 feature
-====================  =========================================================================
-``0 .. H-1``          GeoAAC's corrected prefix profile Ũ_k (Eq. 5, temporal weights, the
-                      trace's flow times), divided by its largest entry (0 where all are 0)
-``H .. 2H-1``         F_k, the CDF of the positive relative growth of Ũ (Eq. 9)
-``2H``                k̂ / H, the interpolated boundary (Eq. 10)
-``2H + 1``            k50 / H, GeoAAC's boundary ⌊k̂ + ½⌋
-``2H + 2``            q = min(M / s, 1), the chunk's net motion M (Eq. 11) on the scale s of
-                      :func:`max_chunk_motion` (the largest M a chunk of H actions within the
-                      action bounds can have), so that q does not saturate as Eq. 12's α = 3
-                      does on MetaWorld's scale
-``2H + 3``            d / H, the inference delay d in control steps over the chunk size
-``2H + 4``            1 when the chunk runs asynchronously (``delay_mode`` async or rtc
-                      with d > 0), else 0
-``2H + 5``            t / L, the control steps t run in the episode before this decision over
-                      the episode limit L, clipped to 1
-====================  =========================================================================
-
-With ``geometry=False`` (the ablation: latency and time only) entries ``0 .. 2H+2`` are 0 and
-the vector keeps its size, so one network shape serves both. A trace with T = 1 has no
-denoising transition, hence no geometry: its entries ``0 .. 2H+1`` are 0 as well.
-
-**The export** (a folder; :func:`save_export` writes it, :func:`load_export` reads it,
-nothing is unpickled):
-
-* ``model.safetensors``: float32 tensors ``W0, b0, W1, b1, ...`` (hidden layers, each
-  followed by the activation) and ``W_out, b_out`` (the logits over the H horizons);
-  ``W`` is (out, in), as in torch;
-* ``config.json``: ``format`` (``"geoaac-gym-learned-horizon"``), ``format_version``,
-  ``chunk_size`` H, ``features`` (``geometry``, ``size``, ``motion_scale`` (``null``: the
-  env's own, :func:`max_chunk_motion`), ``names``), ``network`` (``hidden``, ``activation``),
-  ``max_episode_steps`` (the training envs' limit if they share one, else ``null``) and
-  ``training`` (free metadata: tasks, policy, seeds, command, time, SB3 version).
-
-The rule is ``h = argmax(logits) + 1`` (deterministic; the first of equal logits).
+The features (:func:`horizon_features`, float32, every entry in [0, 1], ``2H + 6`` of them):
+``0 .. H-1`` Ũ_k / max Ũ (Eq. 5); ``H .. 2H-1`` F_k (Eq. 9); ``2H`` k̂ / H; ``2H + 1`` k50 / H;
+``2H + 2`` q = min(M / s, 1) with s = :func:`max_chunk_motion`; ``2H + 3`` d / H; ``2H + 4``
+1 under async or rtc with d > 0; ``2H + 5`` t / L clipped to 1. ``geometry_features=False``
+(the ablation) zeroes entries ``0 .. 2H+2`` and keeps the size; a trace with T = 1 has
+entries ``0 .. 2H+1`` at 0. ``docs/learned.md`` describes the features and the export.
 
 >>> import numpy as np
 >>> from geoaac_gym import ActionLayout, ChunkPrediction
@@ -127,8 +93,13 @@ def feature_names(horizon: int) -> list[str]:
     return [
         *(f"profile_{k}" for k in range(1, size + 1)),
         *(f"F_{k}" for k in range(1, size + 1)),
-        "k_hat", "k50", "q", "delay", "async", "time",
-    ]  # fmt: skip
+        "k_hat",
+        "k50",
+        "q",
+        "delay",
+        "async",
+        "time",
+    ]  # fmt: skip - the six scalar features on one line
 
 
 def max_chunk_motion(layout: ActionLayout, horizon: int) -> float:
@@ -170,7 +141,7 @@ def horizon_features(
     scale: float | None = None,
 ) -> np.ndarray:
     """The feature vector (float32, ``2H + 6``, every entry in [0, 1]) of one generation:
-    see the module docstring for the entries.
+    the module docstring lists the entries.
 
     Args:
         pred: the prediction; with ``geometry_features`` its velocity trace is read.
@@ -412,7 +383,8 @@ def load_export(path: str | os.PathLike[str]) -> LearnedExport:
 
 
 class LearnedHorizon(HorizonSelector):
-    """The horizon a trained export picks: ``argmax`` of its MLP over :func:`horizon_features`.
+    """The horizon a trained export picks: ``h = argmax(logits) + 1``, the logits of its MLP
+    over :func:`horizon_features` (the first of equal logits).
 
     Args:
         path: the export folder (``model.safetensors`` + ``config.json``, written by

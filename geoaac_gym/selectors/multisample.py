@@ -127,8 +127,7 @@ class MultiSample(HorizonSelector):
             decision). The chosen sample is returned in :attr:`Decision.actions`.
         weights: (w_pos, w_rot, w_grip) of step 2.
         toggle_weight: movement added in step 5 to a prefix in which the binarised gripper
-            toggles at least once (the authors' ``0.2 * int(any(diff(g[:k])))``: an
-            indicator, so two toggles add it once).
+            toggles at least once (an indicator: two toggles add it once).
 
     Non-finite entropy rises (only possible if a covariance degenerates despite the ridge)
     are never the argmax. With H = 1 the horizon is 1. N < 2 is an error (no covariance).
@@ -181,7 +180,7 @@ class MultiSample(HorizonSelector):
     def _missing_hint(self, missing: list[str]) -> str:
         return f"draw N >= 2 chunks per observation (e.g. policy.predict(obs, num_samples={self.num_samples}))"
 
-    def check(self, pred) -> None:
+    def check(self, pred: ChunkPrediction | ChunkBatch) -> None:
         super().check(pred)
         count = pred.require("samples").shape[-3]
         if count < 2:
@@ -229,10 +228,16 @@ class MultiSample(HorizonSelector):
             ]
             return decisions(chosen.tolist(), diagnostics)
         diagnostics = [
-            {"executed_sample": i, "entropy": e, "prefix_entropy": p, "movement": m,
-             "k_ent": ke, "k_move": km}
+            {
+                "executed_sample": i,
+                "entropy": e,
+                "prefix_entropy": p,
+                "movement": m,
+                "k_ent": ke,
+                "k_move": km,
+            }
             for i, (e, p, m, ke, km) in zip(indices.tolist(), rows, strict=True)
-        ]  # fmt: skip
+        ]
         return decisions(chosen.tolist(), diagnostics, list(executed))
 
     def _rule(

@@ -10,7 +10,17 @@ from __future__ import annotations
 import re
 from typing import Any
 
-__all__ = ["parse_selector_name"]
+__all__ = ["fixed_horizon", "parse_selector_name"]
+
+
+def fixed_horizon(base: str) -> int | None:
+    """h of a fixed-horizon base name ``"fixed-<h>"`` (any case), else ``None``.
+
+    >>> fixed_horizon("fixed-8"), fixed_horizon("Fixed-12"), fixed_horizon("geoaac")
+    (8, 12, None)
+    """
+    match = re.fullmatch(r"fixed-(\d+)", base.strip().lower())
+    return None if match is None else int(match.group(1))
 
 
 def _option_value(text: str) -> bool | int | float | str:

@@ -1,21 +1,14 @@
 """PACE, phase-aware chunk execution (Nie et al.): cut a chunk at its first slow point.
 
-PACE reads a chunk as the speed of each arm over time, smooths it, and cuts the chunk at the
-earliest valley of that speed whose contrast, measured from the chunk's start, reaches the
-task's threshold δ; with none, it runs the whole allowed prefix. It needs no training and
-keeps no state between decisions: a decision is a function of the chunk, δ and the settings.
-δ is calibrated once per task from the task's demonstrations
-(:func:`~geoaac_gym.selectors.pace_calibration.pace_threshold`, or ``geoaac-gym
-pace-thresholds`` for a dataset).
-
-Two readings of a chunk (``mode``):
+The task's threshold δ is calibrated from its demonstrations
+(:func:`~geoaac_gym.selectors.pace_calibration.pace_threshold`, ``geoaac-gym
+pace-thresholds``). Two readings of a chunk (``mode``):
 
 * ``"position"``, the published rule: the actions are absolute joint positions; arm b's speed
   at k is ``‖(a[k+1] − a[k])[J_b] · fps‖`` (k = 0..H−2), and a valley at k runs k actions.
 * ``"delta"``, ours (not the paper's): the actions are end-effector deltas (MetaWorld,
   Fetch); the speed of action j is ``‖a[j][J_b] · fps‖`` (j = 0..H−1, no differencing), and
-  a valley at j runs j actions. The authors' runs on Cartesian-delta chunks use "the
-  translational-delta norm" and say no more; this is our reading of it.
+  a valley at j runs j actions.
 
 >>> import numpy as np
 >>> from geoaac_gym import ActionLayout, ChunkPrediction
@@ -281,12 +274,14 @@ def choose_horizon(
 
 
 class Pace(HorizonSelector):
-    """PACE (Nie et al.): run the chunk up to its first slow point, a valley of the smoothed
-    speed whose contrast from the chunk's start reaches the task's threshold.
+    """PACE (Nie et al.): run the chunk up to its first slow point.
 
-    Position mode is the published rule exactly; delta mode, for end-effector delta actions
-    (MetaWorld, Fetch: speeds are the norms of the translation deltas), is ours: the
-    diagnostic ``mode`` says which ran. Its kind stays adaptive, the rule being published.
+    Each arm's speed (the module's ``mode``) is smoothed (:func:`smooth_speed`) and its valleys
+    found (:func:`find_valleys`); a valley k is accepted when ``segment_contrast(speed, 0, k)
+    >= threshold``. The horizon is the earliest accepted valley over all arms, walking each
+    arm's valleys in order until one is accepted or passes the current horizon; with none,
+    ``min(max_horizon, H)``. No state is kept between decisions. Position mode is the
+    published rule; delta mode is ours (the diagnostic ``mode`` says which ran).
 
     Args:
         threshold: δ, the task's contrast threshold in action units per second, calibrated
@@ -320,7 +315,7 @@ class Pace(HorizonSelector):
     """
 
     name = "pace"
-    kind = MethodKind.ADAPTIVE
+    kind = MethodKind.ADAPTIVE  # a published rule, its delta mode included
 
     def __init__(
         self,

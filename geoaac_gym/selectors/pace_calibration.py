@@ -5,12 +5,10 @@ of each arm, computed as :class:`~geoaac_gym.selectors.pace.Pace` computes it; t
 arm (the larger mean speed, the first on a tie); that arm's smoothed speed and its valleys;
 and the contrast of each segment between consecutive boundaries ``[0, valley_1, ...,
 valley_m, end]`` (how far the speed rises above both ends). The threshold is the 5th
-percentile of the positive contrasts of all demonstrations together: a slow point counts as
-a phase change when it is at least as deep as nearly all of the task's own.
+percentile of the positive contrasts of all demonstrations together.
 
 A demonstration is a (T, C) array of what the policy predicts: absolute joint positions in
-position mode, the actions (end-effector deltas) in delta mode. Its dtype is kept, as the
-official calibration keeps float32 recordings.
+position mode, the actions (end-effector deltas) in delta mode, in its own dtype.
 
 >>> import numpy as np
 >>> speed = 0.05 + np.sin(np.pi * np.arange(49) / 24) ** 2   # two motions, one slow point
@@ -81,7 +79,7 @@ class PaceCalibration:
         percentile: the percentile taken.
         contrasts: the pooled positive segment contrasts.
         demonstrations: the demonstrations analysed.
-        skipped_short: those skipped for having fewer than 20 rows.
+        skipped_short: those skipped for having fewer than :data:`MIN_DEMONSTRATION_STEPS` rows.
         config: the settings (fps included) the speeds were computed with.
         mode: ``"position"`` or ``"delta"`` (ours).
         arm_channels: the channels of each arm.

@@ -44,8 +44,8 @@ def soft_pointer(
 
 def _row_quantiles(values: np.ndarray, q: float) -> np.ndarray:
     """``np.quantile(values, q, axis=-1)`` (linear interpolation) of (B, n), with NumPy's
-    arithmetic step by step (the same bits), at a fraction of its call overhead: index
-    ``(n - 1)·q``; a + (b - a)·t below t = ½, b - (b - a)·(1 - t) from there on."""
+    arithmetic step by step (the same bits): index ``(n - 1)·q``; a + (b - a)·t below t = ½,
+    b - (b - a)·(1 - t) from there on."""
     count = values.shape[-1]
     index = (count - 1) * q
     if index >= count - 1:
@@ -99,9 +99,8 @@ class SelfAttention(HorizonSelector):
     Rule: forward ``(μ_f, stop_f) = Pointer(A)``, ``N_f = clamp(⌊μ_f[stop_f]⌋ + 1, 1, H)``;
     backward on A flipped on both axes, mapped back ``μ_b = reverse(H - 1 - μ')`` and
     ``N_b = clamp(⌊μ_b[max(H - 1 - stop', 0)]⌋ + 1, 1, H)``; if ``N_f + N_b >= H`` and some row
-    has ``μ_b - μ_f <= 1`` the horizon is H, otherwise N_f. Note: indexing μ_b (already in
-    forward order) with ``H - 1 - stop'`` is what the authors' ``bidir_soft_pointer`` does; we
-    keep it so that the comparison is with their method as published.
+    has ``μ_b - μ_f <= 1`` the horizon is H, otherwise N_f; H = 1 gives 1. μ_b, already in
+    forward order, is indexed with ``H - 1 - stop'`` as the authors' ``bidir_soft_pointer`` does.
 
     A policy without attention maps cannot use SA: :meth:`select` says so.
 

@@ -24,17 +24,15 @@ class TemporalEnsemble(HorizonSelector):
     chunks that cover t, with weights ``w_i = exp(-coeff · i)``: ``Σ w_i x_i / Σ w_i``. With
     ``coeff > 0`` the oldest prediction weighs most, ``0`` is the plain mean, ``coeff < 0``
     favours the newest. The average is kept online, one running mean and count per future
-    time, updated exactly as LeRobot updates it (no zero sentinel: every prediction counts).
-    Each decision runs one action (``Decision.actions``, shape (1, D)), so the policy runs
-    one inference per control step. The running averages are per episode (:meth:`reset`)
-    and per env (``stateful``).
+    time, as LeRobot updates it; every prediction counts, all-zero ones included. Each
+    decision runs one action (``Decision.actions``, shape (1, D)). The running averages are
+    per episode (:meth:`reset`) and per env (``stateful``).
 
-    Latency: under ``delay_mode="hold"`` each inference holds d steps and the ensemble is the
-    one without latency. Under ``"async"`` (an extension of ours, not ACT's) the action at
-    time t averages only the predictions made at least d steps before t: each decision runs
-    the smallest horizon the timeline allows, d + 1 (one inference per d + 1 control steps),
-    and returns the ensembled actions d … 2d (the one that runs now and the d it queues).
-    ``"rtc"`` with a delay is refused.
+    Latency: under ``delay_mode="hold"`` the ensemble is the one without latency. Under
+    ``"async"`` (ours, not ACT's) the action at time t averages only the predictions made at
+    least d steps before t: each decision runs horizon d + 1 and returns the ensembled
+    actions d … 2d (the one that runs now and the d it queues). ``"rtc"`` with a delay is
+    refused.
 
     Args:
         coeff: k in ``w_i = exp(-k · i)``, any finite number (ACT's value, 0.01, by default).

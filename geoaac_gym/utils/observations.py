@@ -1,11 +1,9 @@
 """Batches of observations, arrays or (nested) dicts of arrays, one row per env.
 
-The harness batches the observations of several envs for one ``predict_batch``: a state
-vector per env, or a dict such as ``{"agent_pos": state, "pixels": {camera: image}}``
-(:mod:`geoaac_gym.envs.pixels`, LeRobot's convention). A *batch* here is an array with one row
-per env, or a dict of batches with the same keys as the observations. Floating-point leaves
-are float64 (what array observations always were here: the records are bit-identical), every
-other leaf keeps its dtype (camera images stay ``uint8``).
+An observation is a state vector or a dict such as ``{"agent_pos": state, "pixels": {camera:
+image}}`` (:mod:`geoaac_gym.envs.pixels`, LeRobot's convention). A *batch* is an array with
+one row per env, or a dict of batches with the observations' keys. Floating-point leaves are
+float64; every other leaf keeps its dtype (camera images stay ``uint8``).
 
 >>> rows = [{"agent_pos": np.zeros(2), "pixels": {"cam": np.ones((2, 2, 3), np.uint8)}}] * 3
 >>> batch = stack_observations(rows)
