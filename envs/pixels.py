@@ -198,7 +198,7 @@ class PixelObservation(
     RGB frame, upright; the observation space is the matching ``Dict``. Frames are rendered
     when first read (:class:`LazyPixels`), from the simulator state the observation was taken
     in, so sub-steps whose observations nobody reads cost no frame. Unread frames are
-    rendered before the next ``reset`` and can no longer be after ``close``. Rendering is
+    rendered before the next ``reset``, and none can be after ``close``. Rendering is
     headless (``MUJOCO_GL=egl`` unless set) and reproducible: the same seed and actions give
     the same images.
 

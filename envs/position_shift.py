@@ -64,14 +64,14 @@ def _outer(env: gym.Env) -> Iterator[gym.Env]:
 class PositionShift(gym.Wrapper[Any, Any, Any, Any], gym.utils.RecordConstructorArgs):
     """Draws the initial object and goal positions outside the training range, by ``level``.
 
-    Every randomised coordinate is drawn uniformly from the band just outside its training
-    interval, below or above it with probability 1/2 each, the band ``level`` times the
-    interval's width wide. ``level = 0`` is the unwrapped env, bit for bit. Per family:
+    Every randomised coordinate is drawn uniformly from a band just outside its training
+    range, below or above it with probability 1/2 each; ``level`` sets the band's width as a
+    fraction of the range. ``level = 0`` is the unwrapped env, bit for bit. Per family:
 
     * **MetaWorld**: every coordinate of ``_random_reset_space`` with a positive width; a z
       coordinate only from the band above (below is the table). The task's own draw is mapped
       onto the band, so its rejection loops (push: goal 0.15 m from the object) still apply;
-      goal coordinates in the observation are no longer clipped to the training goal box.
+      the observation's goal coordinates are not clipped to the training goal box.
     * **Fetch**: each planar offset of the object and of the goal from the initial gripper
       position, ``|offset|`` in ``[range, (1 + level) * range]``, clipped to the table top
       (less 2.5 cm). FetchReach has no object: only its goal moves.

@@ -22,7 +22,8 @@ Every env :func:`make_env` builds has, whatever its family:
 
 Action layouts: MetaWorld and Fetch have xyz end-effector deltas (dims 0-2) and a gripper
 (dim 3). Reacher-v5 (2 joint torques) and Pusher-v5 (7) count every torque dim as
-"translation", with no rotation and no gripper. Their success (Gymnasium defines none,
+"translation" (GeoAAC's and MS's motion term is then the norm of the chunk's summed torque),
+with no rotation and no gripper. Their success (Gymnasium defines none,
 :data:`SUCCESS_RADIUS`): Reacher-v5, the fingertip within 0.02 m of the target; Pusher-v5, the
 object within 0.05 m of the goal.
 

@@ -56,9 +56,8 @@ def latency_steps(latency_ms: float, control_dt: float) -> int:
 def make(env_id: str, selector: Any = "geoaac", **kwargs: Any) -> ChunkedExecutionWrapper:
     """A Gymnasium env wrapped for chunked execution.
 
-    ``kwargs`` named like :class:`ChunkedExecutionWrapper`'s arguments (``chunk_size``,
-    ``denoising_steps``, ``num_samples``, ``layout``, ``times``, ``return_substeps``,
-    ``selector_kwargs``) go to the wrapper; the rest go to ``gym.make(env_id, ...)``.
+    ``kwargs`` named like :class:`ChunkedExecutionWrapper`'s arguments go to the wrapper; the
+    rest go to ``gym.make(env_id, ...)``.
 
     ``env_id`` is any Gymnasium id or a task of :mod:`geoaac_gym.envs` (``"metaworld/push-v3"``,
     ``"robotics/FetchPush-v4@shift-0.2"``, ...); a task brings its own action layout. A task

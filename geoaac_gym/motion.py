@@ -214,7 +214,9 @@ def _prefix_motion(actions: np.ndarray, layout: ActionLayout, safe: bool) -> np.
     return motion
 
 
-def prefix_motion(actions: np.ndarray, layout: ActionLayout, toggle_weight: float = 0.2) -> np.ndarray:
+def prefix_motion(
+    actions: np.ndarray, layout: ActionLayout, toggle_weight: float = 0.2
+) -> np.ndarray:
     """MS's movement of every prefix (``docs/method.md``, MS step 4): (..., H), entry k-1 for prefix k.
 
     ``m_k = ‖Σ_{i≤k} a_i[trans]‖ + angle(R(a_k) ⋯ R(a_1)) + toggle_weight · 1[the gripper,

@@ -58,7 +58,7 @@ __all__ = [
 METAWORLD_MT10 = (
     "reach-v3", "push-v3", "pick-place-v3", "door-open-v3", "drawer-open-v3", "drawer-close-v3",
     "button-press-topdown-v3", "peg-insert-side-v3", "window-open-v3", "window-close-v3",
-)  # fmt: skip - a table of task names, several a line
+)  # fmt: skip  # a table of task names, several a line
 
 #: All fifty MetaWorld v3 tasks (MT50), as in ``metaworld.MT50().train_classes``.
 METAWORLD_MT50 = (
@@ -73,7 +73,7 @@ METAWORLD_MT50 = (
     "peg-unplug-side-v3", "soccer-v3", "stick-push-v3", "stick-pull-v3", "push-v3",
     "push-wall-v3", "push-back-v3", "reach-v3", "reach-wall-v3", "shelf-place-v3",
     "sweep-into-v3", "sweep-v3", "window-open-v3", "window-close-v3",
-)  # fmt: skip - a table of task names, several a line
+)  # fmt: skip  # a table of task names, several a line
 
 FETCH_TASKS = ("FetchReach-v4", "FetchPush-v4", "FetchPickAndPlace-v4", "FetchSlide-v4")
 MUJOCO_TASKS = ("Reacher-v5", "Pusher-v5")

@@ -7,15 +7,11 @@ A model checkpoint is a directory::
                          name, sha256 and tensor list (dtype, shape) of the weights file
       model.safetensors  the state dict
 
-Written by :func:`save_checkpoint` and read by :func:`load_checkpoint`, with the primitives of
-:mod:`geoaac_gym.policies.serialization`: nothing is ever unpickled; both files are replaced
-atomically, weights first and ``config.json`` last, so an interrupted save leaves either the
-old checkpoint or a directory that is reported as incomplete, never a mix that loads silently
-(the sha256 in ``config.json`` pins the weights it belongs to); every problem with a file
-raises a :class:`CheckpointError` (a :class:`ValueError`) naming the file and what is wrong.
-
-The state that resumes training (optimizer, RNG states, step) is
-:mod:`geoaac_gym.policies.training_state`; its two functions are re-exported here.
+written by :func:`save_checkpoint` and read by :func:`load_checkpoint`. Nothing is ever
+unpickled; an interrupted save never leaves a mix that loads (the sha256 in ``config.json``
+pins its weights); every problem with a file raises a :class:`CheckpointError` (a
+``ValueError``) naming the file and what is wrong. The state that resumes training is
+:mod:`geoaac_gym.policies.training_state`, whose two functions are re-exported here.
 
 Example:
 
@@ -64,11 +60,21 @@ if TYPE_CHECKING:  # torch is imported lazily so that importing this module stay
     import torch
 
 __all__ = [
-    "CONFIG_FILE", "FORMAT", "FORMAT_VERSION", "SUPPORTED_FORMAT_VERSIONS",
-    "TRAINING_STATE_FORMAT", "TRAINING_STATE_FORMAT_VERSION", "WEIGHTS_FILE", "CheckpointError",
-    "check_state_dict", "load_checkpoint", "load_training_state", "read_checkpoint_config",
-    "save_checkpoint", "save_training_state",
-]  # fmt: skip
+    "CONFIG_FILE",
+    "FORMAT",
+    "FORMAT_VERSION",
+    "SUPPORTED_FORMAT_VERSIONS",
+    "TRAINING_STATE_FORMAT",
+    "TRAINING_STATE_FORMAT_VERSION",
+    "WEIGHTS_FILE",
+    "CheckpointError",
+    "check_state_dict",
+    "load_checkpoint",
+    "load_training_state",
+    "read_checkpoint_config",
+    "save_checkpoint",
+    "save_training_state",
+]
 
 #: The ``format`` marker of ``config.json``.
 FORMAT = "geoaac-gym-policy"
@@ -100,11 +106,9 @@ def save_checkpoint(
     ints, bools and None; anything else, NumPy values included, raises a
     :class:`CheckpointError` naming its key path. Tuples are stored as (and load as) lists.
 
-    The directory is created if needed; an existing checkpoint in it is overwritten. Both
-    files are replaced atomically, weights first and ``config.json`` last; an old
-    ``config.json`` is removed before the new weights go in, so that a crash in between
-    leaves a directory reported as incomplete rather than a config that describes other
-    weights. Nothing on disk changes if serialisation fails. Returns the directory.
+    The directory is created if needed; an existing checkpoint in it is overwritten (a crash
+    midway leaves a directory reported as incomplete, never a config of other weights).
+    Nothing on disk changes if serialisation fails. Returns the directory.
 
     >>> import tempfile, torch
     >>> d = save_checkpoint(tempfile.mkdtemp(), torch.nn.Linear(2, 1).state_dict(),
@@ -254,13 +258,12 @@ def load_checkpoint(
 ) -> tuple[dict[str, torch.Tensor], dict[str, Any], dict[str, Any]]:
     """Load a checkpoint written by :func:`save_checkpoint`: ``(state_dict, config, metadata)``.
 
-    Validates, and raises :class:`CheckpointError` naming the file otherwise: the directory
-    and both files exist; ``config.json`` is valid JSON of the right ``format`` and a
-    supported ``format_version``; ``policy_type`` matches if given; the sha256 of
-    ``model.safetensors`` is the one recorded; the file parses as safetensors; its tensor
-    names, dtypes and shapes are those listed in ``config.json``. The weights are read once
-    and that same buffer is hashed and parsed. Never unpickles. Tensors are in the saved
-    order, on ``device``. To check them against a model use :func:`check_state_dict`.
+    Raises :class:`CheckpointError` naming the file when anything is off: a missing file,
+    invalid JSON, another ``format``, an unsupported ``format_version``, another
+    ``policy_type`` (if given), a sha256 of ``model.safetensors`` other than the recorded one,
+    an invalid safetensors file, or tensor names, dtypes or shapes other than those listed in
+    ``config.json``. Never unpickles. Tensors are in the saved order, on ``device``; check
+    them against a model with :func:`check_state_dict`.
 
     >>> import tempfile, torch
     >>> model = torch.nn.Linear(2, 1)
@@ -274,6 +277,7 @@ def load_checkpoint(
     document = read_checkpoint_config(directory, policy_type=policy_type)
     directory = Path(directory)
     weights_path = directory / WEIGHTS_FILE
+    # Read once: the same buffer is hashed and parsed.
     tensors = read_pinned_tensors(weights_path, document["weights"]["sha256"], CONFIG_FILE)
 
     listed: dict[str, dict[str, Any]] = document["weights"]["tensors"]

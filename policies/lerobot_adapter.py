@@ -1,29 +1,9 @@
 """A LeRobot flow policy as a geoaac-gym :class:`~geoaac_gym.policies.ChunkPolicy`.
 
-:class:`LeRobotPolicy` wraps a LeRobot ``PreTrainedPolicy`` that samples with LeRobot's
-shared ``euler_integrate`` (π0, π0.5, SmolVLA; EO1 likewise) together with its pre- and
-post-processors, and answers ``predict`` / ``predict_batch`` with the chunk, the velocity
-trace, N samples for MS and (where :mod:`geoaac_gym.policies.lerobot_attention` supports the
-policy) the action self-attention for SA, all in env units:
-
-1. observations ``{"agent_pos": (B, S), "pixels": {camera: (B, h, w, 3) uint8}}`` (plain
-   (B, S) arrays for a state-only policy) become LeRobot's batch with
-   ``lerobot.envs.utils.preprocess_observation`` (``observation.state``,
-   ``observation.images.<camera>``), plus ``task``: the task's language description;
-2. the policy's preprocessor (normalisation, tokenizer, device), then
-   ``predict_action_chunk`` (not ``select_action``, whose queue has its own horizon) with
-   noise drawn from the caller's NumPy generators, N samples as B·N rows of one call;
-3. the trace is recorded by :func:`~geoaac_gym.policies.lerobot_hooks.record_euler_integrate`
-   (the guided velocity under RTC), cut from ``max_action_dim`` to the action dims, and
-   mapped to env units with the postprocessor's action statistics
-   (:func:`~geoaac_gym.policies.normalization.normalization_affine`, then ``unnormalize``);
-4. every call checks that the env-unit chunk equals the postprocessor's output and that the
-   trace re-integrates to the chunk, so a postprocessor that does more than a per-dim affine
-   map (relative actions) or a sampler the recorder misreads is an error, not a wrong profile.
-
-The env a policy needs is in :attr:`LeRobotPolicy.make_kwargs` (its cameras, at the size of
-its image features). Needs LeRobot (``pip install "geoaac-gym[lerobot]"``, Python >= 3.12);
-this module imports it only when a policy is built.
+:class:`LeRobotPolicy` wraps a LeRobot ``PreTrainedPolicy`` that samples with LeRobot's shared
+``euler_integrate`` (π0, π0.5, SmolVLA; EO1 likewise) together with its processors. Needs
+LeRobot (``pip install "geoaac-gym[lerobot]"``, Python >= 3.12); this module imports it only
+when a policy is built.
 """
 
 from __future__ import annotations
@@ -90,6 +70,16 @@ def _language(task: str | None) -> str:
 class LeRobotPolicy:
     """A LeRobot flow policy and its processors, as a geoaac-gym chunk policy.
 
+    ``predict`` / ``predict_batch`` answer with the chunk, the velocity trace, N samples for
+    MS and (where :mod:`geoaac_gym.policies.lerobot_attention` supports the policy) the
+    action self-attention for SA, all in env units. A call builds LeRobot's batch
+    (``preprocess_observation``, the task's language description, the preprocessor), calls
+    ``predict_action_chunk`` (not ``select_action``, whose queue has its own horizon) with
+    noise from the caller's generators, records the trace with
+    :func:`~geoaac_gym.policies.lerobot_hooks.record_euler_integrate` (the guided velocity
+    under RTC), cuts it to the action dims and maps it to env units with the
+    postprocessor's action statistics.
+
     Args:
         policy: a LeRobot ``PreTrainedPolicy`` whose sampler is LeRobot's ``euler_integrate``
             (``PI0Policy``, ``PI05Policy``, ``SmolVLAPolicy``, ...).
@@ -101,8 +91,10 @@ class LeRobotPolicy:
             camera is the suffix of its ``observation.images.<camera>`` feature).
         task: the task (a geoaac-gym id or an instruction) used when a call gives none.
         seed: seeds the policy's own noise generator (used when a call gets no ``rng``).
-        check: check every chunk against the postprocessor's output and the trace against
-            the chunk (module doc, step 4); cheap, on by default.
+        check: check that every env-unit chunk equals the postprocessor's output and that the
+            trace re-integrates to the chunk, so that a postprocessor that does more than a
+            per-dim affine map (relative actions) or a sampler the recorder misreads is an
+            error, not a wrong profile; cheap, on by default.
 
     Attributes:
         make_kwargs: the :func:`geoaac_gym.make` arguments its observations need:

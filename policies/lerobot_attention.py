@@ -1,49 +1,17 @@
 """The action self-attention of a LeRobot flow policy's action expert, for SA.
 
 :func:`record_action_attention` records, while its ``with`` block is active, what the SA
-selector (``docs/method.md``, :class:`geoaac_gym.selectors.SelfAttention`) reads: at one
-denoising step, the post-softmax attention of the action expert's action queries over the
-action keys (the H×H action block), averaged over heads, then over the layers that have it.
+selector (:class:`geoaac_gym.selectors.SelfAttention`) reads: at one denoising step, the
+post-softmax attention of the action expert's action queries over the action keys (the H×H
+action block), averaged over heads, then over the expert layers that have action keys.
+Supported (LeRobot 0.6.1): SmolVLA (``use_cache=True``, its default), π0 and π0.5.
 
-What each supported policy exposes (LeRobot 0.6.1):
-
-* **SmolVLA** (``SmolVLAPolicy``): the expert computes attention by hand in
-  ``SmolVLMWithExpertModel.eager_attention_forward`` (an instance method looked up at call
-  time through ``get_attention_interface``), which returns only the attention output. The
-  recorder wraps that method on the instance and recomputes the probabilities from the
-  arguments it was given, exactly as LeRobot does (float32 ``q·kᵀ·head_dim^-½``, masked with
-  the dtype's minimum, softmax); the original still computes the output. Only the expert's
-  *self-attention* layers (every ``self_attn_every_n_layers``-th, layer 0 included, in the
-  default ``cross_attn`` mode; all layers in ``self_attn`` mode) have action keys; its
-  cross-attention layers attend to the VLM prefix only and are left out of the average.
-  SmolVLA's action tokens attend causally to each other (``att_masks = [1] * chunk_size``),
-  so the map is lower-triangular — which SA reads as a hold at row 0 (row 0 attends only to
-  action 0: μ_0 = 0, entropy 0), so with SmolVLA SA's forward horizon N_f is always 1 and
-  its horizon 1 or H (with SA's default ``run_length=1``). The denoising step is counted by
-  wrapping the instance's ``forward`` (a prefix prefill starts a generation, each
-  suffix-only call is one step): ``denoise_step`` is not touched, so a velocity recorder on
-  it works alongside.
-  Needs ``use_cache=True`` (SmolVLA's default; without the cache its expert cannot run).
-* **π0 / π0.5** (``PI0Policy``, ``PI05Policy``): the Gemma action expert's attention modules
-  (``GemmaAttention``, eager, which ``denoise_step`` forces) return their softmax weights;
-  forward hooks on the expert's layers read them, nothing is recomputed. All expert layers
-  attend to actions; π0's suffix is ``[state, actions]``, π0.5's ``[actions]``: the last
-  ``chunk_size`` queries and keys are the actions (bidirectional among themselves). A forward
-  pre-hook on the VLM's first attention module marks a generation (the prefix prefill), one on
-  the expert's first marks a step.
-
-Any other policy type is refused with a ``ValueError``.
-
-**Not renormalised.** The action queries also attend to the prefix (images, language, state),
-so each row of the block sums to the share of its probability that falls on action keys
-(< 1). The recorded map is the block as it is; SA's ``Pointer`` row-normalises it itself
-(``docs/method.md``, step 1). ``record.attention.sum(-1)`` is that share, averaged.
-
-**Compile-safe.** The wrappers and hooks are ``torch.compiler.disable``d: under
-``torch.compile`` (``compile_model=True``) Dynamo breaks the graph at them and runs them
-eagerly instead of tracing into them. The recording step then runs uncompiled, and Dynamo's
-guards see the added attributes and hooks: a compiled sampler is recompiled on its first call
-inside the block and again on the first call after it.
+The block is not renormalised: the action queries also attend to the prefix (images,
+language, state), so each row sums to the share of its probability on action keys (< 1);
+SA's ``Pointer`` row-normalises it. SmolVLA's action tokens attend causally, so its map is
+lower-triangular. The recorders are excluded from ``torch.compile`` tracing: a compiled
+sampler runs the recording step eagerly and recompiles on its first call inside the block
+and again after it.
 """
 
 from __future__ import annotations
@@ -187,6 +155,12 @@ def _smolvla_probs(attention_mask: Any, head_dim: int, query: Any, key: Any, gro
 
 @contextlib.contextmanager
 def _record_smolvla(policy: Any, capture: _Capture) -> Iterator[None]:
+    # SmolVLA's expert computes attention by hand in eager_attention_forward (an instance
+    # method looked up at call time), which returns only the output: the wrapper recomputes
+    # the probabilities from its arguments as LeRobot does, on the self-attention layers only
+    # (their keys are prefix + suffix; cross-attention layers see the prefix). Steps are
+    # counted on the instance's forward (a prefix prefill starts a generation, each
+    # suffix-only call is a step); denoise_step is left alone for a velocity recorder.
     expert = policy.model.vlm_with_expert
     forward = expert.forward
     attend = expert.eager_attention_forward
@@ -234,6 +208,10 @@ def _record_smolvla(policy: Any, capture: _Capture) -> Iterator[None]:
 
 @contextlib.contextmanager
 def _record_pi(policy: Any, capture: _Capture) -> Iterator[None]:
+    # pi0/pi05: the Gemma expert's eager attention modules return their softmax weights, read
+    # by forward hooks (nothing recomputed); the last chunk_size queries and keys are the
+    # actions. A pre-hook on the VLM's first attention marks a generation (the prefix
+    # prefill), one on the expert's first marks a step.
     models = policy.model.paligemma_with_expert
     expert_layers = list(models.gemma_expert.model.layers)
     vlm_first = models.paligemma.model.language_model.layers[0].self_attn
@@ -293,12 +271,12 @@ def record_action_attention(policy: Any, *, step: int = 3) -> Iterator[Attention
         An :class:`AttentionRecord`: ``record.attention`` is the (B, H, H) map of the last
         generation in the block, float64, ``A[b, i, j]`` = the post-softmax probability that
         action query i puts on action key j at that step, averaged over the heads of each
-        layer, then over the expert layers that attend to action keys (module doc) — the
-        action block of the full softmax, not renormalised (rows sum to < 1). One map per
-        generation (``record.generations``), whatever the batch size.
+        layer, then over the expert layers that attend to action keys — the action block of
+        the full softmax, not renormalised (rows sum to < 1). One map per generation
+        (``record.generations``), whatever the batch size.
 
-    Nothing is copied: the policy's own computation runs unchanged and its outputs are
-    unchanged; the patches and hooks are removed on exit (also on an exception).
+    The policy's computation and outputs are unchanged; the patches and hooks are removed
+    on exit (also on an exception).
 
     Raises:
         ValueError: ``step`` is not an integer >= 1, or the policy type is not supported.

@@ -77,21 +77,17 @@ def _no_shared_euler_message(policy: Any, module: Any) -> str:
 def record_euler_integrate(policy: Any) -> Iterator[VelocityRecorder]:
     """Record the Euler trace of a LeRobot policy that samples with LeRobot's ``euler_integrate``.
 
-    LeRobot's π0, π0.5, SmolVLA and EO1 import ``euler_integrate(denoise_fn, noise,
-    num_steps, *, rtc_processor=None, rtc_enabled=False, ...)`` from
-    ``lerobot.policies.common.flow_matching`` *by name*, so this patches that module global
-    of the policy's modeling module (the module of ``type(policy)``; the policy or its inner
-    model) for the ``with`` block. Each call's ``denoise_fn`` is wrapped to record
-    ``(x_t, time, v)``; with ``rtc_enabled`` the velocity recorded is the one
-    ``rtc_processor.denoise_step`` returns, the RTC-guided ``v_t`` the update adds, not the
-    raw ``denoise_fn`` output (which would not re-integrate to the chunk). LeRobot's loop
-    itself runs unchanged, and the patch is excluded from ``torch.compile`` tracing.
+    Patches ``euler_integrate`` in the policy's modeling module (the module of
+    ``type(policy)``, which imports it by name) for the ``with`` block and records each call's
+    ``(x_t, time, v)``; under RTC (``rtc_enabled``) the recorded velocity is the guided one
+    ``rtc_processor.denoise_step`` returns, which the update adds. LeRobot's loop runs
+    unchanged and the patch is excluded from ``torch.compile`` tracing.
 
-    The recorded ``x`` and ``v`` are the model's, in its normalised space and padded to
-    ``max_action_dim``: ``rec.prediction(actions=chunk, action_dim=D)`` cuts the padding.
-    One generation per block (or ``rec.reset()`` between them). A policy whose module has no
-    ``euler_integrate`` (GR00T, multi_task_dit with its own Euler or RK4 loop) gets a
-    ``ValueError`` that says what to use instead.
+    The recorded ``x`` and ``v`` are in the model's normalised space, padded to
+    ``max_action_dim``: ``rec.prediction(actions=chunk, action_dim=D)`` cuts the padding. One
+    generation per block (or ``rec.reset()`` between them). A policy whose module has no
+    ``euler_integrate`` (GR00T, multi_task_dit) gets a ``ValueError`` that says what to use
+    instead.
 
     >>> import types
     >>> import numpy as np

@@ -202,8 +202,9 @@ class FlowMatchingPolicy:
         """B generations, one per row of ``obs`` (B, obs_dim), in one forward pass per step.
 
         Row b's noise comes from ``rngs[b]`` exactly as ``predict(obs[b], rng=rngs[b])``
-        would draw it, so a batched call gives the one-by-one results (up to float rounding
-        of batched matrix products). ``tasks``: one name for all rows, or one per row.
+        would draw it, so a batched call gives the one-by-one results: bit for bit with the
+        ``"fast"`` sampler, up to float rounding with ``"reference"``. ``tasks``: one name for
+        all rows, or one per row.
         ``prefixes``: one :class:`~geoaac_gym.ActionPrefix` (or ``None``: unguided) per row,
         as ``predict(prefix=...)``; a row's guidance does not touch the others.
         """

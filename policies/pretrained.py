@@ -31,6 +31,7 @@ from geoaac_gym.policies.checkpoint import (
 from geoaac_gym.policies.configuration_flow import FlowPolicyConfig
 
 if TYPE_CHECKING:  # torch is imported when a policy is loaded, not with this module
+    from geoaac_gym.policies.base import ChunkPolicy
     from geoaac_gym.policies.flow_network import FlowActionHead
     from geoaac_gym.policies.modeling_flow import FlowMatchingPolicy
 
@@ -221,7 +222,7 @@ def fingerprint(name: str | os.PathLike) -> str:
     return hashlib.sha256((resolve_checkpoint(name) / "config.json").read_bytes()).hexdigest()
 
 
-def load(name: str | os.PathLike = "metaworld-mt10", **kwargs: Any) -> Any:
+def load(name: str | os.PathLike = "metaworld-mt10", **kwargs: Any) -> ChunkPolicy:
     """A bundled policy by name (see :func:`available`), a checkpoint directory, or
     ``lerobot:DIR`` (a :class:`~geoaac_gym.policies.lerobot_adapter.LeRobotPolicy`; ``kwargs``
     go to its ``from_pretrained``: ``device``, ``camera_map``, ``task``, ``seed``).

@@ -24,10 +24,18 @@ if TYPE_CHECKING:  # torch is imported lazily so that importing this module stay
     import torch
 
 __all__ = [
-    "CheckpointError", "deserialize_tensors", "dtype_name", "listing", "prepare_tensors",
-    "read_bytes", "read_json", "read_pinned_tensors", "serialize_tensors", "to_json",
+    "CheckpointError",
+    "deserialize_tensors",
+    "dtype_name",
+    "listing",
+    "prepare_tensors",
+    "read_bytes",
+    "read_json",
+    "read_pinned_tensors",
+    "serialize_tensors",
+    "to_json",
     "write_pinned_pair",
-]  # fmt: skip
+]
 
 # At most this many names are listed per kind of problem; the rest are counted.
 _MAX_LISTED = 20

@@ -1,29 +1,15 @@
 """Training the reference flow policy on collected demonstrations: ``geoaac-gym train``.
 
-``geoaac-gym train --data DIR --out CKPT`` reads the Minari datasets that ``geoaac-gym
-collect`` wrote into ``DIR`` (one or many tasks; several tasks make a multi-task policy with a
-task embedding, and observations of tasks that differ in size are zero-padded to the largest:
-the config's ``pad_obs``, which the policy applies the same way at inference), fits the
-normalisation, and trains the velocity network with the rectified-flow loss. Everything is
-seeded and a pure function of the options:
-
-* step ``s`` draws its minibatch indices, noise and flow times from generators seeded by
-  ``(seed, s)`` alone, so a run resumed after an interruption takes exactly the steps an
-  uninterrupted run takes (tested bit for bit);
-* every ``--save-every`` steps the averaged (EMA) weights are written to ``CKPT`` as a
-  loadable checkpoint and the raw weights + optimizer state to ``CKPT/train/``; rerunning the
-  same command resumes from there (it may change ``--save-every``; another value of any
-  other option is refused, naming it; ``--overwrite`` starts over);
-* ``CKPT/train/losses.jsonl`` logs the mean loss of every ``--log-every`` steps and
-  ``CKPT/train/loss.png`` plots it;
-* at the end the policy is evaluated on every task at one fixed horizon
-  (``--eval-horizon``, ``--eval-episodes``, evaluation seed ``--eval-seed``, kept apart from
-  the demonstration seeds) and the results go into the checkpoint's metadata (the library
-  function :func:`train` takes the demonstrations and this evaluation as arguments,
-  ``evaluate_fn``: it depends on neither the envs nor the harness).
-
-The checkpoint (``CKPT/config.json`` + ``CKPT/model.safetensors``) loads with
-``geoaac_gym.policies.load(CKPT)``.
+:func:`train` takes the episodes that ``geoaac-gym collect`` wrote (one task or many: several
+make a multi-task policy with a task embedding, and observations of different sizes are
+zero-padded to the largest, the config's ``pad_obs``), fits the normalisation and trains the
+velocity network with the rectified-flow loss. A run is seeded and resumable: step ``s``
+draws its minibatch, noise and flow times from generators seeded by ``(seed, s)`` alone, and
+every ``save_every`` steps the EMA weights go to ``out`` as a loadable checkpoint and the raw
+weights, optimizer state and loss log to ``out/train/``; the same call resumes from there
+(another value of any option but ``save_every`` is refused, naming it). At the end the
+losses are plotted and ``evaluate_fn``'s result goes into the checkpoint's metadata. The
+options and files are described in ``policies/README.md`` ("Training").
 """
 
 from __future__ import annotations
@@ -38,7 +24,7 @@ import shutil
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -46,6 +32,13 @@ from geoaac_gym.utils.io_utils import atomic_write_text, write_json
 from geoaac_gym.utils.progress import Progress
 from geoaac_gym.utils.resume import changed_settings, say_resuming
 from geoaac_gym.utils.validation import check_int
+
+if TYPE_CHECKING:  # torch is imported when training starts, not with this module
+    import torch
+
+    from geoaac_gym.policies.base import ChunkPolicy
+    from geoaac_gym.policies.configuration_flow import FlowPolicyConfig
+    from geoaac_gym.policies.flow_network import FlowActionHead
 
 __all__ = ["TrainConfig", "build_chunks", "train"]
 
@@ -228,7 +221,7 @@ def plot_losses(rows: list[dict[str, Any]], path: Path, title: str) -> None:
 #: ``evaluate_fn(policy, tasks) -> dict``: the final evaluation of a trained policy, stored as
 #: the checkpoint's ``metadata["evaluation"]`` (``geoaac-gym train`` passes one built on
 #: :func:`geoaac_gym.harness.evaluation.evaluate`).
-EvaluateFn = Callable[[Any, Sequence[str]], Mapping[str, Any]]
+EvaluateFn = Callable[["ChunkPolicy", Sequence[str]], Mapping[str, Any]]
 
 
 def select_demonstrations(
@@ -256,9 +249,9 @@ class _Run:
 
     out: Path
     config: TrainConfig
-    model: Any
-    ema: Any
-    optimizer: Any
+    model: FlowActionHead
+    ema: FlowActionHead
+    optimizer: torch.optim.Optimizer
     losses: list[dict[str, Any]]
     window: list[float]  # losses since the last log line (kept across a resume)
     start_step: int = 0
@@ -287,7 +280,7 @@ class _Run:
 def _start(
     out: Path,
     config: TrainConfig,
-    model_config: Any,
+    model_config: FlowPolicyConfig,
     samples: dict[str, np.ndarray],
     run: dict[str, Any],
     overwrite: bool,

@@ -158,7 +158,7 @@ def context(delay=4, mode="async", limit=500, chunk_size=H):
         inference_delay=delay,
         delay_mode=mode,
         max_episode_steps=limit,
-    )  # fmt: skip - one call
+    )  # fmt: skip  # one call
 
 
 def test_the_selector_is_the_hand_computed_mlp_and_reads_the_steps_run(export):

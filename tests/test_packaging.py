@@ -18,8 +18,8 @@ def test_wheel_holds_every_package_and_the_bundled_data_and_builds_quietly(tmp_p
     ).stdout.split()  # fmt: skip
     source = tmp_path / "src"
     for name in tracked:
-        if name.startswith(("results/", "tests/")) or not (ROOT / name).is_file():
-            continue  # measurements and tests are not part of the wheel
+        if name.startswith(("results/", "tests/", "experiments/")) or not (ROOT / name).is_file():
+            continue  # measurements, tests and experiments are not part of the wheel
         (source / name).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(ROOT / name, source / name)
     packages = {p.parent for p in source.rglob("__init__.py")}  # before the build adds build/

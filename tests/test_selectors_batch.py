@@ -112,7 +112,7 @@ def test_ms_short_chunks(horizon):
 def test_stateful_defaults_to_false():
     assert HorizonSelector.stateful is False
     for selector in (Fixed(4), GeoAAC(), GeoAAC(motion_bound=False), SelfAttention(),
-                     MultiSample(executed_sample="backward")):  # fmt: skip - a list of cases
+                     MultiSample(executed_sample="backward")):  # fmt: skip  # a list of cases
         assert selector.stateful is False
 
 

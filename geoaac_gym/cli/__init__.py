@@ -84,6 +84,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "geoaac_gym.cli.pace_thresholds",
         "calibrate the pace selector's threshold of each task from its demonstrations",
     ),
+    "headroom": ("geoaac_gym.cli.headroom", "headroom of a horizon rule by branching at decisions"),
 }
 
 

@@ -1,32 +1,13 @@
-"""Where a sweep's work units run: this process, a pool of worker processes, or Ray workers.
+"""Where a sweep's work units run: this process, a pool of worker processes, or Ray actors.
 
-A work unit (:class:`geoaac_gym.harness.sweep.WorkUnit`) is one
-:func:`~geoaac_gym.harness.evaluation.evaluate` call; :func:`run_units` runs a list of them
-with one of :data:`BACKENDS` and hands each finished episode's dict to ``emit``:
-
-* ``"inprocess"``: one unit after the other with the caller's policy; ``emit`` gets each
-  episode as it ends.
-* ``"process"``: a ``ProcessPoolExecutor`` of ``workers`` processes (started as
-  :func:`~geoaac_gym.harness.processes.start_method` says), each loading the policy once;
-  ``emit`` gets a unit's episodes when the unit finishes.
-* ``"ray"``: ``workers`` Ray actors of one CPU each (needs ``pip install geoaac-gym[ray]``);
-  as ``"process"``. Where they run (:func:`ray_address`): the Ray this process has joined
-  already, if any; else the cluster at ``ray_address`` (``--ray-address``), else at
-  ``RAY_ADDRESS`` (Ray's own variable): ``host:port`` of its head, ``auto`` (the cluster
-  ``ray start`` runs on this machine) or ``ray://host:port`` (Ray Client); else a private
-  local Ray of ``workers`` CPUs that listens on 127.0.0.1 only. Every node needs geoaac-gym
-  installed (the same version: a bundled policy is loaded by name and its fingerprint
-  checked), not the checkpoint: a checkpoint directory is read once here and shipped through
-  Ray's object store (:class:`PolicySource`).
-
-Neither the backend, nor the worker, nor the block a unit ran in changes an episode's record.
-
-**Stopping.** An error or Ctrl-C (``KeyboardInterrupt``) in the parent stops the pool at
-once: the worker processes are terminated (Ray: our actors killed and this process
-disconnected; a cluster it joined keeps running, a local Ray it started is shut down),
-running units are abandoned, not waited for; what they had not handed back reruns on
-resume. Pool workers ignore SIGINT (a terminal's Ctrl-C reaches the whole process group):
-the parent alone decides, and no worker prints a traceback.
+:func:`run_units` runs a list of :class:`WorkUnit` (each one
+:func:`~geoaac_gym.harness.evaluation.evaluate` call) with one of :data:`BACKENDS` and hands
+each finished episode's dict to ``emit``: in-process as each episode ends, on the pool
+backends when its unit finishes. ``"process"`` is a ``ProcessPoolExecutor`` of ``workers``
+processes, ``"ray"`` ``workers`` Ray actors of one CPU each (``pip install geoaac-gym[ray]``;
+where they run: :func:`ray_address`); each worker loads the policy once. No backend, worker or
+block changes an episode's record. An error or Ctrl-C stops every worker at once; what they
+had not handed back reruns on resume (docs/architecture.md, "Sweeps").
 """
 
 from __future__ import annotations
@@ -40,16 +21,24 @@ import socket
 import tempfile
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from types import ModuleType
+from typing import TYPE_CHECKING, Any, Protocol
 
 from geoaac_gym.harness.processes import start_method
 from geoaac_gym.policies.base import ChunkPolicy
+
+if TYPE_CHECKING:
+    from concurrent.futures import ProcessPoolExecutor
+
+    from geoaac_gym.harness.episode_records import EpisodeRecord
 
 __all__ = [
     "BACKENDS",
     "RAY_CONNECT_TIMEOUT",
     "PolicySource",
+    "SweepSettings",
     "UnitRunner",
+    "WorkUnit",
     "check_ray_address",
     "policy_source",
     "ray_address",
@@ -71,23 +60,56 @@ _ADDRESS_FORMS = (
 Emit = Callable[[Sequence[dict[str, Any]]], None]
 
 
+@dataclasses.dataclass(frozen=True)
+class WorkUnit:
+    """One :func:`~geoaac_gym.harness.evaluation.evaluate` call: ``episode_ids`` of ``task``
+    with the selector named ``selector``, recorded as ``method`` (its label)."""
+
+    task: str
+    selector: str
+    method: str
+    episode_ids: tuple[int, ...]
+
+
+class SweepSettings(Protocol):
+    """What running a unit reads of its sweep's spec
+    (a :class:`~geoaac_gym.harness.sweep.SweepSpec`)."""
+
+    @property
+    def policy(self) -> str: ...
+
+    @property
+    def seed(self) -> int: ...
+
+    @property
+    def num_envs(self) -> int: ...
+
+    @property
+    def stop_on_success(self) -> bool: ...
+
+    @property
+    def max_episode_steps(self) -> int | None: ...
+
+
 def run_unit(
     policy: ChunkPolicy,
-    spec: Any,
-    unit: Any,
+    spec: SweepSettings,
+    unit: WorkUnit,
     on_episode: Callable[[dict[str, Any]], None] | None = None,
 ) -> list[dict[str, Any]]:
-    """Run ``unit`` of the sweep ``spec`` with ``policy``; the episodes' dicts
-    (``{"task", "method", **MethodSpec.record_fields(), **EpisodeRecord.to_dict()}``: the
-    method's label, then its typed fields, :data:`~geoaac_gym.selectors.methods.RECORD_FIELDS`).
-    ``on_episode`` gets each as the episode ends."""
+    """Run ``unit`` of the sweep ``spec`` with ``policy``.
+
+    Returns:
+        The episodes' dicts: ``{"task", "method", **MethodSpec.record_fields(),
+        **EpisodeRecord.to_dict()}``. ``on_episode`` gets each as its episode ends.
+    """
     from geoaac_gym.harness.evaluation import evaluate
     from geoaac_gym.selectors import method_spec
 
     episodes: list[dict[str, Any]] = []
     described = method_spec(unit.selector)  # a control's counts do not change its spec
 
-    def finished(record: Any) -> None:
+    def finished(record: EpisodeRecord) -> None:
         fields = described.record_fields()
         episodes.append({"task": unit.task, "method": unit.method, **fields, **record.to_dict()})
         if on_episode is not None:
@@ -114,17 +136,25 @@ def run_unit(
 def run_units(
     backend: str,
     policy: ChunkPolicy,
-    spec: Any,
-    units: Sequence[Any],
+    spec: SweepSettings,
+    units: Sequence[WorkUnit],
     workers: int,
     emit: Emit,
     *,
     ray_address: str | None = None,
 ) -> None:
-    """Run ``units`` of ``spec`` with ``backend`` (see the module); ``policy`` is the loaded
-    policy of the in-process backend (workers load ``spec.policy``'s
-    :func:`policy_source`). ``ray_address``: the Ray cluster to join (see
-    :func:`ray_address`). The first error of a unit stops the run."""
+    """Run ``units`` of ``spec`` with ``backend``; the first error of a unit stops the run.
+
+    Args:
+        backend: one of :data:`BACKENDS`.
+        policy: the loaded policy of the in-process backend (workers load ``spec.policy``'s
+            :func:`policy_source`).
+        spec: the sweep's settings.
+        units: the units to run.
+        workers: worker processes or actors of the pool backends.
+        emit: called with finished episodes' dicts.
+        ray_address: the Ray cluster to join (:func:`ray_address`).
+    """
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
     if backend == "inprocess" or not units:
@@ -141,21 +171,27 @@ def run_units(
 
 @dataclasses.dataclass(frozen=True)
 class PolicySource:
-    """What a worker loads the sweep's policy from, wherever it runs: a bundled policy's name
-    (``files`` None: every node has the package) or a checkpoint's files, read on the driver
-    (the directory exists only there): ``config.json`` and ``model.safetensors`` of a
-    reference checkpoint, every file of a ``lerobot:DIR`` (``{relative path: bytes}``).
-    ``sha256`` is the driver's :func:`~geoaac_gym.policies.pretrained.fingerprint` of it: the
-    policy a worker loads is checked against the one ``run.json`` records."""
+    """What a worker loads the sweep's policy from, wherever it runs.
 
-    name: str  # the bundled name, the checkpoint directory, or lerobot:DIR, read from
+    Attributes:
+        name: the bundled name, the checkpoint directory, or ``lerobot:DIR``.
+        sha256: the driver's :func:`~geoaac_gym.policies.pretrained.fingerprint`, checked
+            by :meth:`load`.
+        files: ``None`` for a bundled policy (every node has the package); else the files
+            read on the driver, ``{relative path: bytes}`` (a reference checkpoint's
+            ``config.json`` and ``model.safetensors``, every file of a ``lerobot:DIR``).
+    """
+
+    name: str
     sha256: str
     files: Mapping[str, bytes] | None = None
 
-    def load(self) -> Any:
-        """The policy: the bundled one by name, or the files written to a temporary
-        directory and loaded from there (with every check of a checkpoint on disk); a
-        ``ValueError`` when its fingerprint is not ``sha256``."""
+    def load(self) -> ChunkPolicy:
+        """The policy: the bundled one by name, or the files loaded from a temporary copy.
+
+        Raises:
+            ValueError: its fingerprint is not ``sha256``.
+        """
         from geoaac_gym.policies.checkpoint import CONFIG_FILE
         from geoaac_gym.policies.pretrained import (
             LEROBOT_PREFIX,
@@ -197,10 +233,8 @@ class PolicySource:
 
 
 def policy_source(policy: str | os.PathLike) -> PolicySource:
-    """The :class:`PolicySource` of a policy argument (a bundled name, a checkpoint
-    directory or ``lerobot:DIR``, resolved as :func:`~geoaac_gym.policies.pretrained.load`
-    does): a bundled name stays a name; a directory's ``config.json`` and
-    ``model.safetensors`` are read, every file of a ``lerobot:DIR``."""
+    """The :class:`PolicySource` of a bundled name, a checkpoint directory or ``lerobot:DIR``
+    (resolved as :func:`~geoaac_gym.policies.pretrained.load` does)."""
     from geoaac_gym.policies.checkpoint import CONFIG_FILE, WEIGHTS_FILE
     from geoaac_gym.policies.pretrained import (
         LEROBOT_PREFIX,
@@ -239,8 +273,12 @@ def policy_source(policy: str | os.PathLike) -> PolicySource:
 
 
 class UnitRunner:
-    """Loads the policy once, then runs units: the state of one pool or Ray worker.
-    ``policy``: a :class:`PolicySource`, or a bundled name or checkpoint directory."""
+    """The state of one pool or Ray worker: loads the policy once, then runs units.
+
+    Args:
+        policy: a :class:`PolicySource`, a bundled name or a checkpoint directory.
+        threads: torch threads of the worker.
+    """
 
     def __init__(self, policy: PolicySource | str, threads: int) -> None:
         import torch
@@ -250,7 +288,8 @@ class UnitRunner:
         source = policy if isinstance(policy, PolicySource) else policy_source(policy)
         self.policy = source.load()
 
-    def run(self, spec: Any, unit: Any) -> list[dict[str, Any]]:
+    def run(self, spec: SweepSettings, unit: WorkUnit) -> list[dict[str, Any]]:
+        """:func:`run_unit` with the worker's policy."""
         return run_unit(self.policy, spec, unit)
 
 
@@ -263,7 +302,7 @@ def _init_pool_worker(policy: PolicySource, threads: int) -> None:
     _WORKER = UnitRunner(policy, threads)
 
 
-def _run_pool_unit(spec: Any, unit: Any) -> list[dict[str, Any]]:
+def _run_pool_unit(spec: SweepSettings, unit: WorkUnit) -> list[dict[str, Any]]:
     assert _WORKER is not None, "the pool's initializer did not run"
     return _WORKER.run(spec, unit)
 
@@ -272,7 +311,9 @@ def _threads_per_worker(workers: int) -> int:
     return max(1, (os.cpu_count() or 1) // workers)
 
 
-def _run_process_pool(spec: Any, units: Sequence[Any], workers: int, emit: Emit) -> None:
+def _run_process_pool(
+    spec: SweepSettings, units: Sequence[WorkUnit], workers: int, emit: Emit
+) -> None:
     import multiprocessing
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 
@@ -295,9 +336,9 @@ def _run_process_pool(spec: Any, units: Sequence[Any], workers: int, emit: Emit)
     executor.shutdown(wait=True)
 
 
-def _terminate_pool(executor: Any, timeout: float = 5.0) -> None:
-    """Stop the workers of ``executor`` (a ``ProcessPoolExecutor``) at once: pending units
-    cancelled, the worker processes terminated (killed after ``timeout`` seconds)."""
+def _terminate_pool(executor: ProcessPoolExecutor, timeout: float = 5.0) -> None:
+    """Stop the workers at once: pending units cancelled, the processes terminated (killed
+    after ``timeout`` seconds)."""
     processes = list((getattr(executor, "_processes", None) or {}).values())
     executor.shutdown(wait=False, cancel_futures=True)
     for process in processes:
@@ -345,9 +386,13 @@ def _endpoint(address: str) -> tuple[str, int] | None:
 
 
 def check_ray_address(address: str | None, timeout: float = RAY_CONNECT_TIMEOUT) -> None:
-    """A ``ValueError`` naming ``address`` (a :func:`ray_address`) unless it is ``None``,
-    ``auto`` or an address whose host accepts a TCP connection on its port within
-    ``timeout`` seconds: ``ray.init`` would retry a dead address for many minutes."""
+    """Check that ``address`` (a :func:`ray_address`) answers, before ``ray.init`` (which
+    retries a dead address for minutes) is called.
+
+    Raises:
+        ValueError: ``address`` is not ``None``, ``auto`` or a ``host:port`` that accepts a
+            TCP connection within ``timeout`` seconds.
+    """
     if address is None:
         return
     endpoint = _endpoint(address)
@@ -363,12 +408,10 @@ def check_ray_address(address: str | None, timeout: float = RAY_CONNECT_TIMEOUT)
 
 
 @contextlib.contextmanager
-def _loopback_only(ray: Any) -> Iterator[None]:
-    """Keep a private local Ray on 127.0.0.1 while it starts. Ray replaces a node address
-    of 127.0.0.1 by this machine's reachable one (so that other nodes could join) unless its
-    multi-node support is off (``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``, read once, at import,
-    into ``ray_constants.ENABLE_RAY_CLUSTER``); with the node address 127.0.0.1 every server
-    of the node listens there only (tested)."""
+def _loopback_only(ray: ModuleType) -> Iterator[None]:
+    """Keep a private local Ray on 127.0.0.1 while it starts."""
+    # Ray replaces a node address of 127.0.0.1 by a reachable one unless its multi-node
+    # support is off (ray_constants.ENABLE_RAY_CLUSTER, read from the environment at import).
     constants: Any = getattr(getattr(ray, "_private", None), "ray_constants", None)
     if not hasattr(constants, "ENABLE_RAY_CLUSTER"):  # another Ray: its defaults
         yield
@@ -382,12 +425,10 @@ def _loopback_only(ray: Any) -> Iterator[None]:
 
 
 @contextlib.contextmanager
-def _ray_connection(ray: Any, workers: int, address: str | None) -> Iterator[bool]:
-    """Ray for one run; yields whether it is a private local one. A Ray this process has
-    joined already is used as it is and left connected; otherwise this process joins the
-    cluster at ``address`` (never passing ``num_cpus``: Ray refuses it for a cluster) or
-    starts a local Ray of ``workers`` CPUs, and disconnects at the end: ``ray.shutdown()``
-    stops only a local Ray this run started, never a cluster it joined."""
+def _ray_connection(ray: ModuleType, workers: int, address: str | None) -> Iterator[bool]:
+    """Ray for one run; yields whether it is a private local one. A Ray this process joined
+    already is left connected; else this process joins ``address`` or starts a local Ray of
+    ``workers`` CPUs, and disconnects at the end (a cluster it joined keeps running)."""
     if ray.is_initialized():
         yield False
         return
@@ -403,7 +444,7 @@ def _ray_connection(ray: Any, workers: int, address: str | None) -> Iterator[boo
     else:
         check_ray_address(address)
         try:
-            ray.init(address=address, log_to_driver=False)
+            ray.init(address=address, log_to_driver=False)  # no num_cpus: refused for a cluster
         except Exception as exc:  # ConnectionError, ValueError, RuntimeError of Ray
             with contextlib.suppress(Exception):
                 ray.shutdown()  # whatever the failed ray.init had set up
@@ -416,9 +457,9 @@ def _ray_connection(ray: Any, workers: int, address: str | None) -> Iterator[boo
         ray.shutdown()
 
 
-def _check_cluster_cpus(ray: Any, workers: int) -> None:
+def _check_cluster_cpus(ray: ModuleType, workers: int) -> None:
     """A ``ValueError`` when the cluster has fewer CPUs than ``workers``: each actor holds
-    one for its life, and the units given to one that never starts would wait forever."""
+    one for its life, and the units of an actor that never starts would wait forever."""
     cpus = ray.cluster_resources().get("CPU", 0)
     if workers > cpus:
         raise ValueError(
@@ -428,7 +469,11 @@ def _check_cluster_cpus(ray: Any, workers: int) -> None:
 
 
 def _run_ray(
-    spec: Any, units: Sequence[Any], workers: int, emit: Emit, address: str | None = None
+    spec: SweepSettings,
+    units: Sequence[WorkUnit],
+    workers: int,
+    emit: Emit,
+    address: str | None = None,
 ) -> None:
     try:
         import ray
@@ -445,11 +490,11 @@ def _run_ray(
 
 
 def _run_actors(
-    ray: Any,
+    ray: ModuleType,
     source: Any,
     threads: int,
-    spec: Any,
-    units: Sequence[Any],
+    spec: SweepSettings,
+    units: Sequence[WorkUnit],
     workers: int,
     emit: Emit,
 ) -> None:

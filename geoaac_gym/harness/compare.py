@@ -1,24 +1,19 @@
-"""The main job's definition (default methods, tasks, episodes, the text of its help) and
-its videos.
+"""The main job's definition (default methods, tasks, episodes, the text of its help) and its
+videos; the commands are :mod:`geoaac_gym.cli.compare` (``geoaac-gym compare`` and ``eval``).
 
-The commands are :mod:`geoaac_gym.cli.compare` (``geoaac-gym compare`` and ``eval``).
-
-The default job is sized to show the trade-off the project is about in minutes: three MT10
-tasks under 4 steps of inference latency (``@delay-4``, the study's ``hold-4`` regime),
-where the horizon decides success, 10 paired episodes per task and method. Measured (seed
-1000, 30 paired episodes per method, 0.3.0 on an Intel Xeon): fixed-2 succeeds in 47 % of the
-episodes at 58 inferences per episode and fixed-4 in 70 % at 29, GeoAAC in 100 % at 11
-(exact McNemar p = 3.1e-5 and 0.004 against them); fixed-8 to fixed-16, MS and SA reach
-90-97 % at 7-12 inferences, not significantly different from GeoAAC in 30 pairs.
-``results/study/hold-4`` has the same seeded episodes (50 per task, all of MT10; recorded on
-an AMD EPYC with 0.2.0, two of these 240 end otherwise there: fixed-2 43 % at 60).
+The default job is three MT10 tasks under 4 steps of inference latency (``@delay-4``, the
+study's ``hold-4`` regime), where the horizon decides success, with 10 paired episodes per
+task and method; what it shows, measured: docs/guide.md ("The main job").
 """
 
 from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from geoaac_gym.harness.sweep import SweepSpec
 
 __all__ = [
     "DEFAULT_DESCRIPTION",
@@ -51,25 +46,21 @@ DEFAULT_DESCRIPTION = " ".join(
         f"computed), {DEFAULT_EPISODES} paired episodes per task and method, prints each",
         "method's success per task with its inferences per episode and mean horizon, and",
         f"writes the report (as geoaac-gym report) into {DEFAULT_RUN_DIR}/report/. What it",
-        "shows: under latency short horizons fail and cost the most (fixed-2: 43-47% success",
-        "at 58-60 policy inferences per episode, by CPU; fixed-4: 70% at 29; GeoAAC: 100% at 11, paired",
-        "McNemar p < 0.005 against both); fixed-8 to fixed-16, MS and SA reach 90-97% at 7-12",
-        "inferences. It takes about 3 minutes on one CPU core (measured 2 min 59 s on a 2-core",
-        "Intel Xeon VM); --backend process --workers 2 uses two: 95 s, the same records.",
-        "--suite metaworld-mt10 --episodes 50 --num-envs 25 is the full comparison on clean",
-        "MT10 (4,000 episodes, about 20 minutes on 2 cores, estimated from the study's",
-        "timings). It is a sweep underneath, so an interrupted run resumes when rerun.",
+        "shows: under latency short horizons fail and cost the most, while GeoAAC succeeds at",
+        "about the cost of fixed-8 (the measured numbers: docs/guide.md). --backend process",
+        "--workers 2 runs on two cores, with the same records. --suite metaworld-mt10",
+        "--episodes 50 --num-envs 25 is the full comparison on clean MT10 (4,000 episodes).",
+        "It is a sweep underneath, so an interrupted run resumes when rerun.",
     ]
 )
 
 
-def record_videos(spec: Any, episodes: list[dict[str, Any]], folder: Path, count: int) -> None:
+def record_videos(
+    spec: SweepSpec, episodes: list[dict[str, Any]], folder: Path, count: int
+) -> None:
     """Rerun the first ``count`` episodes of each (task, selector) of ``spec`` in this process
-    with ``evaluate(..., video_dir=folder)``, and check they gave the sweep's records.
-
-    The sweep itself runs without rendering (any backend); the seeded episodes replay
-    exactly, so the videos show the very episodes of ``episodes.jsonl``.
-    """
+    with ``evaluate(..., video_dir=folder)``, warning where one differs from its record in
+    ``episodes`` (seeded episodes replay exactly: the videos show the sweep's episodes)."""
     from geoaac_gym.harness.evaluation import evaluate
     from geoaac_gym.policies.pretrained import load
 

@@ -12,12 +12,17 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable, Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from geoaac_gym.harness.processes import start_method
 from geoaac_gym.policies.base import ChunkPolicy
 from geoaac_gym.selectors.base import HorizonSelector
 from geoaac_gym.tasks import task_layout, task_spec
+
+if TYPE_CHECKING:
+    from gymnasium.vector import AsyncVectorEnv, SyncVectorEnv
+
+    from geoaac_gym.wrappers import ChunkedExecutionWrapper
 
 __all__ = ["OWN_MAKE_KWARGS", "SelectorSource", "env_kwargs", "make_env", "vector_env"]
 
@@ -39,12 +44,12 @@ OWN_MAKE_KWARGS = (
 def env_kwargs(
     policy: ChunkPolicy, task: str, *, max_episode_steps: int | None = None
 ) -> dict[str, Any]:
-    """The :func:`geoaac_gym.make` arguments of ``task``'s env for ``policy``: the chunk size,
-    the task's action layout, the velocity trace's T where the policy says, the episode limit
-    if given, ``flat_obs=True`` for dict-observation tasks (Fetch: policies see
-    ``[observation, desired_goal]``, as trained), and the policy's own ``make_kwargs`` if it
-    has that optional member: what its observations need, e.g. ``{"cameras": ("corner2",),
-    "image_size": (224, 224)}`` for camera images (:mod:`geoaac_gym.policies.base`).
+    """The :func:`geoaac_gym.make` arguments of ``task``'s env for ``policy``.
+
+    The chunk size, the task's action layout, the velocity trace's T where the policy says,
+    the episode limit if given, ``flat_obs=True`` for dict-observation tasks (Fetch: the
+    policy sees ``[observation, desired_goal]``), and the policy's optional ``make_kwargs``
+    (what its observations need, e.g. ``{"cameras": ("corner2",)}``).
 
     Raises:
         ValueError: ``policy.make_kwargs`` is no mapping of argument names, or sets one of
@@ -81,7 +86,9 @@ def _policy_make_kwargs(policy: ChunkPolicy) -> dict[str, Any]:
     return dict(extra)
 
 
-def make_env(task: str, selector: SelectorSource, make_kwargs: Mapping[str, Any]) -> Any:
+def make_env(
+    task: str, selector: SelectorSource, make_kwargs: Mapping[str, Any]
+) -> ChunkedExecutionWrapper:
     """One :class:`~geoaac_gym.ChunkedExecutionWrapper` of ``task``: in this process, or a
     vector env's sub-env (in its worker with ``"async"``). A factory ``selector`` is called
     for the env's own instance; ``make_kwargs``: :func:`env_kwargs`' arguments."""
@@ -94,7 +101,7 @@ def make_env(task: str, selector: SelectorSource, make_kwargs: Mapping[str, Any]
 
 def vector_env(
     mode: str, task: str, selector: SelectorSource, make_kwargs: Mapping[str, Any], n: int
-) -> Any:
+) -> SyncVectorEnv | AsyncVectorEnv:
     """A Gymnasium vector env of ``n`` :func:`make_env` sub-envs, autoreset off:
     ``SyncVectorEnv`` (``mode="sync"``) or ``AsyncVectorEnv`` (``"async"``, its workers
     started as :func:`~geoaac_gym.harness.processes.start_method` says)."""

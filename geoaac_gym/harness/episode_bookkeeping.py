@@ -1,12 +1,9 @@
 """What both stepping paths of :func:`geoaac_gym.harness.evaluation.rollout` share: the
 episode queue, the seeds, the batched inference and the records (:class:`EpisodeBook`).
 
-An env's current episode is a :class:`Slot`; :meth:`EpisodeBook.next_episode` gives a slot
-its next episode (its reset seed, ``episode_seed(seed, i)`` unless told otherwise, and its
-noise generator, ``policy_rng`` of that seed alone), :meth:`EpisodeBook.predict` runs one
-batched inference for the active slots and :meth:`EpisodeBook.add_step` accounts a decision,
-keeping the :class:`~geoaac_gym.harness.episode_records.EpisodeRecord` of an episode that
-ended.
+An env's current episode is a :class:`Slot`: :meth:`EpisodeBook.next_episode` gives it an
+episode (reset seed and noise generator), :meth:`EpisodeBook.predict` runs one batched
+inference for the active slots and :meth:`EpisodeBook.add_step` accounts a decision.
 """
 
 from __future__ import annotations
@@ -14,8 +11,8 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import time
-from collections.abc import Callable, Iterable, Sequence
-from typing import Any
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from typing import Any, SupportsFloat
 
 import numpy as np
 
@@ -65,8 +62,7 @@ class Slot:
 
 @dataclasses.dataclass
 class RolloutSettings:
-    """What :func:`~geoaac_gym.harness.evaluation.rollout` was asked, besides the envs:
-    shared by both stepping paths."""
+    """What :func:`~geoaac_gym.harness.evaluation.rollout` was asked, besides the envs."""
 
     policy: ChunkPolicy
     task: str
@@ -114,9 +110,8 @@ class EpisodeBook:
         self.task_arg = settings.task if self.policy.tasks else None
 
     def next_episode(self, slot: Slot) -> bool:
-        """Give ``slot`` the next episode of the queue (``False`` when there is none).
-
-        The caller resets the slot's env with ``slot.seed``."""
+        """Give ``slot`` the next episode of the queue (``False`` when there is none); the
+        caller resets the slot's env with ``slot.seed``."""
         slot.episode = next(self.queue, -1)
         if slot.episode < 0:
             return False
@@ -158,7 +153,7 @@ class EpisodeBook:
         self,
         slot: Slot,
         obs: Any,
-        reward: Any,
+        reward: SupportsFloat,
         terminated: bool,
         truncated: bool,
         info: dict[str, Any],
@@ -200,7 +195,7 @@ class EpisodeBook:
         return True
 
 
-def _scalar_diagnostics(diagnostics: Any) -> dict[str, float | int]:
+def _scalar_diagnostics(diagnostics: Mapping[str, Any] | None) -> dict[str, float | int]:
     """The scalar numbers of a decision's diagnostics (arrays such as the profile are left out)."""
     out: dict[str, float | int] = {}
     for key, value in (diagnostics or {}).items():

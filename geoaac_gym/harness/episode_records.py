@@ -47,6 +47,7 @@ class EpisodeRecord:
     policy_seconds: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
+        """The record as a JSON-serialisable dict (a line of ``episodes.jsonl``)."""
         return dataclasses.asdict(self)
 
 
@@ -63,6 +64,8 @@ class EvaluationResult:
         return float(np.mean([r.success for r in self.records])) if self.records else float("nan")
 
     def summary(self) -> dict[str, Any]:
+        """Success (with its Wilson 95 % interval), means of return, length and horizon,
+        inferences per episode and env steps per second (NaN where there are no records)."""
         n = len(self.records)
         successes = sum(r.success for r in self.records)
         horizons = [h for r in self.records for h in r.horizons]

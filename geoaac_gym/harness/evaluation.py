@@ -1,41 +1,14 @@
 """Seeded evaluation of a chunk policy with a horizon selector: :func:`evaluate`, and
 :func:`rollout`, the one rollout loop under it (calibration and expert evaluation use it too).
 
-The data path, in one place: ``obs -> policy.predict_batch -> ChunkBatch -> one
-ChunkedExecutionWrapper.step per env (selector picks h, h sub-steps run) -> next obs``.
-An observation is a state vector or, for a policy whose ``make_kwargs`` asks for cameras, a
-dict ``{"agent_pos", "pixels"}``; the envs' observations are batched key by key
-(:mod:`geoaac_gym.utils.observations`: images stay ``uint8``, states are float64).
-In-process with several envs and a selector that keeps no per-episode state, the round's
-horizons come from one ``selector.select_batch`` on the ChunkBatch (the vectorised path,
-equal to ``select`` one by one) and each env runs its own with
-``ChunkedExecutionWrapper.step_with_decision``: the same records, fewer selector calls.
-
-Episode ``i`` of a run seeded ``seed`` resets its env with ``episode_seed(seed, i)`` and
-draws the policy's noise from its own generator, ``policy_rng`` of that episode seed alone
-(:mod:`geoaac_gym.seeding`), so an episode's record does not depend on which other episodes
-ran beside it: ``num_envs=4`` gives the records of ``num_envs=1`` exactly (tested; the
-reference policy's batched inference is bit-identical to one-by-one).
-
-The envs are stepped in this process (``vector="none"``, the default) or by a Gymnasium
-vector env: ``vector="sync"`` (:class:`gymnasium.vector.SyncVectorEnv`, the same work in
-the same process) or ``vector="async"`` (:class:`gymnasium.vector.AsyncVectorEnv`: one
-worker process per env, started with ``forkserver`` (``spawn`` where there is none), so
-that the envs step in parallel while this process runs inference). All three give the same
-records. A script that uses ``vector="async"`` needs the ``if __name__ == "__main__":``
-guard, as for any spawned process, and the selector (or its factory) must pickle.
-``video_dir`` records episodes as MP4 files (in-process only; needs moviepy;
-:mod:`geoaac_gym.harness.video`).
-
-What a decision executed is the wrapper's to say: the motion primitives of a record
-(:mod:`geoaac_gym.harness.phases`) are labelled from ``info["executed_chunk"]``, the chunk
-the wrapper ran (with ``ms[executed_sample=mean]`` not the prediction's ``actions``).
-
-The pieces: the records (:mod:`~geoaac_gym.harness.episode_records`), the envs' arguments and
-factories (:mod:`~geoaac_gym.harness.env_factory`), the episode queue, inference and
-bookkeeping both stepping paths share (:mod:`~geoaac_gym.harness.episode_bookkeeping`), and
-the two paths (:mod:`~geoaac_gym.harness.inprocess_rollout`,
-:mod:`~geoaac_gym.harness.vector_rollout`).
+Each round, ``policy.predict_batch`` predicts one chunk per active env and each env's
+:class:`~geoaac_gym.ChunkedExecutionWrapper` executes the horizon its selector picks.
+Episode ``i`` resets with ``episode_seed(seed, i)`` and draws its policy noise from
+``policy_rng`` of that seed alone (:mod:`geoaac_gym.seeding`), so its record does not depend
+on which episodes ran beside it: ``num_envs`` and ``vector`` never change the records.
+The pieces: :mod:`~geoaac_gym.harness.episode_records`, :mod:`~geoaac_gym.harness.env_factory`,
+:mod:`~geoaac_gym.harness.episode_bookkeeping`, :mod:`~geoaac_gym.harness.inprocess_rollout`
+and :mod:`~geoaac_gym.harness.vector_rollout`.
 """
 
 from __future__ import annotations
@@ -97,36 +70,33 @@ def evaluate(
         task: a task of :mod:`geoaac_gym.envs` (``"metaworld/push-v3@shift-0.2"``). A task
             with dict observations (Fetch) is built with ``flat_obs=True``: the policy sees
             ``[observation, desired_goal]``, what ``geoaac-gym collect --flat-obs`` records.
-        selector: a name for :func:`~geoaac_gym.selectors.make_selector`, or a factory (a
-            stateful selector needs one instance per env); an instance is used as is when
-            ``num_envs == 1``. In-process with several envs, one instance decides each
-            round's chunks with one ``select_batch`` unless the selector declares
-            ``stateful = True`` (then each env's own instance decides in its ``step``):
-            a selector that remembers anything between decisions must declare it. With
-            ``vector="async"`` the selector (or factory) is pickled into the worker
-            processes (with cloudpickle).
+        selector: a name for :func:`~geoaac_gym.selectors.make_selector`, or a factory (one
+            instance per env); an instance only when ``num_envs == 1``. In-process with
+            several envs, one instance decides each round with one ``select_batch`` unless
+            the selector declares ``stateful = True``. With ``vector="async"`` it must pickle
+            (cloudpickle).
         episodes: how many episodes; episode ``i`` is reset with ``episode_seed(seed, i)``.
-        seed: the run seed. Keep evaluation seeds apart from the demonstration seed (0)
-            and from any seeds used to tune.
+        seed: the run seed (keep it apart from the demonstration seed 0 and tuning seeds).
         num_envs: envs stepped side by side, with one batched ``predict_batch`` per round;
             the policy is shared, so with ``num_envs > 1`` it must keep no per-episode state
             (``policy.reset()`` is called before each episode only when ``num_envs == 1``).
-        stop_on_success: end an episode at its first successful step (LeRobot's MetaWorld
-            evaluation does the same); success is "any step successful" either way.
+        stop_on_success: end an episode at its first successful step; success is "any step
+            successful" either way.
         max_episode_steps: the episode limit; default the task's.
         progress: called with each finished record, as it finishes.
         episode_ids: run exactly these episode indices (e.g. the ones a resumed sweep still
             misses) instead of ``range(episodes)``; ``episodes`` is then ignored.
-        vector: ``"none"`` (a list of envs stepped in this process), ``"sync"``
-            (``SyncVectorEnv``) or ``"async"`` (``AsyncVectorEnv``, one worker process per
-            env); the records are the same (see the module docstring).
-        video_dir: record episodes here as ``<task>-<selector>-episode-<i>.mp4`` (``i`` the
-            run's episode index), every control step a frame (MetaWorld's ``corner`` camera,
-            ``MUJOCO_GL=egl``). In-process only (``vector="none"``); rendering costs far more
-            than stepping, so keep ``num_envs`` small. Needs moviepy (``geoaac-gym[video]``).
-            The records are those of a run without video.
+        vector: ``"none"`` (envs stepped in this process), ``"sync"`` (``SyncVectorEnv``) or
+            ``"async"`` (``AsyncVectorEnv``, one worker process per env; a script needs the
+            ``if __name__ == "__main__":`` guard); the records are the same.
+        video_dir: record episodes here as ``<task>-<selector>-episode-<i>.mp4``, every
+            control step a frame (:mod:`~geoaac_gym.harness.video`); in-process only, needs
+            moviepy (``geoaac-gym[video]``). The records are those of a run without video.
         video_episodes: how many episodes to record: the first ``video_episodes`` of the run
             (of ``episode_ids`` if given); 0 records none.
+
+    Raises:
+        ValueError: a bad argument (naming it).
     """
     ids = _episode_ids(episodes, episode_ids)
     check_int(num_envs, "num_envs", 1)
@@ -165,12 +135,19 @@ def rollout(
     video_dir: str | Path | None = None,
     video_episodes: int = 0,
 ) -> EvaluationResult:
-    """The rollout loop: the episodes ``episodes`` gives, as :func:`evaluate` (which checks
-    the arguments and calls this) runs them. ``episodes``: distinct indices, drawn lazily (with
-    one in-process env the next only after the previous episode ended, so a generator can
-    decide from what ``observer`` saw whether to go on; a vector env needs a sized sequence).
-    ``reset_seeds(i)`` replaces ``episode_seed(seed, i)`` as episode ``i``'s reset seed (its
-    noise is still ``policy_rng`` of it). The records come in the order they were drawn."""
+    """The rollout loop under :func:`evaluate` (which checks the arguments), on the episodes
+    ``episodes`` gives; the records come in the order they were drawn.
+
+    Args:
+        episodes: distinct episode indices, drawn lazily: with one in-process env the next
+            only after the previous episode ended, so a generator may decide from what
+            ``observer`` saw whether to go on. A vector env needs a sized sequence.
+        reset_seeds: ``reset_seeds(i)`` replaces ``episode_seed(seed, i)`` as episode ``i``'s
+            reset seed (its noise is still ``policy_rng`` of it).
+        observer: called after every decision (:data:`Observer`).
+
+    The other arguments are :func:`evaluate`'s.
+    """
     check_policy(policy)
     make_kwargs = env_kwargs(policy, task, max_episode_steps=max_episode_steps)
     first, new_selector = _selector_factory(selector, num_envs)

@@ -1,26 +1,13 @@
-"""Evaluate the experts of :mod:`geoaac_gym.envs.experts` on seeded episodes.
+"""Evaluate the experts of :mod:`geoaac_gym.envs.experts` on seeded episodes
+(``geoaac-gym evaluate-experts``).
 
-::
-
-    geoaac-gym evaluate-experts --episodes 50 [--json PATH] [--tasks T ...]
-
-Episode ``i`` is reset with seed ``i`` (``--seed0`` shifts them), on the registry's envs
-(exact seeding, MetaWorld included, and a bool ``info["success"]`` with the registry's
-criteria), in the one rollout loop (:func:`geoaac_gym.harness.evaluation.rollout`: the
-expert as a one-action chunk policy, :class:`ExpertPolicy`, executed with ``fixed-1``):
-
-* MetaWorld: success at any step; the episode ends at the first success (as MetaWorld's
-  ``terminate_on_success`` does) or after 500 steps, so ``length`` is steps to success.
-* Fetch, Reacher-v5, Pusher-v5: full episodes (50 / 50 / 100 steps); success is the criterion
-  on the *last* step (the object is still on the goal, the fingertip still on the target).
-
-Every row also gives ``success_any_step``: the criterion met at some step of the episode
-(for MetaWorld the same as ``success``). ``evaluate_task(..., stop_on_success=True)`` ends
-every family's episodes at the first success, as :func:`geoaac_gym.harness.evaluation.evaluate` does
-by default, so that ``success`` and ``length`` compare with a policy's.
-
-The default task list is the MT10 tasks, the three Fetch tasks with experts, Reacher and
-Pusher.
+Episode ``i`` is reset with seed ``i`` (``seed0`` shifts them) on the registry's envs, in the
+one rollout loop (:func:`geoaac_gym.harness.evaluation.rollout`: the expert as a one-action
+chunk policy, :class:`ExpertPolicy`, run with ``fixed-1``). MetaWorld episodes end at the
+first success (success at any step); Fetch, Reacher-v5 and Pusher-v5 run full episodes and
+succeed by the criterion on the last step. ``success_any_step`` is the criterion met at some
+step; ``stop_on_success=True`` ends every family's episodes at the first success, as
+:func:`~geoaac_gym.harness.evaluation.evaluate` does.
 """
 
 from __future__ import annotations
@@ -30,11 +17,13 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
-from geoaac_gym.envs.experts import expert_for
+from geoaac_gym.envs.experts import Expert, expert_for
 from geoaac_gym.envs.registry import METAWORLD_MT10, task_spec
 from geoaac_gym.types import ChunkBatch, ChunkPrediction
 
+#: The MT10 tasks, the three Fetch tasks with experts, Reacher and Pusher.
 DEFAULT_TASKS = (
     *(f"metaworld/{n}" for n in METAWORLD_MT10),
     "robotics/FetchReach-v4",
@@ -55,22 +44,29 @@ class ExpertPolicy:
     tasks: tuple[str, ...] = ()
     denoising_steps = None
 
-    def __init__(self, expert: Any, action_dim: int) -> None:
+    def __init__(self, expert: Expert, action_dim: int) -> None:
         self.expert = expert
         self.name = expert.name
         self.action_dim = int(action_dim)
 
     def reset(self, seed: int | None = None) -> None:
+        """Reset the expert's state (``seed`` unused: the experts draw nothing)."""
         self.expert.reset()
 
-    def predict(self, obs: Any, **kwargs: Any) -> ChunkPrediction:
+    def predict(self, obs: npt.ArrayLike, **kwargs: Any) -> ChunkPrediction:
         """The expert's action for one observation, as a (1, D) chunk."""
         return self.predict_batch(np.asarray(obs)[None], **kwargs)[0]
 
     def predict_batch(
-        self, obs: Any, *, tasks: Any = None, num_samples: int = 1, record_attention: bool = False,
-        attention_step: int = 3, rngs: Any = None,
-    ) -> ChunkBatch:  # fmt: skip
+        self,
+        obs: np.ndarray,
+        *,
+        tasks: str | Sequence[str] | None = None,
+        num_samples: int = 1,
+        record_attention: bool = False,
+        attention_step: int = 3,
+        rngs: Sequence[np.random.Generator] | None = None,
+    ) -> ChunkBatch:
         """One action per row of ``obs``, as a (B, 1, D) chunk (the noise arguments unused)."""
         actions = [np.asarray(self.expert(row), dtype=np.float64) for row in obs]
         return ChunkBatch(np.stack(actions)[:, None, :])
@@ -96,11 +92,13 @@ def evaluate_task(
 ) -> dict[str, Any]:
     """Success rate, mean return and mean length of ``expert_for(task)`` over seeded episodes.
 
-    Episode ``i`` is reset with ``seed0 + i``, or with ``seeds[i]`` when given (e.g. the
-    ``episode_seed(run_seed, i)`` seeds of :func:`geoaac_gym.harness.evaluation.evaluate`).
-    ``stop_on_success``: every episode ends at its first successful step, which counts as
-    success (MetaWorld's always do); otherwise the module's criteria. The episodes run in
-    :func:`geoaac_gym.harness.evaluation.rollout` (``fixed-1``, one action per decision).
+    Args:
+        task: the task.
+        episodes: how many episodes.
+        seed0: episode ``i`` is reset with ``seed0 + i`` ...
+        seeds: ... or with ``seeds[i]`` (e.g. ``episode_seed(run_seed, i)``).
+        stop_on_success: end every episode at its first successful step, which counts as
+            success (MetaWorld's always do).
     """
     from geoaac_gym.harness.evaluation import rollout
 
@@ -118,9 +116,14 @@ def evaluate_task(
     stops = family == "metaworld" or stop_on_success
     t0 = time.time()
     records = rollout(
-        policy, task, "fixed-1", range(episodes), reset_seeds=lambda i: int(seeds[i]),
-        stop_on_success=stops, observer=observer,
-    ).records  # fmt: skip
+        policy,
+        task,
+        "fixed-1",
+        range(episodes),
+        reset_seeds=lambda i: int(seeds[i]),
+        stop_on_success=stops,
+        observer=observer,
+    ).records
     evers = [r.success for r in records]  # the wrapper's success: at any step
     successes = evers if stops else [last_success[r.episode] for r in records]
     return {

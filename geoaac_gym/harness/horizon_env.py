@@ -1,34 +1,17 @@
 """The horizon as an action: :class:`HorizonSelectionEnv`, a Gymnasium env in which an agent
 picks each chunk's horizon, registered as ``geoaac_gym/HorizonSelection-v0``.
 
-One step of it is one decision of the rollout loop of :mod:`geoaac_gym.harness.evaluation`:
-the chunk policy predicts a chunk (with its velocity trace) from the task's observation, the
-agent sees :func:`~geoaac_gym.selectors.learned.horizon_features` of that prediction (the
-same vector the ``learned[...]`` selector computes), its action ``a`` in ``Discrete(H)``
-asks for the horizon ``a + 1``, and a :class:`~geoaac_gym.ChunkedExecutionWrapper` runs it
-(with the task's latency: ``@delay-<d>``, ``@async-<d>``, ``@rtc-<d>``; under async the
-wrapper clamps the horizon to ``d + 1 .. H - d``, ``info["horizon"]`` is what ran).
-
-**Reward** of a step (the three terms documented, their weights arguments)::
+One step is one decision of the evaluation's rollout loop: the chunk policy predicts a chunk,
+the agent sees :func:`~geoaac_gym.selectors.learned.horizon_features` of it, and its action
+``a`` in ``Discrete(H)`` runs the horizon ``a + 1`` in a
+:class:`~geoaac_gym.ChunkedExecutionWrapper` with the task's latency. The reward::
 
     r = success_bonus · [the episode's first success is in this step]
-        - inference_cost                       (one inference per step)
+        - inference_cost
         + reward_scale · Σ the task's rewards of the step's control steps
 
-Defaults ``success_bonus=1``, ``inference_cost=0.01`` (a hundred inferences are worth one
-success; ``results/study/summary.md`` lists the inferences per episode the MT10 policy
-needs at each fixed horizon), ``reward_scale=0``: the task's own (dense, MetaWorld 0-10 per
-control step) reward is off by default, because the episode ends at the first success
-(``stop_on_success=True``, as in the evaluation), so a dense per-step reward would pay a
-rule for *delaying* success.
-
-**Episodes and seeds** follow :mod:`geoaac_gym.seeding`, as
-:func:`~geoaac_gym.harness.evaluation.evaluate` does: ``reset(seed=s)`` starts run ``s`` at
-episode 0, each later ``reset()`` without a seed moves to the next episode
-(``options={"episode": i}`` picks one); episode i resets the task with ``episode_seed(s, i)``
-and draws the policy's noise from ``policy_rng`` of that seed. Episode i of run s therefore meets exactly the states and the
-noise of episode i of ``evaluate(..., seed=s)``, and a run is reproducible. A first
-``reset()`` without any seed draws the run seed from the env's own ``np_random``.
+Episode ``i`` of run ``s`` meets the states and noise of episode ``i`` of
+``evaluate(..., seed=s)`` (:mod:`geoaac_gym.seeding`). Reference: docs/learned.md.
 
 Example (it loads the bundled MT10 policy and a MetaWorld env)::
 
@@ -50,7 +33,7 @@ from gymnasium import spaces
 from geoaac_gym.execution import DecisionStep
 from geoaac_gym.harness.evaluation import env_kwargs
 from geoaac_gym.make import HORIZON_ENV_ID, make
-from geoaac_gym.policies.base import check_policy
+from geoaac_gym.policies.base import ChunkPolicy, check_policy
 from geoaac_gym.seeding import episode_seed, policy_rng
 from geoaac_gym.selectors.base import HorizonSelector
 from geoaac_gym.selectors.learned import feature_size, horizon_features
@@ -81,9 +64,11 @@ class HorizonSelectionEnv(gym.Env):
             :func:`geoaac_gym.policies.load` (``"metaworld-mt10"``, a checkpoint directory).
         geometry: ``False``: the ablation's observation, latency and time only
             (:func:`~geoaac_gym.selectors.learned.horizon_features`).
-        inference_cost: the cost of one decision (see the module docstring), >= 0.
+        inference_cost: the cost of one decision, >= 0 (default: a hundred inferences are
+            worth one success).
         success_bonus: the reward of the episode's first success, >= 0.
-        reward_scale: the weight of the task's own reward, >= 0.
+        reward_scale: the weight of the task's own reward, >= 0 (default 0: the episode ends
+            at the first success, so a dense task reward would pay for delaying it).
         stop_on_success: end the episode at its first success (``terminated``).
         max_task_steps: the task's episode limit in control steps; default the task's (not
             ``max_episode_steps``, which ``gym.make`` keeps for its own ``TimeLimit`` on
@@ -91,11 +76,13 @@ class HorizonSelectionEnv(gym.Env):
         motion_scale: the scale of the motion feature; ``None``: the layout's
             (:func:`~geoaac_gym.selectors.learned.max_chunk_motion`).
 
-    ``info`` of a step: ``horizon`` (what ran), ``requested_horizon`` (``a + 1``),
-    ``env_steps``, ``task_reward`` (the task's summed reward), ``success``, ``is_success``
-    (at the episode's end, for SB3's success rate), ``inferences`` (decisions so far),
-    ``episode_index`` (i; not ``episode``, the key SB3's monitors write), ``episode_seed``; of
-    ``reset``: ``episode_index`` and ``episode_seed``. :attr:`episode` is i as well.
+    ``reset(seed=s)`` starts run ``s`` at episode 0; each later ``reset()`` moves to the next
+    episode (``options={"episode": i}`` picks one); a first ``reset()`` without a seed draws
+    the run seed from ``np_random``. ``info`` of a step: ``horizon`` (what ran: async latency
+    clamps it), ``requested_horizon`` (``a + 1``), ``env_steps``, ``task_reward``,
+    ``success``, ``is_success`` (at the episode's end, for SB3), ``inferences``,
+    ``episode_index`` (not ``episode``, which SB3's monitors write) and ``episode_seed``; of
+    ``reset``: ``episode_index`` and ``episode_seed``.
     """
 
     metadata = {"render_modes": []}
@@ -103,7 +90,7 @@ class HorizonSelectionEnv(gym.Env):
     def __init__(
         self,
         task: str,
-        policy: Any = "metaworld-mt10",
+        policy: ChunkPolicy | str = "metaworld-mt10",
         *,
         geometry: bool = True,
         inference_cost: float = 0.01,
@@ -181,9 +168,11 @@ class HorizonSelectionEnv(gym.Env):
         if self.chunked.delay_mode == "rtc":
             guidance["prefixes"] = [self.chunked.prefix]
         batch = self.policy.predict_batch(
-            stack_observations([self._task_obs]), tasks=self._task_arg, rngs=[self._rng],
+            stack_observations([self._task_obs]),
+            tasks=self._task_arg,
+            rngs=[self._rng],
             **guidance,
-        )  # fmt: skip
+        )
         self._pred = batch[0]
 
     # --- the Gymnasium API ------------------------------------------------------------------
@@ -215,8 +204,11 @@ class HorizonSelectionEnv(gym.Env):
         self._predict()
         return self._features(), {"episode_index": self.episode, "episode_seed": self.episode_seed}
 
-    def step(self, action: Any) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
-        """Run horizon ``action + 1`` of the current chunk; predict the next one."""
+    def step(
+        self, action: int | np.integer | np.ndarray
+    ) -> tuple[np.ndarray, SupportsFloat, bool, bool, dict[str, Any]]:
+        """Run horizon ``action + 1`` of the current chunk (``action`` an integer, or a 0-d
+        integer array, in ``[0, H - 1]``); predict the next one."""
         if self._pred is None or self._done:
             raise RuntimeError("step() needs a running episode: call reset() first")
         scalar = np.asarray(action)

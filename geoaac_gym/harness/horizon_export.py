@@ -1,12 +1,7 @@
 """The files of a horizon rule's training run (:mod:`geoaac_gym.harness.train_horizon`): the
-NumPy export of the PPO actor, checked against SB3, and SB3's resumable checkpoints.
-
-* :func:`export_policy` writes the export (``model.safetensors`` + ``config.json``,
-  :func:`~geoaac_gym.selectors.learned.save_export`) after checking that its NumPy decisions
-  are SB3's deterministic ``predict``; :func:`policy_layers` reads the actor's layers.
-* :func:`save_checkpoint` writes ``OUT/checkpoints/ppo_<timesteps>.zip`` (SB3's, with
-  pickles: never commit it) and its ``.json`` state, keeping the newest
-  :data:`KEEP_CHECKPOINTS`; :func:`latest_checkpoint` finds the newest complete one.
+NumPy export of the PPO actor (:func:`export_policy`, checked against SB3), and SB3's
+resumable checkpoints (:func:`save_checkpoint`, :func:`latest_checkpoint`; pickles: never
+commit them).
 """
 
 from __future__ import annotations
@@ -15,12 +10,16 @@ import io
 import json
 import re
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
 from geoaac_gym.selectors.learned import ACTIVATIONS, feature_size, load_export, save_export
 from geoaac_gym.utils.io_utils import atomic_write_bytes, write_json
+
+if TYPE_CHECKING:
+    from stable_baselines3 import PPO
+    from torch import nn
 
 __all__ = [
     "CHECKPOINT_DIR",
@@ -41,7 +40,7 @@ _CHECKPOINT = re.compile(r"ppo_(\d+)\.zip")
 # --- the export -----------------------------------------------------------------------------
 
 
-def policy_layers(model: Any) -> tuple[list[tuple[np.ndarray, np.ndarray]], str]:
+def policy_layers(model: PPO) -> tuple[list[tuple[np.ndarray, np.ndarray]], str]:
     """The actor of an SB3 PPO ``MlpPolicy`` as float32 (W, b) layers and its activation:
     ``mlp_extractor.policy_net`` (Linear + activation) then ``action_net`` (the logits)."""
     import torch.nn as nn
@@ -62,9 +61,9 @@ def policy_layers(model: Any) -> tuple[list[tuple[np.ndarray, np.ndarray]], str]
             raise TypeError(
                 f"unexpected layer {module!r} (only Linear + {activation} are exported)"
             )
-    linears.append(policy.action_net)
+    linears.append(cast("nn.Linear", policy.action_net))  # the logits: Linear for Discrete(H)
 
-    def arrays(linear: Any) -> tuple[np.ndarray, np.ndarray]:
+    def arrays(linear: nn.Linear) -> tuple[np.ndarray, np.ndarray]:
         weight = linear.weight.detach().cpu().numpy().astype(np.float32)
         return weight, linear.bias.detach().cpu().numpy().astype(np.float32)
 
@@ -72,7 +71,7 @@ def policy_layers(model: Any) -> tuple[list[tuple[np.ndarray, np.ndarray]], str]
 
 
 def export_policy(
-    model: Any,
+    model: PPO,
     out: Path,
     *,
     chunk_size: int,
@@ -132,7 +131,7 @@ def latest_checkpoint(out: str | Path) -> tuple[Path, dict[str, Any]] | None:
     return path, json.loads(path.with_suffix(".json").read_text(encoding="utf-8"))
 
 
-def save_checkpoint(model: Any, out: Path, state: dict[str, Any]) -> Path:
+def save_checkpoint(model: PPO, out: Path, state: dict[str, Any]) -> Path:
     """``ppo_<timesteps>.zip`` then its ``.json``; then the older ones beyond the newest
     :data:`KEEP_CHECKPOINTS` are deleted."""
     folder = out / CHECKPOINT_DIR

@@ -1,10 +1,6 @@
 """The in-process stepping path of :func:`geoaac_gym.harness.evaluation.rollout`
-(``vector="none"``): a list of :class:`~geoaac_gym.ChunkedExecutionWrapper` envs stepped in
-this process, recorded as MP4 files with ``video_dir``.
-
-With several envs and a selector that keeps no per-episode state, a round's horizons come
-from one ``selector.select_batch`` on the round's ChunkBatch, and each env runs its own with
-``step_with_decision``: the decisions of each env's ``step``, one call.
+(``vector="none"``): :class:`~geoaac_gym.ChunkedExecutionWrapper` envs stepped in this
+process, filmed with ``video_dir``.
 """
 
 from __future__ import annotations
@@ -93,12 +89,10 @@ def _step_envs(run: EpisodeBook, envs: list[Any], recorders: list[Any], record: 
 
 
 def _shared_selector(envs: list[Any]) -> HorizonSelector | None:
-    """The selector that may decide a whole round with one ``select_batch``: ``envs[0]``'s,
-    when there are several envs, it keeps no per-episode state (a stateful one must see its
-    own env's chunks, through the env's ``step``), every env holds the same configuration
-    (type and label; a factory could return different ones) and no env has flow times of its
-    own (what its ``step`` would add to a prediction before ``select``); else ``None``. The
-    envs are built from one task with the same arguments: one layout."""
+    """``envs[0]``'s selector if it may decide a whole round with one ``select_batch``: there
+    are several envs, it is not ``stateful``, every env holds the same configuration (type and
+    label) and no env adds flow times of its own; else ``None``."""
+    # One task and one set of arguments: the envs share one layout.
     probe = envs[0].selector
     if len(envs) < 2 or probe.stateful:
         return None
@@ -114,13 +108,12 @@ def _shared_selector(envs: list[Any]) -> HorizonSelector | None:
 def _decide_round(
     selector: HorizonSelector | None, batch: ChunkBatch, envs: list[Any]
 ) -> list[Decision] | None:
-    """One ``select_batch`` for the round's predictions, with the envs' own layout (bounds
-    included) and decision steps, as each env's ``step`` would call ``select``: the same
-    decisions, one call.
+    """The round's decisions from one ``select_batch``, with the envs' layout and decision
+    steps: what each env's ``step`` would decide.
 
-    ``None`` (each env decides in its ``step``) without a shared selector, or when a field
-    of the batch does not have the shape the env's action space asks for: then the env's
-    ``step`` raises its own error, which names the env's H, D and T."""
+    ``None`` (each env decides in its ``step``) without a shared selector, or when a field of
+    the batch does not have the shape the env's action space asks for (the env's ``step``
+    then raises its own error, naming H, D and T)."""
     if selector is None:
         return None
     env = envs[0]

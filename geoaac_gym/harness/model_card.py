@@ -1,14 +1,9 @@
-"""Success of a policy at fixed horizons, per task, beside the scripted experts: the model card's table.
+"""Success of a policy at fixed horizons, per task, beside the scripted experts: the model card's
+table (``geoaac-gym evaluate-policy``).
 
-``geoaac-gym evaluate-policy CKPT --suite metaworld-mt10 --horizons 1 2 4 8 16
---episodes 50 --out results.json`` evaluates the policy (a bundled name or a checkpoint
-directory) with ``fixed-h`` for every h on the same seeded episodes (run seed ``--seed``,
-default 1000, apart from the demonstrations' 0), and the task's expert on those episodes too.
-Each (task, method) result is appended to ``results.json.jsonl`` as it finishes, so an
-interrupted run resumes; the JSON summary and a Markdown table are written at the end.
-Both run in the one rollout loop (:func:`geoaac_gym.harness.evaluation.rollout`): the policy
-through :func:`~geoaac_gym.harness.evaluation.evaluate`, the expert through
-:func:`geoaac_gym.harness.experts.evaluate_task`.
+:func:`run` evaluates the policy with ``fixed-h`` for every h, and the task's expert, on the
+same seeded episodes; each (task, method) result is appended to ``OUT.jsonl`` as it finishes,
+so an interrupted run resumes.
 """
 
 from __future__ import annotations
@@ -16,10 +11,13 @@ from __future__ import annotations
 import json
 import sys
 import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from geoaac_gym.policies.base import ChunkPolicy
 
 __all__ = [
     "EVAL_EPISODES",
@@ -55,7 +53,9 @@ def run(
     num_envs: int = 25,
     experts: bool = True,
 ) -> dict[str, Any]:
-    """Evaluate and write ``out`` (JSON) and ``out.jsonl`` (one line per finished cell)."""
+    """Evaluate ``policy_name`` at ``fixed-h`` for each of ``horizons`` (and the experts) on
+    ``tasks``; write ``out`` (JSON) and ``out.jsonl`` (one line per finished cell, read back on
+    a rerun with the same ``episodes`` and ``seed``). Returns the content of ``out``."""
     from geoaac_gym.harness.evaluation import evaluate
     from geoaac_gym.policies import load
 
@@ -139,14 +139,14 @@ def training_evaluation(
     seed: int = EVAL_SEED,
     *,
     verbose: bool = False,
-) -> Any:
+) -> Callable[[ChunkPolicy, Sequence[str]], dict[str, Any]] | None:
     """The ``evaluate_fn`` of :func:`geoaac_gym.policies.train.train`: ``episodes`` episodes
-    per task at the fixed horizon ``horizon`` from run seed ``seed``
-    (:func:`geoaac_gym.harness.evaluation.evaluate`); ``None`` when ``episodes`` is 0."""
+    per task at the fixed horizon ``horizon`` from run seed ``seed``; ``None`` when
+    ``episodes`` is 0."""
     if episodes <= 0:
         return None
 
-    def evaluate_tasks(policy: Any, tasks: Any) -> dict[str, Any]:
+    def evaluate_tasks(policy: ChunkPolicy, tasks: Sequence[str]) -> dict[str, Any]:
         from geoaac_gym.harness.evaluation import evaluate
 
         selector = f"fixed-{horizon}"

@@ -1,30 +1,21 @@
 """The motion primitive of a decision, for the mean horizon per task phase (paper Fig. 4).
 
-The paper groups GeoAAC's horizons by action primitive (reach, align, transport, place, ...)
-labelled by hand. We label every decision automatically, from what the policy is about to do:
-the first :data:`WINDOW` actions of the chunk the wrapper executes, ``info["executed_chunk"]``
-(the prediction's ``actions``, or the sample ``ms[executed_sample=mean|backward]`` chose; the
-harness takes it from the wrapper and never re-derives it). The window is the same whatever
-horizon the selector then picks, so the labels of different methods are comparable. Labels
-need a delta-action layout with a gripper (MetaWorld, Fetch):
+A decision is labelled from the first :data:`WINDOW` actions of the chunk the wrapper
+executes (``info["executed_chunk"]``), the same window whatever horizon is then picked, so the
+labels of different methods compare. ``grasp/release`` when the gripper command changes by
+more than :data:`GRIP_CHANGE` within the window; else *holding* (the mean gripper command
+differs by more than :data:`GRIP_CHANGE` from the episode's first window: every episode starts
+with an open hand) and *fast* (mean translation per step at least :data:`SLOW_SPEED` of the
+action bound) give:
 
-* ``grasp/release`` — the gripper command changes by more than :data:`GRIP_CHANGE` within
-  the window;
-* otherwise the gripper is *holding* if its mean command differs by more than
-  :data:`GRIP_CHANGE` from its mean over the episode's first window (every episode starts
-  with an open hand; which value means "open" differs between tasks and suites — 0 or −1 in
-  MetaWorld, where larger closes, +1 in Fetch, where smaller closes — so only the change
-  counts), and the hand is *fast* if the mean translation per step is at least
-  :data:`SLOW_SPEED` of the action bound (1 in both suites):
+============  ========  =========
+holding       fast      slow
+============  ========  =========
+no            reach     align
+yes           transport place
+============  ========  =========
 
-  ============  ========  =========
-  holding       fast      slow
-  ============  ========  =========
-  no            reach     align
-  yes           transport place
-  ============  ========  =========
-
-Tasks whose layout has no gripper or no translation dims (torque control) get no labels.
+Tasks whose layout has no gripper or no translation dims get no labels.
 
 >>> import numpy as np
 >>> from geoaac_gym.types import ActionLayout
@@ -42,9 +33,8 @@ Tasks whose layout has no gripper or no translation dims (torque control) get no
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
+import numpy.typing as npt
 
 from geoaac_gym.types import ActionLayout
 
@@ -66,7 +56,8 @@ WINDOW = 4
 #: MetaWorld's scripted experts move at the bound (1) in free space and slow down near targets.
 SLOW_SPEED = 0.25
 #: A change of the gripper command (action units, range 2) that counts as closing or opening.
-#: The experts command 0 / -1 (open) and 0.6 / 1 (closed) in MetaWorld, ±1 in Fetch.
+#: The experts command 0 / -1 (open) and 0.6 / 1 (closed) in MetaWorld, ±1 in Fetch: which
+#: value is "open" differs, so only the change counts.
 GRIP_CHANGE = 0.3
 
 
@@ -75,13 +66,13 @@ def has_primitives(layout: ActionLayout | None) -> bool:
     return layout is not None and layout.gripper is not None and len(layout.translation) > 0
 
 
-def mean_gripper(actions: Any, layout: ActionLayout, window: int = WINDOW) -> float:
+def mean_gripper(actions: npt.ArrayLike, layout: ActionLayout, window: int = WINDOW) -> float:
     """The mean gripper command over the first ``window`` actions of a chunk (H, D)."""
     return float(np.mean(np.asarray(actions, dtype=np.float64)[:window, layout.gripper]))
 
 
 def motion_primitive(
-    actions: Any,
+    actions: npt.ArrayLike,
     layout: ActionLayout,
     start_gripper: float,
     *,

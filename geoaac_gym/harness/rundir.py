@@ -1,37 +1,20 @@
 """The run directory: the one module that knows its files and how they are read and written.
 
-Layout of ``RUN_DIR``::
+::
 
     RUN_DIR/
-      run.json            (RUN_FILE) the sweep's spec, the commands that wrote to the
-                          directory, package versions, git commit, the checkpoint's
-                          fingerprint, started/updated times, episodes done
-      episodes.jsonl      (EPISODES_FILE) one JSON object per finished episode, appended,
-                          flushed and fsync-ed (:class:`EpisodeLog`)
-      episodes.jsonl.gz   (PACKED_FILE) the packed form committed results take: the same
-                          lines in canonical order, gzip without a timestamp
-      .lock               (LOCK_FILE) held (``flock``) while a sweep writes (:func:`locked`)
-      rerun.json          (RERUN_FILE) while methods dropped by :func:`drop_methods` are
-                          being run again: which, how many episodes, when, at which commit
-      reruns.jsonl        (RERUNS_FILE) one line per finished rerun (:func:`finish_rerun`)
-      report/             (REPORT_DIR) the report (:mod:`geoaac_gym.harness.report`)
+      run.json            the sweep's spec, the commands that wrote to it, versions, commit,
+                          the checkpoint's fingerprint, times, episodes done
+      episodes.jsonl      one JSON object per finished episode, appended and fsync-ed
+      episodes.jsonl.gz   the packed form: the same lines in canonical order, gzip without a
+                          timestamp (the same episodes give the same bytes)
+      .lock               held (flock) while a sweep writes
+      rerun.json          while methods dropped by drop_methods are being run again
+      reruns.jsonl        one line per finished rerun
+      report/             the report (geoaac_gym.harness.report)
 
-**Keys and duplicates.** An episode is keyed by ``(task, method, episode)``. The sweep never
-writes a key twice, but a file assembled by hand or by another writer may hold one twice, so
-:func:`read_episodes` takes ``duplicates``, and every caller says which rule it reads by:
-
-* ``"first"``: the first line of a key is its record; later ones are ignored. The sweep's
-  resume and :func:`pack_episodes` read so: the record a run has returned is never replaced.
-* ``"last"``: the last line is the record, kept in the place of the first. The report reads
-  so (a stale record followed by the one that superseded it).
-* ``"error"``: a second line of a key is a ``ValueError``.
-
-**Damaged lines.** A line is written whole, newline last: bytes after the last newline are a
-write cut by a kill, and a garbled last line is a crash too; both are dropped (and cut out of
-the file with ``repair=True``). With ``bad_lines="raise"`` any other line that is not a JSON
-object is a ``ValueError``; with ``bad_lines="skip"`` (the report, which reads any file)
-every such line is skipped with one warning, and a complete last line without its newline
-is kept.
+An episode is keyed by ``(task, method, episode)``; :func:`read_episodes` takes the rule by
+which a key written twice is read (:data:`DUPLICATES`).
 
 >>> canonical_key(["b", "a"], ["geoaac", "fixed-4"])({"task": "a", "method": "x", "episode": 2})
 (1, 'a', 2, 'x', 2)
@@ -97,7 +80,7 @@ RERUNS_FILE = "reruns.jsonl"
 REPORT_DIR = "report"
 #: The fields of an episode's key.
 KEY_FIELDS = ("task", "method", "episode")
-#: The rules :func:`read_episodes` reads a key written twice by (see the module).
+#: The rules :func:`read_episodes` reads a key written twice by.
 DUPLICATES = ("error", "first", "last")
 #: What :func:`read_episodes` does with a damaged line that is not the last.
 BAD_LINES = ("raise", "skip")
@@ -138,19 +121,23 @@ def read_episodes(
     repair: bool = False,
     required: Sequence[str] = KEY_FIELDS,
 ) -> list[dict[str, Any]]:
-    """The episode dicts of an episodes file (``.gz`` too); ``[]`` if there is none.
+    """The episode dicts of an episodes file (``.gz`` too), in file order; ``[]`` if there
+    is none. Unknown keys are kept.
+
+    A torn last line (bytes after the last newline: a write cut by a kill) or a garbled one
+    is dropped.
 
     Args:
-        path: the file (see :func:`episodes_path` for a run directory's).
-        duplicates: ``"first"``, ``"last"`` or ``"error"``: the record of a key written
-            twice (see the module).
-        bad_lines: ``"raise"`` or ``"skip"``: a damaged line that is not the last.
+        path: the file (:func:`episodes_path` finds a run directory's).
+        duplicates: the record of a key written twice: ``"first"`` (later lines ignored: the
+            sweep's resume), ``"last"`` (the last, in the place of the first: the report) or
+            ``"error"`` (a ``ValueError``).
+        bad_lines: a damaged line that is not the last: ``"raise"`` a ``ValueError``, or
+            ``"skip"`` every such line with one warning (a complete last line without its
+            newline is then kept).
         repair: cut a torn or garbled last line out of the file (plain files and
             ``bad_lines="raise"`` only).
-        required: the keys every record must have (``ValueError`` naming the line if not).
-
-    Records come in file order (with ``"last"``, a key's record stands in the place of its
-    first line). Unknown keys are kept.
+        required: the keys every record must have (a ``ValueError`` naming the line if not).
     """
     check_choice(duplicates, "duplicates", DUPLICATES)
     check_choice(bad_lines, "bad_lines", BAD_LINES)
@@ -244,6 +231,7 @@ class EpisodeLog:
         self.file = open(path, "a", encoding="utf-8")  # noqa: SIM115 - closed by close()
 
     def write(self, episodes: Sequence[dict[str, Any]]) -> None:
+        """Append one line per episode, then flush and fsync."""
         if not episodes:
             return
         self.file.write("".join(json.dumps(e) + "\n" for e in episodes))
@@ -256,7 +244,7 @@ class EpisodeLog:
     def __enter__(self) -> EpisodeLog:
         return self
 
-    def __exit__(self, *exc: Any) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.close()
 
 
@@ -309,7 +297,7 @@ def read_run(run_dir: str | os.PathLike) -> dict[str, Any] | None:
     return run if isinstance(run, dict) else {}
 
 
-def spec_extends(saved: Any, wanted: dict[str, Any]) -> bool:
+def spec_extends(saved: object, wanted: dict[str, Any]) -> bool:
     """Whether spec dict ``wanted`` is ``saved`` with more selectors: the run can be extended
     in place.
 
@@ -328,9 +316,12 @@ def check_resume(
     run_dir: Path, run: dict[str, Any] | None, spec: dict[str, Any], sha: str | None
 ) -> None:
     """Refuse to add episodes of spec dict ``spec`` (checkpoint fingerprint ``sha``) to a run
-    dir that holds another spec's (``run``: its :func:`read_run`): a ``ValueError`` naming
-    each option that differs and both values. The settings of :data:`UNRECORDED_SETTINGS`
-    may differ (they change no record), and more selectors extend the run in place."""
+    dir that holds another spec's (``run``: its :func:`read_run`). The settings of
+    :data:`UNRECORDED_SETTINGS` may differ, and more selectors extend the run in place.
+
+    Raises:
+        ValueError: naming each option that differs, with both values.
+    """
     hint = "rerun with the same options to resume, or pass --overwrite, or choose another --out"
     if run is None:
         if (run_dir / EPISODES_FILE).exists():

@@ -158,7 +158,9 @@ def rank_columns(x: np.ndarray) -> np.ndarray:
     return average_ranks(x, 0) if rankdata is None else rankdata(x, axis=0).astype(np.float64)
 
 
-def _pearson(rx: np.ndarray, ry: np.ndarray, axis: int, weights: Any = None) -> np.ndarray:
+def _pearson(
+    rx: np.ndarray, ry: np.ndarray, axis: int, weights: np.ndarray | None = None
+) -> np.ndarray:
     """Pearson's r along ``axis``, weighted by ``weights`` (broadcast against the ranks) when
     given; NaN where either side is constant."""
     if weights is None:

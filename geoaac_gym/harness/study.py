@@ -1,32 +1,12 @@
 """A study: named regimes, each one sweep, run into one results directory, with a summary.
 
-What a study runs is configuration, kept outside the package: a Python file that defines
-``STUDY``, a :class:`Study` (its :class:`Regime` values, its results directory and its
-summary template), read by :func:`load_study`. ``geoaac-gym study --config FILE REGIME``
-runs it. A *regime* is one sweep (:mod:`geoaac_gym.harness.sweep`): a policy, a suite with
-its perturbation (``@shift-0.3``, ``@delay-4``, ...), the selectors and a seed range.
-
-:func:`run_regime` runs (or resumes, or extends) one regime into ``<results>/<regime>/`` and
-writes its report; a regime that is complete already is left byte for byte as it is
-(nothing runs, ``run.json`` keeps the commit that produced the episodes;
-:func:`complete_episodes`); ``rerun`` runs a method's episodes again after a fix to its rule.
-:func:`write_summary` rebuilds the summary from what is there (the study's template renders
-it; :mod:`geoaac_gym.harness.report.study_tables` has its tables). Each regime directory
-holds::
-
-    run.json             the sweep's spec, every command that wrote to it, versions, commit
-    episodes.jsonl.gz    one JSON line per episode, in canonical order (task, method, episode),
-                         gzip without a timestamp: the same episodes give the same bytes
-    report/              report.md (Table III-style table, paired McNemar tests of the
-                         regime's reference against every other method, cost, trade-off
-                         position, horizon per motion primitive) and its plots
-
-While a regime runs, its episodes go to ``episodes.jsonl`` (appended and fsync-ed per
-episode, see :mod:`geoaac_gym.harness.sweep`); the file is packed into ``episodes.jsonl.gz`` when
-the run ends or is interrupted, and unpacked again to resume
-(:func:`~geoaac_gym.harness.rundir.pack_episodes`, re-exported here). ``timings.jsonl`` in the
-results directory logs every invocation that ran episodes (regime, episodes run, wall
-seconds, machine).
+A study is configuration kept outside the package: a Python file that defines ``STUDY``, a
+:class:`Study` of :class:`Regime` values (:func:`load_study`), run by ``geoaac-gym study
+--config FILE REGIME``. :func:`run_regime` runs (resumes, extends) one regime into
+``<results>/<regime>/`` (``run.json``, ``episodes.jsonl.gz``, ``report/``:
+:mod:`geoaac_gym.harness.rundir`) and leaves a complete one byte for byte as it is;
+:func:`write_summary` rebuilds the summary from what is there. ``timings.jsonl`` logs every
+invocation that ran episodes.
 
 >>> regime = Regime("tiny", "metaworld-mt10", "metaworld-mt10@delay-4,robotics/FetchReach-v4",
 ...                 "a test regime", selectors=("fixed-8", "geoaac"), episodes=5, seed=1000)
@@ -46,7 +26,7 @@ import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from types import ModuleType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from geoaac_gym.harness.rundir import (
     EPISODES_FILE,
@@ -62,6 +42,9 @@ from geoaac_gym.harness.rundir import (
     unpack_episodes,
 )
 from geoaac_gym.utils.io_utils import atomic_write_text
+
+if TYPE_CHECKING:
+    from geoaac_gym.harness.sweep import SweepSpec
 
 __all__ = [
     "SUMMARY_FILE",
@@ -114,7 +97,7 @@ class Regime:
     reference: str | None = None
     kind: str = ""
 
-    def spec(self) -> Any:
+    def spec(self) -> SweepSpec:
         """The :class:`~geoaac_gym.harness.sweep.SweepSpec` of this regime."""
         from geoaac_gym.envs.collect import resolve_tasks
         from geoaac_gym.harness.sweep import SweepSpec
@@ -197,10 +180,9 @@ def load_study(path: str | Path) -> Study:
 
 
 def import_config(path: str | Path) -> ModuleType:
-    """The module of the configuration file ``path``, imported as Python imports a module:
-    in a package (its folder holds an ``__init__.py``) under its dotted name, the folder
-    above the outermost package put on ``sys.path``; else under its file name, its folder
-    on ``sys.path``. So it may import the other modules of its package by their names.
+    """The module of the configuration file ``path``, imported under its dotted name when its
+    folder is a package (the folder above the outermost package put on ``sys.path``), else
+    under its file name (its folder on ``sys.path``): it may import its package's modules.
 
     Raises:
         ValueError: no such file, not a ``.py`` file, or a module of its name imported
@@ -240,17 +222,22 @@ def run_regime(
 ) -> dict[str, Any]:
     """Run (resume, extend) ``regime`` into ``results/<name>/``, pack it and write its report.
 
-    ``rerun`` names methods to run again (after a fix to their rule): a label, or a base name
-    for every configuration of it (``"ms"``: ``ms`` and ``ms[move_threshold=2.0]``). Their
-    episodes are dropped once (:func:`~geoaac_gym.harness.rundir.drop_methods`); rerunning the
-    same command after an interruption resumes the rerun, and ``reruns.jsonl`` logs it when
-    the regime is complete.
+    Args:
+        regime: the regime.
+        results: the results directory.
+        quiet: no progress bar.
+        backend: the sweep's backend (:data:`~geoaac_gym.harness.backends.BACKENDS`).
+        workers: worker processes of the pool backends.
+        command: the command recorded in ``run.json``.
+        rerun: methods to run again (after a fix to their rule): a label, or a base name for
+            every configuration of it (:func:`rerun_labels`). Their episodes are dropped
+            once (:func:`~geoaac_gym.harness.rundir.drop_methods`); an interrupted rerun
+            resumes.
 
-    Returns ``{"regime", "episodes", "ran", "seconds", "report", "complete"}``. An
-    interrupted run keeps every finished episode (packed on the way out); rerunning continues
-    it. A regime that was complete already (:func:`complete_episodes`) is left as it is:
-    no file of its directory is rewritten (``run.json`` keeps the commit that produced the
-    episodes), and ``complete`` is ``True``; only a missing ``report/report.md`` is written.
+    Returns:
+        ``{"regime", "episodes", "ran", "seconds", "report", "complete"}``. ``complete`` is
+        ``True`` for a regime that was complete already (:func:`complete_episodes`): no file
+        of it is rewritten, only a missing ``report/report.md`` is written.
     """
     from geoaac_gym.harness.report import write_report
 
@@ -292,7 +279,7 @@ def run_regime(
 
 def _run_sweep(
     regime: Regime,
-    spec: Any,
+    spec: SweepSpec,
     results: Path,
     quiet: bool,
     backend: str,
@@ -350,15 +337,12 @@ def rerun_labels(methods: Sequence[str], names: Sequence[str], regime: str) -> l
     return chosen
 
 
-def complete_episodes(run_dir: str | Path, spec: Any) -> int | None:
+def complete_episodes(run_dir: str | Path, spec: SweepSpec) -> int | None:
     """The number of episodes of ``run_dir`` if it holds the whole sweep ``spec``, packed;
-    ``None`` if anything is left to do (an episode to run, a working copy to pack, a
-    ``run.json`` of another spec or checkpoint: :func:`run_regime` then runs the sweep, which
-    resumes or says what is wrong).
+    ``None`` if anything is left to do (the sweep then resumes, or says what is wrong).
 
-    Complete means: no ``episodes.jsonl``; ``run.json``'s spec is ``spec``, its checkpoint
-    fingerprint the checkpoint's; ``episodes.jsonl.gz`` holds exactly the keys
-    ``(task, method, episode)`` of ``spec``.
+    Complete: no ``episodes.jsonl``, ``run.json`` of ``spec`` and its checkpoint, and
+    ``episodes.jsonl.gz`` with exactly the keys ``(task, method, episode)`` of ``spec``.
     """
     from geoaac_gym.policies.pretrained import fingerprint
 
@@ -412,10 +396,10 @@ def _log_timing(
 
 
 def write_summary(study: Study, results: str | Path | None = None) -> Path:
-    """``summary.json`` (the :func:`regime_summary` of every regime of ``study`` that has
-    episodes in ``results``, default ``study.results``) and ``summary.md`` (those rows
-    rendered by the study's template). A file that holds its text already is not rewritten.
-    Returns the path of ``summary.md``."""
+    """Write ``summary.json`` (the :func:`regime_summary` of every regime with episodes in
+    ``results``, default ``study.results``) and ``summary.md`` (the study's template of those
+    rows); a file that holds its text already is not rewritten. Returns ``summary.md``'s path.
+    """
     results = Path(study.results if results is None else results)
     rows = []
     for name, regime in study.regimes.items():
@@ -431,11 +415,11 @@ def write_summary(study: Study, results: str | Path | None = None) -> Path:
 
 
 def regime_summary(run_dir: Path, regime: Regime) -> dict[str, Any] | None:
-    """Per method: mean success over tasks, pooled paired test against the reference, cost
-    (inferences, policy samples and measured policy seconds per episode), kind; per regime:
-    its best fixed horizon and the Holm-adjusted tests of every adaptive method against it,
-    fixed-8 and its own shuffled control (:func:`~geoaac_gym.harness.report.baseline_comparisons`);
-    ``None`` when ``run_dir`` holds no episodes.
+    """One regime's summary row; ``None`` when ``run_dir`` holds no episodes.
+
+    Per method: mean success over tasks, the pooled paired test against the reference, cost
+    (inferences, policy samples, policy seconds per episode) and kind; per regime: its best
+    fixed horizon and the :func:`~geoaac_gym.harness.report.baseline_comparisons` tests.
     """
     from geoaac_gym.harness.report import (
         POOLED,

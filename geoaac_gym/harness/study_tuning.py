@@ -1,11 +1,6 @@
-"""Values a study sets from its own tuning runs, read back from their episodes.
-
-* :func:`tuned_configurations` — per selector, its best configuration in a tuning run;
-* :func:`median_chunk_motion` — the median chunk motion M of a method's decisions (GeoAAC's
-  ``motion`` diagnostic), the motion scale ``alpha`` of ``geoaac-scaled``.
-
-A study writes the values into its configuration once its tuning runs are done, and a test
-holds them to the committed episodes.
+"""Values a study sets from its own tuning runs, read back from their episodes: each selector's
+best configuration (:func:`tuned_configurations`) and the median chunk motion of a method
+(:func:`median_chunk_motion`, the ``alpha`` of ``geoaac-scaled``).
 """
 
 from __future__ import annotations
@@ -17,12 +12,9 @@ __all__ = ["median_chunk_motion", "tuned_configurations"]
 
 
 def tuned_configurations(run_dir: str | Path, families: Sequence[str]) -> dict[str, str]:
-    """Per selector of ``families`` (``"ms"``), its best configuration in the tuning run
-    ``run_dir``: the highest success pooled over tasks, a tie going to the fewer inferences
-    per episode, then to the configuration the report lists first (``method_order``).
-
-    A selector's configurations are the methods it builds with options
-    (:func:`~geoaac_gym.selectors.describe_label`: its ``base`` and ``options``).
+    """Per selector of ``families`` (``"ms"``), its best configuration (a method of that base
+    with options) in the tuning run ``run_dir``: the highest success pooled over tasks, on a
+    tie the fewer inferences per episode, then the one the report lists first.
 
     Raises:
         ValueError: ``run_dir`` holds no configuration of one of ``families``.

@@ -1,50 +1,13 @@
-"""Resumable evaluation sweeps: one policy × tasks × selectors × seeded episodes.
+"""Resumable, paired evaluation sweeps: one policy × tasks × selectors × seeded episodes.
 
-``geoaac-gym sweep --policy NAME --task metaworld/reach-v3 --selector fixed-8 --selector geoaac
---episodes 50 --out RUN_DIR`` (or :func:`run_sweep` with a :class:`SweepSpec`) runs every
-``(task, selector, episode)`` of the grid with :func:`geoaac_gym.harness.evaluation.evaluate`, in this
-process or in a pool of worker processes (``--backend process``) or Ray workers
-(``--backend ray``, needs ``pip install geoaac-gym[ray]``); see :mod:`geoaac_gym.harness.backends`.
-
-The run directory (:mod:`geoaac_gym.harness.rundir`) holds ``run.json`` (the spec, the
-command of the latest run and every earlier one, package versions, git commit, the
-checkpoint's fingerprint, started/updated times, episodes done), ``episodes.jsonl`` (one
-JSON object per finished episode, in the order they finished: ``{"task", "method"`` (the
-selector's label), the method's typed fields (``"method_base", "method_kind", ...,
-"samples_per_decision"``:
-:meth:`~geoaac_gym.selectors.MethodSpec.record_fields`), ``"episode", "seed", "success",
-"episode_return", "length", "inferences", "horizons", "seconds", ...}``, the fields of
-:meth:`EpisodeRecord.to_dict`) and ``.lock``, held (``flock``) while a sweep runs, so two
-runs cannot share the dir. Records written without the method's fields (older runs) are
-read and resumed as they are.
-
-**Pairing.** Episode ``i`` of a task is reset with ``episode_seed(spec.seed, i)`` and its
-policy noise is seeded by that reset seed alone (see :mod:`geoaac_gym.harness.evaluation`), so every
-selector sees the same initial states and the same noise draws for episode ``i``: the
-per-episode results of two methods are paired samples. Neither the worker that ran an
-episode, nor the block it ran in, nor ``num_envs`` change its record.
-
-**Work units.** The grid is cut into units ``(task, selector, block of episode indices)`` of
-``max(num_envs, block_size)`` episodes, one :func:`evaluate` call each. They are issued block
-by block (block 0 of every task and selector, then block 1, ...), so that an interrupted
-sweep holds about as many episodes of every method.
-
-**Null controls.** A selector ``shuffled[of=<method>]`` (:class:`~geoaac_gym.selectors.Shuffled`)
-given without its ``horizons=`` runs, on each task, with ``<method>``'s horizon counts on
-that task in this run directory (:func:`control_selectors`): ``<method>`` must be a selector
-of the same sweep. A task's control units run once ``<method>`` is complete on the task (the
-sweep runs the other units first, then those).
-
-**Writes and resume.** Each line is appended, flushed and ``fsync``-ed: in-process as each
-episode ends, with the pool backends by the parent when a unit finishes. A rerun with the same
-spec reads ``episodes.jsonl`` (a key written twice: the first line is its record), drops a
-torn last line (a write cut by a kill; it is also cut out of the file, which stays valid
-JSONL), and runs only the missing ``(task, method, episode)`` keys, via
-``evaluate(..., episode_ids=missing)``; no key is ever written twice. A rerun that only adds
-selectors extends the run in place (the episodes of the earlier selectors are kept;
-``run.json`` lists every command that wrote to the directory). A rerun with another spec (or
-another checkpoint) is refused with a ``ValueError``: use the same options, or
-``overwrite=True`` (``--overwrite``), which deletes ``episodes.jsonl``.
+:func:`run_sweep` runs a :class:`SweepSpec` into a run directory
+(:mod:`geoaac_gym.harness.rundir`), one :class:`WorkUnit` (a block of episodes of one task and
+selector) per :func:`~geoaac_gym.harness.evaluation.evaluate` call, on a backend of
+:mod:`geoaac_gym.harness.backends`. Episode ``i`` of a task is reset with
+``episode_seed(spec.seed, i)`` for every selector: the methods' episodes are paired. A rerun of
+the same spec resumes (only missing episodes run; no key is written twice), one that only
+adds selectors extends the run, and one with another spec or checkpoint is refused unless
+``overwrite=True``. Work units, controls and resume: docs/architecture.md ("Sweeps").
 """
 
 from __future__ import annotations
@@ -59,7 +22,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from geoaac_gym.harness.backends import BACKENDS, run_units
+from geoaac_gym.harness.backends import BACKENDS, WorkUnit, run_units
 from geoaac_gym.harness.rundir import (
     EPISODES_FILE,
     FORMAT_VERSION,
@@ -102,7 +65,7 @@ DEFAULT_BLOCK_SIZE = 10
 # --- the spec --------------------------------------------------------------------------------
 
 
-def _check_task(task: Any) -> str:
+def _check_task(task: object) -> str:
     """``task`` if it names a known task with valid ``@perturbation`` / latency suffixes."""
     from geoaac_gym.envs.perturbations import parse_perturbation
 
@@ -117,9 +80,8 @@ def _check_task(task: Any) -> str:
     return task
 
 
-def _checked_label(name: Any) -> str:
-    """The label of the selector ``name``, built once to check it: a bad name or option value
-    fails with the spec, before any run starts."""
+def _checked_label(name: object) -> str:
+    """The label of the selector ``name``, built once so that a bad name fails with the spec."""
     from geoaac_gym.selectors import make_selector
 
     if not isinstance(name, str):
@@ -158,8 +120,6 @@ class SweepSpec:
             inference); does not change the records.
         stop_on_success: end an episode at its first successful step.
         max_episode_steps: the episode limit; ``None``: the task's.
-
-    ``tasks`` and ``selectors`` may be given as lists; they are stored as tuples.
 
     >>> import json
     >>> spec = SweepSpec("ckpt", ["metaworld/reach-v3"], ["fixed-8", "geoaac"], episodes=4)
@@ -220,6 +180,7 @@ class SweepSpec:
 
     @property
     def total_episodes(self) -> int:
+        """Episodes of the whole grid: tasks × selectors × episodes."""
         return len(self.tasks) * len(self.selectors) * self.episodes
 
     def to_dict(self) -> dict[str, Any]:
@@ -236,16 +197,6 @@ class SweepSpec:
 
 
 # --- work units ------------------------------------------------------------------------------
-
-
-@dataclasses.dataclass(frozen=True)
-class WorkUnit:
-    """One :func:`evaluate` call: ``episode_ids`` of ``task`` with ``selector``."""
-
-    task: str
-    selector: str
-    method: str
-    episode_ids: tuple[int, ...]
 
 
 def work_units(
@@ -320,15 +271,22 @@ def control_selectors(
 def check_policy_tasks(
     policy: ChunkPolicy | str | os.PathLike[str], tasks: Sequence[str], name: str | None = None
 ) -> None:
-    """Refuse tasks a multi-task policy was not trained on (``policy.tasks``; a single-task
-    policy's is empty: any env with its spaces will do), naming the bundled policy that knows
-    them. ``policy`` may be a bundled name or a checkpoint directory (its ``config.json`` is
-    read; no weights are loaded); ``name``: the policy's name in the message."""
+    """Refuse tasks a multi-task policy was not trained on.
+
+    Args:
+        policy: a loaded policy, a bundled name or a checkpoint directory (only its
+            ``config.json`` is read). A single-task policy (empty ``tasks``) takes any task.
+        tasks: the task names.
+        name: the policy's name in the message.
+
+    Raises:
+        ValueError: a task the policy does not know, naming a bundled policy that knows it.
+    """
     import json
 
     from geoaac_gym.policies.pretrained import available, resolve_checkpoint
 
-    def trained_on(checkpoint: Any) -> tuple[str, ...]:
+    def trained_on(checkpoint: str | os.PathLike[str]) -> tuple[str, ...]:
         try:
             config = json.loads((resolve_checkpoint(checkpoint) / "config.json").read_text())
             return tuple(config["config"].get("tasks") or ())
@@ -375,7 +333,7 @@ def run_sweep(
 
     Args:
         spec: what to evaluate.
-        run_dir: the run directory (created; see the module docstring for its layout).
+        run_dir: the run directory (created; :mod:`geoaac_gym.harness.rundir`).
         backend: ``"inprocess"``, ``"process"`` (a spawn ``ProcessPoolExecutor``) or
             ``"ray"`` (actors on the Ray this process joined, on the cluster at
             ``ray_address`` or ``RAY_ADDRESS``, else on a local Ray of ``workers`` CPUs).
@@ -389,10 +347,13 @@ def run_sweep(
         command: the command recorded in ``run.json`` (default ``sys.argv``).
         on_start: called once, before any episode runs, with the episodes already done.
 
-    The episodes come in the canonical order (task, method, episode), those of earlier runs
-    included. Raises ``ValueError`` for a bad option, a missing checkpoint, a policy that does
-    not know a task, or a ``run_dir`` that holds another spec's sweep (unless
-    ``overwrite``).
+    Returns:
+        Every episode's dict in the canonical order (task, method, episode), those of earlier
+        runs included.
+
+    Raises:
+        ValueError: a bad option, a missing checkpoint, a policy that does not know a task,
+            or a ``run_dir`` that holds another spec's sweep (unless ``overwrite``).
     """
     _check_options(spec, backend, workers, block_size)
     from geoaac_gym.policies.pretrained import fingerprint, load
@@ -437,7 +398,7 @@ def run_sweep(
     return _ordered(spec, done)
 
 
-def _check_options(spec: Any, backend: str, workers: int, block_size: int) -> None:
+def _check_options(spec: object, backend: str, workers: int, block_size: int) -> None:
     if not isinstance(spec, SweepSpec):
         raise ValueError(f"spec must be a SweepSpec, got {type(spec).__name__}")
     if backend not in BACKENDS:
@@ -514,10 +475,8 @@ def _ordered(spec: SweepSpec, episodes: dict[Key, dict[str, Any]]) -> list[dict[
 
 
 def format_success_counts(spec: SweepSpec, episodes: Sequence[dict[str, Any]]) -> str:
-    """The terminal summary of a sweep: the report's success table for the spec's tasks and
-    methods (cells ``rate % (successes/episodes)``, methods in report order, an ``overall``
-    row; ``-``: not run yet) with the cost of each method below it (``inferences / episode``,
-    ``mean horizon``): :func:`geoaac_gym.harness.report.format_summary`.
+    """The terminal summary of a sweep: :func:`~geoaac_gym.harness.report.format_summary` of
+    the spec's tasks and methods (``-``: not run yet).
 
     >>> spec = SweepSpec("ckpt", ["metaworld/reach-v3"], ["geoaac", "fixed-4"], episodes=2)
     >>> eps = [{"task": "metaworld/reach-v3", "method": "geoaac", "episode": i, "success": s,

@@ -1,36 +1,12 @@
 """Train a horizon rule with Stable-Baselines3 PPO in ``HorizonSelectionEnv`` and export it
-for the ``learned[path=DIR]`` selector.
+for the ``learned[path=DIR]`` selector (``geoaac-gym train-horizon``).
 
-Why PPO: the action (the horizon) is discrete, ``Discrete(H)``, which rules out SAC, TD3 and
-DDPG in SB3; of the discrete-action algorithms PPO is on-policy, so it learns from the
-rollouts of many envs stepped side by side (a vector env, one task per sub-env) without a
-replay buffer of stale decisions, and it is the least sensitive to its hyperparameters
-(DQN needs an exploration schedule and a target network tuned per problem; A2C is PPO
-without the clipped surrogate, and less stable). The network is SB3's default MLP (two
-hidden layers of 64, tanh), small enough to run in NumPy at every decision.
-
-What it does:
-
-* **data**: one :class:`HorizonSelectionEnv` per sub-env, sub-env j on task ``tasks[j %
-  len(tasks)]`` (so ``num_envs >= len(tasks)``: every task trains), run seed ``seed + j``
-  (episode i of it: :func:`~geoaac_gym.seeding.episode_seed` ``(seed + j, i)``). Tuning seeds
-  only: the run seeds must lie outside the evaluation seeds :data:`EVALUATION_SEEDS`
-  (1000-1999, the study's run seed 1000); the default is 5000, the study's tuning seed.
-* **checkpoints** every ``save_every`` timesteps (decisions) in ``OUT/checkpoints/`` (the
-  newest two are kept): SB3's
-  ``ppo_<timesteps>.zip`` (weights and optimizer; **it holds pickles: never commit it**) and
-  ``ppo_<timesteps>.json`` (how far each sub-env's episodes got, the curve, the wall time,
-  the commands). A rerun continues from the latest: the step count, the weights, the
-  optimizer, each sub-env at its next episode; torch and NumPy are reseeded from
-  ``seed + timesteps``, so a resumed run is reproducible (not bit-identical to one that
-  never stopped: the sampling RNG's state is not saved). It may train for more
-  ``timesteps``, save at another ``save_every`` or step its sub-envs with another
-  ``vector``; any other setting must be the run's. ``overwrite=True`` starts over.
-* **the export**, rewritten at every checkpoint, in ``OUT``: ``model.safetensors`` +
-  ``config.json`` (:func:`~geoaac_gym.selectors.learned.save_export`; checked against SB3's
-  deterministic ``predict`` before it is written), ``curve.csv`` and ``curve.png`` (success
-  rate, inferences and horizon per rollout), and the model card ``README.md`` (data, command,
-  time, settings). Nothing of it needs SB3, torch or pickle.
+Sub-env j trains on ``tasks[j % len(tasks)]`` with run seed ``seed + j``, tuning seeds only
+(never :data:`EVALUATION_SEEDS`). Every ``save_every`` timesteps a run writes SB3's
+checkpoint to ``OUT/checkpoints/`` (pickles: never commit it) and rewrites the export in
+``OUT`` (:data:`EXPORT_FILES`: the NumPy MLP checked against SB3's ``predict``, its curve and
+model card; nothing of it needs SB3, torch or pickle). A rerun continues from the latest
+checkpoint with the same settings. Reference: docs/learned.md.
 """
 
 from __future__ import annotations
@@ -43,7 +19,7 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -60,6 +36,13 @@ from geoaac_gym.utils.io_utils import atomic_write_bytes, atomic_write_text
 from geoaac_gym.utils.progress import Progress
 from geoaac_gym.utils.resume import changed_settings, say_resuming
 from geoaac_gym.utils.validation import check_choice, check_int, check_number
+
+if TYPE_CHECKING:
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.vec_env import VecEnv
+
+    from geoaac_gym.harness.horizon_env import HorizonSelectionEnv
 
 __all__ = [
     "CHECKPOINT_DIR",
@@ -93,7 +76,8 @@ VECTORS = ("sync", "async")
 
 @dataclasses.dataclass(frozen=True)
 class HorizonTrainConfig:
-    """The settings of one training run (``geoaac-gym train-horizon``'s options)."""
+    """The settings of one training run (``geoaac-gym train-horizon``'s options; a rerun
+    may change ``timesteps``, ``save_every`` and ``vector`` only)."""
 
     timesteps: int = 200_000  #: decisions in all (PPO's timesteps), across the sub-envs
     num_envs: int | None = None  #: sub-envs; default one per task
@@ -166,7 +150,7 @@ def check_training_seeds(seed: int, num_envs: int) -> range:
 # --- the vector env -------------------------------------------------------------------------
 
 
-def _make_env(task: str, policy: Any, config: HorizonTrainConfig) -> Any:
+def _make_env(task: str, policy: str, config: HorizonTrainConfig) -> HorizonSelectionEnv:
     """One sub-env (in its worker with ``vector="async"``): one torch thread per process."""
     import torch
 
@@ -184,7 +168,7 @@ def _make_env(task: str, policy: Any, config: HorizonTrainConfig) -> Any:
     )
 
 
-def _vector_env(tasks: Sequence[str], policy: Any, config: HorizonTrainConfig, n: int) -> Any:
+def _vector_env(tasks: Sequence[str], policy: str, config: HorizonTrainConfig, n: int) -> VecEnv:
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
 
     fns: list[Callable[[], Any]] = [
@@ -208,7 +192,8 @@ class _Curve:
         self.horizons = [0] * num_envs
         self.ended: list[tuple[bool, int, float, float]] = []  # success, inferences, h, return
 
-    def step(self, rewards: Any, dones: Any, infos: Sequence[dict[str, Any]]) -> None:
+    def step(self, rewards: np.ndarray, dones: np.ndarray, infos: Sequence[dict[str, Any]]) -> None:
+        """Account one vector step: each sub-env's reward, whether its episode ended, its info."""
         self.returns += np.asarray(rewards, dtype=np.float64)
         for j, info in enumerate(infos):
             self.horizons[j] += int(info.get("horizon", 0))
@@ -221,6 +206,7 @@ class _Curve:
                 self.returns[j], self.horizons[j] = 0.0, 0
 
     def row(self, timesteps: int, seconds: float) -> dict[str, Any] | None:
+        """The row of the episodes ended since the last row (``None`` if none ended)."""
         if not self.ended:
             return None
         success, inferences, horizons, returns = (
@@ -242,6 +228,7 @@ class _Curve:
 
 
 def _write_curve(out: Path, rows: list[dict[str, Any]]) -> None:
+    """``curve.csv`` and, with rows, ``curve.png``."""
     text = io.StringIO()
     writer = csv.DictWriter(text, fieldnames=CURVE_FIELDS, lineterminator="\n")
     writer.writeheader()
@@ -332,7 +319,7 @@ def _model_card(meta: dict[str, Any]) -> str:
 # --- training ----------------------------------------------------------------------------------
 
 
-def _callback(curve: _Curve, bar: Progress, target: int, started: float) -> Any:
+def _callback(curve: _Curve, bar: Progress, target: int, started: float) -> BaseCallback:
     from stable_baselines3.common.callbacks import BaseCallback
 
     class _Track(BaseCallback):
@@ -394,12 +381,23 @@ def train_horizon(
     progress: bool = True,
     command: Sequence[str] | None = None,
 ) -> dict[str, Any]:
-    """Train a horizon rule on ``tasks`` with the chunk ``policy`` (a name for
-    :func:`geoaac_gym.policies.load`: every sub-env loads its own) and export it to ``out``;
-    returns the export's training metadata. A training run in ``out`` is continued from its
-    latest checkpoint (a ``ValueError`` names each setting that differs from it);
-    ``overwrite=True`` deletes its checkpoints and export and starts over. See the module
-    docstring."""
+    """Train a horizon rule on ``tasks`` and export it to ``out``; returns the export's
+    training metadata.
+
+    Args:
+        policy: the chunk policy, a name for :func:`geoaac_gym.policies.load` (every sub-env
+            loads its own).
+        tasks: the tasks (at most ``config.num_envs``).
+        out: the run directory; a training run there is continued from its latest checkpoint.
+        config: the settings.
+        overwrite: delete the checkpoints and export in ``out`` and start over.
+        progress: show a progress bar.
+        command: the command recorded in the model card.
+
+    Raises:
+        ValueError: a bad setting, an evaluation seed, or a run in ``out`` with other
+            settings (naming each).
+    """
     run = _new_training(policy, tasks, Path(out), config)
     _open_checkpoint(run, overwrite)
     vec = _vector_env(run.tasks, policy, config, run.num_envs)
@@ -451,7 +449,7 @@ def _open_checkpoint(run: _Training, overwrite: bool) -> None:
     run.checkpoint, run.state = path, state
 
 
-def _ppo_model(run: _Training, vec: Any) -> Any:
+def _ppo_model(run: _Training, vec: VecEnv) -> PPO:
     """A new PPO model on ``vec``, or the checkpoint's, reseeded from ``seed + timesteps``
     and with each sub-env at its next episode."""
     import torch
@@ -485,7 +483,7 @@ def _ppo_model(run: _Training, vec: Any) -> Any:
 
 
 def _learn(
-    run: _Training, model: Any, vec: Any, progress: bool, command: Sequence[str] | None
+    run: _Training, model: PPO, vec: VecEnv, progress: bool, command: Sequence[str] | None
 ) -> dict[str, Any]:
     """Train up to ``config.timesteps``, saving every ``save_every`` timesteps and at the
     end (:func:`_save`); returns the last save's metadata."""
@@ -512,8 +510,8 @@ def _learn(
 
 def _save(
     run: _Training,
-    model: Any,
-    vec: Any,
+    model: PPO,
+    vec: VecEnv,
     curve: list[dict[str, Any]],
     commands: list[str],
     seconds: float,

@@ -1,14 +1,12 @@
 """The vector stepping path of :func:`geoaac_gym.harness.evaluation.rollout`: a Gymnasium
-``SyncVectorEnv`` (``vector="sync"``) or ``AsyncVectorEnv`` (``vector="async"``, one worker
-process per env) of :class:`~geoaac_gym.ChunkedExecutionWrapper` sub-envs
-(:func:`~geoaac_gym.harness.env_factory.vector_env`), giving the records of the in-process
-path.
+``SyncVectorEnv`` or ``AsyncVectorEnv`` of :class:`~geoaac_gym.ChunkedExecutionWrapper`
+sub-envs, giving the records of the in-process path.
 """
 
 from __future__ import annotations
 
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -16,6 +14,9 @@ from geoaac_gym.harness.env_factory import SelectorSource, vector_env
 from geoaac_gym.harness.episode_bookkeeping import EpisodeBook, Slot
 from geoaac_gym.types import ChunkBatch
 from geoaac_gym.utils.observations import assign_rows, observation_row, select_rows
+
+if TYPE_CHECKING:
+    from gymnasium.vector import AsyncVectorEnv, SyncVectorEnv
 
 __all__ = ["run_vector"]
 
@@ -28,13 +29,11 @@ def run_vector(
     make_kwargs: dict[str, Any],
     num_slots: int,
 ) -> None:
-    """Step a Sync/AsyncVectorEnv of ``num_slots`` sub-envs until the queue is empty.
-
-    Autoreset is off: each sub-env is reset by hand (a masked ``reset``) with its next
-    episode's seed, as in-process. A sub-env left without an episode is still stepped (a
-    vector env steps them all) with a copy of an active row's chunk, and reset when its
-    episode ends; its results are dropped and, its env and selector its own, change nothing.
-    """
+    """Step a vector env of ``num_slots`` sub-envs (``mode`` ``"sync"`` or ``"async"``) until
+    the episode queue is empty."""
+    # Autoreset is off: each sub-env is reset by hand (a masked reset) with its episode's
+    # seed. A sub-env without an episode is still stepped (with a copy of an active row's
+    # chunk); its results are dropped and, its env and selector its own, change nothing.
     vec = vector_env(mode, task, selector, make_kwargs, num_slots)
     policy = run.policy
     slots = [Slot() for _ in range(num_slots)]
@@ -54,7 +53,11 @@ def run_vector(
 
 
 def _step_round(
-    run: EpisodeBook, vec: Any, slots: list[Slot], obs: Any, active: list[int]
+    run: EpisodeBook,
+    vec: SyncVectorEnv | AsyncVectorEnv,
+    slots: list[Slot],
+    obs: Any,
+    active: list[int],
 ) -> tuple[Any, list[int]]:
     """One round: inference for the ``active`` sub-envs, one vector step, each ended episode
     accounted and its sub-env reset for the next one; (the observations, the still active)."""
@@ -109,10 +112,9 @@ def _batched_action(
     batch: ChunkBatch, active: list[int], num_slots: int, fields: tuple[str, ...]
 ) -> dict[str, np.ndarray]:
     """The vector env's Dict action: ``fields`` of ``batch`` (rows of the ``active`` sub-envs)
-    stacked to ``num_slots`` rows, an idle sub-env getting a copy of the first active row.
-
-    The arrays stay float64, as in-process: casting to the spaces' float32 would round the
-    velocity trace and could move a GeoAAC boundary, so the records would differ."""
+    stacked to ``num_slots`` rows, an idle sub-env getting a copy of the first active row."""
+    # float64, as in-process: the spaces' float32 would round the velocity trace and could
+    # move a GeoAAC boundary.
     out = {}
     for name in fields:
         values = np.asarray(getattr(batch, name))

@@ -1,9 +1,9 @@
 """Episode videos of an evaluation: one MP4 per recorded episode, every control step a frame.
 
-:func:`geoaac_gym.harness.evaluation.evaluate` (``video_dir=...``) builds its in-process envs
-with :func:`render_kwargs` and rebuilds each around a recorder with :func:`with_video`; the
-recorder sits *below* the chunk wrapper, so held, overlap and executed steps are all frames.
-A file is named ``<task>-<selector>-episode-<i>.mp4`` by the run's episode index ``i``.
+:func:`geoaac_gym.harness.evaluation.evaluate` (``video_dir=...``) builds its envs with
+:func:`render_kwargs` (MetaWorld's ``corner`` camera; headless rendering needs
+``MUJOCO_GL=egl``) and rebuilds each around a recorder with :func:`with_video`. A file is named
+``<task>-<selector>-episode-<i>.mp4`` by the run's episode index ``i``.
 
 >>> slug("metaworld/push-v3@shift-0.2"), slug("ms[executed_sample=mean]")
 ('metaworld-push-v3-shift-0.2', 'ms-executed_sample-mean')
@@ -14,9 +14,12 @@ from __future__ import annotations
 import re
 import warnings
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from geoaac_gym.utils.validation import MissingExtraError
+
+if TYPE_CHECKING:
+    import gymnasium as gym
 
 __all__ = [
     "VIDEO_EXTRA",
@@ -32,7 +35,8 @@ VIDEO_EXTRA = "pip install 'geoaac-gym[video]'"
 
 
 def require_moviepy() -> None:
-    """Raise ``ImportError`` naming the extra to install when moviepy is missing."""
+    """Raise :class:`~geoaac_gym.utils.validation.MissingExtraError` (an ``ImportError``)
+    naming the extra to install when moviepy is missing."""
     try:
         import moviepy  # noqa: F401
     except ImportError as exc:
@@ -55,7 +59,7 @@ def episode_video_class() -> type:
         """``RecordVideo`` told from outside which episode comes next and whether to record it,
         so that a file is named by the run's episode index, not by this env's reset count."""
 
-        def __init__(self, env: Any, folder: Path, prefix: str) -> None:
+        def __init__(self, env: gym.Env, folder: Path, prefix: str) -> None:
             self._record_next = False
             super().__init__(
                 env,
@@ -66,6 +70,7 @@ def episode_video_class() -> type:
             )
 
         def next_episode(self, episode: int, record: bool) -> None:
+            """Name the next reset's file by ``episode``; record it if ``record``."""
             self.episode_id = episode - 1  # reset() increments it, then names the file
             self._record_next = bool(record)
 
@@ -73,12 +78,13 @@ def episode_video_class() -> type:
 
 
 def with_video(envs: list[Any], task: str, label: str, folder: Path) -> tuple[list[Any], list[Any]]:
-    """Rebuild each ChunkedExecutionWrapper around a ``RecordVideo`` of its inner env.
+    """Rebuild each ChunkedExecutionWrapper of ``envs`` around a recorder of its inner env
+    (below the chunk wrapper: every control step is a frame, held ones included).
 
-    The recorder sits *below* the chunk wrapper so that every control step (held, overlap
-    and executed ones) is a frame, not just the last step of each decision. Returns the new
-    wrappers and their recorders (call ``recorder.next_episode(i, record)`` before a reset).
-    Takes ``envs`` over: if anything fails, they are closed before the error propagates."""
+    Returns:
+        The new wrappers and their recorders (call ``recorder.next_episode(i, record)``
+        before a reset). ``envs`` are taken over: closed if anything fails.
+    """
     from geoaac_gym.wrappers import ChunkedExecutionWrapper
 
     try:

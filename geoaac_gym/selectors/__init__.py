@@ -1,25 +1,12 @@
 """Horizon selectors: each decides how many actions of a predicted chunk to execute.
 
-One file per selector, all of the same shape (:class:`HorizonSelector`):
-
-* :class:`Fixed` — ``min(h, H)``, the usual fixed ``n_action_steps``;
-* :class:`GeoAAC` — the geometry of the denoising trajectory (the paper);
-* :class:`MultiSample` — MS, entropy of N stochastic chunks;
-* :class:`SelfAttention` — SA, the action self-attention soft pointer;
-* :class:`Pace` — ``pace[threshold=...]``, PACE: the chunk's first slow point, with the
-  task's threshold (``geoaac-gym pace-thresholds``); its delta mode is ours;
-* :class:`GeoAACLatency`, :class:`GeoAACScaled` — variants of ours (not the paper's): GeoAAC
-  on the executable part of the chunk under async latency; GeoAAC with its motion scale on
-  the suite's scale;
-* :class:`TemporalEnsemble` — ``temporal-ensemble``, ACT's temporal ensembling: a query per
-  control step, each action the weighted average of every prediction made for its time;
-* :class:`Shuffled` — the null control ``shuffled[of=<method>]``: a method's horizons at
-  random times;
-* :class:`LearnedHorizon` — ``learned[path=DIR]``: a rule trained with ``geoaac-gym
-  train-horizon`` (:mod:`geoaac_gym.selectors.learned`), an MLP run in NumPy.
-
-The privileged ``phase-reference`` (keyed on the simulator's contact phase) lives in
-:mod:`geoaac_gym.envs.task_phase` and is registered as an entry point.
+One file per selector, all of the same shape (:class:`HorizonSelector`): :class:`Fixed`,
+:class:`GeoAAC` (the paper), :class:`MultiSample` (MS), :class:`SelfAttention` (SA),
+:class:`Pace`, :class:`TemporalEnsemble` (ACT); :class:`GeoAACLatency` and
+:class:`GeoAACScaled` (variants of ours); :class:`Shuffled` (the null control) and
+:class:`LearnedHorizon` (a rule trained with ``geoaac-gym train-horizon``). The privileged
+``phase-reference`` lives in :mod:`geoaac_gym.envs.task_phase`, registered as an entry point.
+``docs/method.md`` states every rule.
 
 >>> make_selector("fixed-8")
 Fixed(h=8)
@@ -111,7 +98,7 @@ SELECTOR_NAMES = (
     "learned[path=<export dir>]",
     "temporal-ensemble",
     "pace[threshold=<task threshold>]",
-)  # fmt: skip - a table of names, several a line
+)
 
 #: The entry-point group in which installed packages declare selectors (name -> class).
 ENTRY_POINT_GROUP = "geoaac_gym.selectors"

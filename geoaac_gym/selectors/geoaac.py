@@ -136,7 +136,7 @@ class GeoAAC(HorizonSelector):
                 motions,
                 levels,
                 strict=True,
-            )  # fmt: skip - one row per env
+            )
         else:
             chosen = k50
             nan = [math.nan] * len(batch)

@@ -99,7 +99,7 @@ def feature_names(horizon: int) -> list[str]:
         "delay",
         "async",
         "time",
-    ]  # fmt: skip - the six scalar features on one line
+    ]  # fmt: skip  # the six scalar features on one line
 
 
 def max_chunk_motion(layout: ActionLayout, horizon: int) -> float:

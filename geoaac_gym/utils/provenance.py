@@ -14,7 +14,7 @@ __all__ = ["BASE_DISTRIBUTIONS", "git_commit", "versions"]
 BASE_DISTRIBUTIONS = (
     "geoaac-gym", "gymnasium", "gymnasium-robotics", "metaworld", "mujoco", "numpy",
     "minari", "h5py",
-)  # fmt: skip - a table of names, several a line
+)  # fmt: skip  # a table of names, several a line
 
 
 def versions(*extra: str) -> dict[str, str]:
@@ -39,6 +39,7 @@ def git_commit(root: str | Path | None = None) -> dict[str, Any] | None:
     files."""
     root = Path(root) if root is not None else Path(__file__).resolve().parents[2]
     try:
+
         def git(*args: str) -> str:
             done = subprocess.run(
                 ["git", "-C", str(root), *args],

@@ -1,8 +1,6 @@
-"""The calibration's mathematics: the leave-one-out reference R_k, the stage-wise terms
-c_k^{(t)}, the fidelity errors, and :func:`analyze_traces` (Figs. 3, 5a, 5b).
-
-Pure NumPy on arrays (the rank correlations and the bootstrap are
-:mod:`geoaac_gym.harness.stats`'); the formulas are in :mod:`geoaac_gym.harness.calibration`.
+"""The calibration's mathematics on arrays: the leave-one-out reference R_k, the stage-wise
+terms c_k^{(t)}, the fidelity errors, and :func:`analyze_traces` (Figs. 3, 5a, 5b; the
+formulas: docs/calibration.md).
 
 >>> a = np.array([0.0, 1.0, 5.0]).reshape(1, 3, 1, 1)   # 1 observation, N=3, H=1, D=1
 >>> leave_one_out_variance(a, np.ones(1))[0, :, 0]  # the others: {1, 5}, {0, 5}, {0, 1}
@@ -16,6 +14,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from geoaac_gym.geometry import (
     EPS,
@@ -32,6 +31,7 @@ from geoaac_gym.harness.stats import (
     spearman_by_column,
     warnings_ignored,
 )
+from geoaac_gym.types import ChunkBatch
 from geoaac_gym.utils.validation import check_int
 
 __all__ = [
@@ -70,10 +70,6 @@ def leave_one_out_variance(actions: np.ndarray, scale: np.ndarray | None = None)
     standardises them (default :func:`pooled_scale` of ``actions``). For sample i and prefix
     k, ``R = Σ_{j≠i} ‖P_j − mean_{j≠i} P_j‖² / ((N − 1)·k·D)`` with ``P_j = vec(A_j[:k] / σ)``.
     Needs N >= 3 (two others make the smallest variance).
-
-    Computed without the N × N loop: with m̄ the mean of all N samples (per chunk step and
-    dim) and S the sum of their squared deviations from it, removing sample i leaves
-    ``S − N/(N−1)·‖Ã_i − m̄‖²``; prefix sums over the chunk steps give every k at once.
     """
     actions = np.asarray(actions, dtype=np.float64)
     if actions.ndim != 4:
@@ -85,6 +81,8 @@ def leave_one_out_variance(actions: np.ndarray, scale: np.ndarray | None = None)
     if scale.shape != (dim,) or not (np.isfinite(scale).all() and (scale > 0).all()):
         raise ValueError(f"scale must hold {dim} positive finite numbers, got {scale!r}")
     standard = actions / scale
+    # No N × N loop: removing sample i from S (the squared deviations of all N samples from
+    # their mean m̄) leaves S − N/(N−1)·‖Ã_i − m̄‖²; prefix sums over h give every k at once.
     deviation = standard - standard.mean(axis=1, keepdims=True)
     own = np.einsum("onhd,onhd->onh", deviation, deviation)  # ‖Ã_i,h − m̄_h‖², (O, N, H)
     total = own.sum(axis=1, keepdims=True)  # S_h, (O, 1, H)
@@ -98,7 +96,7 @@ def leave_one_out_variance(actions: np.ndarray, scale: np.ndarray | None = None)
 
 
 def normalized_local_variation(
-    velocities: np.ndarray, times: Any = None, eps: float = EPS
+    velocities: np.ndarray, times: npt.ArrayLike | None = None, eps: float = EPS
 ) -> np.ndarray:
     """c_k^{(t)} = T·b_k^{(t)} / (Σ_{t'} ‖v^{(t')}_{1:k}‖ + ε): (..., T−1, H).
 
@@ -119,11 +117,9 @@ def normalized_local_variation(
     return steps * change / (magnitude + eps)[..., None, :]
 
 
-def chunk_fidelity_errors(batch: Any) -> np.ndarray:
-    """Max abs difference between each chunk and the re-integration of its trace: (B,).
-
-    ``batch`` a :class:`~geoaac_gym.types.ChunkBatch` with ``velocities`` and ``noise``; see
-    :func:`geoaac_gym.policies.adapters.reintegrate`.
+def chunk_fidelity_errors(batch: ChunkBatch) -> np.ndarray:
+    """Max abs difference between each chunk of ``batch`` (with ``velocities`` and ``noise``)
+    and the re-integration of its trace (:func:`geoaac_gym.policies.adapters.reintegrate`): (B,).
     """
     from geoaac_gym.policies.adapters import reintegrate
 
@@ -134,8 +130,6 @@ def trace_errors(
     actions: np.ndarray, velocities: np.ndarray, times: np.ndarray, noise: np.ndarray
 ) -> np.ndarray:
     """The fidelity error of each observation (the max over its N chunks) from arrays: (O,)."""
-    from geoaac_gym.types import ChunkBatch
-
     obs, count = actions.shape[:2]
     batch = ChunkBatch(
         actions.reshape(obs * count, *actions.shape[2:]),
@@ -157,7 +151,7 @@ def _interval(point: np.ndarray, boot: np.ndarray) -> dict[str, Any]:
 def analyze_traces(
     actions: np.ndarray,
     velocities: np.ndarray,
-    times: Any = None,
+    times: npt.ArrayLike | None = None,
     *,
     bootstrap: int = 1000,
     seed: int = 3000,
@@ -175,17 +169,17 @@ def analyze_traces(
         seed: seeds the resamples (:func:`~geoaac_gym.harness.stats.bootstrap_counts`).
         eps: the ε of the geometry.
         scale: σ (D,); default :func:`pooled_scale` of ``actions``.
-        groups: a label per observation (its task): adds ``within_group``, ρ_k computed
-            within each group of at least 3 observations (``per_group``) and averaged over
-            the groups (``U``, ``U_tilde``, ``difference``; point estimates), which no
-            difference between the groups' levels can produce.
+        groups: a label per observation (its task): adds ``within_group``, ρ_k within each
+            group of at least 3 observations (``per_group``) and averaged over the groups
+            (``U``, ``U_tilde``, ``difference``; point estimates).
 
-    Returns a dict of NumPy arrays and numbers: ``scale``, ``temporal_weights``, ``fig3``
-    (``U``, ``U_tilde``: ``value``/``ci_low``/``ci_high`` (H,) each, their means over k, and
-    the spread of the per-generation ρ), ``fig5a`` (``mean_c_H`` and ``rho_at_H``,
-    ``rho_mean_over_k``: (T−1,) with intervals; ``mean_c``, ``rho``: (T−1, H)), ``fig5b``
-    (``difference`` (H,) and ``difference_mean_over_k`` with paired intervals), ``reference``
-    (mean and median R_k) and ``bootstrap`` (resamples, undefined ones).
+    Returns:
+        A dict of NumPy arrays and numbers: ``scale``, ``temporal_weights``, ``fig3`` (``U``,
+        ``U_tilde``: ``value``/``ci_low``/``ci_high`` (H,) each, their means over k and the
+        spread of the per-generation ρ), ``fig5a`` (``mean_c_H``, ``rho_at_H``,
+        ``rho_mean_over_k``: (T−1,) with intervals; ``mean_c``, ``rho``: (T−1, H)), ``fig5b``
+        (``difference`` (H,) and ``difference_mean_over_k``, paired intervals),
+        ``reference`` (mean and median R_k) and ``bootstrap`` (resamples, undefined ones).
     """
     actions, velocities = _checked_traces(actions, velocities, bootstrap)
     obs, count, horizon, dim = actions.shape
@@ -232,7 +226,9 @@ def analyze_traces(
     }
 
 
-def _checked_traces(actions: Any, velocities: Any, bootstrap: Any) -> tuple[np.ndarray, np.ndarray]:
+def _checked_traces(
+    actions: npt.ArrayLike, velocities: npt.ArrayLike, bootstrap: int
+) -> tuple[np.ndarray, np.ndarray]:
     """``actions`` (O, N, H, D) and ``velocities`` (O, N, T, H, D) as float64, checked."""
     actions = np.asarray(actions, dtype=np.float64)
     velocities = np.asarray(velocities, dtype=np.float64)
@@ -331,8 +327,9 @@ def within_groups(
         statistic: ``rows -> {key: value}`` of one group, ``rows`` its (count,) boolean mask.
         keys: the keys whose values are averaged over the groups (ignoring NaN).
 
-    Returns ``(per_group, means)``: the statistic of each group, by label in the order the
-    labels first occur, and ``{key: nanmean over the groups (axis 0)}`` (NaN without groups).
+    Returns:
+        ``(per_group, means)``: the statistic of each group, by label in the order the labels
+        first occur, and ``{key: nanmean over the groups (axis 0)}`` (NaN without groups).
 
     >>> per_group, means = within_groups("aaab", 4, lambda rows: {"n": rows.sum()}, ("n",))
     >>> {label: int(s["n"]) for label, s in per_group.items()}, float(means["n"])

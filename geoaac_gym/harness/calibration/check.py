@@ -1,24 +1,11 @@
 """``geoaac-gym analyze calibration-check``: does GeoAAC's boundary k50 have something to find?
 
-Per setting (a policy, a task set, T, which episodes), from N generations
-of each of about 100 observations (``docs/calibration.md``, "Calibration check"):
-
-* **k50 of a generation**: :func:`geoaac_gym.geometry.boundary` of its profile Ũ_k (Eq. 5,
-  the paper-exact ``geoaac`` selector's), ``k50[o, i]`` (O, N); U_k (Eq. 3) as a secondary;
-* **the between-observation share** of k50's variance, the one-way ANOVA's
-  η² = SS_B / SS_T = Var_o(k̄_o) / Var_{o,i}(k50) (population variances; the observation is
-  the factor, N generations each), with the random-effects ICC(1) beside it
-  (:func:`variance_share`);
-* **ρ**: for each generation i the Spearman ρ across observations of k50[o, i] with the
-  boundary of the observation's reference profile R_k^{(o)}, the prefix variance of all N
-  generations (:func:`reference_profile`, :func:`reference_boundaries`), averaged over i,
-  with a bootstrap interval over observations (:func:`boundary_correlation`);
-* **the verdict** of the pre-registered :data:`CRITERION` (:func:`judge`).
-
-The settings are :data:`SETTINGS`; the observations come from the calibration's rollouts
-(:func:`~geoaac_gym.harness.calibration.run.rollout_observations`, ``failed_only`` for the
-shift setting), the generations from its noise streams and fidelity gate. The statistics
-are :mod:`~geoaac_gym.harness.calibration.check_statistics`' (importable from here too).
+Per setting of :data:`SETTINGS` (a policy, a task set, T, which episodes), N generations of
+each observation of the calibration's rollouts give k50 of every generation, the
+between-observation share of its variance and ρ with the boundary of the N-sample reference
+profile, judged by the pre-registered :data:`CRITERION` (the statistics:
+:mod:`~geoaac_gym.harness.calibration.check_statistics`, importable from here too; the
+definitions and results: docs/calibration.md, "Calibration check").
 """
 
 from __future__ import annotations
@@ -52,6 +39,7 @@ from geoaac_gym.harness.calibration.run import (
     jsonable,
     rollout_observations,
 )
+from geoaac_gym.policies.base import ChunkPolicy
 from geoaac_gym.utils.io_utils import atomic_write_bytes, write_json
 from geoaac_gym.utils.progress import Progress
 from geoaac_gym.utils.provenance import git_commit, versions
@@ -110,6 +98,7 @@ class CheckSetting:
     description: str = ""
 
     def tasks(self, tasks: Sequence[str]) -> tuple[str, ...]:
+        """``tasks`` with the setting's perturbation appended."""
         suffix = f"@{self.perturbation}" if self.perturbation else ""
         return tuple(t + suffix for t in tasks)
 
@@ -210,6 +199,7 @@ class CheckConfig:
         check_number(self.fidelity_tol, "fidelity_tol", 0.0)
 
     def to_dict(self) -> dict[str, Any]:
+        """A JSON-serialisable dict (lists for the tuples)."""
         data = dataclasses.asdict(self)
         data["tasks"], data["settings"] = list(self.tasks), list(self.settings)
         return data
@@ -234,13 +224,15 @@ class CheckConfig:
 # --- the run ---------------------------------------------------------------------------------
 
 
-def with_denoising_steps(policy: Any, steps: int) -> Any:
-    """The reference flow policy ``policy`` with its weights in a sampler of T = ``steps``.
+def with_denoising_steps(policy: ChunkPolicy, steps: int) -> ChunkPolicy:
+    """The reference flow policy ``policy`` with its weights in a sampler of T = ``steps``
+    (the network rebuilt from its config with ``denoising_steps = steps`` and the same state
+    dict; nothing is retrained).
 
-    T is a field of :class:`~geoaac_gym.policies.FlowPolicyConfig` that the network reads
-    when it samples (no parameter depends on it), so the network is rebuilt from the config
-    with ``denoising_steps = steps`` and the same state dict; nothing is retrained.
+    Raises:
+        ValueError: ``policy`` is not a :class:`~geoaac_gym.policies.FlowMatchingPolicy`.
     """
+    # T is read when the network samples; no parameter depends on it.
     from geoaac_gym.policies.modeling_flow import FlowActionHead, FlowMatchingPolicy
 
     steps = check_int(steps, "denoising_steps", 2)
@@ -257,7 +249,9 @@ def with_denoising_steps(policy: Any, steps: int) -> Any:
     return new
 
 
-def _setting_policy(setting: CheckSetting, tasks: Sequence[str]) -> tuple[Any, dict[str, Any]]:
+def _setting_policy(
+    setting: CheckSetting, tasks: Sequence[str]
+) -> tuple[ChunkPolicy, dict[str, Any]]:
     from geoaac_gym.harness.sweep import check_policy_tasks
     from geoaac_gym.policies.pretrained import fingerprint, load, resolve_checkpoint
 
@@ -323,7 +317,7 @@ def _run_setting(setting: CheckSetting, config: CheckConfig, bar: Progress) -> d
 
 
 def _setting_traces(
-    policy: Any,
+    policy: ChunkPolicy,
     setting: CheckSetting,
     config: CheckConfig,
     calib: CalibrationConfig,
@@ -429,8 +423,8 @@ def run_check(
 ) -> dict[str, Any]:
     """Run every setting of ``config``; write ``out/check.json`` and ``out/check.md``.
 
-    Returns the content of ``check.json`` (JSON types). The criterion written into it is
-    :data:`CRITERION`, fixed before the first run.
+    Returns:
+        The content of ``check.json`` (JSON types), :data:`CRITERION` included.
     """
     if not isinstance(config, CheckConfig):
         raise ValueError(f"config must be a CheckConfig, got {type(config).__name__}")
@@ -461,7 +455,7 @@ def run_check(
     return result
 
 
-def _number(value: Any, digits: int = 3) -> str:
+def _number(value: float | None, digits: int = 3) -> str:
     return "n/a" if value is None else f"{value:.{digits}f}"
 
 

@@ -1,10 +1,8 @@
-"""The calibration check's statistics, pure and on arrays: k50 of every generation, the
+"""The calibration check's statistics on arrays: k50 of every generation, the
 between-observation share of its variance, ρ with the reference boundary, and the verdict.
 
-:func:`check_traces` computes them all from N generations of O observations;
-:func:`judge` applies the pre-registered :data:`CRITERION`. The rank correlations and the
-bootstrap are :mod:`geoaac_gym.harness.stats`'; the formulas are in
-:mod:`geoaac_gym.harness.calibration.check` and ``docs/calibration.md``.
+:func:`check_traces` computes them all from N generations of O observations; :func:`judge`
+applies the pre-registered :data:`CRITERION` (docs/calibration.md).
 
 >>> k50 = np.array([[4, 4, 4], [9, 9, 9]])        # constant within each observation
 >>> float(variance_share(k50)["eta2"])
@@ -20,6 +18,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 
 from geoaac_gym.geometry import EPS, boundary, prefix_geometry, temporal_weights
 from geoaac_gym.harness.calibration.analysis import pooled_scale, within_groups
@@ -65,7 +64,7 @@ CRITERION: dict[str, Any] = {
 }
 
 
-def _k50_matrix(k50: Any) -> np.ndarray:
+def _k50_matrix(k50: npt.ArrayLike) -> np.ndarray:
     k50 = np.asarray(k50, dtype=np.float64)
     if k50.ndim != 2 or k50.shape[0] < 2 or k50.shape[1] < 2:
         raise ValueError(
@@ -75,15 +74,15 @@ def _k50_matrix(k50: Any) -> np.ndarray:
     return k50
 
 
-def variance_share(k50: Any) -> dict[str, float]:
+def variance_share(k50: npt.ArrayLike) -> dict[str, float]:
     """The one-way ANOVA of k50 (O, N) with the observation as the factor.
 
-    Returns ``eta2`` = SS_B / SS_T = Var_o(k̄_o) / Var(k50) (population variances: the share
-    of the total variance that lies between the observations' means), ``within_share`` =
-    1 − η², the random-effects ``icc1`` = (MS_B − MS_W) / (MS_B + (N − 1)·MS_W) (the
-    between variance component's share, without the σ²_W / N that the means carry),
-    ``total_variance``, ``between_variance`` (of the means) and ``within_variance`` (the
-    mean of the observations' population variances). All NaN when k50 is constant.
+    Returns:
+        ``eta2`` = SS_B / SS_T = Var_o(k̄_o) / Var(k50) (population variances),
+        ``within_share`` = 1 − η², the random-effects ``icc1`` = (MS_B − MS_W) / (MS_B +
+        (N − 1)·MS_W), ``total_variance``, ``between_variance`` (of the means) and
+        ``within_variance`` (the mean of the observations' variances); the shares are NaN
+        when k50 is constant.
 
     >>> s = variance_share(np.array([[2.0, 4.0], [6.0, 8.0]]))  # means 3, 7; within ±1
     >>> [float(s[k]) for k in ("total_variance", "between_variance", "within_variance", "eta2")]
@@ -109,7 +108,7 @@ def variance_share(k50: Any) -> dict[str, float]:
     }
 
 
-def bootstrap_share(k50: Any, counts: np.ndarray) -> np.ndarray:
+def bootstrap_share(k50: npt.ArrayLike, counts: np.ndarray) -> np.ndarray:
     """η² of :func:`variance_share` in each bootstrap resample of the observations: (B,).
 
     ``counts`` (B, O) from :func:`~geoaac_gym.harness.stats.bootstrap_counts`; observation o
@@ -134,7 +133,11 @@ def bootstrap_share(k50: Any, counts: np.ndarray) -> np.ndarray:
 
 
 def generation_boundaries(
-    velocities: Any, times: Any = None, *, corrected: bool = True, eps: float = EPS
+    velocities: npt.ArrayLike,
+    times: npt.ArrayLike | None = None,
+    *,
+    corrected: bool = True,
+    eps: float = EPS,
 ) -> np.ndarray:
     """k50 of every generation, (...): ``boundary`` of its Ũ_k (``corrected``) or U_k.
 
@@ -149,7 +152,7 @@ def generation_boundaries(
     return boundary(prefix_geometry(velocities, times, weights, eps), eps)[0]
 
 
-def reference_profile(actions: Any, scale: Any = None) -> np.ndarray:
+def reference_profile(actions: npt.ArrayLike, scale: npt.ArrayLike | None = None) -> np.ndarray:
     """R_k^{(o)}: the per-element variance of all N generations' prefixes, (O, H).
 
     ``actions`` (O, N, H, D) standardised by ``scale`` (D,) (default
@@ -175,12 +178,16 @@ def reference_profile(actions: Any, scale: Any = None) -> np.ndarray:
     return np.cumsum(per_step, axis=-1) / elements
 
 
-def reference_boundaries(actions: Any, scale: Any = None, eps: float = EPS) -> np.ndarray:
+def reference_boundaries(
+    actions: npt.ArrayLike, scale: npt.ArrayLike | None = None, eps: float = EPS
+) -> np.ndarray:
     """k50 of each observation's reference profile :func:`reference_profile`: (O,) ints."""
     return boundary(reference_profile(actions, scale), eps)[0]
 
 
-def boundary_correlation(k50: Any, reference: Any, counts: np.ndarray) -> dict[str, Any]:
+def boundary_correlation(
+    k50: npt.ArrayLike, reference: npt.ArrayLike, counts: np.ndarray
+) -> dict[str, Any]:
     """ρ = mean_i Spearman_o(k50[o, i], reference[o]) and its bootstrap interval.
 
     ``k50`` (O, N), ``reference`` (O,), ``counts`` (B, O). Undefined ρ_i (a constant column)
@@ -219,9 +226,9 @@ def _histogram(values: np.ndarray, horizon: int) -> list[int]:
 
 
 def check_traces(
-    actions: Any,
-    velocities: Any,
-    times: Any = None,
+    actions: npt.ArrayLike,
+    velocities: npt.ArrayLike,
+    times: npt.ArrayLike | None = None,
     *,
     bootstrap: int = 1000,
     seed: int = 3000,
@@ -230,14 +237,21 @@ def check_traces(
 ) -> dict[str, Any]:
     """The check's numbers from N generations of O observations.
 
-    ``actions`` (O, N, H, D), ``velocities`` (O, N, T, H, D), ``times`` (T,). Returns, for
-    the corrected profile Ũ (``corrected``) and U (``uncorrected``): ``share``
-    (:func:`variance_share` with η²'s interval), ``rho`` (:func:`boundary_correlation`), the
-    per-observation ``k50`` (O, N), its histogram over 1..H and, with ``groups`` (a label
-    per observation: its task), ``within_group``: η² and ρ within each group of at least 3
-    observations and their means over the groups (point estimates; no difference between
-    the groups' levels can make them). Also ``reference_k50`` (O,), its histogram and the
-    pooled ``scale``.
+    Args:
+        actions: (O, N, H, D) the chunks.
+        velocities: (O, N, T, H, D) their velocity traces.
+        times: (T,) the flow times (default ``t / T``).
+        bootstrap: resamples for the 95 % intervals.
+        seed: seeds the resamples.
+        eps: the ε of the geometry.
+        groups: a label per observation (its task): adds ``within_group``, η² and ρ within
+            each group of at least 3 observations and their means (point estimates).
+
+    Returns:
+        For the corrected profile Ũ (``corrected``) and U (``uncorrected``): ``share``
+        (:func:`variance_share` with η²'s interval), ``rho`` (:func:`boundary_correlation`),
+        ``k50`` (O, N), its histogram over 1..H, ``mean_k50``; and ``reference_k50`` (O,),
+        its histogram and the pooled ``scale``.
     """
     actions = np.asarray(actions, dtype=np.float64)
     velocities = np.asarray(velocities, dtype=np.float64)
@@ -311,7 +325,7 @@ def judge(
     """
     rule = CRITERION if criterion is None else criterion
 
-    def at_least(value: Any, bound: float, strict: bool = False) -> bool:  # NaN/None: no
+    def at_least(value: float | None, bound: float, strict: bool = False) -> bool:  # NaN/None: no
         if value is None or not math.isfinite(value):
             return False
         return value > bound if strict else value >= bound

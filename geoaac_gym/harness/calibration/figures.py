@@ -8,11 +8,15 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from geoaac_gym.harness.plotting import new_figure, save_figure
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
 
 __all__ = ["FIGURES", "SUMMARY_K", "summary_table", "write_figures"]
 
@@ -30,13 +34,17 @@ def _array(values: Sequence[Any]) -> np.ndarray:
     return np.array([np.nan if v is None else v for v in values], dtype=np.float64)
 
 
-def _band(ax: Any, x: Sequence[float], entry: dict[str, Any], label: str, **style: Any) -> None:
+def _band(ax: Axes, x: Sequence[float], entry: dict[str, Any], label: str, **style: Any) -> None:
     """A line with its 95 % interval as a shaded band."""
     (line,) = ax.plot(x, _array(entry["value"]), marker="o", markersize=3, label=label, **style)
     ax.fill_between(
-        x, _array(entry["ci_low"]), _array(entry["ci_high"]), color=line.get_color(), alpha=0.2,
+        x,
+        _array(entry["ci_low"]),
+        _array(entry["ci_high"]),
+        color=line.get_color(),
+        alpha=0.2,
         linewidth=0,
-    )  # fmt: skip
+    )
 
 
 def _title(result: dict[str, Any]) -> str:
@@ -56,7 +64,7 @@ def write_figures(result: dict[str, Any], out: str | os.PathLike) -> dict[str, P
     }
 
 
-def _fig3(result: dict[str, Any]) -> Any:
+def _fig3(result: dict[str, Any]) -> Figure:
     k, fig3 = result["k"], result["fig3"]
     fig = new_figure(6.4, 4.0)
     ax = fig.add_subplot()
@@ -65,9 +73,13 @@ def _fig3(result: dict[str, Any]) -> Any:
     within = result.get("within_group") or {}
     if within.get("groups"):
         ax.plot(
-            k, _array(within["U"]), color="tab:blue", linestyle=":", linewidth=1,
+            k,
+            _array(within["U"]),
+            color="tab:blue",
+            linestyle=":",
+            linewidth=1,
             label=rf"$U_k$ within task (mean of {within['groups']})",
-        )  # fmt: skip
+        )
     ax.axhline(0.5, color="red", linestyle="--", linewidth=1, label=r"$\rho = 0.5$")
     ax.axhline(0.0, color="gray", linewidth=0.5)
     ax.set_xlabel("prefix length k")
@@ -78,7 +90,7 @@ def _fig3(result: dict[str, Any]) -> Any:
     return fig
 
 
-def _fig5a(result: dict[str, Any]) -> Any:
+def _fig5a(result: dict[str, Any]) -> Figure:
     t, fig5a = result["t"], result["fig5a"]
     fig = new_figure(6.4, 6.0)
     top, bottom = fig.subplots(2, 1, sharex=True)
@@ -88,9 +100,13 @@ def _fig5a(result: dict[str, Any]) -> Any:
     top.legend(fontsize=8)
     _band(bottom, t, fig5a["rho_at_H"], r"$\rho(c_H^{(t)}, R_H)$", color="tab:purple")
     _band(
-        bottom, t, fig5a["rho_mean_over_k"], r"$\rho(c_k^{(t)}, R_k)$, mean over k",
-        color="tab:brown", linestyle="--",
-    )  # fmt: skip
+        bottom,
+        t,
+        fig5a["rho_mean_over_k"],
+        r"$\rho(c_k^{(t)}, R_k)$, mean over k",
+        color="tab:brown",
+        linestyle="--",
+    )
     bottom.axhline(0.0, color="gray", linewidth=0.5)
     bottom.set_xlabel("denoising transition t (t → t+1)")
     bottom.set_ylabel(r"Spearman $\rho$")
@@ -99,7 +115,7 @@ def _fig5a(result: dict[str, Any]) -> Any:
     return fig
 
 
-def _fig5b(result: dict[str, Any]) -> Any:
+def _fig5b(result: dict[str, Any]) -> Figure:
     k, fig3, fig5b = result["k"], result["fig3"], result["fig5b"]
     fig = new_figure(10.0, 4.0)
     left, right = fig.subplots(1, 2)

@@ -18,18 +18,22 @@ import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from geoaac_gym.harness.calibration.analysis import analyze_traces, trace_errors
 from geoaac_gym.harness.calibration.figures import write_figures
 from geoaac_gym.harness.stats import scipy_rankdata
+from geoaac_gym.policies.base import ChunkPolicy
 from geoaac_gym.policies.pretrained import policy_name
 from geoaac_gym.utils.io_utils import atomic_write, write_json
 from geoaac_gym.utils.progress import Progress
 from geoaac_gym.utils.provenance import git_commit, versions
 from geoaac_gym.utils.validation import check_int, check_number
+
+if TYPE_CHECKING:
+    from geoaac_gym.harness.episode_records import EpisodeRecord
 
 __all__ = [
     "CACHE_DIR",
@@ -182,7 +186,7 @@ def generation_rngs(seed: int, observation: int, samples: int) -> list[np.random
 
 
 def rollout_observations(
-    policy: Any,
+    policy: ChunkPolicy,
     task: str,
     count: int,
     config: CalibrationConfig,
@@ -191,19 +195,20 @@ def rollout_observations(
     failed_episodes: int = 2,
     max_episodes: int = 12,
 ) -> tuple[np.ndarray, list[dict[str, Any]], list[dict[str, Any]]]:
-    """Seeded fixed-horizon rollouts of ``task``; ``count`` of their decision observations.
+    """Seeded fixed-horizon rollouts of ``task`` and ``count`` of their decisions' observations.
 
-    The episodes of ``evaluate(policy, task, f"fixed-{h}", seed=config.seed)``, run by the
-    same loop (:func:`~geoaac_gym.harness.evaluation.rollout`, whose observer keeps each
-    decision's observation): at least ``config.episodes``, more while they hold fewer than
-    ``count`` decisions. Returns (obs (count, obs_dim), one dict per chosen decision, one
-    dict per episode).
+    The episodes are those of ``evaluate(policy, task, f"fixed-{h}", seed=config.seed)``, run
+    by :func:`~geoaac_gym.harness.evaluation.rollout`: at least ``config.episodes``, more while
+    they hold fewer than ``count`` decisions.
 
-    With ``failed_only`` (the calibration check, :mod:`~geoaac_gym.harness.calibration.check`)
-    only the decisions of episodes that did not succeed are kept: after the first
-    ``config.episodes``, episodes run while fewer than ``failed_episodes`` have failed or
-    the failed ones hold fewer than ``count`` decisions, ``max_episodes`` at most; fewer
-    than ``count`` observations (none, if no episode failed) come back when they run out.
+    Args:
+        failed_only: keep only the decisions of episodes that did not succeed; episodes run
+            on while fewer than ``failed_episodes`` failed or the failed ones hold fewer than
+            ``count`` decisions, ``max_episodes`` at most (fewer observations, or none, come
+            back when they run out).
+
+    Returns:
+        (obs (count, obs_dim), one dict per chosen decision, one dict per episode).
     """
     from geoaac_gym.harness.evaluation import rollout
 
@@ -215,7 +220,7 @@ def rollout_observations(
     def observe(episode: int, obs: np.ndarray, info: dict[str, Any]) -> None:
         seen.setdefault(episode, []).append(obs)
 
-    def finished(record: Any) -> None:  # called as each episode ends, before the next is drawn
+    def finished(record: EpisodeRecord) -> None:  # as each episode ends, before the next is drawn
         if not record.success:
             failed[record.episode] = record.inferences
 
@@ -234,15 +239,34 @@ def rollout_observations(
             index += 1
 
     result = rollout(
-        policy, task, f"fixed-{config.rollout_horizon}",
-        failed_first() if failed_only else episodes(), seed=config.seed,
-        max_episode_steps=config.max_episode_steps, observer=observe, progress=finished,
-    )  # fmt: skip
+        policy,
+        task,
+        f"fixed-{config.rollout_horizon}",
+        failed_first() if failed_only else episodes(),
+        seed=config.seed,
+        max_episode_steps=config.max_episode_steps,
+        observer=observe,
+        progress=finished,
+    )
     rows = [
-        {"episode": r.episode, "seed": r.seed, "decisions": r.inferences, "length": r.length,
-         "success": r.success}
+        {
+            "episode": r.episode,
+            "seed": r.seed,
+            "decisions": r.inferences,
+            "length": r.length,
+            "success": r.success,
+        }
         for r in result.records
-    ]  # fmt: skip
+    ]
+    obs, records = _chosen_decisions(rows, seen, count, failed_only)
+    return obs, records, rows
+
+
+def _chosen_decisions(
+    rows: list[dict[str, Any]], seen: dict[int, list[np.ndarray]], count: int, failed_only: bool
+) -> tuple[np.ndarray, list[dict[str, Any]]]:
+    """The observations of :func:`select_decisions` over the episodes ``rows`` (those that
+    failed, with ``failed_only``) and one dict per chosen decision."""
     used = [row for row in rows if not (failed_only and row["success"])]
     observations = [seen[row["episode"]] for row in used]
     lengths = [len(o) for o in observations]
@@ -259,14 +283,19 @@ def rollout_observations(
     ]
     obs = [observations[e][d] for e, d in chosen]
     if not obs:  # failed_only and no episode failed
-        return np.empty((0, *np.shape(seen[rows[0]["episode"]][0]))), records, rows
-    return np.stack(obs), records, rows
+        return np.empty((0, *np.shape(seen[rows[0]["episode"]][0]))), records
+    return np.stack(obs), records
 
 
 def generate(
-    policy: Any, task: str, obs: np.ndarray, first_index: int, samples: int, seed: int,
+    policy: ChunkPolicy,
+    task: str,
+    obs: np.ndarray,
+    first_index: int,
+    samples: int,
+    seed: int,
     on_observation: Callable[[], None] | None = None,
-) -> dict[str, np.ndarray]:  # fmt: skip
+) -> dict[str, np.ndarray]:
     """N generations of each observation: actions, velocities, noise (O, N, ...), times (T,)."""
     task_arg = task if policy.tasks else None
     parts: dict[str, list[np.ndarray]] = {"actions": [], "velocities": [], "noise": []}
@@ -295,18 +324,22 @@ def generate(
 
 
 def cache_key(config: CalibrationConfig, fingerprint: str) -> str:
+    """The cache folder's name: a hash of the generation settings and the checkpoint's
+    fingerprint (not of where the checkpoint was read from)."""
     settings = {"format": FORMAT_VERSION, "policy_sha256": fingerprint}
     settings.update(config.generation_settings())
-    settings["policy"] = None  # the checkpoint's content counts, not where it was read from
+    settings["policy"] = None
     text = json.dumps(settings, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
 def task_file(directory: Path, index: int, task: str) -> Path:
+    """The cache file of the ``index``-th task: ``NN-<task>.npz``."""
     return directory / f"{index:02d}-{re.sub(r'[^A-Za-z0-9._-]+', '_', task)}.npz"
 
 
 def save_task(path: Path, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
+    """Write a task's traces and their ``meta`` (JSON) to the cache file ``path`` atomically."""
     path.parent.mkdir(parents=True, exist_ok=True)
     atomic_write(
         path, lambda f: np.savez(f, allow_pickle=False, meta=np.array(json.dumps(meta)), **arrays)
@@ -356,9 +389,12 @@ def run_calibration(
 ) -> dict[str, Any]:
     """Collect (or load from the cache) the traces of ``config``, analyse them, write ``out``.
 
-    Returns the content of ``out/calibration.json`` (JSON types). Raises ``ValueError`` for a
-    missing checkpoint, a task the policy does not know, a rollout horizon outside [1, H],
-    or when fewer than 3 observations pass the fidelity gate.
+    Returns:
+        The content of ``out/calibration.json`` (JSON types).
+
+    Raises:
+        ValueError: a missing checkpoint, a task the policy does not know, a rollout horizon
+            outside [1, H], or fewer than 3 observations passing the fidelity gate.
     """
     if not isinstance(config, CalibrationConfig):
         raise ValueError(f"config must be a CalibrationConfig, got {type(config).__name__}")
@@ -399,7 +435,7 @@ def run_calibration(
     return result
 
 
-def _load_policy(config: CalibrationConfig) -> tuple[Any, dict[str, Any]]:
+def _load_policy(config: CalibrationConfig) -> tuple[ChunkPolicy, dict[str, Any]]:
     """The policy of ``config``, checked against its tasks and horizon, and what the result
     says about it."""
     from geoaac_gym.harness.sweep import check_policy_tasks
@@ -425,7 +461,7 @@ def _load_policy(config: CalibrationConfig) -> tuple[Any, dict[str, Any]]:
 
 
 def _collect(
-    policy: Any,
+    policy: ChunkPolicy,
     config: CalibrationConfig,
     cache: Path,
     key: str,
@@ -496,9 +532,14 @@ def _gated_traces(
             f"(fidelity_tol={config.fidelity_tol}, max error {errors.max():.3g}); need 3"
         )
     return {
-        "actions": actions, "velocities": velocities, "times": times, "errors": errors,
-        "kept": kept, "listed": listed, "refused": refused,
-    }  # fmt: skip
+        "actions": actions,
+        "velocities": velocities,
+        "times": times,
+        "errors": errors,
+        "kept": kept,
+        "listed": listed,
+        "refused": refused,
+    }
 
 
 def _result(
@@ -512,8 +553,11 @@ def _result(
 ) -> dict[str, Any]:
     """The content of ``calibration.json`` (before the timings and the figures)."""
     actions, velocities, errors, kept = (
-        traces["actions"], traces["velocities"], traces["errors"], traces["kept"]
-    )  # fmt: skip
+        traces["actions"],
+        traces["velocities"],
+        traces["errors"],
+        traces["kept"],
+    )
     steps = int(velocities.shape[2])
     quotas = observations_per_task(config.observations, len(config.tasks))
     return {

@@ -1,39 +1,13 @@
 """Tables, paired tests and plots of an evaluation run: ``geoaac-gym report RUN_DIR``.
 
-A run directory holds ``episodes.jsonl`` — one JSON object per finished episode, with
-``task``, ``method`` (the selector label), ``episode``, ``seed``, ``success``,
-``episode_return``, ``length``, ``inferences``, ``horizons`` and ``seconds`` — and optionally
-``run.json`` (free metadata: command, versions, commit). Episodes are *paired*: episode ``i``
-of every method of a task starts from the same reset seed, so methods are compared episode by
-episode with McNemar's exact test rather than as two independent proportions.
-
-``geoaac-gym report RUN_DIR`` writes into ``RUN_DIR/report/``:
-
-* ``report.md`` — the tasks × methods success table (the paper's Table III; best per row in
-  bold), every adaptive method against the run's best fixed horizon, fixed-8 and its own
-  shuffled control (Holm-adjusted p-values, :func:`baseline_comparisons`), the paired
-  comparisons of the reference (default ``geoaac``) against every other method, the
-  per-method cost table (inferences, policy samples and measured policy seconds per
-  episode) and the plots; methods are marked by kind: (ours), (control), (privileged)
-  (:func:`method_kind`);
-* ``table.csv`` (success rates), ``comparisons.csv`` (paired counts and p-values);
-* ``success.png``, ``cost_benefit.png``, ``horizon_over_time.png``,
-  ``horizon_distribution.png`` and, when the records carry motion primitives
-  (:mod:`geoaac_gym.harness.phases`), ``horizon_by_primitive.png`` (the paper's Fig. 4 analogue).
-
-What the report says about a method (its kind, mark, order, control, cost per decision)
-comes from its :class:`~geoaac_gym.selectors.MethodSpec`: the fields its records carry, or
-for records without them (older runs) its label's, one ``{label: spec}`` map per run
-(:func:`~geoaac_gym.harness.report.records.method_specs`).
-
-The package: :mod:`~geoaac_gym.harness.report.records` (loading the episodes and their
-methods' specs), :mod:`~geoaac_gym.harness.report.taxonomy` (kinds, marks, order),
-:mod:`~geoaac_gym.harness.report.tables` (the success table, its text and CSV),
-:mod:`~geoaac_gym.harness.report.summaries` (cost, trade-off position, horizons per
-primitive), :mod:`~geoaac_gym.harness.report.comparisons` (the paired tests and their CSV),
-:mod:`~geoaac_gym.harness.report.markdown` (the text of ``report.md``) and
-:mod:`~geoaac_gym.harness.report.plots` (the figures). Matplotlib is imported only when
-plotting, so ``import geoaac_gym.harness.report`` stays cheap.
+:func:`write_report` reads a run's episodes (:func:`load_episodes`) and writes into
+``RUN_DIR/report/``: ``report.md`` (the tasks × methods success table, every adaptive method
+against the best fixed horizon, fixed-8 and its own control with Holm-adjusted p-values, the
+paired McNemar comparisons against a reference, cost, trade-off position, horizon per motion
+primitive), ``table.csv``, ``comparisons.csv`` and the plots. Episodes are paired on
+``(task, episode)``, the same reset seed. What the report says about a method comes from its
+:class:`~geoaac_gym.selectors.MethodSpec` (:func:`method_specs`). Matplotlib is imported only
+when plotting.
 
 >>> mcnemar_exact(1, 9)
 0.021484375
@@ -116,7 +90,7 @@ __all__ = [
 def write_report(
     run_dir: str | Path, out_dir: str | Path | None = None, reference: str | None = "geoaac"
 ) -> dict[str, Path]:
-    """Write the report of a run (see the module docstring); returns the written paths.
+    """Write the report of a run; returns the written paths.
 
     Args:
         run_dir: the run directory (or its ``episodes.jsonl``).

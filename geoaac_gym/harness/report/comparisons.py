@@ -1,10 +1,8 @@
-"""The paired tests of a report: McNemar comparisons of a reference against every other
-method (:func:`paired_comparisons`), and of every adaptive method against the best fixed
-horizon, fixed-8 and its own control, Holm-adjusted by family (:func:`baseline_comparisons`);
-and ``comparisons.csv``.
-
-Episodes are paired on ``(task, episode)``, the same reset seed: a method's episode ``i`` is
-compared with the other's episode ``i``.
+"""The paired tests of a report and ``comparisons.csv``: exact McNemar comparisons of a
+reference against every other method (:func:`paired_comparisons`), and of every adaptive
+method against the best fixed horizon, fixed-8 and its own control, Holm-adjusted by family
+(:func:`baseline_comparisons`). Episodes are paired on ``(task, episode)``, the same reset
+seed.
 """
 
 from __future__ import annotations
@@ -108,17 +106,16 @@ def paired_comparisons(
     *,
     specs: Mapping[str, MethodSpec] | None = None,
 ) -> list[dict[str, Any]]:
-    """McNemar comparisons of ``reference`` against every other method, per task and pooled.
+    """Exact McNemar comparisons of ``reference`` against every other method, per task and
+    pooled, on the episodes both ran (episodes with different reset seeds are left out, with
+    a warning).
 
-    Episodes are paired on ``(task, episode)``; only episodes both methods ran count. Each
-    row: ``reference, method, task`` (:data:`POOLED` for the row over all tasks), ``pairs``,
-    ``wins`` (reference succeeded, the other failed), ``losses``, ``both_success``,
-    ``both_fail``, ``reference_rate`` and ``method_rate`` (over the pairs) and ``p_value``
-    (:func:`mcnemar_exact`; the pooled test pools the discordant pairs of all tasks). Rows
-    come method by method (report order), the tasks in run order, then the pooled row; a
-    task without pairs has no row. Paired episodes whose reset seeds differ are not paired
-    at all (different initial states): a warning names how many. ``specs``: the run's
-    (default :func:`~geoaac_gym.harness.report.records.method_specs` of ``episodes``).
+    Returns:
+        Rows method by method (report order), the tasks in run order, then the pooled row
+        (``task`` :data:`POOLED`; a task without pairs has no row): ``reference``,
+        ``method``, ``task``, ``pairs``, ``wins`` (the reference succeeded, the other
+        failed), ``losses``, ``both_success``, ``both_fail``, ``reference_rate``,
+        ``method_rate`` and ``p_value`` (:func:`mcnemar_exact`).
 
     Raises:
         ValueError: ``reference`` is not a method of ``episodes``.
@@ -191,19 +188,16 @@ def _seed_mismatch(a: dict[str, Any], b: dict[str, Any]) -> bool:
 def best_fixed(
     summaries: dict[str, dict[str, Any]], *, specs: Mapping[str, MethodSpec] | None = None
 ) -> str | None:
-    """The regime's best fixed horizon: the fixed horizon of highest pooled success (exact
-    ``successes / episodes``), on a tie the one with fewer inferences per episode, then the
-    longer horizon (under latency the short ones that the delay clamps alike run the same
-    episodes: the longest of them is the horizon that ran as named); ``None`` without fixed
-    horizons. It is chosen on the same episodes it is then tested on, which favours it: an
-    adaptive method that beats it has beaten every fixed horizon of the regime. ``specs``:
-    the run's (default: read from the labels).
+    """The regime's best fixed horizon: the highest pooled success, on a tie the fewer
+    inferences per episode, then the longer horizon; ``None`` without fixed horizons.
 
     >>> best_fixed({"fixed-4": {"successes": 9, "episodes": 10, "mean_inferences": 20.0},
     ...             "fixed-8": {"successes": 9, "episodes": 10, "mean_inferences": 10.0},
     ...             "geoaac": {"successes": 10, "episodes": 10, "mean_inferences": 12.0}})
     'fixed-8'
     """
+    # Chosen on the episodes it is then tested on, which favours it. Under latency the short
+    # horizons the delay clamps alike run the same episodes: the longest ran as named.
     horizons = {
         m: spec.fixed_horizon
         for m, spec in label_specs(summaries, specs).items()
@@ -247,26 +241,19 @@ def baseline_comparisons(
     *,
     specs: Mapping[str, MethodSpec] | None = None,
 ) -> dict[str, Any]:
-    """Every adaptive method (:func:`~geoaac_gym.harness.report.taxonomy.is_adaptive`)
-    against the regime's best fixed horizon (:func:`best_fixed`), against fixed-8 and
-    against its own control (the control whose ``control_of`` is the method, when run:
-    :func:`~geoaac_gym.harness.report.taxonomy.own_controls`); the privileged reference
-    against the best fixed horizon. A learned rule is also tested against the hand-made
-    rules :data:`HAND_MADE_RULES` and against every learned rule before it in report order
-    (so of two rules one is tested against the other: in the study, the rule against its
-    ablation). Each test is the exact McNemar test of the pairs pooled over tasks (as the
-    pooled rows of :func:`paired_comparisons`); the tests of each :func:`holm_family` are
-    one Holm family (:func:`~geoaac_gym.harness.stats.holm`).
+    """Every adaptive method against the regime's best fixed horizon (:func:`best_fixed`),
+    fixed-8 and its own control (when run), and the privileged reference against the best
+    fixed horizon; a learned rule also against :data:`HAND_MADE_RULES` and every learned rule
+    before it in report order. Each test is the exact McNemar test of the pairs pooled over
+    tasks; the tests of each :func:`holm_family` are one Holm family.
 
-    Returns ``{"best_fixed": label or None, "rows": [...]}``; a row: ``method``, ``kind``
-    (:func:`~geoaac_gym.harness.report.taxonomy.method_kind`), ``family``, ``baseline``,
-    ``roles`` (``["best fixed"]``, ``["fixed-8"]``, both when the best fixed horizon is
-    fixed-8 — one test then, not two —, ``["own control"]`` or, for a learned rule, the
-    other rule's label), ``pairs``, ``method_rate`` and ``baseline_rate`` (over the pairs),
-    ``wins`` (the method succeeded, the baseline failed), ``losses``, ``p_value`` and
-    ``p_holm``. Rows come method by method in report order. Without pairs a test has
-    ``p_value`` NaN (rates NaN) and stays out of the family. ``specs``: the run's (default
-    :func:`~geoaac_gym.harness.report.records.method_specs` of ``episodes``).
+    Returns:
+        ``{"best_fixed": label or None, "rows": [...]}``, rows method by method in report
+        order: ``method``, ``kind``, ``family``, ``baseline``, ``roles`` (``"best fixed"``,
+        ``"fixed-8"`` — both for one test when they are the same horizon —, ``"own control"``
+        or another rule's label), ``pairs``, ``method_rate``, ``baseline_rate``, ``wins``
+        (the method succeeded, the baseline failed), ``losses``, ``p_value`` and ``p_holm``.
+        A test without pairs has ``p_value`` NaN and stays out of its family.
     """
     specs = method_specs(episodes) if specs is None else specs
     summaries = method_summaries(episodes, specs=specs) if summaries is None else summaries
@@ -315,6 +302,7 @@ def baseline_comparisons(
 
 
 def write_comparisons_csv(path: Path, comparisons: list[dict[str, Any]]) -> None:
+    """Write the rows of :func:`paired_comparisons` as CSV (:data:`COMPARISON_FIELDS`)."""
     with path.open("w", newline="", encoding="utf-8") as fh:
         writer = csv.DictWriter(fh, fieldnames=COMPARISON_FIELDS, extrasaction="ignore")
         writer.writeheader()

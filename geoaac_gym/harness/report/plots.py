@@ -1,18 +1,12 @@
-"""The report's figures (Matplotlib without pyplot, via :mod:`geoaac_gym.harness.plotting`;
+"""The report's figures (Matplotlib without pyplot, :mod:`geoaac_gym.harness.plotting`;
 imported only when a figure is drawn).
 
-Rates and shares are drawn on percent axes, as the tables print them. The cost-benefit
-figure names every method next to its point: :func:`place_labels` tries offsets around each
-point, nearest first, and keeps the first whose text stays inside the axes and clear of the
-labels placed before it and of every marker (a leader line joins a label set further out).
-Where names cannot all be set so — more than :data:`NAMED_POINTS` points, or a name that
-would overlap another or sit far from its point — every point gets a number instead, placed
-the same way, and a key beside the panels names them. The marker says the method's kind
-(:func:`~geoaac_gym.harness.report.taxonomy.method_kind`): fixed horizons gray squares, adaptive
-rules circles, our variants diamonds, shuffled controls crosses in the colour of the method
-they shuffle, the privileged reference a star. The figures read each method's kind and
-control from the run's ``{label: spec}`` map (``specs``; by default the records' in
-:func:`write_plots`, the labels' elsewhere).
+Rates and shares are drawn on percent axes. In the cost-benefit figure a marker says the
+method's kind (fixed horizons gray squares, adaptive rules circles, our variants diamonds,
+shuffled controls crosses in their method's colour, the privileged reference a star) and
+:func:`place_labels` names every point; where the names cannot all be set clear of each other
+and near their points (or there are more than :data:`NAMED_POINTS`), the points are numbered
+and a key names them. ``specs``: the run's ``{label: spec}`` map.
 """
 
 from __future__ import annotations
@@ -20,13 +14,21 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from geoaac_gym.harness.plotting import new_figure, save_figure
+from geoaac_gym.harness.plotting import new_figure, renderer, save_figure
 from geoaac_gym.harness.report.records import label_specs, method_specs
 from geoaac_gym.harness.report.summaries import horizon_episode
 from geoaac_gym.harness.report.taxonomy import display_name, method_kind
 from geoaac_gym.selectors import MethodSpec
+
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+    from matplotlib.axis import Axis
+    from matplotlib.backend_bases import RendererBase
+    from matplotlib.figure import Figure
+    from matplotlib.text import Annotation, Text
+    from matplotlib.transforms import Bbox
 
 __all__ = [
     "cost_benefit_figure",
@@ -93,7 +95,7 @@ def write_plots(
     return plots
 
 
-def _percent_axis(axis: Any) -> None:
+def _percent_axis(axis: Axis) -> None:
     """Tick labels of a rate axis (values in [0, 1]) in %, with the fewest decimals that
     write every tick exactly (``95%`` beside ``100%``, ``97.5%`` beside ``98.0%``); ticks
     beyond [0 %, 100 %] stay unlabelled."""
@@ -103,13 +105,13 @@ def _percent_axis(axis: Any) -> None:
         ticks = [100 * t for t in axis.get_majorticklocs()]
         return next((d for d in range(4) if all(abs(t - round(t, d)) < 1e-6 for t in ticks)), 3)
 
-    def label(value: float, _: Any) -> str:  # no ticks past 0 % or 100 % (the labels' room)
+    def label(value: float, _: int | None) -> str:  # no ticks past 0 % or 100 % (the labels' room)
         return f"{100 * value:.{decimals()}f}%" if -1e-9 <= value <= 1 + 1e-9 else ""
 
     axis.set_major_formatter(FuncFormatter(label))
 
 
-def success_figure(summaries: dict[str, dict[str, Any]], *, specs: _Specs | None = None) -> Any:
+def success_figure(summaries: dict[str, dict[str, Any]], *, specs: _Specs | None = None) -> Figure:
     """Success per method, pooled over tasks, with its Wilson 95 % interval."""
     run = label_specs(summaries, specs)
     methods = list(summaries)
@@ -196,15 +198,11 @@ def _groups(
 
 def cost_benefit_figure(
     summaries: dict[str, dict[str, Any]], *, specs: _Specs | None = None
-) -> Any:
+) -> Figure:
     """Success (Wilson 95 % interval) against policy inferences per episode, one labelled
-    point per method, the fixed horizons joined by a gray line. Left: every method (the cost
-    axis logarithmic when it spans a factor of 4 or more); right, when the methods other
-    than fixed horizons crowd a part of it: a zoom on them, the dashed box of the left panel.
-    Every method is labelled in one panel: in the zoom if its point lies in the box, else in
-    the overview; methods at the very same point share a label. The labels are the methods'
-    names where every name finds a place of its own near its point (at most
-    :data:`NAMED_POINTS` points), else numbers, named by a key at the right."""
+    point per method (methods at the same point share a label), the fixed horizons joined by
+    a gray line; beside it a zoom on the other methods when they crowd a part of it (the
+    dashed box). The cost axis is logarithmic when it spans a factor of 4 or more."""
     run = label_specs(summaries, specs)
     groups = _groups(summaries, run)
     if len(groups) <= NAMED_POINTS:
@@ -219,7 +217,7 @@ def _cost_benefit(
     groups: list[tuple[list[str], dict[str, Any], str]],
     numbered: bool,
     specs: _Specs,
-) -> tuple[Any, bool]:
+) -> tuple[Figure, bool]:
     """The figure of :func:`cost_benefit_figure`, named or numbered, and whether every
     label found a place clear of the others and near its point."""
     colors = method_colors(list(summaries), specs=specs)
@@ -287,7 +285,7 @@ def _cost_benefit(
     inside = [ms[0] in in_zoom for ms, _, _ in groups]
     outside_points = [p for p, z in zip(points, inside, strict=True) if not z]
     zoom_points = [p for p, z in zip(points, inside, strict=True) if z]
-    avoid = [box.get_window_extent(fig.canvas.get_renderer())] if zoom else []
+    avoid = [box.get_window_extent(renderer(fig))] if zoom else []
     _, clean = _place(full, outside_points, zoom_points, avoid)
     if zoom:
         _, clean_zoom = _place(axes[1], zoom_points, outside_points, [])
@@ -304,7 +302,7 @@ def _key_width(names: Sequence[str]) -> float:
 
 
 def _draw_key(
-    ax: Any, groups: list[tuple[list[str], Any, str]], names: Sequence[str], specs: _Specs
+    ax: Axes, groups: list[tuple[list[str], Any, str]], names: Sequence[str], specs: _Specs
 ) -> None:
     """The key of numbered points: marker, number and name(s) of each, in report order."""
     from matplotlib.lines import Line2D
@@ -325,7 +323,7 @@ def _draw_key(
 
 
 def _draw_cost_benefit(
-    ax: Any, summaries: dict[str, dict[str, Any]], colors: dict[str, str], specs: _Specs
+    ax: Axes, summaries: dict[str, dict[str, Any]], colors: dict[str, str], specs: _Specs
 ) -> None:
     fixed = sorted(
         (m for m in summaries if specs[m].kind.is_fixed),
@@ -359,7 +357,7 @@ def _draw_cost_benefit(
     ax.grid(alpha=0.3)
 
 
-def label_box(text: Any, renderer: Any) -> Any:
+def label_box(text: Text, renderer: RendererBase) -> Bbox:
     """The display bounding box of a label's text alone (an annotation's own extent also
     covers its leader line)."""
     from matplotlib.text import Text
@@ -388,11 +386,11 @@ def _candidates() -> list[tuple[str, float, float, str, str]]:
 
 
 def place_labels(
-    ax: Any,
+    ax: Axes,
     points: Sequence[tuple[str, float, float, str, float, float]],
     others: Sequence[tuple[Any, ...]] = (),
-    avoid: Sequence[Any] = (),
-) -> list[Any]:
+    avoid: Sequence[Bbox] = (),
+) -> list[Annotation]:
     """Annotate each ``(label, x, y, colour, low, high)`` of ``ax`` (``low``–``high``: its
     error bar; limits and layout final) where the text lies inside the axes and overlaps no
     label placed before it, if possible also clear of every marker and error bar (those of
@@ -403,17 +401,17 @@ def place_labels(
 
 
 def _place(
-    ax: Any,
+    ax: Axes,
     points: Sequence[tuple[str, float, float, str, float, float]],
     others: Sequence[tuple[Any, ...]],
-    avoid: Sequence[Any],
-) -> tuple[list[Any], bool]:
+    avoid: Sequence[Bbox],
+) -> tuple[list[Annotation], bool]:
     """:func:`place_labels`, and whether every label is *clean*: inside the axes, clear of
     the labels before it and at most :data:`_FAR_LABEL` points from its point."""
     from matplotlib.transforms import Bbox
 
-    renderer = ax.figure.canvas.get_renderer()
-    frame = ax.get_window_extent(renderer)
+    agg = renderer(ax.figure)
+    frame = ax.get_window_extent(agg)
     to_display = ax.transData.transform
     every = [*points, *others]
     display = [to_display((p[1], p[2])) for p in every]
@@ -435,7 +433,7 @@ def _place(
         for rank, (anchor, dx, dy, ha, va) in enumerate(_candidates()):
             probe = ax.annotate(label, anchors[anchor], xytext=(dx, dy), textcoords="offset points",
                                 ha=ha, va=va, fontsize=_LABEL_SIZE)  # fmt: skip  # a probe in two lines
-            box = label_box(probe, renderer).padded(1.0)
+            box = label_box(probe, agg).padded(1.0)
             probe.remove()
             inside = frame.x0 <= box.x0 and box.x1 <= frame.x1
             inside = inside and frame.y0 <= box.y0 and box.y1 <= frame.y1
@@ -461,12 +459,12 @@ def _place(
             arrowprops={"arrowstyle": "-", "color": color, "lw": 0.6, "shrinkA": 1, "shrinkB": 4}
             if far else None,
         )  # fmt: skip  # the leader line's options together
-        placed.append(label_box(text, renderer).padded(1.0))
+        placed.append(label_box(text, agg).padded(1.0))
         labels.append(text)
     return labels, clean
 
 
-def _distance(box: Any, other: Any) -> float:
+def _distance(box: Bbox, other: Bbox) -> float:
     """The gap between two display boxes (0 when they touch or overlap)."""
     dx = max(box.x0 - other.x1, 0.0, other.x0 - box.x1)
     dy = max(box.y0 - other.y1, 0.0, other.y0 - box.y1)
@@ -481,7 +479,7 @@ def horizon_over_time_figure(
     summaries: dict[str, dict[str, Any]],
     *,
     specs: _Specs | None = None,
-) -> Any:
+) -> Figure:
     """The horizons each adaptive method chose along one episode that all of them ran: the
     one whose length, averaged over those methods, is the median (:func:`horizon_episode`)."""
     adaptive = [m for m, s in summaries.items() if s["adaptive"]]
@@ -548,7 +546,7 @@ def _plot_primitive_horizons(
     return save_figure(fig, path)
 
 
-def horizon_distribution_figure(summaries: dict[str, dict[str, Any]]) -> Any:
+def horizon_distribution_figure(summaries: dict[str, dict[str, Any]]) -> Figure:
     """Per method, the share of its decisions that chose each horizon."""
     from matplotlib.ticker import MaxNLocator
 

@@ -1,12 +1,9 @@
-"""The episode records a report reads, and the :class:`~geoaac_gym.selectors.MethodSpec` of
-each method in them.
+"""The episode records a report reads (:func:`load_episodes`), and the
+:class:`~geoaac_gym.selectors.MethodSpec` of each method in them (:func:`method_specs`).
 
-A record names its method by its label (``method``) and, when a sweep of this version wrote
-it, carries the method's fields (:data:`~geoaac_gym.selectors.methods.RECORD_FIELDS`: kind,
-family, options, control, samples per decision). Records without them (the committed
-results) get them from the label, read once per label
-(:func:`~geoaac_gym.selectors.describe_label`). Everything the report says about a method
-comes from one ``{label: MethodSpec}`` map, :func:`method_specs`.
+A record carries its method's typed fields
+(:data:`~geoaac_gym.selectors.methods.RECORD_FIELDS`) or, if it has none, gets them from its
+label (:func:`~geoaac_gym.selectors.describe_label`, once per label).
 
 >>> specs = method_specs([{"method": "shuffled[of=ms]"}, {"method": "fixed-8"}])
 >>> specs["shuffled[of=ms]"].control_of, specs["fixed-8"].fixed_horizon
@@ -39,16 +36,12 @@ REQUIRED = ("task", "method", "episode", "success")
 
 
 def load_episodes(run_dir_or_file: str | Path) -> list[dict[str, Any]]:
-    """The episode records of a run: ``RUN_DIR/episodes.jsonl`` or a ``.jsonl`` file itself
-    (gzipped ``episodes.jsonl.gz`` too, the form committed results take).
+    """The episode records of a run: ``RUN_DIR``'s episodes file or a ``.jsonl`` (or
+    ``.jsonl.gz``) file itself, each :func:`normalise_record`-ed.
 
-    Read with :func:`geoaac_gym.harness.rundir.read_episodes` by the report's rules: a key
-    written twice (``(task, method, episode)``) keeps its last record, in the place of the
-    first (``duplicates="last"``: a stale record followed by the one that superseded it); a
-    line that is not valid JSON — the truncated last line of a killed process, or the
-    fragment a resumed run appended to — is skipped with a warning (``bad_lines="skip"``).
-    Unknown keys are kept; the keys the report uses get their types (JSON ints may be
-    floats), and a record without its method's fields gets them (:func:`normalise_record`).
+    Read by :func:`~geoaac_gym.harness.rundir.read_episodes` with ``duplicates="last"`` (a key
+    written twice keeps its last record, in the place of the first) and ``bad_lines="skip"``
+    (a line that is not valid JSON is skipped with a warning). Unknown keys are kept.
 
     Raises:
         FileNotFoundError: no such directory or file.

@@ -1,10 +1,8 @@
-"""Markdown tables of a study's summary rows, for a study's summary template.
+"""Markdown tables of a study's summary rows (each one regime's
+:func:`~geoaac_gym.harness.study.regime_summary`), for a study's summary template.
 
-A row is one regime's :func:`~geoaac_gym.harness.study.regime_summary`. The cells format
-one method's entry of a row (``row["methods"][method]``); :func:`method_table` lays a cell
-out as regimes x methods; the other tables are the baseline tests
-(:func:`baseline_lines`), one regime's methods (:func:`regime_lines`) and a method's
-horizon per motion primitive (:func:`primitive_lines`).
+The ``*_cell`` functions format one method's entry of a row (``row["methods"][method]``);
+:func:`method_table` lays a cell out as regimes × methods.
 
 >>> m = {"mean_success": 0.5, "complete": False, "inferences_per_episode": 12.25}
 >>> success_cell(m), cost_cell(m)

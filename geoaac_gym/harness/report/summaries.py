@@ -1,9 +1,6 @@
-"""Per-method numbers of a run, pooled over tasks: success and cost
-(:func:`method_summaries`), the position against the fixed-horizon front
-(:func:`pareto_positions`), horizons per motion primitive (:func:`primitive_horizons`) and
-a typical episode (:func:`horizon_episode`).
-
-Pure Python on the episode dicts of :func:`~geoaac_gym.harness.report.load_episodes`.
+"""Per-method numbers of a run, pooled over tasks: success and cost (:func:`method_summaries`),
+the position against the fixed-horizon front (:func:`pareto_positions`), horizons per motion
+primitive (:func:`primitive_horizons`) and a typical episode (:func:`horizon_episode`).
 """
 
 from __future__ import annotations
@@ -62,19 +59,17 @@ def method_summaries(
     *,
     specs: Mapping[str, MethodSpec] | None = None,
 ) -> dict[str, dict[str, Any]]:
-    """Per method, pooled over tasks: success and what it cost.
+    """Per method (report order), pooled over tasks: success and what it cost.
 
-    Each value: ``episodes``, ``successes``, ``rate``, ``ci95``, ``mean_inferences`` (policy
-    calls per episode), ``samples_per_decision`` (its spec's, at least 1:
-    :func:`~geoaac_gym.harness.report.taxonomy.samples_per_decision`), ``mean_samples``
-    (policy samples per episode: inferences × samples per decision; MS's N chunks per call
-    show here), ``mean_policy_seconds`` (the measured ``policy_seconds`` per episode, over
-    the ``policy_seconds_episodes`` records that carry it; ``None`` when none does),
-    ``mean_length`` (env steps per episode; NaN if not recorded), ``decisions``,
-    ``mean_horizon`` and ``median_horizon`` (over all decisions), ``adaptive`` (whether its
-    horizons vary) and ``horizon_histogram`` (counts of ``1..max_horizon``; default the
-    largest horizon in ``episodes``, so all methods share one axis). ``specs``: the run's
-    (default :func:`~geoaac_gym.harness.report.records.method_specs` of ``episodes``).
+    Returns:
+        ``{method: summary}``: ``episodes``, ``successes``, ``rate``, ``ci95``,
+        ``mean_inferences`` (policy calls per episode), ``samples_per_decision``,
+        ``mean_samples`` (policy samples per episode), ``mean_policy_seconds`` (over the
+        ``policy_seconds_episodes`` records that carry it; ``None`` when none does),
+        ``mean_length`` (NaN if not recorded), ``decisions``, ``mean_horizon``,
+        ``median_horizon``, ``adaptive`` (whether its horizons vary) and
+        ``horizon_histogram`` (counts of ``1..max_horizon``, default the largest horizon in
+        ``episodes``).
     """
     max_horizon = _max_horizon(episodes) if max_horizon is None else max_horizon
     specs = method_specs(episodes) if specs is None else specs
@@ -110,12 +105,9 @@ def pareto_positions(
 ) -> dict[str, dict[str, Any]]:
     """Where each adaptive method lies against the fixed-horizon trade-off (cost-benefit plot).
 
-    Cost is policy inferences per episode. For an adaptive method M, the fixed horizon that
-    matters is the most successful one that costs no more than M (``rival``): M is *above*
-    the fixed-h front if it beats that rival (or no fixed horizon is as cheap), *on* it if it
-    ties, *below* it if the rival is both cheaper and more successful. Point estimates: read
-    them with the paired tests. Methods that are neither fixed nor adaptive are left out.
-    ``specs``: the run's (default: read from the labels).
+    The ``rival`` of an adaptive method M is the most successful fixed horizon that costs
+    (inferences per episode) no more than M: M is ``"above"`` the front if it beats the rival
+    (or none is as cheap), ``"on"`` it on a tie, else ``"below"``. Point estimates.
 
     >>> s = {"fixed-4": {"mean_inferences": 20.0, "rate": 0.9, "adaptive": False},
     ...      "fixed-8": {"mean_inferences": 10.0, "rate": 0.8, "adaptive": False},
@@ -157,10 +149,9 @@ def primitive_horizons(
 ) -> dict[str, dict[str, dict[str, Any]]]:
     """Mean horizon per motion primitive and adaptive method: ``{method: {primitive: stats}}``.
 
-    Uses the episodes' ``phases`` (one primitive per decision, :mod:`geoaac_gym.harness.phases`);
-    episodes without them and fixed horizons are left out. Stats: ``decisions``, ``share``
-    (of the method's labelled decisions), ``mean_horizon`` and ``sem`` (its standard error).
-    ``specs``: the run's (default :func:`~geoaac_gym.harness.report.records.method_specs`).
+    From the episodes' ``phases`` (:mod:`geoaac_gym.harness.phases`); episodes without them
+    and fixed horizons are left out. Stats: ``decisions``, ``share`` (of the method's
+    labelled decisions), ``mean_horizon`` and ``sem`` (its standard error).
 
     >>> eps = [{"method": "geoaac", "horizons": [4, 12, 8], "phases": ["align", "reach", "reach"]}]
     >>> primitive_horizons(eps)["geoaac"]["reach"]["mean_horizon"]
@@ -207,12 +198,9 @@ def _phase_stats(by_phase: dict[str, list[int]]) -> dict[str, dict[str, Any]]:
 def horizon_episode(
     episodes: Sequence[dict[str, Any]], methods: Sequence[str]
 ) -> tuple[str, int, dict[str, dict[str, Any]]] | None:
-    """A typical episode that all ``methods`` ran: of median length.
-
-    Among the (task, episode) pairs every method ran, the one whose mean length over the
-    methods is nearest the median of those means (the first in run order on ties); records
-    without a length count as length 0, so the first common episode is then chosen.
-    """
+    """A typical episode all ``methods`` ran: ``(task, episode, {method: record})`` of the
+    common episode whose mean length is nearest the median (the first on ties; a missing
+    length counts as 0), or ``None``."""
     by_key = {(e["task"], e["method"], e["episode"]): e for e in episodes}
     common = []
     for task in run_tasks(episodes):

@@ -1,12 +1,9 @@
-"""The success table of a run (:func:`success_table`), as terminal text
-(:func:`format_table`, :func:`format_summary`) and as ``table.csv``.
+"""The success table of a run (:func:`success_table`), as terminal text (:func:`format_table`,
+:func:`format_summary`) and as ``table.csv``; pure Python on the episode dicts of
+:func:`~geoaac_gym.harness.report.load_episodes`.
 
-Pure Python on the episode dicts of :func:`~geoaac_gym.harness.report.load_episodes` (no
-NumPy, no plotting). The report's other numbers live beside it: the records and their
-method specs in :mod:`~geoaac_gym.harness.report.records`, kinds and order in
-:mod:`~geoaac_gym.harness.report.taxonomy`, per-method cost in
-:mod:`~geoaac_gym.harness.report.summaries`, the paired tests in
-:mod:`~geoaac_gym.harness.report.comparisons`; their names are importable from here too.
+The names of the report's other modules (records, taxonomy, summaries, comparisons) are
+importable from here too.
 """
 
 from __future__ import annotations
@@ -101,12 +98,11 @@ def success_table(
 ) -> dict[str, Any]:
     """Success of every method on every task, with Wilson 95 % intervals.
 
-    Returns ``{"tasks": [...], "methods": [...], "cells": {task: {method: cell}},
-    "overall": {method: cell}}``; a cell is ``{"successes", "n", "rate", "ci95"}`` (a task a
-    method did not run has no cell). An overall cell pools the successes and episodes of all
-    tasks and adds ``"mean_rate"``, the mean of the per-task rates (the paper's average, which
-    weighs tasks equally) and ``"tasks"``, how many tasks it averages. ``specs``: the run's
-    (default :func:`~geoaac_gym.harness.report.records.method_specs` of ``episodes``).
+    Returns:
+        ``{"tasks", "methods", "cells": {task: {method: cell}}, "overall": {method: cell}}``,
+        a cell ``{"successes", "n", "rate", "ci95"}`` (none where the method did not run the
+        task). An overall cell pools the tasks and adds ``"mean_rate"`` (the mean of the
+        per-task rates, the paper's average) and ``"tasks"`` (how many it averages).
 
     >>> t = success_table([{"task": "a", "method": "m", "success": s} for s in (1, 1, 0, 1)])
     >>> t["cells"]["a"]["m"]["rate"], t["overall"]["m"]["mean_rate"]
@@ -136,11 +132,10 @@ def success_table(
 
 
 def format_table(table: dict[str, Any], summaries: dict[str, dict[str, Any]] | None = None) -> str:
-    """A :func:`success_table` as fixed-width text for a terminal: the report's success table
-    (cells ``rate % (successes/episodes)``, methods in report order, an ``overall`` row: the
-    mean of the per-task rates, with the pooled counts), and with ``summaries``
-    (:func:`method_summaries`) two rows of cost per method, pooled over tasks: ``inferences /
-    episode`` and ``mean horizon``, as in the report's cost table. ``-``: not run (yet).
+    """A :func:`success_table` as fixed-width text: cells ``rate % (successes/episodes)``, an
+    ``overall`` row (the mean of the per-task rates, the pooled counts) and, with
+    ``summaries`` (:func:`method_summaries`), the rows ``inferences / episode`` and ``mean
+    horizon``; ``-``: not run (yet).
 
     >>> print(format_table(success_table([{"task": "a", "method": "m", "success": True}])))
     task     m
@@ -178,10 +173,8 @@ def format_summary(
     tasks: Sequence[str] | None = None,
     methods: Sequence[str] | None = None,
 ) -> str:
-    """The terminal summary of a run (``sweep``, ``eval``, ``compare``, ``report``):
-    :func:`format_table` of its success table and cost, for ``tasks`` (default: those of
-    ``episodes``, in run order) and ``methods`` (default: those of ``episodes``), methods
-    always in report order (:func:`method_order`); a cell not run yet is ``-``.
+    """The terminal summary of a run: :func:`format_table` of its success table and cost for
+    ``tasks`` and ``methods`` (default: those of ``episodes``), methods in report order.
 
     >>> eps = [{"task": "t", "method": m, "episode": 0, "success": m == "geoaac",
     ...         "inferences": n, "horizons": [h] * n} for m, n, h in (("geoaac", 3, 5), ("fixed-4", 4, 4))]
@@ -207,6 +200,7 @@ def format_summary(
 
 
 def percent(rate: float) -> str:
+    """A rate as a percentage with one decimal (``0.5`` -> ``"50.0"``)."""
     return f"{100 * rate:.1f}"
 
 
@@ -215,6 +209,7 @@ def _pct_count(cell: dict[str, Any], key: str = "rate") -> str:
 
 
 def write_table_csv(path: Path, table: dict[str, Any]) -> None:
+    """Write a :func:`success_table`'s rates as CSV: a row per task, then ``overall``."""
     methods = table["methods"]
     with path.open("w", newline="", encoding="utf-8") as fh:
         writer = csv.writer(fh)

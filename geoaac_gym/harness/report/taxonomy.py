@@ -1,11 +1,10 @@
 """What the report says about each method, read from its
-:class:`~geoaac_gym.selectors.MethodSpec`: its kind and the mark tables put after its label,
-the order methods are listed in, the control of each method, the samples one decision draws.
+:class:`~geoaac_gym.selectors.MethodSpec`: its kind and mark, the order methods are listed
+in, the control of each method, the samples one decision draws.
 
-Each function takes a method as its spec, or as a label (read by
-:func:`~geoaac_gym.harness.report.records.label_spec`, for callers that hold labels only);
-functions of many methods take the run's ``{label: spec}`` map as ``specs``
-(:func:`~geoaac_gym.harness.report.records.method_specs`).
+Each function takes a method as its spec or its label
+(:func:`~geoaac_gym.harness.report.records.label_spec`); functions of many methods take the
+run's ``{label: spec}`` map as ``specs``.
 """
 
 from __future__ import annotations

@@ -1,0 +1,273 @@
+"""The headroom of a base rule from branched decisions (:mod:`geoaac_gym.harness.headroom`):
+pure functions of the continuations' outcomes, and the table.
+
+At decision s, ``Q(s, h)`` is estimated by the share of K continuations that succeed after
+candidate h; the base's own horizon gives ``Q(s, h_base)``. The *headroom* of s is
+``max_h Q(s, h) - Q(s, h_base)`` (the base among the h, so it is never negative), averaged over
+decisions (:func:`headroom`). With small K the max of noisy estimates is biased upwards: even
+where every h has the same Q, the max of K-sample estimates exceeds it. The *split-half* gain
+(:func:`split_half_gain`) chooses h on half of the continuations and scores it on the other
+half (both ways, averaged); since the continuations are independent given s, it is unbiased
+for the gain of choosing h from K/2 continuations: a lower bound in expectation of the oracle
+headroom, as the naive max is an upper one.
+
+Intervals are percentile bootstraps over episodes (a cluster bootstrap: the decisions of an
+episode share its start and are resampled together), seeded
+(:func:`~geoaac_gym.harness.stats.bootstrap_counts`).
+
+>>> flat = np.ones((3, 2, 4))                       # 3 decisions, 2 candidates, K = 4
+>>> headroom(flat, np.ones((3, 4))).tolist(), split_half_gain(flat, np.ones((3, 4))).tolist()
+([0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from geoaac_gym.harness.stats import bootstrap_counts, percentile_ci
+
+__all__ = [
+    "RESAMPLES",
+    "QTable",
+    "best_fixed_horizon",
+    "best_horizon_shares",
+    "cluster_interval",
+    "headroom",
+    "markdown_table",
+    "q_table",
+    "split_half_gain",
+    "summarize",
+]
+
+#: Bootstrap resamples of the intervals.
+RESAMPLES = 2000
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class QTable:
+    """The outcomes of n branched decisions.
+
+    Attributes:
+        tasks: (n,) each decision's task.
+        clusters: (n,) each decision's episode, as an index of the (task, episode) pairs.
+        candidates: the C candidate horizons.
+        outcomes: (n, C, K) 1.0 where continuation k succeeded after candidate c.
+        base: (n, K) the same after the base rule's own decision.
+    """
+
+    tasks: tuple[str, ...]
+    clusters: np.ndarray
+    candidates: tuple[int, ...]
+    outcomes: np.ndarray
+    base: np.ndarray
+
+    def rows(self, task: str | None) -> QTable:
+        """The decisions of ``task`` (``None``: all)."""
+        if task is None:
+            return self
+        keep = np.array([t == task for t in self.tasks], dtype=bool)
+        return QTable(
+            tuple(t for t in self.tasks if t == task),
+            self.clusters[keep],
+            self.candidates,
+            self.outcomes[keep],
+            self.base[keep],
+        )
+
+
+def q_table(records: Sequence[Mapping[str, Any]]) -> QTable:
+    """The :class:`QTable` of decision records; a ``ValueError`` when they do not share their
+    candidates and K, or hold none."""
+    if not records:
+        raise ValueError("no decision records: nothing to analyse")
+    candidates = tuple(records[0]["candidates"])
+    k = int(records[0]["continuations"])
+    episodes: dict[tuple[str, int], int] = {}
+    for r in records:
+        if tuple(r["candidates"]) != candidates or int(r["continuations"]) != k:
+            raise ValueError(
+                f"decision records must share candidates and continuations: {candidates}, K={k} "
+                f"first, then {tuple(r['candidates'])}, K={r['continuations']} "
+                f"({r['task']} episode {r['episode']})"
+            )
+        episodes.setdefault((r["task"], int(r["episode"])), len(episodes))
+    return QTable(
+        tasks=tuple(r["task"] for r in records),
+        clusters=np.array([episodes[(r["task"], int(r["episode"]))] for r in records]),
+        candidates=candidates,
+        outcomes=np.array([r["outcomes"] for r in records], dtype=np.float64),
+        base=np.array([r["base_outcomes"] for r in records], dtype=np.float64),
+    )
+
+
+def headroom(outcomes: np.ndarray, base: np.ndarray) -> np.ndarray:
+    """Per decision, ``max_h Q(s, h) - Q(s, h_base)`` of outcomes (n, C, K) and the base's
+    (n, K), the base among the h: (n,), never negative.
+
+    >>> headroom(np.array([[[1, 0], [1, 1]]]), np.array([[1, 0]])).tolist()
+    [0.5]
+    """
+    q, q_base = np.mean(outcomes, axis=-1), np.mean(base, axis=-1)
+    return np.maximum(np.max(q, axis=-1), q_base) - q_base
+
+
+def _chosen_gain(outcomes: np.ndarray, base: np.ndarray, choose: slice, score: slice) -> np.ndarray:
+    """Choose h on the continuations ``choose`` (the base where it ties the best), score the
+    choice's gain over the base on the continuations ``score``."""
+    q, q_base = np.mean(outcomes[..., choose], axis=-1), np.mean(base[..., choose], axis=-1)
+    keep_base = q_base >= np.max(q, axis=-1)
+    pick = np.argmax(q, axis=-1)
+    held, held_base = np.mean(outcomes[..., score], axis=-1), np.mean(base[..., score], axis=-1)
+    picked = np.take_along_axis(held, pick[..., None], axis=-1)[..., 0]
+    return np.where(keep_base, held_base, picked) - held_base
+
+
+def split_half_gain(outcomes: np.ndarray, base: np.ndarray) -> np.ndarray:
+    """Per decision, the gain of choosing h on half of the K continuations, scored on the
+    other half, averaged over both ways: (n,); NaN where K < 2.
+
+    >>> outcomes = np.array([[[0, 0], [1, 1]]])     # candidate 2 always succeeds
+    >>> split_half_gain(outcomes, np.array([[0, 0]])).tolist()
+    [1.0]
+    """
+    outcomes, base = np.asarray(outcomes, dtype=np.float64), np.asarray(base, dtype=np.float64)
+    k = outcomes.shape[-1]
+    if k < 2:
+        return np.full(outcomes.shape[0], np.nan)
+    first, second = slice(0, k // 2), slice(k // 2, k)
+    forward = _chosen_gain(outcomes, base, first, second)
+    return 0.5 * (forward + _chosen_gain(outcomes, base, second, first))
+
+
+def best_horizon_shares(outcomes: np.ndarray, candidates: Sequence[int]) -> dict[int, float]:
+    """The oracle's best horizon: for each candidate, the share of decisions where its Q is
+    the largest (ties split evenly among the tied candidates).
+
+    >>> best_horizon_shares(np.array([[[1.0], [0.0]], [[1.0], [1.0]]]), [4, 8])
+    {4: 0.75, 8: 0.25}
+    """
+    q = np.mean(outcomes, axis=-1)
+    best = q >= np.max(q, axis=-1, keepdims=True)
+    shares = np.mean(best / best.sum(axis=-1, keepdims=True), axis=0)
+    return {int(h): float(s) for h, s in zip(candidates, shares, strict=True)}
+
+
+def cluster_interval(
+    values: np.ndarray,
+    clusters: np.ndarray,
+    *,
+    resamples: int = RESAMPLES,
+    seed: int = 0,
+    level: float = 0.95,
+) -> tuple[float, float]:
+    """The percentile bootstrap interval of the mean of ``values`` (n,) over decisions,
+    resampling whole clusters (episodes; ``clusters`` (n,) their ids); NaN values left out.
+
+    >>> cluster_interval(np.array([0.0, 0.0, 1.0]), np.array([0, 0, 1]), resamples=200)
+    (0.0, 1.0)
+    """
+    values, clusters = np.asarray(values, dtype=np.float64), np.asarray(clusters)
+    valid = np.isfinite(values)
+    values, clusters = values[valid], clusters[valid]
+    if not len(values):
+        return (math.nan, math.nan)
+    ids, index = np.unique(clusters, return_inverse=True)
+    sums = np.bincount(index, weights=values, minlength=len(ids))
+    sizes = np.bincount(index, minlength=len(ids)).astype(np.float64)
+    counts = bootstrap_counts(len(ids), resamples, seed).astype(np.float64)
+    low, high = percentile_ci((counts @ sums) / (counts @ sizes), level)
+    return (float(low), float(high))
+
+
+def _row(table: QTable, scope: str, resamples: int, seed: int, level: float) -> dict[str, Any]:
+    gains = headroom(table.outcomes, table.base)
+    halves = split_half_gain(table.outcomes, table.base)
+    interval = {"resamples": resamples, "seed": seed, "level": level}
+    return {
+        "scope": scope,
+        "episodes": len(np.unique(table.clusters)),
+        "decisions": len(table.tasks),
+        "q_base": float(np.mean(table.base)),
+        "headroom": float(np.mean(gains)),
+        "headroom_ci": list(cluster_interval(gains, table.clusters, **interval)),
+        "split_half": float(np.nanmean(halves)) if np.isfinite(halves).any() else math.nan,
+        "split_half_ci": list(cluster_interval(halves, table.clusters, **interval)),
+        "best_h": best_horizon_shares(table.outcomes, table.candidates),
+        "base_best": float(np.mean(gains == 0.0)),
+    }
+
+
+def summarize(
+    records: Sequence[Mapping[str, Any]],
+    *,
+    resamples: int = RESAMPLES,
+    seed: int = 0,
+    level: float = 0.95,
+) -> dict[str, Any]:
+    """The headroom per task and pooled over them (the last row), with cluster-bootstrap
+    intervals (``resamples``, ``seed``, ``level``): what :func:`markdown_table` shows."""
+    table = q_table(records)
+    tasks = list(dict.fromkeys(table.tasks))
+    rows = [_row(table.rows(t), t, resamples, seed, level) for t in tasks]
+    if len(tasks) > 1:
+        rows.append(_row(table, "pooled", resamples, seed, level))
+    return {
+        "base": sorted({str(r["base"]) for r in records}),
+        "candidates": list(table.candidates),
+        "continuations": int(table.outcomes.shape[-1]),
+        "level": level,
+        "rows": rows,
+    }
+
+
+def _interval(mean: float, ci: Sequence[float]) -> str:
+    if not math.isfinite(mean):
+        return "n/a"
+    return f"{mean:+.3f} [{ci[0]:+.3f}, {ci[1]:+.3f}]"
+
+
+def markdown_table(summary: Mapping[str, Any]) -> str:
+    """The table of :func:`summarize`: one row per task, then the pooled row."""
+    percent = round(100 * summary["level"])
+    lines = [
+        f"Headroom of {', '.join(summary['base'])} over candidates "
+        f"{', '.join(map(str, summary['candidates']))} (K = {summary['continuations']} "
+        f"continuations per candidate; {percent}% cluster-bootstrap intervals over episodes).",
+        "",
+        "| scope | episodes | decisions | Q(base) | headroom (max, biased up) | "
+        "split-half gain (unbiased, K/2) | best h (oracle share) | base best |",
+        "| --- | ---: | ---: | ---: | --- | --- | --- | ---: |",
+    ]
+    for row in summary["rows"]:
+        best = ", ".join(f"{h}: {s:.2f}" for h, s in row["best_h"].items())
+        lines.append(
+            f"| {row['scope']} | {row['episodes']} | {row['decisions']} | {row['q_base']:.3f} | "
+            f"{_interval(row['headroom'], row['headroom_ci'])} | "
+            f"{_interval(row['split_half'], row['split_half_ci'])} | {best} | {row['base_best']:.2f} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def best_fixed_horizon(episodes: Sequence[Mapping[str, Any]]) -> tuple[str, float, int]:
+    """The fixed horizon with the highest success over episode records (a tuning run's),
+    as (label, success rate, episodes); a tie goes to the larger horizon (fewer inferences).
+    A ``ValueError`` when no record is of a fixed horizon."""
+    from geoaac_gym.selectors import describe_label
+
+    found: dict[str, list[bool]] = {}
+    horizon: dict[str, int] = {}
+    for e in episodes:
+        spec = describe_label(str(e["method"]))
+        if spec.base == "fixed":
+            found.setdefault(spec.label, []).append(bool(e["success"]))
+            horizon[spec.label] = int(dict(spec.options)["h"])
+    if not found:
+        raise ValueError("no episodes of a fixed horizon (fixed-<h>) to choose the base from")
+    rates = {label: float(np.mean(v)) for label, v in found.items()}
+    label = max(rates, key=lambda m: (rates[m], horizon[m]))
+    return label, rates[label], len(found[label])
