@@ -140,7 +140,9 @@ def test_a_record_holds_the_features(tiny_run):
     assert [(r["episode"], r["decision"]) for r in records] == [
         (e, d)
         for e in range(2)
-        for d in branch_points(records[2 * e]["seed"], records[2 * e]["episode_decisions"], 2)
+        for d in branch_points(
+            REACH, records[2 * e]["seed"], records[2 * e]["episode_decisions"], 2
+        )
     ]
     features = records[0]["features"]
     assert len(features["geoaac"]["profile"]) == 16
@@ -152,12 +154,15 @@ def test_a_record_holds_the_features(tiny_run):
 
 
 def test_branch_points_are_uniform_and_nested():
-    picks = [branch_points(seed, 10, 3) for seed in range(2000)]
+    picks = [branch_points(REACH, seed, 10, 3) for seed in range(2000)]
     assert all(len(set(p)) == 3 and list(p) == sorted(p) for p in picks)
     counts = np.bincount([d for p in picks for d in p], minlength=10)
     assert counts.min() > 0.8 * 600 and counts.max() < 1.2 * 600
-    assert all(set(branch_points(s, 10, 3)) <= set(branch_points(s, 10, 5)) for s in range(50))
-    assert branch_points(0, 2, 5) == (0, 1)
+    for seed in range(50):
+        assert set(branch_points(REACH, seed, 10, 3)) <= set(branch_points(REACH, seed, 10, 5))
+    assert branch_points(REACH, 0, 2, 5) == (0, 1)
+    others = [branch_points("metaworld/push-v3", seed, 10, 3) for seed in range(50)]
+    assert others != picks[:50]  # the tasks of a suite share reset seeds, not branch points
 
 
 # --- files: reproducible, resumable ------------------------------------------------------------
@@ -203,6 +208,9 @@ def test_more_episodes_extend_other_settings_are_refused(tiny_run, tmp_path):
         tiny_config(tmp_path / "run", episodes=3), policy=random_policy(), quiet=True
     )
     assert more[:4] == records and {r["episode"] for r in more[4:]} == {2}
+    fresh = tiny_config(tmp_path / "run", episodes=1, decisions=1, continuations=1)
+    assert len(run_headroom(fresh, policy=random_policy(), overwrite=True, quiet=True)) == 1
+    assert len((tmp_path / "run" / "timings.jsonl").read_text().splitlines()) == 1
 
 
 def test_the_config_names_bad_values():
@@ -258,6 +266,9 @@ def test_known_headroom_values():
     # is kept (gain 0); the winner of one half scores 0 on the other, where the max said 0.5.
     assert split_half_gain(outcomes, base).tolist() == [0.5, 0.0, 0.0]
     assert best_horizon_shares(outcomes, [4, 8]) == pytest.approx({4: 1 / 3, 8: 2 / 3})
+    # Two candidates clamped to one horizon (async latency) count once.
+    clamped = np.concatenate([outcomes[:, :1], outcomes], axis=1)
+    assert best_horizon_shares(clamped, [5, 5, 8]) == pytest.approx({5: 1 / 3, 8: 2 / 3})
 
 
 def _records(q_rows, tasks, k=4):
@@ -271,6 +282,7 @@ def _records(q_rows, tasks, k=4):
                 "decision": i % 2,
                 "base": "fixed-8",
                 "candidates": [4, 8],
+                "horizons": [4, 8],
                 "continuations": k,
                 "outcomes": [[int(j < c) for j in range(k)] for c in cands],
                 "base_outcomes": [int(j < base) for j in range(k)],

@@ -1,19 +1,9 @@
 """The ``geoaac-gym`` command line: one subcommand per job (``collect``, ``train``, ``report``, ...).
 
-Each subcommand lives in a module, which defines ``add_<name>_parser(subparsers)``, the
-name's dashes written as underscores (``evaluate-policy``: ``add_evaluate_policy_parser``;
-:func:`parser_function`): that function adds the subcommand's parser to ``subparsers`` (an
-``argparse`` sub-parsers action) and sets ``func`` — a callable taking the parsed
-``argparse.Namespace`` and returning the exit status — with
-:func:`geoaac_gym.cli.common.set_command`, which also turns a user's ``ValueError`` into a
-usage error (exit status 2) and Ctrl-C into one line on stderr (how far the job got, what
-is saved, "rerun the same command to resume") and exit status 130. The common options and the options derived from the library's
-config dataclasses come from :mod:`geoaac_gym.cli.common`. To add a command, add one line to
-:data:`COMMANDS`.
-
-The modules are imported lazily: ``geoaac-gym --help`` lists the commands from
-:data:`COMMANDS` alone, and ``geoaac-gym collect ...`` imports only the collect module (whose
-heavy imports, MuJoCo, MetaWorld and Minari, happen when it runs).
+Each subcommand's module defines ``add_<name>_parser(subparsers)`` (:func:`parser_function`),
+which adds its parser and sets the command with :func:`geoaac_gym.cli.common.set_command`.
+To add a command, add one line to :data:`COMMANDS`. The modules are imported lazily:
+``geoaac-gym --help`` lists the commands from :data:`COMMANDS` alone.
 
 >>> main(["--help"])  # doctest: +ELLIPSIS
 usage: geoaac-gym [-h] [--version] COMMAND ...

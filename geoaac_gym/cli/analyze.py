@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Any
 
 from geoaac_gym.cli import command_line
 from geoaac_gym.cli.common import (
+    Subparsers,
     add_command_parser,
     add_dataclass_options,
     add_policy_option,
@@ -61,7 +61,7 @@ _METAVARS.update(bootstrap="B", fidelity_tol="TOL")
 DEFAULT_SUITE = "metaworld-mt10"
 
 
-def add_analyze_parser(subparsers: Any) -> argparse.ArgumentParser:
+def add_analyze_parser(subparsers: Subparsers) -> argparse.ArgumentParser:
     """Add ``analyze`` (with its analyses as sub-commands) to the ``geoaac-gym`` sub-parsers."""
     analyze = add_command_parser(
         subparsers, "analyze", "Analyses of the denoising geometry of a flow-matching chunk policy."
@@ -74,7 +74,7 @@ def add_analyze_parser(subparsers: Any) -> argparse.ArgumentParser:
     return analyze
 
 
-def _add_calibration_parser(analyses: Any) -> argparse.ArgumentParser:
+def _add_calibration_parser(analyses: Subparsers) -> argparse.ArgumentParser:
     p = add_command_parser(
         analyses,
         "calibration",
@@ -150,7 +150,7 @@ CHECK_HELP = {
 }
 
 
-def _add_check_parser(analyses: Any) -> argparse.ArgumentParser:
+def _add_check_parser(analyses: Subparsers) -> argparse.ArgumentParser:
     settings = calibration_check.SETTINGS
     p = add_command_parser(
         analyses,
@@ -158,12 +158,11 @@ def _add_check_parser(analyses: Any) -> argparse.ArgumentParser:
         "Per setting (policy, tasks, T, episodes), from N generations of each observation: "
         "the share of the variance of GeoAAC's boundary k50 that lies between observations "
         "(vs noise redraws), and the Spearman rho of one generation's k50 with the k50 of the "
-        "N-sample reference profile R_k, against a pre-registered criterion (issue 16).",
+        "N-sample reference profile R_k, against a pre-registered criterion.",
         epilog=f"settings: {'; '.join(f'{n}: {s.description}' for n, s in settings.items())}. "
         f"outputs: OUT/{calibration_check.RESULT_FILE}, OUT/{calibration_check.TABLE_FILE}. "
         "Formulas and the criterion: docs/calibration.md.",
-        help="between-observation share of k50's variance and rho(k50, reference k50), per "
-        "setting (issue 16)",
+        help="between-observation share of k50's variance and rho(k50, reference k50), per setting",
     )
     what = p.add_argument_group("what to measure")
     what.add_argument(

@@ -5,11 +5,11 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import Any
 
 from geoaac_gym.cli import command_line
 from geoaac_gym.cli.common import (
     REQUIRED,
+    Subparsers,
     add_command_parser,
     add_dataclass_options,
     add_run_options,
@@ -60,7 +60,7 @@ CONFIG_HELP = {
 _DIVERSITY = ("dart_noise", "speed_range", "demo_style")
 
 
-def add_collect_parser(subparsers: Any) -> argparse.ArgumentParser:
+def add_collect_parser(subparsers: Subparsers) -> argparse.ArgumentParser:
     """Add ``collect`` to the ``geoaac-gym`` sub-parsers (see :mod:`geoaac_gym.cli`)."""
     p = add_command_parser(subparsers, "collect", _DESCRIPTION, epilog=_EPILOG)
     which = p.add_argument_group("what to collect")

@@ -1,29 +1,12 @@
-"""What the ``geoaac-gym`` commands share: their common options, the options derived from the
+"""What the ``geoaac-gym`` commands share: the common options, options derived from the
 library's config dataclasses, the one command skeleton, and how help text is shown.
 
-* :func:`add_command_parser` adds a command's parser (help from :data:`geoaac_gym.cli.COMMANDS`,
-  the description written in the command's module and refilled by :func:`describe`, the
-  epilog shown as written). A library docstring is never a command's help: the CLI says
-  what the command does, in its own words.
-* :func:`add_task_options` (``--suite``/``--task``), :func:`add_policy_option` (``--policy``),
-  :func:`add_episode_options` (``--episodes``/``--seed``) and :func:`add_run_options`
-  (``--out``/``--overwrite``/``--backend``/``--workers``/``--ray-address``/``--threads``/
-  ``--quiet``) define each common option once.
-* :func:`add_dataclass_options` derives options from a config dataclass (name, type and default
-  from :func:`dataclasses.fields`; the help text stays here, in the CLI) and
-  :func:`config_from_args` builds the config back from the parsed arguments, its errors naming
-  the option (``--episodes must be ...``).
-* :func:`resolve_task_options` turns ``--suite``/``--task`` into task names; an unknown name
-  gets the closest known ones ("did you mean").
-* :func:`set_command` makes a function of the parsed arguments the command: the common run
-  options are checked, the torch threads set, and a ``ValueError`` (a user's mistake) becomes
-  ``parser.error(...)``: exit status 2 and the message, no traceback; a run directory
-  (``--out``) the command created is removed again when it fails before writing anything.
-  Ctrl-C (``KeyboardInterrupt``) ends it with exit status 130 and one line on stderr: how
-  far the job got (:func:`geoaac_gym.utils.progress.current_job`), what is saved, and that
-  rerunning the same command resumes.
-
-Nothing heavy is imported here: ``geoaac-gym --help`` stays fast.
+:func:`add_command_parser` adds a command's parser (its description, written in the command's
+module, refilled by :func:`describe`); ``add_*_options`` define each common option once;
+:func:`add_dataclass_options` and :func:`config_from_args` map a config dataclass to options
+and back; :func:`set_command` makes a function the command: a ``ValueError`` becomes a usage
+error (exit status 2, no traceback), Ctrl-C one line on stderr and exit status 130. Nothing
+heavy is imported here, so ``geoaac-gym --help`` stays fast.
 
 >>> plain("The :mod:`geoaac_gym.harness.sweep` of ``episodes.jsonl`` (:func:`~a.b.load`)")
 'The geoaac_gym.harness.sweep of episodes.jsonl (load)'
@@ -43,13 +26,15 @@ import types
 import typing
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeAlias
 
 from geoaac_gym.utils.resume import option_name
 from geoaac_gym.utils.validation import MissingExtraError, check_int
 
 __all__ = [
     "REQUIRED",
+    "OptionGroup",
+    "Subparsers",
     "add_command_parser",
     "add_dataclass_options",
     "add_episode_options",
@@ -76,6 +61,10 @@ NUM_ENVS = 10
 #: The exit status of a command ended by Ctrl-C (128 + SIGINT, as a shell reports it).
 INTERRUPTED = 130
 WIDTH = 88  # descriptions are filled to this width
+#: What ``add_<name>_parser`` is given: the action of ``ArgumentParser.add_subparsers()``.
+Subparsers: TypeAlias = "argparse._SubParsersAction[argparse.ArgumentParser]"
+#: Where options are added: a parser or one of its argument groups.
+OptionGroup: TypeAlias = "argparse._ActionsContainer"
 
 # --- help text ---------------------------------------------------------------------------------
 
@@ -134,15 +123,16 @@ def describe(text: str | None) -> str:
 
 
 def add_command_parser(
-    subparsers: Any,
+    subparsers: Subparsers,
     name: str,
     description: str,
     *,
     epilog: str | None = None,
     help: str | None = None,
 ) -> argparse.ArgumentParser:
-    """The parser of command ``name``; its one-line help is ``COMMANDS[name]``'s unless given.
-    ``description`` is prose or reST (rendered by :func:`describe`); the epilog is kept as is."""
+    """Add the parser of command ``name`` to ``subparsers``: ``description`` is prose or reST
+    (rendered by :func:`describe`), the epilog kept as is, the one-line help
+    ``COMMANDS[name]``'s unless given."""
     if help is None:
         from geoaac_gym.cli import COMMANDS
 
@@ -160,7 +150,11 @@ def add_command_parser(
 
 
 def add_task_options(
-    group: Any, *, suites: bool = True, suite_help: str = "", task_help: str = "a task (repeatable)"
+    group: OptionGroup,
+    *,
+    suites: bool = True,
+    suite_help: str = "",
+    task_help: str = "a task (repeatable)",
 ) -> None:
     """``--suite SUITE`` (repeatable; unless ``suites=False``) and ``--task TASK`` (repeatable),
     collected into the lists ``args.suite`` and ``args.task``."""
@@ -234,7 +228,7 @@ def resolve_task_options(
 
 
 def add_policy_option(
-    group: Any, *, default: str | None = DEFAULT_POLICY, positional: bool = False
+    group: OptionGroup, *, default: str | None = DEFAULT_POLICY, positional: bool = False
 ) -> None:
     """``--policy NAME`` (required when ``default`` is None), or a positional ``policy``."""
     text = (
@@ -252,7 +246,7 @@ def add_policy_option(
 
 
 def add_episode_options(
-    group: Any,
+    group: OptionGroup,
     *,
     episodes: int | None = None,
     seed: int | None = None,
@@ -276,9 +270,9 @@ def add_episode_options(
 
 
 def add_run_options(
-    group: Any,
+    group: OptionGroup,
     *,
-    out: Any = None,
+    out: object = None,
     out_metavar: str = "RUN_DIR",
     out_help: str = "the run directory",
     overwrite: str | None = None,
@@ -382,7 +376,7 @@ def _field_default(cls: type, field: dataclasses.Field, defaults: Mapping[str, A
 
 
 def add_dataclass_options(
-    group: Any,
+    group: OptionGroup,
     cls: type,
     *,
     help: Mapping[str, str],
@@ -392,12 +386,21 @@ def add_dataclass_options(
     metavar: Mapping[str, Any] | None = None,
     choices: Mapping[str, Iterable[Any]] | None = None,
 ) -> list[str]:
-    """Add an option for each field of the dataclass ``cls`` (those in ``only``, if given, less
-    ``exclude``); returns the field names. The option is ``--field-name`` with the field's type
-    and default (an int's metavar is N unless ``metavar`` names one): a bool that defaults to False is ``--name`` (store true), one that defaults
-    to True ``--no-name``; ``X | None`` takes an X; ``tuple[X, X]`` takes two. ``help`` holds
-    each field's help text ("(default ...)" is appended unless it mentions its default);
-    ``defaults`` the few defaults a command deliberately sets apart from the dataclass.
+    """Add an option ``--field-name`` for each field of the dataclass ``cls``, with the field's
+    type and default; returns the field names.
+
+    A bool that defaults to False is ``--name`` (store true), one that defaults to True
+    ``--no-name``; ``X | None`` takes an X, ``tuple[X, X]`` two; an int's metavar is ``N``.
+
+    Args:
+        group: where the options go.
+        cls: the config dataclass.
+        help: each field's help text ("(default ...)" is appended unless it says its default).
+        only: the fields to add (default all) ...
+        exclude: ... less these.
+        defaults: the defaults a command sets apart from the dataclass's.
+        metavar: metavars by field.
+        choices: the allowed values by field.
     """
     hints = typing.get_type_hints(cls)
     wanted = None if only is None else set(only)

@@ -6,11 +6,11 @@ from __future__ import annotations
 import argparse
 import time
 from pathlib import Path
-from typing import Any
 
 from geoaac_gym.cli.common import (
     NUM_ENVS,
     REQUIRED,
+    Subparsers,
     add_command_parser,
     add_dataclass_options,
     add_policy_option,
@@ -74,7 +74,7 @@ def _add_common(
     )
 
 
-def add_compare_parser(subparsers: Any) -> argparse.ArgumentParser:
+def add_compare_parser(subparsers: Subparsers) -> argparse.ArgumentParser:
     """Add ``compare`` to the ``geoaac-gym`` sub-parsers."""
     p = add_command_parser(subparsers, "compare", _COMPARE)
     _add_common(p, episodes=DEFAULT_EPISODES, run_dir=DEFAULT_RUN_DIR, selectors=DEFAULT_SELECTORS)
@@ -86,7 +86,7 @@ def add_compare_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
 
 
-def add_eval_parser(subparsers: Any) -> argparse.ArgumentParser:
+def add_eval_parser(subparsers: Subparsers) -> argparse.ArgumentParser:
     """Add ``eval`` to the ``geoaac-gym`` sub-parsers."""
     p = add_command_parser(subparsers, "eval", _EVAL)
     _add_common(p, episodes=EVAL_EPISODES, run_dir=None, selectors=EVAL_SELECTORS)

@@ -5,9 +5,8 @@ from __future__ import annotations
 import argparse
 import platform
 import time
-from typing import Any
 
-from geoaac_gym.cli.common import add_command_parser, add_episode_options, set_command
+from geoaac_gym.cli.common import Subparsers, add_command_parser, add_episode_options, set_command
 from geoaac_gym.harness.experts import DEFAULT_TASKS, evaluate_task, format_table
 from geoaac_gym.utils.io_utils import write_json
 from geoaac_gym.utils.validation import check_int
@@ -36,7 +35,7 @@ Pusher."""
 EPISODES = 50
 
 
-def add_evaluate_experts_parser(subparsers: Any) -> argparse.ArgumentParser:
+def add_evaluate_experts_parser(subparsers: Subparsers) -> argparse.ArgumentParser:
     """Add ``evaluate-experts`` to the ``geoaac-gym`` sub-parsers (see :mod:`geoaac_gym.cli`)."""
     p = add_command_parser(subparsers, "evaluate-experts", _DESCRIPTION)
     add_episode_options(p, episodes=EPISODES)

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Any
 
 from geoaac_gym.cli.common import (
     REQUIRED,
+    Subparsers,
     add_command_parser,
     add_episode_options,
     add_policy_option,
@@ -31,7 +31,7 @@ interrupted run resumes; the JSON summary and a Markdown table are written at th
 HORIZONS, EPISODES, SEED, NUM_ENVS = (1, 2, 4, 8, 16), 50, 1000, 25
 
 
-def add_evaluate_policy_parser(subparsers: Any) -> argparse.ArgumentParser:
+def add_evaluate_policy_parser(subparsers: Subparsers) -> argparse.ArgumentParser:
     """Add ``evaluate-policy`` to the ``geoaac-gym`` sub-parsers (see :mod:`geoaac_gym.cli`)."""
     p = add_command_parser(subparsers, "evaluate-policy", _DESCRIPTION)
     add_policy_option(p, positional=True)

@@ -7,13 +7,13 @@ import argparse
 import dataclasses
 import json
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from geoaac_gym.cli import command_line
 from geoaac_gym.cli.common import (
     REQUIRED,
+    Subparsers,
     add_command_parser,
     add_dataclass_options,
     add_run_options,
@@ -66,7 +66,7 @@ class _Demonstrations:
     control_rate: float | None
 
 
-def add_pace_thresholds_parser(subparsers: Any) -> argparse.ArgumentParser:
+def add_pace_thresholds_parser(subparsers: Subparsers) -> argparse.ArgumentParser:
     """Add ``pace-thresholds`` to the ``geoaac-gym`` sub-parsers (see :mod:`geoaac_gym.cli`)."""
     p = add_command_parser(subparsers, "pace-thresholds", _DESCRIPTION, epilog=_EPILOG)
     which = p.add_argument_group("what to calibrate")

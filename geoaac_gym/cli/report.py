@@ -5,9 +5,8 @@ from __future__ import annotations
 import argparse
 import warnings
 from pathlib import Path
-from typing import Any
 
-from geoaac_gym.cli.common import add_command_parser, set_command
+from geoaac_gym.cli.common import Subparsers, add_command_parser, set_command
 from geoaac_gym.harness.report import (
     format_summary,
     load_episodes,
@@ -38,7 +37,7 @@ geoaac-gym report RUN_DIR writes into RUN_DIR/report/:
   horizon_by_primitive.png (the paper's Fig. 4 analogue)."""
 
 
-def add_report_parser(subparsers: Any) -> argparse.ArgumentParser:
+def add_report_parser(subparsers: Subparsers) -> argparse.ArgumentParser:
     """Add ``report`` to the ``geoaac-gym`` sub-parsers (see :mod:`geoaac_gym.cli`)."""
     parser = add_command_parser(subparsers, "report", _DESCRIPTION)
     parser.add_argument("run_dir", metavar="RUN_DIR", help="a run directory (or its .jsonl)")

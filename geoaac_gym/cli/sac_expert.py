@@ -6,10 +6,10 @@ import argparse
 import json
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from geoaac_gym.cli import command_line
-from geoaac_gym.cli.common import add_command_parser, add_run_options, set_command
+from geoaac_gym.cli.common import Subparsers, add_command_parser, add_run_options, set_command
 from geoaac_gym.envs.experts import DATA_DIR
 from geoaac_gym.envs.train_sac_expert import (
     DEFAULT_LEARNING_STARTS,
@@ -20,6 +20,10 @@ from geoaac_gym.envs.train_sac_expert import (
 from geoaac_gym.utils.progress import JobCount
 from geoaac_gym.utils.resume import changed_settings
 from geoaac_gym.utils.validation import check_int
+
+if TYPE_CHECKING:
+    import gymnasium as gym
+    from stable_baselines3 import SAC
 
 _DESCRIPTION = """\
 Train a Stable-Baselines3 SAC expert for Reacher-v5 or Pusher-v5 and export its deterministic
@@ -41,7 +45,7 @@ HYPERPARAMETERS = (
 )
 
 
-def add_train_sac_expert_parser(subparsers: Any) -> argparse.ArgumentParser:
+def add_train_sac_expert_parser(subparsers: Subparsers) -> argparse.ArgumentParser:
     """Add ``train-sac-expert`` to the ``geoaac-gym`` sub-parsers (see :mod:`geoaac_gym.cli`)."""
     p = add_command_parser(subparsers, "train-sac-expert", _DESCRIPTION)
     p.add_argument("--env", required=True, choices=sorted(SUCCESS_THRESHOLDS), help="the task")
@@ -137,8 +141,8 @@ def _train_sac_expert(args: argparse.Namespace) -> int:
 
 
 def _sac_model(
-    args: argparse.Namespace, env: Any, zip_path: Path, buf_path: Path, meta_path: Path
-) -> tuple[Any, dict[str, Any] | None]:
+    args: argparse.Namespace, env: gym.Env, zip_path: Path, buf_path: Path, meta_path: Path
+) -> tuple[SAC, dict[str, Any] | None]:
     """(SAC model, the metadata of the run it continues or None): the run saved in
     ``--ckpt-dir`` (its zip, replay buffer and metadata) unless ``--overwrite``, which
     deletes it; a new model when there is none. A saved run of another ``--seed`` (or

@@ -5,15 +5,20 @@ from __future__ import annotations
 import argparse
 import shlex
 from pathlib import Path
-from typing import Any
 
 from geoaac_gym.cli import command_line
-from geoaac_gym.cli.common import add_command_parser, add_run_options, did_you_mean, set_command
+from geoaac_gym.cli.common import (
+    Subparsers,
+    add_command_parser,
+    add_run_options,
+    did_you_mean,
+    set_command,
+)
 from geoaac_gym.harness.study import Study, load_study, run_regime, write_summary
 from geoaac_gym.utils.progress import plural
 
 
-def add_study_parser(subparsers: Any) -> argparse.ArgumentParser:
+def add_study_parser(subparsers: Subparsers) -> argparse.ArgumentParser:
     """Add ``study`` to the ``geoaac-gym`` sub-parsers (see :mod:`geoaac_gym.cli`)."""
     p = add_command_parser(
         subparsers,

@@ -11,6 +11,7 @@ from geoaac_gym.cli import command_line
 from geoaac_gym.cli.common import (
     NUM_ENVS,
     REQUIRED,
+    Subparsers,
     add_command_parser,
     add_dataclass_options,
     add_policy_option,
@@ -62,7 +63,7 @@ SPEC_HELP = {
 DEFAULT_EPISODES = 50
 
 
-def add_sweep_parser(subparsers: Any) -> argparse.ArgumentParser:
+def add_sweep_parser(subparsers: Subparsers) -> argparse.ArgumentParser:
     """Add ``sweep`` to the ``geoaac-gym`` sub-parsers (see :mod:`geoaac_gym.cli`)."""
     from geoaac_gym.selectors import SELECTOR_NAMES
 
@@ -102,7 +103,7 @@ def add_sweep_parser(subparsers: Any) -> argparse.ArgumentParser:
         out=REQUIRED,
         backend=True,
         threads=1,
-        threads_note="; torch's own choice, one per core, is 10-20x slower for these small "
+        threads_note="; torch's own choice, one per core, is far slower for these small "
         "models on a busy machine",
         overwrite="delete the episodes of an earlier sweep in RUN_DIR instead of resuming",
     )
@@ -121,13 +122,15 @@ def _sweep(args: argparse.Namespace) -> int:
 
 
 def run_spec(
-    spec: SweepSpec, args: argparse.Namespace, **options: Any
+    spec: SweepSpec, args: argparse.Namespace, *, block_size: int = DEFAULT_BLOCK_SIZE
 ) -> tuple[list[dict[str, Any]], JobCount]:
-    """Run ``spec`` into ``--out`` with the run options of ``args`` (``--quiet``,
-    ``--backend``, ``--workers``, ``--overwrite``) and ``options``, record the command line,
-    say first how much of it was done already ("resuming: 200/480 episodes already done"),
-    print the success counts; returns the episodes and the :class:`JobCount` of this run
-    (as ``sweep``, ``eval`` and ``compare`` do)."""
+    """Run ``spec`` into ``--out`` as ``sweep``, ``eval`` and ``compare`` do: with the run
+    options of ``args`` (``--quiet``, ``--backend``, ``--workers``, ``--overwrite``), saying
+    first how much was done already and printing the success counts at the end.
+
+    Returns:
+        The episodes and the :class:`~geoaac_gym.utils.progress.JobCount` of this run.
+    """
     check_policy_tasks(spec.policy, spec.tasks)  # before --out is made
     check_out(args.out)
     job = JobCount(spec.total_episodes, done=None)
@@ -155,12 +158,11 @@ def run_spec(
             command=command_line(args),
             progress=progress,
             on_start=on_start,
-            **options,
+            block_size=block_size,
         )
     except KeyboardInterrupt:
-        if (
-            job.done is not None
-        ):  # the file is the truth: Ctrl-C may land between a write and its count
+        # The file is the truth: Ctrl-C may land between a write and its count.
+        if job.done is not None:
             job.ran = max(job.ran, _episodes_written(Path(args.out)) - job.done)
         raise
     finally:

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import Any
 
 from geoaac_gym.cli import command_line
 from geoaac_gym.cli.common import (
     REQUIRED,
+    Subparsers,
     add_command_parser,
     add_dataclass_options,
     add_run_options,
@@ -77,7 +77,7 @@ CONFIG_HELP = {
 #: The final evaluation (``train(eval_episodes=..., ...)``).
 
 
-def add_train_parser(subparsers: Any) -> argparse.ArgumentParser:
+def add_train_parser(subparsers: Subparsers) -> argparse.ArgumentParser:
     """Add ``train`` to the ``geoaac-gym`` sub-parsers (see :mod:`geoaac_gym.cli`)."""
     p = add_command_parser(subparsers, "train", _DESCRIPTION)
     p.add_argument(

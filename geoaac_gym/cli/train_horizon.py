@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import argparse
-from typing import Any
 
 from geoaac_gym.cli import command_line
 from geoaac_gym.cli.common import (
     REQUIRED,
+    Subparsers,
     add_command_parser,
     add_dataclass_options,
     add_policy_option,
@@ -78,7 +78,7 @@ CONFIG_HELP = {
 }
 
 
-def add_train_horizon_parser(subparsers: Any) -> argparse.ArgumentParser:
+def add_train_horizon_parser(subparsers: Subparsers) -> argparse.ArgumentParser:
     """Add ``train-horizon`` to the ``geoaac-gym`` sub-parsers (see :mod:`geoaac_gym.cli`)."""
     p = add_command_parser(subparsers, "train-horizon", _DESCRIPTION)
     add_policy_option(p)

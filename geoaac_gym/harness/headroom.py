@@ -31,9 +31,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import gzip
 import json
-import os
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -47,7 +45,16 @@ from geoaac_gym.harness.headroom_branching import (
     branch_points,
 )
 from geoaac_gym.harness.headroom_features import json_value
+from geoaac_gym.harness.headroom_records import (
+    DECISIONS_FILE,
+    KEY_FIELDS,
+    Key,
+    decision_key,
+    decisions_path,
+    read_decisions,
+)
 from geoaac_gym.harness.rundir import EpisodeLog, locked
+from geoaac_gym.harness.sweep import check_policy_tasks
 from geoaac_gym.policies.base import ChunkPolicy
 from geoaac_gym.seeding import episode_seed
 from geoaac_gym.tasks import SUITES, TaskName, task_spec
@@ -74,18 +81,12 @@ __all__ = [
 ]
 
 SETTINGS_FILE = "headroom.json"
-DECISIONS_FILE = "decisions.jsonl"
 TIMINGS_FILE = "timings.jsonl"
 REPORT_FILE = "report.md"
 #: The candidate horizons of the issue's design.
 DEFAULT_CANDIDATES = (1, 2, 4, 8, 12, 16)
 #: Settings a rerun may change: more episodes or decisions extend the run in place.
 EXTENDABLE = ("episodes", "decisions")
-
-#: The fields of a decision's key.
-KEY_FIELDS = ("task", "episode", "decision")
-
-Key = tuple[str, int, int]  # (task, episode, decision)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -128,8 +129,11 @@ class HeadroomConfig:
             value = getattr(self, name)
             if not isinstance(value, str) or not value:
                 raise ValueError(f"{name} must be a non-empty string, got {value!r}")
-        self.tasks  # noqa: B018 - checks the task or suite name
+        from geoaac_gym.policies.pretrained import policy_name
         from geoaac_gym.selectors import make_selector
+
+        object.__setattr__(self, "policy", policy_name(self.policy))
+        _task_names(self.task)  # a bad task or suite name fails here
 
         make_selector(self.base)  # a bad name fails here, before anything runs
         candidates = tuple(check_int(h, "candidates", 1) for h in self.candidates)
@@ -148,13 +152,7 @@ class HeadroomConfig:
     @property
     def tasks(self) -> tuple[str, ...]:
         """The task names: the suite's tasks (its suffixes carried to each), or the task."""
-        from geoaac_gym.envs.registry import suite_tasks
-
-        parsed = TaskName.parse(self.task)
-        if parsed.base in SUITES:
-            return suite_tasks(self.task)
-        task_spec(self.task)
-        return (self.task,)
+        return _task_names(self.task)
 
     def settings(self) -> dict[str, Any]:
         """What the records depend on: every field but ``out`` (lists for the tuples)."""
@@ -164,49 +162,18 @@ class HeadroomConfig:
         return data
 
 
-def decision_key(record: dict[str, Any]) -> Key:
-    """``(task, episode, decision)`` of a decision record."""
-    return (record["task"], int(record["episode"]), int(record["decision"]))
+def _task_names(name: str) -> tuple[str, ...]:
+    """The tasks of a task or suite name, its perturbations checked."""
+    from geoaac_gym.envs.perturbations import parse_perturbation
+    from geoaac_gym.envs.registry import suite_tasks
 
-
-def decisions_path(path: str | os.PathLike[str]) -> Path:
-    """The decisions file of an output directory (plain, else ``.gz``), or ``path`` itself."""
-    path = Path(path)
-    if not path.is_dir():
-        return path
-    plain, packed = path / DECISIONS_FILE, path / (DECISIONS_FILE + ".gz")
-    return plain if plain.is_file() or not packed.is_file() else packed
-
-
-def read_decisions(path: str | os.PathLike[str], *, repair: bool = False) -> list[dict[str, Any]]:
-    """The decision records of a decisions file (``.gz`` too), in file order, the first
-    line of a key kept; ``[]`` without a file. A last line without its newline is a write cut
-    by a kill: dropped (and cut out of the file with ``repair=True``); any other line that is
-    not a JSON object is a ``ValueError`` naming it."""
-    path = Path(path)
-    if not path.is_file():
-        return []
-    data = gzip.decompress(path.read_bytes()) if path.suffix == ".gz" else path.read_bytes()
-    whole = data[: data.rfind(b"\n") + 1]
-    if repair and len(whole) < len(data) and path.suffix != ".gz":
-        with open(path, "r+b") as f:
-            f.truncate(len(whole))
-            f.flush()
-            os.fsync(f.fileno())
-    records: dict[Key, dict[str, Any]] = {}
-    for number, line in enumerate(whole.splitlines(), 1):
-        if not line.strip():
-            continue
-        try:
-            record = json.loads(line)
-            key = decision_key(record)
-        except (ValueError, KeyError, TypeError) as exc:
-            raise ValueError(
-                f"{path}:{number}: not a decision record ({type(exc).__name__}: {exc}); the file "
-                "is damaged: rerun with overwrite (--overwrite) or repair it by hand"
-            ) from None
-        records.setdefault(key, record)
-    return list(records.values())
+    parsed = TaskName.parse(name)
+    if parsed.base in SUITES:
+        return suite_tasks(name)
+    task_spec(name)
+    for perturbation in parsed.perturbations:
+        parse_perturbation(perturbation)
+    return (name,)
 
 
 def decision_record(
@@ -255,7 +222,7 @@ def run_headroom(
         config: what to measure.
         policy: the policy itself (default: loaded from ``config.policy``, whose fingerprint
             a resumed run must match).
-        overwrite: delete the decisions of an earlier run first.
+        overwrite: delete the decisions and timings of an earlier run first.
         quiet: no progress bar (the resume line is still printed).
         command: the command recorded in the settings file (default ``sys.argv``).
         on_record: called with each new record, after it is written.
@@ -268,6 +235,12 @@ def run_headroom(
         from geoaac_gym.policies.pretrained import fingerprint, load
 
         policy, sha = load(config.policy), fingerprint(config.policy)
+    check_policy_tasks(policy, config.tasks, config.policy)
+    if max(config.candidates) > policy.chunk_size:
+        raise ValueError(
+            f"candidates must be at most the policy's chunk size H={policy.chunk_size}, got "
+            f"{list(config.candidates)}"
+        )
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     with locked(out):
@@ -322,7 +295,7 @@ def _task_records(
         for episode in range(config.episodes):
             seed = episode_seed(config.seed, episode)
             if episode in counts:
-                chosen = branch_points(seed, counts[episode], config.decisions)
+                chosen = branch_points(task, seed, counts[episode], config.decisions)
                 if all((task, episode, d) in done for d in chosen):
                     continue
             if brancher is None:
@@ -330,7 +303,7 @@ def _task_records(
                     policy, task, config.base, config.num_samples, config.max_episode_steps
                 )
             base_run = brancher.count(seed)
-            chosen = branch_points(seed, base_run.decisions, config.decisions)
+            chosen = branch_points(task, seed, base_run.decisions, config.decisions)
             todo = [d for d in chosen if (task, episode, d) not in done]
             branches = brancher.branch_episode(seed, todo, config.candidates, config.continuations)
             for found in branches:
@@ -351,12 +324,14 @@ def _open_run(
     command: Sequence[str] | None,
 ) -> dict[str, Any]:
     """The settings file's contents for this run (written now): an earlier run's, checked
-    against ``config``, or a fresh one (``overwrite`` deletes the decisions of an earlier run)."""
+    against ``config``, or a fresh one (``overwrite`` deletes an earlier run's decisions and
+    timings)."""
     path, decisions = out / SETTINGS_FILE, out / DECISIONS_FILE
     earlier: dict[str, Any] | None = None
     if overwrite:
-        with contextlib.suppress(FileNotFoundError):
-            decisions.unlink()
+        for stale in (decisions, out / TIMINGS_FILE):
+            with contextlib.suppress(FileNotFoundError):
+                stale.unlink()
     elif path.is_file():
         try:
             earlier = json.loads(path.read_text())

@@ -56,6 +56,7 @@ class QTable:
         tasks: (n,) each decision's task.
         clusters: (n,) each decision's episode, as an index of the (task, episode) pairs.
         candidates: the C candidate horizons.
+        horizons: the horizons they ran (async latency clamps them: two may run the same).
         outcomes: (n, C, K) 1.0 where continuation k succeeded after candidate c.
         base: (n, K) the same after the base rule's own decision.
     """
@@ -63,6 +64,7 @@ class QTable:
     tasks: tuple[str, ...]
     clusters: np.ndarray
     candidates: tuple[int, ...]
+    horizons: tuple[int, ...]
     outcomes: np.ndarray
     base: np.ndarray
 
@@ -75,6 +77,7 @@ class QTable:
             tuple(t for t in self.tasks if t == task),
             self.clusters[keep],
             self.candidates,
+            self.horizons,
             self.outcomes[keep],
             self.base[keep],
         )
@@ -82,24 +85,27 @@ class QTable:
 
 def q_table(records: Sequence[Mapping[str, Any]]) -> QTable:
     """The :class:`QTable` of decision records; a ``ValueError`` when they do not share their
-    candidates and K, or hold none."""
+    candidates, the horizons those ran and K, or hold none."""
     if not records:
         raise ValueError("no decision records: nothing to analyse")
-    candidates = tuple(records[0]["candidates"])
-    k = int(records[0]["continuations"])
+
+    def design(r: Mapping[str, Any]) -> tuple[Any, ...]:
+        return tuple(r["candidates"]), tuple(r["horizons"]), r["continuations"]
+
+    first = design(records[0])
     episodes: dict[tuple[str, int], int] = {}
     for r in records:
-        if tuple(r["candidates"]) != candidates or int(r["continuations"]) != k:
+        if design(r) != first:
             raise ValueError(
-                f"decision records must share candidates and continuations: {candidates}, K={k} "
-                f"first, then {tuple(r['candidates'])}, K={r['continuations']} "
-                f"({r['task']} episode {r['episode']})"
+                "decision records must share candidates, horizons and continuations: "
+                f"{first} first, then {design(r)} ({r['task']} episode {r['episode']})"
             )
         episodes.setdefault((r["task"], int(r["episode"])), len(episodes))
     return QTable(
         tasks=tuple(r["task"] for r in records),
         clusters=np.array([episodes[(r["task"], int(r["episode"]))] for r in records]),
-        candidates=candidates,
+        candidates=first[0],
+        horizons=first[1],
         outcomes=np.array([r["outcomes"] for r in records], dtype=np.float64),
         base=np.array([r["base_outcomes"] for r in records], dtype=np.float64),
     )
@@ -144,17 +150,20 @@ def split_half_gain(outcomes: np.ndarray, base: np.ndarray) -> np.ndarray:
     return 0.5 * (forward + _chosen_gain(outcomes, base, second, first))
 
 
-def best_horizon_shares(outcomes: np.ndarray, candidates: Sequence[int]) -> dict[int, float]:
-    """The oracle's best horizon: for each candidate, the share of decisions where its Q is
-    the largest (ties split evenly among the tied candidates).
+def best_horizon_shares(outcomes: np.ndarray, horizons: Sequence[int]) -> dict[int, float]:
+    """The oracle's best horizon: for each distinct horizon run (candidates clamped to the same
+    one count once), the share of decisions where its Q is the largest (ties split evenly
+    among the tied horizons).
 
     >>> best_horizon_shares(np.array([[[1.0], [0.0]], [[1.0], [1.0]]]), [4, 8])
     {4: 0.75, 8: 0.25}
     """
-    q = np.mean(outcomes, axis=-1)
+    distinct = list(dict.fromkeys(int(h) for h in horizons))
+    columns = [list(horizons).index(h) for h in distinct]
+    q = np.mean(np.asarray(outcomes)[:, columns], axis=-1)
     best = q >= np.max(q, axis=-1, keepdims=True)
     shares = np.mean(best / best.sum(axis=-1, keepdims=True), axis=0)
-    return {int(h): float(s) for h, s in zip(candidates, shares, strict=True)}
+    return {h: float(share) for h, share in zip(distinct, shares, strict=True)}
 
 
 def cluster_interval(
@@ -187,17 +196,23 @@ def cluster_interval(
 def _row(table: QTable, scope: str, resamples: int, seed: int, level: float) -> dict[str, Any]:
     gains = headroom(table.outcomes, table.base)
     halves = split_half_gain(table.outcomes, table.base)
-    interval = {"resamples": resamples, "seed": seed, "level": level}
+
+    def interval(values: np.ndarray) -> list[float]:
+        found = cluster_interval(
+            values, table.clusters, resamples=resamples, seed=seed, level=level
+        )
+        return list(found)
+
     return {
         "scope": scope,
         "episodes": len(np.unique(table.clusters)),
         "decisions": len(table.tasks),
         "q_base": float(np.mean(table.base)),
         "headroom": float(np.mean(gains)),
-        "headroom_ci": list(cluster_interval(gains, table.clusters, **interval)),
+        "headroom_ci": interval(gains),
         "split_half": float(np.nanmean(halves)) if np.isfinite(halves).any() else math.nan,
-        "split_half_ci": list(cluster_interval(halves, table.clusters, **interval)),
-        "best_h": best_horizon_shares(table.outcomes, table.candidates),
+        "split_half_ci": interval(halves),
+        "best_h": best_horizon_shares(table.outcomes, table.horizons),
         "base_best": float(np.mean(gains == 0.0)),
     }
 
@@ -219,6 +234,7 @@ def summarize(
     return {
         "base": sorted({str(r["base"]) for r in records}),
         "candidates": list(table.candidates),
+        "horizons": list(table.horizons),
         "continuations": int(table.outcomes.shape[-1]),
         "level": level,
         "rows": rows,
@@ -234,9 +250,12 @@ def _interval(mean: float, ci: Sequence[float]) -> str:
 def markdown_table(summary: Mapping[str, Any]) -> str:
     """The table of :func:`summarize`: one row per task, then the pooled row."""
     percent = round(100 * summary["level"])
+    candidates = ", ".join(map(str, summary["candidates"]))
+    if summary["horizons"] != summary["candidates"]:
+        candidates += f" (run as {', '.join(map(str, summary['horizons']))})"
     lines = [
         f"Headroom of {', '.join(summary['base'])} over candidates "
-        f"{', '.join(map(str, summary['candidates']))} (K = {summary['continuations']} "
+        f"{candidates} (K = {summary['continuations']} "
         f"continuations per candidate; {percent}% cluster-bootstrap intervals over episodes).",
         "",
         "| scope | episodes | decisions | Q(base) | headroom (max, biased up) | "

@@ -15,9 +15,10 @@ Continuation ``k`` of a decision draws its policy noise from :func:`continuation
 numbers), and a continuation of the base's own horizon is exactly the run of the base rule from
 that state with that noise.
 
->>> branch_points(7, count=10, decisions=3) == branch_points(7, count=10, decisions=3)
+>>> picks = branch_points("metaworld/reach-v3", 7, count=10, decisions=3)
+>>> picks == branch_points("metaworld/reach-v3", 7, count=10, decisions=3)
 True
->>> set(branch_points(7, count=10, decisions=3)) <= set(branch_points(7, count=10, decisions=4))
+>>> set(picks) <= set(branch_points("metaworld/reach-v3", 7, count=10, decisions=4))
 True
 """
 
@@ -25,6 +26,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import hashlib
 import time
 from collections.abc import Iterator, Sequence
 from typing import Any
@@ -60,11 +62,14 @@ CONTINUATION_TAG = 0xC0271
 _SA_STEP = 3
 
 
-def branch_points(reset_seed: int, count: int, decisions: int) -> tuple[int, ...]:
-    """The decisions (indices, ascending) branched at in an episode of ``count`` decisions
-    reset with ``reset_seed``: the first ``decisions`` of a seeded random permutation of
-    ``range(count)``, so each decision is equally likely and asking for more keeps these."""
-    rng = np.random.default_rng(np.random.SeedSequence([int(reset_seed), BRANCH_TAG]))
+def branch_points(task: str, reset_seed: int, count: int, decisions: int) -> tuple[int, ...]:
+    """The decisions (indices, ascending) branched at in ``task``'s episode of ``count``
+    decisions reset with ``reset_seed``: the first ``decisions`` of a random permutation of
+    ``range(count)`` seeded by the task's name and the reset seed, so each decision is equally
+    likely, the tasks of a suite (whose episodes share their reset seeds) draw apart, and asking
+    for more keeps these."""
+    name = int.from_bytes(hashlib.sha256(task.encode()).digest()[:8], "little")
+    rng = np.random.default_rng(np.random.SeedSequence([int(reset_seed), name, BRANCH_TAG]))
     return tuple(sorted(int(i) for i in rng.permutation(int(count))[: int(decisions)]))
 
 

@@ -1,17 +1,6 @@
 """The horizon as an action: :class:`HorizonSelectionEnv`, a Gymnasium env in which an agent
-picks each chunk's horizon, registered as ``geoaac_gym/HorizonSelection-v0``.
-
-One step is one decision of the evaluation's rollout loop: the chunk policy predicts a chunk,
-the agent sees :func:`~geoaac_gym.selectors.learned.horizon_features` of it, and its action
-``a`` in ``Discrete(H)`` runs the horizon ``a + 1`` in a
-:class:`~geoaac_gym.ChunkedExecutionWrapper` with the task's latency. The reward::
-
-    r = success_bonus · [the episode's first success is in this step]
-        - inference_cost
-        + reward_scale · Σ the task's rewards of the step's control steps
-
-Episode ``i`` of run ``s`` meets the states and noise of episode ``i`` of
-``evaluate(..., seed=s)`` (:mod:`geoaac_gym.seeding`). Reference: docs/learned.md.
+picks each chunk's horizon, registered as ``geoaac_gym/HorizonSelection-v0`` (reference:
+docs/learned.md).
 
 Example (it loads the bundled MT10 policy and a MetaWorld env)::
 
@@ -57,6 +46,14 @@ class _AgentChoice(HorizonSelector):
 class HorizonSelectionEnv(gym.Env):
     """A task, a chunk policy and a latency mode as an MDP whose action is the horizon.
 
+    One step is one decision of the evaluation's rollout loop: the observation is
+    :func:`~geoaac_gym.selectors.learned.horizon_features` of the predicted chunk, the action
+    ``a`` in ``Discrete(H)`` runs the horizon ``a + 1`` in a
+    :class:`~geoaac_gym.ChunkedExecutionWrapper` with the task's latency, and the reward is::
+
+        success_bonus · [the episode's first success is in this step] - inference_cost
+            + reward_scale · Σ the task's rewards of the step's control steps
+
     Args:
         task: a task of :mod:`geoaac_gym.envs`, with its ``@`` suffixes
             (``"metaworld/push-v3@async-4"``: the latency is the name's).
@@ -78,11 +75,13 @@ class HorizonSelectionEnv(gym.Env):
 
     ``reset(seed=s)`` starts run ``s`` at episode 0; each later ``reset()`` moves to the next
     episode (``options={"episode": i}`` picks one); a first ``reset()`` without a seed draws
-    the run seed from ``np_random``. ``info`` of a step: ``horizon`` (what ran: async latency
-    clamps it), ``requested_horizon`` (``a + 1``), ``env_steps``, ``task_reward``,
-    ``success``, ``is_success`` (at the episode's end, for SB3), ``inferences``,
-    ``episode_index`` (not ``episode``, which SB3's monitors write) and ``episode_seed``; of
-    ``reset``: ``episode_index`` and ``episode_seed``.
+    the run seed from ``np_random``. Episode ``i`` of run ``s`` meets the states and noise of
+    episode ``i`` of ``evaluate(..., seed=s)`` (:mod:`geoaac_gym.seeding`).
+
+    ``info`` of a step: ``horizon`` (what ran: async latency clamps it), ``requested_horizon``
+    (``a + 1``), ``env_steps``, ``task_reward``, ``success``, ``is_success`` (at the
+    episode's end, for SB3), ``inferences``, ``episode_index`` (not ``episode``, which SB3's
+    monitors write) and ``episode_seed``; of ``reset``: ``episode_index`` and ``episode_seed``.
     """
 
     metadata = {"render_modes": []}

@@ -109,7 +109,7 @@ __all__ += [
 #: SeedSequence tag of the bootstrap resamples: a stream of their own.
 BOOTSTRAP_TAG = 0xB007
 #: Elements of one bootstrap block (resamples × observations × columns), ~8 MB of float64:
-#: blocks that stay in cache run 2x faster than larger ones.
+#: blocks small enough to stay in cache run faster than larger ones.
 BLOCK_ELEMENTS = 1_000_000
 
 
