@@ -161,7 +161,11 @@ def test_a_privileged_reference_reads_the_simulator_through_its_probe_only():
 def test_samples_per_decision_is_the_specs_and_old_style_settings_still_work():
     from geoaac_gym.selectors import MultiSample
 
-    assert MultiSample(num_samples=8).samples_per_decision == 8 == MultiSample(num_samples=8).num_samples
+    assert (
+        MultiSample(num_samples=8).samples_per_decision
+        == 8
+        == MultiSample(num_samples=8).num_samples
+    )
     with pytest.warns(DeprecationWarning, match="override the classmethod _samples"):
 
         class Sampler(HorizonSelector):
