@@ -158,8 +158,23 @@ def _validate_fields(fields: dict[str, Any], lead: tuple[str, ...]) -> dict[str,
     return out
 
 
+class _Fields:
+    """What a prediction and a batch share: reading a field that must be set."""
+
+    def require(self, name: str) -> np.ndarray:
+        """The field ``name`` (a strategy's ``required_fields`` made sure it is set).
+
+        Raises:
+            ValueError: the field is not set.
+        """
+        value = getattr(self, name)
+        if value is None:
+            raise ValueError(f"this {type(self).__name__} has no {name}")
+        return value
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
-class ChunkPrediction:
+class ChunkPrediction(_Fields):
     """One flow-matching generation for one observation.
 
     Args:
@@ -216,17 +231,6 @@ class ChunkPrediction:
         """N, the number of stochastic samples (``None`` without samples)."""
         return None if self.samples is None else self.samples.shape[0]
 
-    def require(self, name: str) -> np.ndarray:
-        """The field ``name`` (a strategy's ``required_fields`` made sure it is set).
-
-        Raises:
-            ValueError: the field is not set.
-        """
-        value = getattr(self, name)
-        if value is None:
-            raise ValueError(f"this {type(self).__name__} has no {name}")
-        return value
-
     def flow_times(self) -> np.ndarray:
         """The flow times of the trace: ``times`` if given, else ``t / T`` (the spec's default)."""
         if self.velocities is None:
@@ -255,7 +259,7 @@ class ChunkPrediction:
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
-class ChunkBatch:
+class ChunkBatch(_Fields):
     """B predictions stacked on a leading axis: actions (B, H, D), velocities (B, T, H, D), ...
 
     ``times`` may be (T,) shared by the batch or (B, T). Indexing gives a :class:`ChunkPrediction`.
@@ -298,17 +302,6 @@ class ChunkBatch:
     @property
     def horizon(self) -> int:
         return self.actions.shape[1]
-
-    def require(self, name: str) -> np.ndarray:
-        """The field ``name`` (a strategy's ``required_fields`` made sure it is set).
-
-        Raises:
-            ValueError: the field is not set.
-        """
-        value = getattr(self, name)
-        if value is None:
-            raise ValueError(f"this {type(self).__name__} has no {name}")
-        return value
 
     def flow_times(self) -> np.ndarray:
         """(B, T) flow times: ``times`` if given, else ``t / T``."""

@@ -404,68 +404,54 @@ class HorizonSelector(abc.ABC):
 _FIRST = DecisionStep()
 
 
+#: The hooks of selectors written before the execution context, by name: the positional
+#: parameters the old form took, and what the warning tells the author to write.
+_OLD_HOOKS = {
+    "_select": (2, "_select(pred, layout) is deprecated: take a third argument, step"),
+    "_select_batch": (
+        2,
+        "_select_batch(batch, layout) is deprecated: take a third argument, steps",
+    ),
+    "reset": (0, "reset() is deprecated: take seed=None (the episode's reset seed)"),
+}
+
+
+def _deprecated(cls: type, message: str) -> None:
+    warnings.warn(f"{cls.__name__}.{message}", DeprecationWarning, stacklevel=5)
+
+
 def _adapt_old_hooks(cls: type) -> None:
     """Accept the deprecated hooks (``samples_per_decision = N``, ``keeps_state``,
     ``_select(pred, layout)``, ``_select_batch(batch, layout)``, ``reset()``), each with a
     :class:`DeprecationWarning`."""
     samples = cls.__dict__.get("samples_per_decision")
     if isinstance(samples, int):
-        warnings.warn(
-            f"{cls.__name__}.samples_per_decision = {samples} is deprecated: override the "
-            "classmethod _samples(options)",
-            DeprecationWarning,
-            stacklevel=4,
+        _deprecated(
+            cls,
+            f"samples_per_decision = {samples} is deprecated: override the classmethod _samples",
         )
         delattr(cls, "samples_per_decision")
         setattr(cls, "_samples", classmethod(lambda c, options: samples))  # noqa: B010 - a hook
     if "keeps_state" in cls.__dict__:
-        warnings.warn(
-            f"{cls.__name__}.keeps_state is deprecated: declare stateful = True",
-            DeprecationWarning,
-            stacklevel=4,
-        )
+        _deprecated(cls, "keeps_state is deprecated: declare stateful = True")
         cls.stateful = bool(cls.__dict__["keeps_state"])  # type: ignore[attr-defined]
-    select = cls.__dict__.get("_select")
-    if select is not None and _positional_count(select) == 2:
-        warnings.warn(
-            f"{cls.__name__}._select(pred, layout) is deprecated: take a third argument, "
-            "step (a geoaac_gym.execution.DecisionStep)",
-            DeprecationWarning,
-            stacklevel=4,
-        )
+    for name, (count, message) in _OLD_HOOKS.items():
+        hook = cls.__dict__.get(name)
+        if hook is not None and _positional_count(hook) == count:
+            _deprecated(cls, message)
+            setattr(cls, name, _dropping_last_argument(hook))
 
-        @functools.wraps(select)
-        def _select(self: Any, pred: Any, layout: Any, step: Any = None) -> Any:
-            return select(self, pred, layout)
 
-        cls._select = _select  # type: ignore[attr-defined]
-    select_batch = cls.__dict__.get("_select_batch")
-    if select_batch is not None and _positional_count(select_batch) == 2:
-        warnings.warn(
-            f"{cls.__name__}._select_batch(batch, layout) is deprecated: take a third "
-            "argument, steps (one geoaac_gym.execution.DecisionStep per row)",
-            DeprecationWarning,
-            stacklevel=4,
-        )
+def _dropping_last_argument(hook: Callable[..., Any]) -> Callable[..., Any]:
+    """``hook`` called without the argument the new form adds (``step``, ``steps``, ``seed``)."""
 
-        @functools.wraps(select_batch)
-        def _select_batch(self: Any, batch: Any, layout: Any, steps: Any = None) -> Any:
-            return select_batch(self, batch, layout)
+    count = _positional_count(hook)
 
-        cls._select_batch = _select_batch  # type: ignore[attr-defined]
-    reset = cls.__dict__.get("reset")
-    if reset is not None and _positional_count(reset) == 0:
-        warnings.warn(
-            f"{cls.__name__}.reset() is deprecated: take seed=None (the episode's reset seed)",
-            DeprecationWarning,
-            stacklevel=4,
-        )
+    @functools.wraps(hook)
+    def adapted(self: Any, *args: Any, **kwargs: Any) -> Any:
+        return hook(self, *args[:count])  # drops step / steps / seed
 
-        @functools.wraps(reset)
-        def _reset(self: Any, seed: int | None = None) -> None:
-            reset(self)
-
-        cls.reset = _reset  # type: ignore[attr-defined]
+    return adapted
 
 
 def _positional_count(function: Any) -> int:
