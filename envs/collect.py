@@ -44,7 +44,7 @@ from geoaac_gym.envs.registry import suite_tasks
 from geoaac_gym.seeding import episode_seed
 from geoaac_gym.tasks import SUITES, TASKS, split_name, task_layout, task_spec
 from geoaac_gym.utils.io_utils import atomic_write, remove_stale_temporaries, write_json
-from geoaac_gym.utils.progress import Progress
+from geoaac_gym.utils.progress import JobCount, Progress
 from geoaac_gym.utils.provenance import git_commit, versions
 from geoaac_gym.utils.validation import check_int, check_number
 
@@ -436,6 +436,8 @@ def _collect_task(
             if episode is not None:
                 reused += 1
             else:
+                if index == reused and reused:  # the first to run: what an earlier run did
+                    _say_resuming(bar, task, len(kept))
                 seed = episode_seed(config.seed, index)
                 episode = run_episode(
                     env, expert, seed, config, translation=translation, flatten=flatten
@@ -451,6 +453,8 @@ def _collect_task(
             bar.set_postfix(f"attempts={attempts}, success={successes / attempts:.0%}")
     finally:
         bar.close()
+    if reused == attempts and reused:  # every episode kept was staged before
+        _say_resuming(bar, task, len(kept))
     elapsed = time.perf_counter() - start
     complete = len(kept) >= config.episodes
     if not complete and progress:
@@ -479,6 +483,14 @@ def _collect_task(
         "seconds": round(elapsed, 3),
         "config": task_cfg,
     }
+
+
+def _say_resuming(bar: Progress, task: str, done: int) -> None:
+    """The one line of a task that resumes from ``done`` episodes an earlier run kept
+    (``"metaworld/push-v3: resuming: 20/50 episodes already done"``), above its bar."""
+    line = JobCount(bar.total, done).resume_line()
+    if line:
+        bar.write(f"{task}: {line}")
 
 
 def collect(

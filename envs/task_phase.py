@@ -5,9 +5,13 @@ gripper, the object and the goal are), which no policy-side rule can see, and ru
 actions while the gripper is within ``radius`` of the task's object (the goal for reach
 tasks) and ``far`` otherwise. It bounds what any phase-aware timing could gain. Registered
 as ``phase-reference`` in the ``geoaac_gym.selectors`` entry-point group, so
-``make_selector("phase-reference[near=4,far=12]")`` builds it.
+``make_selector("phase-reference[near=4,far=12]")`` builds it; its label always names both
+horizons.
 
 >>> import geoaac_gym
+>>> from geoaac_gym.selectors import make_selector
+>>> make_selector("phase-reference").label, make_selector("phase-reference[near=4]").label
+('phase-reference[far=4,near=12]', 'phase-reference[far=4,near=4]')
 >>> env = geoaac_gym.make("metaworld/reach-v3", selector="phase-reference[near=4,far=12]")
 >>> _ = env.reset(seed=0)
 >>> round(contact_distance(env), 3) > 0.06     # the hand starts away from the goal
@@ -17,7 +21,7 @@ True
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import gymnasium as gym
@@ -28,7 +32,11 @@ from geoaac_gym.selectors.base import PrivilegedSelector
 from geoaac_gym.types import ActionLayout, ChunkPrediction, Decision
 from geoaac_gym.utils.validation import check_int, check_number
 
-__all__ = ["PhaseReference", "contact_distance", "simulator_kind"]
+__all__ = ["DEFAULT_FAR", "DEFAULT_NEAR", "PhaseReference", "contact_distance", "simulator_kind"]
+
+#: The horizons of the contact and the free phase by default: the study's tuned choice
+#: (``docs/results.md``, tuned on the ``tuning-async-4`` seeds).
+DEFAULT_NEAR, DEFAULT_FAR = 12, 4
 
 
 def simulator_kind(env: gym.Env) -> str:
@@ -70,8 +78,9 @@ class PhaseReference(PrivilegedSelector):
     object (:func:`contact_distance`, read at decision time), ``far`` otherwise.
 
     Args:
-        near: the horizon in the contact phase.
-        far: the horizon in the free phase (approach, retreat, free-space motion).
+        near: the horizon in the contact phase (default: the study's tuned 12).
+        far: the horizon in the free phase (approach, retreat, free-space motion; default:
+            the study's tuned 4).
         radius: the contact range in metres.
 
     Diagnostics: ``contact_distance`` (m) and ``contact`` (0/1).
@@ -79,11 +88,18 @@ class PhaseReference(PrivilegedSelector):
 
     name = "phase-reference"
 
-    def __init__(self, near: int = 4, far: int = 12, radius: float = 0.06) -> None:
+    def __init__(
+        self, near: int = DEFAULT_NEAR, far: int = DEFAULT_FAR, radius: float = 0.06
+    ) -> None:
         # radius is fixed a priori, not tuned; the study tunes near and far on tuning seeds.
         self.near = check_int(near, "near", low=1)
         self.far = check_int(far, "far", low=1)
         self.radius = check_number(radius, "radius", 0.0, strict=True)
+
+    @classmethod
+    def _label_options(cls, options: Mapping[str, Any]) -> dict[str, Any]:
+        """``near`` and ``far`` always: the label says which horizons ran."""
+        return {"near": DEFAULT_NEAR, "far": DEFAULT_FAR, **options}
 
     def probe(self, env: gym.Env) -> Callable[[], float]:
         simulator_kind(env)  # a clear error now for an env without the simulator it reads

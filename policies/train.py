@@ -40,7 +40,7 @@ if TYPE_CHECKING:  # torch is imported when training starts, not with this modul
     from geoaac_gym.policies.configuration_flow import FlowPolicyConfig
     from geoaac_gym.policies.flow_network import FlowActionHead
 
-__all__ = ["TrainConfig", "build_chunks", "train"]
+__all__ = ["TrainConfig", "build_chunks", "saved_step", "train"]
 
 TRAIN_DIR = "train"
 STATE_FILE = "training_state"
@@ -50,6 +50,8 @@ LOSS_PLOT = "loss.png"
 RUN_CONFIG = "train_config.json"
 #: Options a run resumes across another value of: they change neither the steps nor the logs.
 UNRECORDED_OPTIONS = ("save_every",)
+#: Steps a run times before it says how long the rest will take.
+ESTIMATE_AFTER = 50
 #: How a refused resume names the settings that are not ``--field-name`` options.
 _RUN_OPTIONS = {
     "tasks": "--task",
@@ -362,7 +364,7 @@ def _fit(state: _Run, samples: dict[str, np.ndarray], end: int, progress: bool) 
     ema_params, params = list(state.ema.parameters()), list(model.parameters())
     model.train()
     last_save = state.start_step
-    clock = time.perf_counter()
+    clock = begun = time.perf_counter()
     with Progress(
         config.steps, "train", done=state.start_step, unit="step", enabled=progress
     ) as bar:
@@ -393,6 +395,9 @@ def _fit(state: _Run, samples: dict[str, np.ndarray], end: int, progress: bool) 
                 state.window = []
                 bar.set_postfix(f"loss={mean:.4f}")
             bar.update(1)
+            if progress and done - state.start_step == ESTIMATE_AFTER and done < end:
+                timed = time.perf_counter() - begun
+                bar.write(_estimate_line(ESTIMATE_AFTER, timed, end - done))
             if done % config.save_every == 0 or done == config.steps:
                 now = time.perf_counter()
                 state.elapsed += now - clock
@@ -402,6 +407,28 @@ def _fit(state: _Run, samples: dict[str, np.ndarray], end: int, progress: bool) 
     if last_save < end:  # stopped early (stop_after): keep what was done
         state.elapsed += time.perf_counter() - clock
         state.save(end)
+
+
+def _estimate_line(steps: int, seconds: float, remaining: int) -> str:
+    """What a run says once it has timed its first ``steps`` steps (``seconds``): its rate
+    and how long the ``remaining`` steps take at that rate.
+
+    >>> _estimate_line(50, 16.0, 19_950)
+    'train: 3.1 steps/s over the first 50 steps; the remaining 19,950 take about 1 h 46 min'
+    >>> _estimate_line(50, 5.0, 950)
+    'train: 10.0 steps/s over the first 50 steps; the remaining 950 take about 2 min'
+    """
+    rate = steps / max(seconds, 1e-9)
+    left = remaining / rate
+    if left >= 3600:
+        hours, minutes = divmod(round(left / 60), 60)
+        duration = f"{hours} h {minutes} min"
+    else:
+        duration = f"{round(left / 60)} min" if left >= 60 else f"{left:.0f} s"
+    return (
+        f"train: {rate:.1f} steps/s over the first {steps} steps; "
+        f"the remaining {remaining:,} take about {duration}"
+    )
 
 
 def train(
@@ -517,6 +544,18 @@ def _finish(
         metadata["evaluation"] = dict(evaluate_fn(policy, list(names)))
     save_policy(policy, state.out, metadata)
     return metadata
+
+
+def saved_step(out: str | os.PathLike) -> int | None:
+    """The step of the training state saved in the checkpoint directory ``out`` (what a
+    rerun resumes from); ``None`` when none is saved yet."""
+    from geoaac_gym.policies.training_state import TRAINING_STATE_FILE
+
+    path = Path(out) / TRAIN_DIR / STATE_FILE / TRAINING_STATE_FILE
+    try:
+        return int(json.loads(path.read_text(encoding="utf-8"))["step"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
 
 
 def _state_exists(path: Path) -> bool:

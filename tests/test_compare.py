@@ -90,6 +90,58 @@ def test_compare_writes_a_report_that_matches_the_episodes(tmp_path, capsys):
     assert len(episodes_of(out)) == 4
 
 
+def test_the_default_backend_is_a_worker_per_core(monkeypatch):
+    from geoaac_gym.harness.cores import WORKERS_VARIABLE, default_workers, resolve_backend
+
+    monkeypatch.delenv(WORKERS_VARIABLE)
+    monkeypatch.setattr("os.sched_getaffinity", lambda pid: {0, 1}, raising=False)
+    assert resolve_backend(None, None) == ("process", 2)
+    assert resolve_backend("process", None) == ("process", 2)
+    assert resolve_backend(None, 3) == ("process", 3)  # --workers 3 alone: a pool
+    assert resolve_backend("inprocess", None) == resolve_backend(None, 1) == ("inprocess", 1)
+    assert resolve_backend("ray", None) == ("ray", 1)
+    monkeypatch.setattr("os.sched_getaffinity", lambda pid: {0}, raising=False)
+    assert resolve_backend(None, None) == ("inprocess", 1)  # one core: the cheap start
+    monkeypatch.setenv(WORKERS_VARIABLE, "3")
+    assert default_workers() == 3 and resolve_backend(None, None) == ("process", 3)
+    for bad in ("0", "two", "-1"):
+        monkeypatch.setenv(WORKERS_VARIABLE, bad)
+        with pytest.raises(
+            ValueError, match=f"GEOAAC_GYM_WORKERS must be an integer >= 1, got '{bad}'"
+        ):
+            default_workers()
+
+
+def test_compare_uses_the_cores_by_default_with_the_serial_records(tmp_path, capsys, monkeypatch):
+    from geoaac_gym.harness.cores import WORKERS_VARIABLE
+
+    monkeypatch.delenv(WORKERS_VARIABLE)
+    monkeypatch.setattr("os.sched_getaffinity", lambda pid: {0, 1}, raising=False)
+    argv = ["compare", "--task", TASK, "--episodes", "2", "--selector", "fixed-8"]
+    argv += ["--selector", "geoaac", "--seed", "5", "--num-envs", "2", "--quiet"]
+    assert cli.main([*argv, "--out", str(tmp_path / "default")]) == 0
+    assert cli.main([*argv, "--out", str(tmp_path / "serial"), "--backend", "inprocess"]) == 0
+    capsys.readouterr()
+    runs = {
+        name: json.loads((tmp_path / name / "run.json").read_text())
+        for name in ("default", "serial")
+    }
+    assert [(r["backend"], r["workers"]) for r in runs.values()] == [
+        ("process", 2),
+        ("inprocess", 1),
+    ]
+
+    def records(name: str) -> dict:
+        return {
+            (e["task"], e["method"], e["episode"]): {
+                k: v for k, v in e.items() if k not in TIMING_FIELDS
+            }
+            for e in episodes_of(tmp_path / name)
+        }
+
+    assert len(records("default")) == 4 and records("default") == records("serial")
+
+
 def test_eval_is_seeded_and_records_videos(tmp_path, capsys):
     pytest.importorskip("moviepy")
     argv = ["eval", "--task", TASK, "--episodes", "2", "--selector", "fixed-4", "--quiet"]

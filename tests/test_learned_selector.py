@@ -208,7 +208,9 @@ def test_a_geometry_free_export_needs_no_trace(tmp_path):
 
 
 def test_errors_name_the_file_and_what_was_expected(tmp_path, export):
-    with pytest.raises(ValueError, match="is no directory .*config.json and model.safetensors"):
+    with pytest.raises(
+        ValueError, match="is neither a directory .*config.json and model.safetensors"
+    ):
         make_selector(f"learned[path={tmp_path / 'nowhere'}]")
     (tmp_path / "empty").mkdir()
     with pytest.raises(ValueError, match=r"empty/config.json is missing"):

@@ -1164,10 +1164,11 @@ def test_cost_benefit_labels_every_method_readably(name: str, tmp_path: Path) ->
         assert full.get_xlim()[0] <= zoom[0][0] and zoom[0][1] <= full.get_xlim()[1]
 
 
-def test_cost_benefit_numbers_the_points_when_names_would_sit_far_from_them(tmp_path: Path) -> None:
-    """Few points (8), but on top of each other (x 10.000 to 10.007 on an axis 1 wide): their
-    names cannot all sit near their points, so the points are numbered."""
-    from geoaac_gym.harness.report.plots import _cost_benefit, _groups, cost_benefit_figure
+def test_cost_benefit_sets_markers_on_one_point_side_by_side_and_names_them(tmp_path: Path) -> None:
+    """Eight points on top of each other (x 10.000 to 10.007 on an axis 1 wide): their markers
+    are set side by side, centred where they were, so that each shows and its name can sit
+    by it; names that cannot be set so (a label crossing another's marker) get numbers."""
+    from geoaac_gym.harness.report.cost_benefit import _cost_benefit, _groups, cost_benefit_figure
     from geoaac_gym.harness.report.records import label_specs
     from geoaac_gym.harness.stats import wilson_interval
 
@@ -1177,9 +1178,18 @@ def test_cost_benefit_numbers_the_points_when_names_would_sit_far_from_them(tmp_
         for k in range(8)
     }  # fmt: skip
     specs = label_specs(summaries)
-    _, clean = _cost_benefit(summaries, _groups(summaries, specs), numbered=False, specs=specs)
-    assert not clean
-    assert list(_key(cost_benefit_figure(summaries)).values()) == [[m] for m in summaries]
+    fig, clean = _cost_benefit(summaries, _groups(summaries, specs), numbered=False, specs=specs)
+    _drawn(fig, tmp_path)
+    (ax,) = fig.axes
+    xs = sorted(
+        line.get_transform().transform(line.get_xydata())[0][0]
+        for line in ax.lines
+        if line.get_gid()
+    )
+    gaps = [b - a for a, b in zip(xs[:-1], xs[1:], strict=True)]
+    assert len(xs) == 8 and min(gaps) >= 8.0 * fig.dpi / 72 - 1e-6, gaps
+    assert abs(sum(xs) / 8 - ax.transData.transform((10.0035, 0.9))[0]) < 1.0  # centred
+    assert clean == (not _key(cost_benefit_figure(summaries)))
 
 
 def test_cost_benefit_marks_kinds_and_colours_a_control_as_its_method() -> None:

@@ -334,7 +334,10 @@ def test_cli_errors_exit_nonzero_with_clear_messages(tmp_path, checkpoint, capsy
         (["--policy", str(tmp_path / "missing")], "no bundled policy or checkpoint directory"),
         (["--out", str(blocker / "run")], "cannot write there"),
         (["--episodes", "0"], "episodes must be an integer >= 1"),
-        (["--workers", "2"], "--workers > 1 needs --backend process or ray"),
+        (
+            ["--backend", "inprocess", "--workers", "2"],
+            "--workers > 1 needs --backend process or ray",
+        ),
         (["--threads", "0"], "--threads must be an integer >= 1, got 0"),
     ]
     for extra, message in cases:

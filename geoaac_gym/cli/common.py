@@ -15,16 +15,14 @@ heavy is imported here, so ``geoaac-gym --help`` stays fast.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import difflib
-import os
 import re
 import sys
 import textwrap
 import types
 import typing
-from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, TypeAlias
 
@@ -202,10 +200,10 @@ def resolve_task_options(
 ) -> list[str]:
     """The task names of ``--suite`` and ``--task`` (``default_suites`` when neither is
     given), by :func:`geoaac_gym.envs.collect.resolve_tasks`; an unknown suite or task is a
-    ``ValueError`` naming the option and the closest known names
-    (:func:`geoaac_gym.tasks.unknown_task_message` for tasks)."""
+    ``ValueError`` naming the option and the closest known names (:func:`unknown_task` for
+    tasks)."""
     from geoaac_gym.envs.collect import resolve_tasks
-    from geoaac_gym.tasks import SUITES, TASKS, split_name, unknown_task_message
+    from geoaac_gym.tasks import SUITES, TASKS, split_name
 
     if not suites and not tasks:
         suites = default_suites
@@ -219,12 +217,20 @@ def resolve_task_options(
     for task in tasks:
         base = split_name(task)[0]
         if base not in TASKS and base not in SUITES:
-            message = unknown_task_message(base)
-            if "Did you mean" not in message:  # e.g. a name without its family: push-v3
-                hint = did_you_mean(base, TASKS)
-                message = message.replace(" All: ", f"{hint} All: ", 1) if hint else message
-            raise ValueError(f"--task {task}: {message}")
+            raise ValueError(f"--task {task}: {unknown_task(base)}")
     return resolve_tasks(suites, tasks)
+
+
+def unknown_task(base: str) -> str:
+    """The error for an unknown task name: the closest known names and how to list them all."""
+    from geoaac_gym.tasks import FAMILIES, TASKS
+
+    listing = 'python -c "from geoaac_gym.tasks import TASKS; print(*TASKS, sep=chr(10))"'
+    return (
+        f"unknown task {base!r}.{did_you_mean(base, TASKS)} Tasks are "
+        f"{', '.join(f'{f}/...' for f in FAMILIES)} (e.g. metaworld/push-v3, "
+        f"robotics/FetchPush-v4); all {len(TASKS)} of them: {listing}"
+    )
 
 
 def add_policy_option(
@@ -305,24 +311,26 @@ def add_run_options(
         group.add_argument(
             "--backend",
             choices=BACKENDS,
-            default="inprocess",
-            help="where episodes run: in this process, a process pool or Ray workers (default "
-            "inprocess; the same records)",
+            default=None,
+            help="where episodes run: in this process, a process pool or Ray workers, with "
+            "the same records (default: a process pool of one worker per core, in this "
+            "process on one core; GEOAAC_GYM_WORKERS=N sets the count)",
         )
         group.add_argument(
             "--workers",
             type=int,
-            default=1,
+            default=None,
             metavar="N",
-            help="worker processes for --backend process/ray (default 1)",
+            help="worker processes for --backend process/ray (default: one per core for "
+            "process, 1 for ray); N > 1 without --backend runs a process pool",
         )
         group.add_argument(
             "--ray-address",
             metavar="ADDRESS",
-            help="the Ray cluster --backend ray joins (it is RAY_ADDRESS for the run): its "
-            "head's host:port, 'auto' (the cluster `ray start` runs on this machine) or "
-            "ray://host:port (Ray Client); each worker takes one of its CPUs (default: "
-            "RAY_ADDRESS if set, else a private local Ray of --workers CPUs)",
+            help="the Ray cluster --backend ray joins: its head's host:port, 'auto' (the "
+            "cluster `ray start` runs on this machine) or ray://host:port (Ray Client); each "
+            "worker takes one of its CPUs (default: RAY_ADDRESS if set, else a private local "
+            "Ray of --workers CPUs)",
         )
     if threads is not False:
         shown = "torch's choice" if threads is None else threads
@@ -459,16 +467,22 @@ def config_from_args(cls: type, args: argparse.Namespace, **values: Any) -> Any:
 
 def _check_run_options(args: argparse.Namespace) -> None:
     """The options of :func:`add_run_options`: numbers in range, a backend that can run, a
-    Ray address (``--ray-address``, else ``RAY_ADDRESS``) that answers."""
+    Ray address (``--ray-address``, else ``RAY_ADDRESS``) that answers; a ``--backend`` or
+    ``--workers`` left out is set to the machine's
+    (:func:`~geoaac_gym.harness.cores.resolve_backend`)."""
+    from geoaac_gym.harness.cores import resolve_backend
+
     threads = getattr(args, "threads", None)
     if threads is not None:
         check_int(threads, "--threads", 1)
-    backend = getattr(args, "backend", None)
-    if backend is None:
+    if not hasattr(args, "backend"):
         return
-    check_int(args.workers, "--workers", 1)
-    if backend == "inprocess" and args.workers != 1:
+    if args.workers is not None:
+        check_int(args.workers, "--workers", 1)
+    if args.backend == "inprocess" and args.workers not in (None, 1):
         raise ValueError("--workers > 1 needs --backend process or ray")
+    args.backend, args.workers = resolve_backend(args.backend, args.workers)
+    backend = args.backend
     address = getattr(args, "ray_address", None)
     if address is not None and backend != "ray":
         raise ValueError(f"--ray-address {address} needs --backend ray")
@@ -482,25 +496,6 @@ def _check_run_options(args: argparse.Namespace) -> None:
         from geoaac_gym.harness.backends import check_ray_address, ray_address
 
         check_ray_address(ray_address(address))  # before anything runs: fail fast
-
-
-@contextlib.contextmanager
-def _ray_address(address: str | None) -> Iterator[None]:
-    """``RAY_ADDRESS`` set to ``address`` (``--ray-address``) while the command runs, then
-    restored: Ray's own variable, read by the ray backend wherever a command's sweeps run
-    (:func:`geoaac_gym.harness.backends.ray_address`)."""
-    if address is None:
-        yield
-        return
-    saved = os.environ.get("RAY_ADDRESS")
-    os.environ["RAY_ADDRESS"] = address.strip()
-    try:
-        yield
-    finally:
-        if saved is None:
-            os.environ.pop("RAY_ADDRESS", None)
-        else:
-            os.environ["RAY_ADDRESS"] = saved
 
 
 def _new_dirs(args: argparse.Namespace) -> list[Path]:
@@ -527,17 +522,23 @@ def _remove_empty(dirs: Sequence[Path]) -> None:
             pass
 
 
-def interrupted(saved: str | None = None) -> int:
+#: What an interrupted command keeps: a ``str.format`` template of the parsed arguments, or a
+#: function of them that also says what a rerun does.
+Saved = str | Callable[[argparse.Namespace], str]
+
+
+def interrupted(saved: str | None = None, *, resume: bool = True) -> int:
     """Say on stderr that Ctrl-C ended the command: how far the current job got (its
     :class:`~geoaac_gym.utils.progress.JobCount`, when a job registered one), ``saved`` (what
-    is kept) and that rerunning resumes; returns :data:`INTERRUPTED` (130)."""
+    is kept) and, with ``resume``, that rerunning resumes; returns :data:`INTERRUPTED` (130)."""
     from geoaac_gym.utils.progress import current_job
 
     job = current_job()
     parts = [job.interrupt_line() if job is not None else "interrupted"]
     if saved:
         parts.append(saved)
-    parts.append("rerun the same command to resume")
+    if resume:
+        parts.append("rerun the same command to resume")
     print("; ".join(parts), file=sys.stderr, flush=True)
     return INTERRUPTED
 
@@ -547,7 +548,7 @@ def run_command(
     body: Callable[[argparse.Namespace], int | None],
     args: argparse.Namespace,
     errors: tuple[type[BaseException], ...] = (ValueError,),
-    saved: str | None = None,
+    saved: Saved | None = None,
 ) -> int:
     """Check the run options, set the torch threads (``--threads``), run ``body(args)``; one of
     ``errors`` (a bad value, an unknown name, a run directory in use) ends the command with
@@ -566,10 +567,11 @@ def run_command(
             import torch
 
             torch.set_num_threads(args.threads)
-        with _ray_address(getattr(args, "ray_address", None)):
-            return int(body(args) or 0)
+        return int(body(args) or 0)
     except KeyboardInterrupt:
         _remove_empty(created)
+        if callable(saved):  # it says what a rerun does too
+            return interrupted(saved(args), resume=False)
         return interrupted(saved.format(**vars(args)) if saved else None)
     except usage_errors as exc:  # a missing extra says how to install it
         _remove_empty(created)
@@ -584,10 +586,11 @@ def set_command(
     body: Callable[[argparse.Namespace], int | None],
     errors: tuple[type[BaseException], ...] = (ValueError,),
     *,
-    saved: str | None = None,
+    saved: Saved | None = None,
 ) -> argparse.ArgumentParser:
     """Make ``body`` (parsed arguments -> exit status) the command of ``parser``, run by
     :func:`run_command`; ``saved`` says what an interrupted run keeps (``str.format``-ed with
-    the parsed arguments: ``"finished episodes are saved in {out}"``); returns ``parser``."""
+    the parsed arguments: ``"finished episodes are saved in {out}"``, or a function of them
+    that also says what a rerun does); returns ``parser``."""
     parser.set_defaults(func=lambda args: run_command(parser, body, args, errors, saved))
     return parser

@@ -19,14 +19,22 @@ from geoaac_gym.cli.common import (
 )
 from geoaac_gym.harness.headroom import (
     DECISIONS_FILE,
+    ORACLE_FILES,
     REPORT_FILE,
     HeadroomConfig,
     decisions_path,
     read_decisions,
+    report_text,
     run_headroom,
 )
-from geoaac_gym.harness.headroom_analysis import best_fixed_horizon, markdown_table, summarize
-from geoaac_gym.utils.io_utils import atomic_write_text
+from geoaac_gym.harness.headroom_analysis import (
+    best_fixed_horizon,
+    markdown_table,
+    oracle_summary,
+    oracle_table,
+    summarize,
+)
+from geoaac_gym.utils.io_utils import atomic_write_text, write_json
 from geoaac_gym.utils.progress import current_job
 
 _DESCRIPTION = """\
@@ -37,7 +45,14 @@ common random numbers. This estimates Q(s, h), the success probability of choosi
 the headroom, the mean of max_h Q(s, h) - Q(s, h_base), with cluster-bootstrap intervals over
 episodes and a split-half estimate free of the max's upward bias. Each decision is one JSON
 line in OUT/decisions.jsonl, with the strategies' features (GeoAAC's profile, k50 and q; MS's
-entropy curve; SA's pointers; time, phase, latency)."""
+entropy curve; SA's pointers; time, phase, latency).
+
+With --oracle it runs the oracle reference instead: a privileged, greedy rule that branches at
+every decision of each episode and runs the horizon of highest estimated Q (a tie keeps the
+base's horizon, else the smallest), one JSON line per episode in OUT/oracle.jsonl; the report
+puts its success next to the base rule's on the same episodes. --probe DIR asks whether the
+strategies' features predict the best horizon at a decision better than time, task and
+latency alone (DIR/probe.md, DIR/probe.json)."""
 
 _EPILOG = """\
 examples:
@@ -46,9 +61,13 @@ examples:
   geoaac-gym headroom --base-from results/study/tuning-async-4 \\
       --task metaworld-mt10@async-4 --out results/headroom/async-4
   geoaac-gym headroom --report results/headroom/hold-4
+  geoaac-gym headroom --oracle --task metaworld-mt10@async-4 --episodes 2 --continuations 2 \\
+      --out results/headroom/async-4
+  geoaac-gym headroom --probe results/headroom/async-4
 Rerun the same command to resume (Ctrl-C keeps every finished decision); more --episodes or
 --decisions extend a run. Cost: about episodes x decisions x candidates x K continuation
-episodes per task. Formulas and the record's fields: docs/headroom.md.
+episodes per task; the oracle's: about episodes x (decisions of an episode) x candidates x K.
+Formulas and the record's fields: docs/headroom.md.
 """
 
 #: Help of the options derived from :class:`HeadroomConfig`.
@@ -87,6 +106,12 @@ def add_headroom_parser(subparsers: Any) -> argparse.ArgumentParser:
         help="take the base rule from a tuning run: its fixed horizon of highest success "
         "(a tie goes to the larger horizon), e.g. results/study/tuning-hold-4",
     )
+    what.add_argument(
+        "--oracle",
+        action="store_true",
+        help="run the oracle reference instead (privileged: it branches at every decision and "
+        "runs the best h; --decisions and --num-samples play no part) into DIR/oracle.jsonl",
+    )
     how = p.add_argument_group("how to run")
     add_dataclass_options(
         how,
@@ -98,23 +123,34 @@ def add_headroom_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     add_run_options(
         how,
-        overwrite="delete the decisions of an earlier run in DIR instead of resuming",
+        overwrite="delete the decisions (with --oracle: the oracle's episodes) of an earlier "
+        "run in DIR instead of resuming",
         threads=1,
         threads_note="; fastest for these small models on a busy machine",
     )
     p.add_argument(
         "--report",
         metavar="DIR",
-        help="run nothing: recompute the headroom table from DIR's decisions (DIR/report.md)",
+        help="run nothing: recompute the headroom table (and the oracle's, where DIR holds "
+        "an oracle run) from DIR's records (DIR/report.md)",
     )
-    return set_command(
-        p, _headroom, saved=f"finished decisions are saved in {{out}}/{DECISIONS_FILE}"
+    p.add_argument(
+        "--probe",
+        metavar="DIR",
+        help="run nothing: do the strategies' features predict the best h at DIR's decisions "
+        "better than time, task and latency? (DIR/probe.md, DIR/probe.json; on a busy "
+        "machine run it with OMP_NUM_THREADS=1, which keeps NumPy's BLAS to one thread)",
     )
+    # What an interrupted run keeps: the oracle sets its own records (see _headroom).
+    p.set_defaults(records="decisions", records_file=DECISIONS_FILE)
+    return set_command(p, _headroom, saved="finished {records} are saved in {out}/{records_file}")
 
 
 def _headroom(args: argparse.Namespace) -> int:
     if args.report is not None:
         return _report(Path(args.report))
+    if args.probe is not None:
+        return _probe(Path(args.probe))
     if args.task is None or args.out is None:
         raise ValueError("--task and --out are required to run (or pass --report DIR)")
     base = args.base
@@ -125,14 +161,19 @@ def _headroom(args: argparse.Namespace) -> int:
     config = config_from_args(HeadroomConfig, args, base=base)
     resolve_checkpoint(config.policy)
     check_out(config.out)
-    started = time.perf_counter()
-    records = run_headroom(
-        config, overwrite=args.overwrite, quiet=args.quiet, command=command_line(args)
-    )
-    print(markdown_table(summarize(records)), end="")
+    started, options = time.perf_counter(), {"quiet": args.quiet, "command": command_line(args)}
+    if args.oracle:
+        from geoaac_gym.harness.headroom_oracle import run_oracle
+
+        args.records, args.records_file = "oracle episodes", ORACLE_FILES.records
+        records = run_oracle(config, overwrite=args.overwrite, **options)
+        print(oracle_table(oracle_summary(records)), end="")
+    else:
+        records = run_headroom(config, overwrite=args.overwrite, **options)
+        print(markdown_table(summarize(records)), end="")
     job = current_job()
     if job is not None:
-        print(job.finish_line(time.perf_counter() - started, Path(config.out) / DECISIONS_FILE))
+        print(job.finish_line(time.perf_counter() - started, Path(config.out) / args.records_file))
     return 0
 
 
@@ -154,11 +195,41 @@ def _tuned_base(run_dir: Path) -> str:
 
 
 def _report(directory: Path) -> int:
-    path = decisions_path(directory)
-    if not path.is_file():
-        raise ValueError(f"--report {directory}: no {DECISIONS_FILE} (or .gz) there")
-    text = markdown_table(summarize(read_decisions(path)))
     if directory.is_dir():
+        if (
+            not decisions_path(directory).is_file()
+            and not (directory / ORACLE_FILES.records).is_file()
+        ):
+            raise ValueError(
+                f"--report {directory}: no {DECISIONS_FILE} (or .gz) and no "
+                f"{ORACLE_FILES.records} there"
+            )
+        text = report_text(directory)
         atomic_write_text(directory / REPORT_FILE, text)
+    elif directory.is_file():
+        text = markdown_table(summarize(read_decisions(directory)))
+    else:
+        raise ValueError(f"--report {directory}: no {DECISIONS_FILE} (or .gz) there")
+    print(text, end="")
+    return 0
+
+
+def _probe(directory: Path) -> int:
+    from geoaac_gym.harness.headroom_probe import (
+        PROBE_JSON,
+        PROBE_MD,
+        probe_decisions,
+        probe_markdown,
+    )
+
+    records = read_decisions(decisions_path(directory)) if directory.is_dir() else []
+    if not records:
+        raise ValueError(
+            f"--probe {directory}: no directory with {DECISIONS_FILE} (or .gz) records"
+        )
+    probe = probe_decisions(records)
+    text = probe_markdown(probe)
+    write_json(directory / PROBE_JSON, probe)
+    atomic_write_text(directory / PROBE_MD, text)
     print(text, end="")
     return 0

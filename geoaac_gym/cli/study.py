@@ -97,6 +97,7 @@ def _study(args: argparse.Namespace) -> int:
                 quiet=args.quiet,
                 backend=args.backend,
                 workers=args.workers,
+                ray_address=args.ray_address,
                 command=command_line(args),
                 rerun=args.rerun,
             )

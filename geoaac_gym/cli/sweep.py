@@ -125,8 +125,9 @@ def run_spec(
     spec: SweepSpec, args: argparse.Namespace, *, block_size: int = DEFAULT_BLOCK_SIZE
 ) -> tuple[list[dict[str, Any]], JobCount]:
     """Run ``spec`` into ``--out`` as ``sweep``, ``eval`` and ``compare`` do: with the run
-    options of ``args`` (``--quiet``, ``--backend``, ``--workers``, ``--overwrite``), saying
-    first how much was done already and printing the success counts at the end.
+    options of ``args`` (``--quiet``, ``--backend``, ``--workers``, ``--ray-address``,
+    ``--overwrite``), saying first how much was done already and printing the success counts
+    at the end.
 
     Returns:
         The episodes and the :class:`~geoaac_gym.utils.progress.JobCount` of this run.
@@ -154,6 +155,7 @@ def run_spec(
             args.out,
             backend=args.backend,
             workers=args.workers,
+            ray_address=args.ray_address,
             overwrite=args.overwrite,
             command=command_line(args),
             progress=progress,

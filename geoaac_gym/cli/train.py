@@ -23,7 +23,7 @@ from geoaac_gym.harness.model_card import (
     training_evaluation,
 )
 from geoaac_gym.policies.configuration_flow import TIME_SAMPLING
-from geoaac_gym.policies.train import TrainConfig, train
+from geoaac_gym.policies.train import TrainConfig, saved_step, train
 from geoaac_gym.utils.progress import plural
 
 _DESCRIPTION = """\
@@ -117,11 +117,21 @@ def add_train_parser(subparsers: Subparsers) -> argparse.ArgumentParser:
     )
     run = p.add_argument_group("run")
     add_run_options(run, threads=None, overwrite="start over instead of resuming a run in CKPT")
-    return set_command(
-        p,
-        _train,
-        saved="the checkpoint and training state of the last save (every --save-every "
-        "{save_every} steps) are in {out}",
+    return set_command(p, _train, saved=_saved)
+
+
+def _saved(args: argparse.Namespace) -> str:
+    """What an interrupted ``train`` keeps, and what a rerun does."""
+    step = saved_step(args.out)
+    if step is None:
+        return (
+            f"nothing is saved yet (the first save comes at step {args.save_every}, "
+            "--save-every): rerunning the same command starts from step 0"
+        )
+    return (
+        f"the checkpoint and training state of step {step} (the last save; one every "
+        f"--save-every {args.save_every} steps) are in {args.out}; rerun the same command to "
+        f"resume from step {step}"
     )
 
 
@@ -155,8 +165,9 @@ def _train(args: argparse.Namespace) -> int:
         ev = metadata["evaluation"]
         print(
             f"{ev['selector']} success over {plural(ev['episodes'], 'episode')} per task: "
-            f"mean {ev['mean_success']:.3f}"
+            f"mean {ev['mean_success']:.3f}" + ("" if args.quiet else " (per task above)")
         )
-        for task, rate in ev["success"].items():
-            print(f"  {task}: {rate:.2f}")
+        if args.quiet:  # otherwise the evaluation printed each task's line as it ran
+            for task, rate in ev["success"].items():
+                print(f"  {task}: {rate:.2f}")
     return 0

@@ -16,15 +16,24 @@ import contextlib
 import dataclasses
 import hashlib
 import os
+import re
 import signal
-import socket
+import sys
 import tempfile
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from types import ModuleType
 from typing import TYPE_CHECKING, Any, Protocol
 
+from geoaac_gym.harness.cores import usable_cores
 from geoaac_gym.harness.processes import start_method
+from geoaac_gym.harness.ray_cluster import (
+    RAY_CONNECT_TIMEOUT,
+    check_cluster_cpus,
+    check_ray_address,
+    ray_address,
+    ray_connection,
+)
 from geoaac_gym.policies.base import ChunkPolicy
 
 if TYPE_CHECKING:
@@ -48,14 +57,6 @@ __all__ = [
 
 #: Where the units run: this process, a ``ProcessPoolExecutor``, or Ray.
 BACKENDS = ("inprocess", "process", "ray")
-#: Seconds a Ray cluster's address has to accept a connection before it is reported as
-#: unreachable (``ray.init`` itself retries a dead address for many minutes).
-RAY_CONNECT_TIMEOUT = 5.0
-#: What ``--ray-address`` / ``RAY_ADDRESS`` accept, for the messages.
-_ADDRESS_FORMS = (
-    "the head's host:port (as `ray start --head` prints it), 'auto' (the cluster `ray start` "
-    "runs on this machine) or ray://host:port (Ray Client)"
-)
 
 Emit = Callable[[Sequence[dict[str, Any]]], None]
 
@@ -308,7 +309,7 @@ def _run_pool_unit(spec: SweepSettings, unit: WorkUnit) -> list[dict[str, Any]]:
 
 
 def _threads_per_worker(workers: int) -> int:
-    return max(1, (os.cpu_count() or 1) // workers)
+    return max(1, usable_cores() // workers)
 
 
 def _run_process_pool(
@@ -355,117 +356,30 @@ def _terminate_pool(executor: ProcessPoolExecutor, timeout: float = 5.0) -> None
 # --- Ray ---------------------------------------------------------------------------------------
 
 
-def ray_address(address: str | None = None) -> str | None:
-    """The Ray cluster the ray backend joins: ``address`` if given, else ``RAY_ADDRESS``
-    (Ray's variable); ``None`` (neither, or ``"local"``): start a private local Ray.
+class _RayUnitRunner:
+    """A Ray actor's :class:`UnitRunner`. An error loading the policy does not kill the
+    actor (the driver would get Ray's ``ActorDiedError`` with the error in its text): each
+    :meth:`run` raises it, and the driver gets it as it was raised.
 
-    >>> ray_address("10.0.0.5:6379"), ray_address("local")
-    ('10.0.0.5:6379', None)
+    Args:
+        policy: a :class:`PolicySource`, a bundled name or a checkpoint directory.
+        threads: torch threads of the worker.
     """
-    address = (address or os.environ.get("RAY_ADDRESS") or "").strip()
-    return None if address in ("", "local") else address
 
-
-def _address_error(address: str, problem: str) -> ValueError:
-    return ValueError(
-        f"--ray-address/RAY_ADDRESS {address}: {problem}; give {_ADDRESS_FORMS}, or neither "
-        "(or 'local') for a private local Ray"
-    )
-
-
-def _endpoint(address: str) -> tuple[str, int] | None:
-    """``(host, port)`` of a ``host:port`` or ``ray://host:port`` address; ``None`` for
-    ``auto`` (Ray finds it); a ``ValueError`` for anything else."""
-    if address == "auto":
-        return None
-    host, _, port = address.split("://", 1)[-1].rpartition(":")
-    host = host.strip("[]")  # [::1]:6379
-    if not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise _address_error(address, "not an address")
-    return host, int(port)
-
-
-def check_ray_address(address: str | None, timeout: float = RAY_CONNECT_TIMEOUT) -> None:
-    """Check that ``address`` (a :func:`ray_address`) answers, before ``ray.init`` (which
-    retries a dead address for minutes) is called.
-
-    Raises:
-        ValueError: ``address`` is not ``None``, ``auto`` or a ``host:port`` that accepts a
-            TCP connection within ``timeout`` seconds.
-    """
-    if address is None:
-        return
-    endpoint = _endpoint(address)
-    if endpoint is None:
-        return
-    try:
-        socket.create_connection(endpoint, timeout=timeout).close()
-    except OSError as exc:
-        reason = "timed out" if isinstance(exc, TimeoutError) else exc.strerror or str(exc)
-        raise _address_error(
-            address, f"nothing answers at {endpoint[0]}:{endpoint[1]} ({reason})"
-        ) from None
-
-
-@contextlib.contextmanager
-def _loopback_only(ray: ModuleType) -> Iterator[None]:
-    """Keep a private local Ray on 127.0.0.1 while it starts."""
-    # Ray replaces a node address of 127.0.0.1 by a reachable one unless its multi-node
-    # support is off (ray_constants.ENABLE_RAY_CLUSTER, read from the environment at import).
-    constants: Any = getattr(getattr(ray, "_private", None), "ray_constants", None)
-    if not hasattr(constants, "ENABLE_RAY_CLUSTER"):  # another Ray: its defaults
-        yield
-        return
-    saved = constants.ENABLE_RAY_CLUSTER
-    constants.ENABLE_RAY_CLUSTER = False
-    try:
-        yield
-    finally:
-        constants.ENABLE_RAY_CLUSTER = saved
-
-
-@contextlib.contextmanager
-def _ray_connection(ray: ModuleType, workers: int, address: str | None) -> Iterator[bool]:
-    """Ray for one run; yields whether it is a private local one. A Ray this process joined
-    already is left connected; else this process joins ``address`` or starts a local Ray of
-    ``workers`` CPUs, and disconnects at the end (a cluster it joined keeps running)."""
-    if ray.is_initialized():
-        yield False
-        return
-    if address is None:
-        with _loopback_only(ray):
-            ray.init(
-                address="local",  # not a cluster that ``ray start`` left on this machine
-                num_cpus=workers,
-                include_dashboard=False,
-                log_to_driver=False,
-                _node_ip_address="127.0.0.1",
-            )
-    else:
-        check_ray_address(address)
+    def __init__(self, policy: PolicySource | str, threads: int) -> None:
+        self.runner: UnitRunner | None = None
+        self.error: Exception | None = None
         try:
-            ray.init(address=address, log_to_driver=False)  # no num_cpus: refused for a cluster
-        except Exception as exc:  # ConnectionError, ValueError, RuntimeError of Ray
-            with contextlib.suppress(Exception):
-                ray.shutdown()  # whatever the failed ray.init had set up
-            raise _address_error(
-                address, f"cannot join that Ray cluster (ray.init(address={address!r}): {exc})"
-            ) from None
-    try:
-        yield address is None
-    finally:
-        ray.shutdown()
+            self.runner = UnitRunner(policy, threads)
+        except Exception as exc:
+            self.error = exc
 
-
-def _check_cluster_cpus(ray: ModuleType, workers: int) -> None:
-    """A ``ValueError`` when the cluster has fewer CPUs than ``workers``: each actor holds
-    one for its life, and the units of an actor that never starts would wait forever."""
-    cpus = ray.cluster_resources().get("CPU", 0)
-    if workers > cpus:
-        raise ValueError(
-            f"--workers {workers}: the Ray cluster has {cpus:g} CPUs, and each worker holds "
-            "one; use --workers <= the cluster's CPUs"
-        )
+    def run(self, spec: SweepSettings, unit: WorkUnit) -> list[dict[str, Any]]:
+        """:meth:`UnitRunner.run`; the policy's load error, if it failed to load."""
+        if self.runner is None:
+            assert self.error is not None
+            raise self.error
+        return self.runner.run(spec, unit)
 
 
 def _run_ray(
@@ -482,8 +396,8 @@ def _run_ray(
             "the ray backend needs Ray: pip install 'geoaac-gym[ray]' (or pip install ray)"
         ) from None
     source = policy_source(spec.policy)  # read before Ray starts: a bad path fails fast
-    with _ray_connection(ray, workers, ray_address(address)) as local:
-        _check_cluster_cpus(ray, workers)
+    with ray_connection(ray, workers, ray_address(address)) as local:
+        check_cluster_cpus(ray, workers)
         # A local Ray shares this machine's cores; on a cluster each actor has its one CPU.
         threads = _threads_per_worker(workers) if local else 1
         _run_actors(ray, ray.put(source), threads, spec, units, workers, emit)
@@ -500,10 +414,11 @@ def _run_actors(
 ) -> None:
     """Run ``units`` on ``workers`` actors that load the policy from the object ``source``
     (an ``ObjectRef``: put once, fetched once per node); our actors are killed at the end,
-    also on an error or Ctrl-C."""
+    also on an error or Ctrl-C. A unit's error (the policy's load error included) is raised
+    as the worker raised it (:func:`_worker_error`)."""
     actors: list[Any] = []
     try:
-        runner = ray.remote(num_cpus=1)(UnitRunner)
+        runner = ray.remote(num_cpus=1)(_RayUnitRunner)
         actors = [runner.remote(source, threads) for _ in range(min(workers, len(units)))]
         queue = iter(units)
         running: dict[Any, Any] = {}  # object ref -> actor
@@ -518,9 +433,25 @@ def _run_actors(
         while running:
             ready, _ = ray.wait(list(running), num_returns=1)
             actor = running.pop(ready[0])
-            emit(ray.get(ready[0]))
+            try:
+                episodes = ray.get(ready[0])
+            except ray.exceptions.RayTaskError as exc:
+                raise _worker_error(exc) from None
+            emit(episodes)
             feed(actor)
     finally:
         for actor in actors:
             with contextlib.suppress(Exception):
                 ray.kill(actor)
+
+
+def _worker_error(error: Any) -> BaseException:
+    """The exception a Ray worker raised, out of Ray's ``RayTaskError`` ``error``: its type
+    and message, with a note (Python 3.11 on) of Ray's text (the worker, its traceback)."""
+    cause = getattr(error, "cause", None)
+    if not isinstance(cause, BaseException):
+        return error if isinstance(error, BaseException) else RuntimeError(str(error))
+    if sys.version_info >= (3, 11):
+        text = re.sub(r"\x1b\[[0-9;]*m", "", str(error))  # without Ray's terminal colours
+        cause.add_note(f"raised by a Ray worker: {text}")
+    return cause

@@ -47,8 +47,9 @@ DEFAULT_DESCRIPTION = " ".join(
         "method's success per task with its inferences per episode and mean horizon, and",
         f"writes the report (as geoaac-gym report) into {DEFAULT_RUN_DIR}/report/. What it",
         "shows: under latency short horizons fail and cost the most, while GeoAAC succeeds at",
-        "about the cost of fixed-8 (the measured numbers: docs/guide.md). --backend process",
-        "--workers 2 runs on two cores, with the same records. --suite metaworld-mt10",
+        "about the cost of fixed-8 (the measured numbers: docs/guide.md). It runs a worker",
+        "process on each core of the machine (--backend inprocess: in this process alone),",
+        "with the records of a serial run. --suite metaworld-mt10",
         "--episodes 50 --num-envs 25 is the full comparison on clean MT10 (4,000 episodes).",
         "It is a sweep underneath, so an interrupted run resumes when rerun.",
     ]

@@ -17,7 +17,10 @@ Layout of the output directory::
       decisions.jsonl    (DECISIONS_FILE) one JSON object per branched decision, appended,
                          flushed and fsync-ed as it is done: a function of the settings alone
       timings.jsonl      (TIMINGS_FILE) the wall seconds of each decision's branching
-      report.md          (REPORT_FILE) the headroom table of the decisions
+      report.md          (REPORT_FILE) the headroom table of the decisions, and the oracle's
+                         success next to the base rule's where OUT holds an oracle run
+      oracle.json, oracle.jsonl, oracle_timings.jsonl
+                         the oracle reference's run (ORACLE_FILES, :mod:`.headroom_oracle`)
 
 A decision is keyed by ``(task, episode, decision)``. Rerunning resumes: the decisions done are
 skipped (it says so in one line), more ``episodes`` or ``decisions`` extend the run; any other
@@ -53,7 +56,7 @@ from geoaac_gym.harness.headroom_records import (
     decisions_path,
     read_decisions,
 )
-from geoaac_gym.harness.rundir import EpisodeLog, locked
+from geoaac_gym.harness.rundir import EpisodeLog, locked, read_episodes
 from geoaac_gym.harness.sweep import check_policy_tasks
 from geoaac_gym.policies.base import ChunkPolicy
 from geoaac_gym.seeding import episode_seed
@@ -68,15 +71,24 @@ __all__ = [
     "DECISIONS_FILE",
     "DEFAULT_CANDIDATES",
     "EXTENDABLE",
+    "HEADROOM_FILES",
+    "ORACLE_FILES",
     "REPORT_FILE",
     "SETTINGS_FILE",
     "TIMINGS_FILE",
     "KEY_FIELDS",
+    "ORACLE_KEY_FIELDS",
     "HeadroomConfig",
+    "RunFiles",
     "decision_key",
     "decision_record",
     "decisions_path",
+    "finish_run",
+    "load_policy",
+    "open_run",
     "read_decisions",
+    "read_oracle",
+    "report_text",
     "run_headroom",
 ]
 
@@ -87,6 +99,44 @@ REPORT_FILE = "report.md"
 DEFAULT_CANDIDATES = (1, 2, 4, 8, 12, 16)
 #: Settings a rerun may change: more episodes or decisions extend the run in place.
 EXTENDABLE = ("episodes", "decisions")
+
+
+@dataclasses.dataclass(frozen=True)
+class RunFiles:
+    """The files of one kind of run in an output directory (:func:`open_run`).
+
+    Attributes:
+        settings: the settings file (JSON).
+        records: the records file (JSONL, appended).
+        timings: the wall seconds of each record (JSONL, appended).
+        extendable: the settings a rerun may change (a larger value extends the run).
+        kind: the run's name in messages (``"headroom run"``).
+        done: the settings file's count of the records done.
+    """
+
+    settings: str
+    records: str
+    timings: str
+    extendable: tuple[str, ...]
+    kind: str
+    done: str
+
+
+#: The branching's files.
+HEADROOM_FILES = RunFiles(
+    SETTINGS_FILE, DECISIONS_FILE, TIMINGS_FILE, EXTENDABLE, "headroom run", "decisions_done"
+)
+#: The oracle reference's files (:mod:`geoaac_gym.harness.headroom_oracle`).
+ORACLE_FILES = RunFiles(
+    "oracle.json",
+    "oracle.jsonl",
+    "oracle_timings.jsonl",
+    ("episodes",),
+    "headroom oracle run",
+    "episodes_done",
+)
+#: The fields of an oracle record's key (one record per episode).
+ORACLE_KEY_FIELDS = ("task", "method", "episode")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -230,6 +280,26 @@ def run_headroom(
     Raises:
         ValueError: the directory holds a run of other settings (unless ``overwrite``).
     """
+    policy, sha = load_policy(config, policy)
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    with locked(out):
+        settings = open_run(out, HEADROOM_FILES, config, sha, overwrite, command)
+        done = {decision_key(r): r for r in read_decisions(out / DECISIONS_FILE, repair=True)}
+        try:
+            _branch_all(config, policy, done, quiet, on_record)
+        finally:
+            finish_run(out, HEADROOM_FILES, settings, len(done))
+    records = read_decisions(out / DECISIONS_FILE)
+    atomic_write_text(out / REPORT_FILE, report_text(out))
+    return records
+
+
+def load_policy(
+    config: HeadroomConfig, policy: ChunkPolicy | None
+) -> tuple[ChunkPolicy, str | None]:
+    """The policy of ``config`` and its fingerprint (``policy`` itself and ``None`` when
+    given), checked against the tasks and the candidates."""
     sha = None
     if policy is None:
         from geoaac_gym.policies.pretrained import fingerprint, load
@@ -241,21 +311,40 @@ def run_headroom(
             f"candidates must be at most the policy's chunk size H={policy.chunk_size}, got "
             f"{list(config.candidates)}"
         )
-    out = Path(config.out)
-    out.mkdir(parents=True, exist_ok=True)
-    with locked(out):
-        settings = _open_run(out, config, sha, overwrite, command)
-        done = {decision_key(r): r for r in read_decisions(out / DECISIONS_FILE, repair=True)}
-        try:
-            _branch_all(config, policy, done, quiet, on_record)
-        finally:
-            settings["updated"], settings["decisions_done"] = _now(), len(done)
-            write_json(out / SETTINGS_FILE, settings)
-    records = read_decisions(out / DECISIONS_FILE)
-    from geoaac_gym.harness.headroom_analysis import markdown_table, summarize
+    return policy, sha
 
-    atomic_write_text(out / REPORT_FILE, markdown_table(summarize(records)))
-    return records
+
+def read_oracle(path: str | Path, *, repair: bool = False) -> list[dict[str, Any]]:
+    """The records of an oracle file (one per episode, keyed by task, method and episode),
+    in file order; ``[]`` without a file. A torn last line is dropped (and cut out of the file
+    with ``repair=True``)."""
+    return read_episodes(path, duplicates="first", repair=repair, required=ORACLE_KEY_FIELDS)
+
+
+def report_text(directory: str | Path) -> str:
+    """The report of an output directory: the headroom table of its decisions, then the
+    oracle's success next to the base rule's where it holds oracle records. A
+    ``ValueError`` when it holds neither."""
+    from geoaac_gym.harness.headroom_analysis import (
+        markdown_table,
+        oracle_summary,
+        oracle_table,
+        summarize,
+    )
+
+    directory = Path(directory)
+    parts = []
+    decisions = read_decisions(decisions_path(directory))
+    if decisions:
+        parts.append(markdown_table(summarize(decisions)))
+    oracle = read_oracle(directory / ORACLE_FILES.records)
+    if oracle:
+        parts.append(oracle_table(oracle_summary(oracle)))
+    if not parts:
+        raise ValueError(
+            f"{directory}: no {DECISIONS_FILE} (or .gz) and no {ORACLE_FILES.records} there"
+        )
+    return "\n".join(parts)
 
 
 def _branch_all(
@@ -316,20 +405,22 @@ def _task_records(
             brancher.close()
 
 
-def _open_run(
+def open_run(
     out: Path,
+    files: RunFiles,
     config: HeadroomConfig,
     sha: str | None,
     overwrite: bool,
     command: Sequence[str] | None,
+    wanted: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """The settings file's contents for this run (written now): an earlier run's, checked
-    against ``config``, or a fresh one (``overwrite`` deletes an earlier run's decisions and
-    timings)."""
-    path, decisions = out / SETTINGS_FILE, out / DECISIONS_FILE
+    """The settings file's contents for this run of ``files`` (written now): an earlier run's,
+    checked against ``wanted`` (default ``config.settings()``), or a fresh one
+    (``overwrite`` deletes an earlier run's records and timings)."""
+    path, records = out / files.settings, out / files.records
     earlier: dict[str, Any] | None = None
     if overwrite:
-        for stale in (decisions, out / TIMINGS_FILE):
+        for stale in (records, out / files.timings):
             with contextlib.suppress(FileNotFoundError):
                 stale.unlink()
     elif path.is_file():
@@ -337,15 +428,16 @@ def _open_run(
             earlier = json.loads(path.read_text())
         except ValueError as exc:
             raise ValueError(f"{path} is not valid JSON ({exc}); rerun with --overwrite") from None
-    elif decisions.exists():
-        raise ValueError(f"{out} has {DECISIONS_FILE} but no {SETTINGS_FILE}; pass --overwrite")
-    wanted = config.settings()
+    elif records.exists():
+        raise ValueError(f"{out} has {files.records} but no {files.settings}; pass --overwrite")
+    wanted = config.settings() if wanted is None else wanted
     hint = "rerun with the same options to resume, or pass --overwrite, or choose another --out"
     if earlier is not None:
-        saved = {k: v for k, v in earlier.get("settings", {}).items() if k not in EXTENDABLE}
-        changes = changed_settings(saved, {k: v for k, v in wanted.items() if k not in EXTENDABLE})
+        fixed = files.extendable
+        saved = {k: v for k, v in earlier.get("settings", {}).items() if k not in fixed}
+        changes = changed_settings(saved, {k: v for k, v in wanted.items() if k not in fixed})
         if changes:
-            raise ValueError(f"{out} holds a headroom run with other settings: {changes}; {hint}")
+            raise ValueError(f"{out} holds a {files.kind} with other settings: {changes}; {hint}")
         if earlier.get("policy_sha256") not in (None, sha):
             raise ValueError(
                 f"the checkpoint {config.policy!r} changed since {out} was started; {hint}"
@@ -360,10 +452,16 @@ def _open_run(
         "git": git_commit(),
         "started": started,
         "updated": _now(),
-        "decisions_done": None,
+        files.done: None,
     }
     write_json(path, settings)
     return settings
+
+
+def finish_run(out: Path, files: RunFiles, settings: dict[str, Any], done: int) -> None:
+    """Write the settings file of ``files`` with its update time and ``done`` records."""
+    settings["updated"], settings[files.done] = _now(), done
+    write_json(out / files.settings, settings)
 
 
 def _now() -> str:

@@ -15,6 +15,10 @@ Intervals are percentile bootstraps over episodes (a cluster bootstrap: the deci
 episode share its start and are resampled together), seeded
 (:func:`~geoaac_gym.harness.stats.bootstrap_counts`).
 
+The oracle reference's episodes (:mod:`geoaac_gym.harness.headroom_oracle`) are compared with
+the base rule's on the same episodes (:func:`oracle_summary`): Wilson intervals of both success
+rates and the exact McNemar test of the pairs.
+
 >>> flat = np.ones((3, 2, 4))                       # 3 decisions, 2 candidates, K = 4
 >>> headroom(flat, np.ones((3, 4))).tolist(), split_half_gain(flat, np.ones((3, 4))).tolist()
 ([0.0, 0.0, 0.0], [0.0, 0.0, 0.0])
@@ -24,12 +28,18 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import statistics
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
-from geoaac_gym.harness.stats import bootstrap_counts, percentile_ci
+from geoaac_gym.harness.stats import (
+    bootstrap_counts,
+    mcnemar_exact,
+    percentile_ci,
+    wilson_interval,
+)
 
 __all__ = [
     "RESAMPLES",
@@ -39,6 +49,9 @@ __all__ = [
     "cluster_interval",
     "headroom",
     "markdown_table",
+    "oracle_choice",
+    "oracle_summary",
+    "oracle_table",
     "q_table",
     "split_half_gain",
     "summarize",
@@ -290,3 +303,111 @@ def best_fixed_horizon(episodes: Sequence[Mapping[str, Any]]) -> tuple[str, floa
     rates = {label: float(np.mean(v)) for label, v in found.items()}
     label = max(rates, key=lambda m: (rates[m], horizon[m]))
     return label, rates[label], len(found[label])
+
+
+# --- the oracle reference against the base rule ----------------------------------------------
+
+
+def oracle_choice(
+    successes: Sequence[int], horizons: Sequence[int], base_successes: int
+) -> int | None:
+    """The horizon the oracle runs: of the candidates that ran ``horizons`` with
+    ``successes`` of K continuations each, and the base rule's own step with
+    ``base_successes``, the one of most successes. A tie keeps the base's step (``None``)
+    when the base is among the best, else takes the smallest horizon among them.
+
+    >>> oracle_choice([2, 1, 2], [4, 8, 12], base_successes=1)  # 4 and 12 tie: the smaller
+    4
+    >>> oracle_choice([2, 2, 1], [4, 8, 12], base_successes=2) is None  # the base is best
+    True
+    """
+    best = max(max(successes), base_successes)
+    if base_successes == best:
+        return None
+    return min(h for h, s in zip(horizons, successes, strict=True) if s == best)
+
+
+def _oracle_row(records: Sequence[Mapping[str, Any]], scope: str, z: float) -> dict[str, Any]:
+    """One row of :func:`oracle_summary`: the episodes ``records``, paired."""
+    oracle = [bool(r["success"]) for r in records]
+    base = [bool(r["base_success"]) for r in records]
+    gained = sum(o and not b for o, b in zip(oracle, base, strict=True))
+    lost = sum(b and not o for o, b in zip(oracle, base, strict=True))
+    n, decisions = len(records), sum(int(r["decisions"]) for r in records)
+    departures = sum(
+        int(h != hb) for r in records for h, hb in zip(r["chosen"], r["base_horizons"], strict=True)
+    )
+    return {
+        "scope": scope,
+        "episodes": n,
+        "base_successes": sum(base),
+        "base_ci": list(wilson_interval(sum(base), n, z)),
+        "oracle_successes": sum(oracle),
+        "oracle_ci": list(wilson_interval(sum(oracle), n, z)),
+        "gain": (sum(oracle) - sum(base)) / n,
+        "oracle_only": gained,
+        "base_only": lost,
+        "p_value": mcnemar_exact(gained, lost),
+        "decisions": decisions,
+        "departures": departures / decisions if decisions else math.nan,
+        "continuations": sum(int(r["runs"]) for r in records),
+    }
+
+
+def oracle_summary(records: Sequence[Mapping[str, Any]], *, level: float = 0.95) -> dict[str, Any]:
+    """The oracle reference's success next to the base rule's on the same episodes, per task
+    and pooled over them (the last row): Wilson intervals at ``level`` and the exact McNemar
+    p-value of the pairs; what :func:`oracle_table` shows.
+
+    >>> records = [
+    ...     {"task": "a", "success": s, "base_success": b, "decisions": 2, "chosen": [8, 4],
+    ...      "base_horizons": [8, 8], "runs": 8, "continuations": 2, "base": "fixed-8"}
+    ...     for s, b in [(1, 0), (1, 1), (1, 0)]
+    ... ]
+    >>> row = oracle_summary(records)["rows"][0]
+    >>> row["oracle_successes"], row["base_successes"], row["oracle_only"], row["p_value"]
+    (3, 1, 2, 0.5)
+    """
+    if not records:
+        raise ValueError("no oracle records: nothing to analyse")
+    z = statistics.NormalDist().inv_cdf(0.5 + level / 2)
+    tasks = list(dict.fromkeys(str(r["task"]) for r in records))
+    rows = [_oracle_row([r for r in records if r["task"] == t], t, z) for t in tasks]
+    if len(tasks) > 1:
+        rows.append(_oracle_row(records, "pooled", z))
+    return {
+        "base": sorted({str(r["base"]) for r in records}),
+        "continuations": sorted({int(r["continuations"]) for r in records}),
+        "level": level,
+        "rows": rows,
+    }
+
+
+def _rate(successes: int, episodes: int, ci: Sequence[float]) -> str:
+    return f"{successes}/{episodes} = {successes / episodes:.3f} [{ci[0]:.3f}, {ci[1]:.3f}]"
+
+
+def oracle_table(summary: Mapping[str, Any]) -> str:
+    """The table of :func:`oracle_summary`: one row per task, then the pooled row."""
+    percent = round(100 * summary["level"])
+    k = ", ".join(map(str, summary["continuations"]))
+    lines = [
+        "Oracle reference (privileged: it reads the simulator's future) against "
+        f"{', '.join(summary['base'])} on the same episodes. At every decision the oracle "
+        f"branches each candidate (K = {k} continuations of the base rule) and runs the h of "
+        "highest estimated Q (a tie keeps the base's h, else the smallest h). Wilson "
+        f"{percent}% intervals; exact McNemar test of the pairs.",
+        "",
+        "| scope | episodes | base success | oracle success | oracle − base | oracle only | "
+        "base only | McNemar p | decisions | departures from the base | continuations |",
+        "| --- | ---: | --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for row in summary["rows"]:
+        n = row["episodes"]
+        lines.append(
+            f"| {row['scope']} | {n} | {_rate(row['base_successes'], n, row['base_ci'])} | "
+            f"{_rate(row['oracle_successes'], n, row['oracle_ci'])} | {row['gain']:+.3f} | "
+            f"{row['oracle_only']} | {row['base_only']} | {row['p_value']:.3g} | "
+            f"{row['decisions']} | {row['departures']:.2f} | {row['continuations']} |"
+        )
+    return "\n".join(lines) + "\n"

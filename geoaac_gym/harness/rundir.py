@@ -4,7 +4,9 @@
 
     RUN_DIR/
       run.json            the sweep's spec, the commands that wrote to it, versions, commit,
-                          the checkpoint's fingerprint, times, episodes done
+                          the checkpoint's fingerprint, times, episodes done, the backend
+                          and workers (a ray run's cluster as ``ray_address``, ``local``
+                          for a private local Ray)
       episodes.jsonl      one JSON object per finished episode, appended and fsync-ed
       episodes.jsonl.gz   the packed form: the same lines in canonical order, gzip without a
                           timestamp (the same episodes give the same bytes)

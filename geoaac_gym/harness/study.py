@@ -217,6 +217,7 @@ def run_regime(
     quiet: bool = True,
     backend: str = "inprocess",
     workers: int = 1,
+    ray_address: str | None = None,
     command: Sequence[str] | None = None,
     rerun: Sequence[str] = (),
 ) -> dict[str, Any]:
@@ -228,6 +229,8 @@ def run_regime(
         quiet: no progress bar.
         backend: the sweep's backend (:data:`~geoaac_gym.harness.backends.BACKENDS`).
         workers: worker processes of the pool backends.
+        ray_address: the Ray cluster of ``backend="ray"``
+            (:func:`~geoaac_gym.harness.backends.ray_address`).
         command: the command recorded in ``run.json``.
         rerun: methods to run again (after a fix to their rule): a label, or a base name for
             every configuration of it (:func:`rerun_labels`). Their episodes are dropped
@@ -260,7 +263,7 @@ def run_regime(
             "complete": True,
         }
     episodes, ran, seconds = _run_sweep(
-        regime, spec, Path(results), quiet, backend, workers, command
+        regime, spec, Path(results), quiet, backend, workers, command, ray_address=ray_address
     )
     if complete_episodes(run_dir, spec) is not None:
         finish_rerun(run_dir)
@@ -285,6 +288,8 @@ def _run_sweep(
     backend: str,
     workers: int,
     command: Sequence[str] | None,
+    *,
+    ray_address: str | None = None,
 ) -> tuple[list[dict[str, Any]], int, float]:
     """Run ``regime``'s sweep into its unpacked folder; pack it and log its timing, also
     when interrupted. Returns (its episodes, episodes run now, wall seconds)."""
@@ -303,6 +308,7 @@ def _run_sweep(
             quiet=quiet,
             backend=backend,
             workers=workers,
+            ray_address=ray_address,
             block_size=regime.num_envs,
             command=command,
         )

@@ -13,8 +13,6 @@ adds selectors extends the run, and one with another spec or checkpoint is refus
 from __future__ import annotations
 
 import contextlib
-import dataclasses
-import functools
 import os
 import sys
 import time
@@ -23,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from geoaac_gym.harness.backends import BACKENDS, WorkUnit, run_units
+from geoaac_gym.harness.backends import ray_address as joined_address
 from geoaac_gym.harness.rundir import (
     EPISODES_FILE,
     FORMAT_VERSION,
@@ -36,13 +35,13 @@ from geoaac_gym.harness.rundir import (
     read_episodes,
     read_run,
 )
+from geoaac_gym.harness.sweep_spec import SweepSpec, control_source, sweep_notes
 from geoaac_gym.policies.base import ChunkPolicy
-from geoaac_gym.policies.pretrained import policy_name
-from geoaac_gym.tasks import TaskName, split_name, task_spec
+from geoaac_gym.tasks import TaskName, split_name
 from geoaac_gym.utils.io_utils import write_json
 from geoaac_gym.utils.progress import Progress
 from geoaac_gym.utils.provenance import git_commit, versions
-from geoaac_gym.utils.validation import check_int, check_known_keys
+from geoaac_gym.utils.validation import check_int
 
 __all__ = [
     "BACKENDS",
@@ -56,145 +55,12 @@ __all__ = [
     "format_success_counts",
     "run_sweep",
     "run_sweep_with_bar",
+    "sweep_notes",
     "work_units",
 ]
 
 #: The default number of episodes per work unit (at least ``num_envs``).
 DEFAULT_BLOCK_SIZE = 10
-
-# --- the spec --------------------------------------------------------------------------------
-
-
-def _check_task(task: object) -> str:
-    """``task`` if it names a known task with valid ``@perturbation`` / latency suffixes."""
-    from geoaac_gym.envs.perturbations import parse_perturbation
-
-    if not isinstance(task, str):
-        raise ValueError(f"tasks must hold task names, got {task!r}")
-    try:
-        task_spec(task)
-        for perturbation in TaskName.parse(task).perturbations:
-            parse_perturbation(perturbation)
-    except ValueError as exc:
-        raise ValueError(f"tasks: {exc}") from None
-    return task
-
-
-def _checked_label(name: object) -> str:
-    """The label of the selector ``name``, built once so that a bad name fails with the spec."""
-    from geoaac_gym.selectors import make_selector
-
-    if not isinstance(name, str):
-        raise ValueError(f"selectors must hold selector names, got {name!r}")
-    try:
-        return make_selector(name).label
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"selectors: {exc}") from None
-
-
-def _control_of(name: str) -> str | None:
-    """The ``of`` of a ``shuffled[of=...]`` selector name that the sweep fills (no
-    ``horizons=``); ``None`` for any other name."""
-    from geoaac_gym.selectors import parse_selector_name
-
-    base, options = parse_selector_name(name)
-    if base.strip().lower() != "shuffled" or "horizons" in options:
-        return None
-    return str(options.get("of"))
-
-
-@dataclasses.dataclass(frozen=True)
-class SweepSpec:
-    """What a sweep evaluates; everything an episode's record depends on, besides the code.
-
-    Attributes:
-        policy: a bundled policy name or a checkpoint directory
-            (:func:`geoaac_gym.policies.load`).
-        tasks: task names (``"metaworld/push-v3"``, ``"metaworld/push-v3@shift-0.2"``).
-        selectors: selector names for :func:`~geoaac_gym.selectors.make_selector`
-            (``"fixed-8"``, ``"geoaac"``, ``"ms"``, ``"sa"``); their labels must differ.
-        episodes: episodes per (task, selector); episode ``i`` is reset with
-            ``episode_seed(seed, i)`` for every selector (paired episodes).
-        seed: the run seed.
-        num_envs: envs stepped side by side in one :func:`evaluate` call (batched
-            inference); does not change the records.
-        stop_on_success: end an episode at its first successful step.
-        max_episode_steps: the episode limit; ``None``: the task's.
-
-    >>> import json
-    >>> spec = SweepSpec("ckpt", ["metaworld/reach-v3"], ["fixed-8", "geoaac"], episodes=4)
-    >>> SweepSpec.from_dict(json.loads(json.dumps(spec.to_dict()))) == spec
-    True
-    >>> spec.methods
-    ('fixed-8', 'geoaac')
-    """
-
-    policy: str
-    tasks: tuple[str, ...]
-    selectors: tuple[str, ...]
-    episodes: int
-    seed: int = 1000
-    num_envs: int = 1
-    stop_on_success: bool = True
-    max_episode_steps: int | None = None
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "policy", policy_name(self.policy))
-        for name in ("tasks", "selectors"):
-            value = getattr(self, name)
-            if isinstance(value, str) or not isinstance(value, Sequence):
-                raise ValueError(f"{name} must be a list of names, got {value!r}")
-            if not value:
-                raise ValueError(f"{name} must name at least one {name[:-1]}, got none")
-            if len(set(value)) != len(value):
-                raise ValueError(f"{name} must not repeat a name, got {list(value)!r}")
-            object.__setattr__(self, name, tuple(value))
-        for task in self.tasks:
-            _check_task(task)
-        labels = [_checked_label(s) for s in self.selectors]
-        for selector in self.selectors:
-            of = _control_of(selector)
-            if of is not None and of not in labels:
-                raise ValueError(
-                    f"selectors: {selector!r} draws the horizons of {of!r}, which is not a "
-                    f"selector of this sweep (add it: {labels})"
-                )
-        if len(set(labels)) != len(labels):
-            raise ValueError(
-                f"selectors {list(self.selectors)!r} name the same selector twice (labels {labels})"
-            )
-        check_int(self.episodes, "episodes", 1)
-        check_int(self.seed, "seed", 0)
-        check_int(self.num_envs, "num_envs", 1)
-        if not isinstance(self.stop_on_success, bool):
-            raise ValueError(f"stop_on_success must be a bool, got {self.stop_on_success!r}")
-        if self.max_episode_steps is not None:
-            check_int(self.max_episode_steps, "max_episode_steps", 1)
-
-    @functools.cached_property
-    def methods(self) -> tuple[str, ...]:
-        """The selectors' labels (``EvaluationResult.selector``), the ``method`` of a record."""
-        from geoaac_gym.selectors import method_spec
-
-        return tuple(method_spec(s).label for s in self.selectors)
-
-    @property
-    def total_episodes(self) -> int:
-        """Episodes of the whole grid: tasks × selectors × episodes."""
-        return len(self.tasks) * len(self.selectors) * self.episodes
-
-    def to_dict(self) -> dict[str, Any]:
-        """A JSON-serialisable dict (lists for the tuples)."""
-        data = dataclasses.asdict(self)
-        data["tasks"], data["selectors"] = list(self.tasks), list(self.selectors)
-        return data
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> SweepSpec:
-        """The spec of :meth:`to_dict`'s dict; unknown keys are an error."""
-        check_known_keys(data, "SweepSpec", (f.name for f in dataclasses.fields(cls)))
-        return cls(**data)
-
 
 # --- work units ------------------------------------------------------------------------------
 
@@ -211,7 +77,8 @@ def work_units(
     ``max(spec.num_envs, block_size)``; the units are ordered block index first, then task,
     then selector, so that every method advances at the same pace. ``resolved`` maps a
     (task, selector) to the selector name its units run (a control's, from
-    :func:`control_selectors`); ``None`` there leaves that pair out for now.
+    :func:`control_selectors`); ``None`` there leaves that pair out for now. The pairs of
+    ``spec.same_rules`` never run.
 
     >>> spec = SweepSpec("ckpt", ["metaworld/reach-v3"], ["fixed-4", "geoaac"], episodes=3)
     >>> [(u.method, u.episode_ids) for u in work_units(spec, {("metaworld/reach-v3", "geoaac", 0)}, 2)]
@@ -223,7 +90,7 @@ def work_units(
     for task in spec.tasks:
         for selector, method in zip(spec.selectors, spec.methods, strict=True):
             runs = resolved.get((task, selector), selector)
-            if runs is None:
+            if runs is None or (task, method) in spec.same_rules:
                 continue
             missing = [i for i in range(spec.episodes) if (task, method, i) not in done]
             per_pair.append(
@@ -251,11 +118,13 @@ def control_selectors(
     from geoaac_gym.selectors.controls import format_horizon_counts
 
     out: dict[tuple[str, str], str | None] = {}
-    for selector in spec.selectors:
-        of = _control_of(selector)
+    for selector, method in zip(spec.selectors, spec.methods, strict=True):
+        of = control_source(selector)
         if of is None:
             continue
         for task in spec.tasks:
+            if (task, method) in spec.same_rules:
+                continue
             keys = [(task, of, i) for i in range(spec.episodes)]
             if any(key not in done for key in keys):
                 out[task, selector] = None
@@ -345,7 +214,9 @@ def run_sweep(
         progress: called with each new episode's dict, after it is written.
         block_size: episodes per work unit (at least ``spec.num_envs``).
         command: the command recorded in ``run.json`` (default ``sys.argv``).
-        on_start: called once, before any episode runs, with the episodes already done.
+        on_start: called once, before any episode runs, with the episodes already done;
+            without it the sweep prints its :func:`sweep_notes` to stderr (a
+            :class:`SweepProgress` writes them above its bar).
 
     Returns:
         Every episode's dict in the canonical order (task, method, episode), those of earlier
@@ -356,20 +227,18 @@ def run_sweep(
             or a ``run_dir`` that holds another spec's sweep (unless ``overwrite``).
     """
     _check_options(spec, backend, workers, block_size)
-    from geoaac_gym.policies.pretrained import fingerprint, load
-
-    policy = load(spec.policy)  # also for the pool backends: fail here, not in a worker
-    sha = fingerprint(spec.policy)
-    check_policy_tasks(policy, spec.tasks)
-
+    policy, sha = _checked_policy(spec)
     run_dir = Path(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     with locked(run_dir):
         earlier, done = _open_run(run_dir, spec, sha, overwrite)
-        run = _run_record(spec, earlier, command, backend, workers, sha, len(done))
+        run = _run_record(spec, earlier, command, backend, workers, sha, len(done), ray_address)
         write_json(run_dir / RUN_FILE, run)
         if on_start is not None:
             on_start(_ordered(spec, done))
+        else:
+            for line in sweep_notes(spec):
+                print(line, file=sys.stderr, flush=True)
         log = EpisodeLog(run_dir / EPISODES_FILE)
 
         def emit(new: Sequence[dict[str, Any]]) -> None:
@@ -396,6 +265,35 @@ def run_sweep(
             run["updated"], run["episodes_done"] = _now(), len(done)
             write_json(run_dir / RUN_FILE, run)
     return _ordered(spec, done)
+
+
+def _checked_policy(spec: SweepSpec) -> tuple[ChunkPolicy, str]:
+    """The policy of ``spec``, loaded (also for the pool backends: fail here, not in a
+    worker), and its fingerprint; its tasks and the selectors' binding checked."""
+    from geoaac_gym.policies.pretrained import fingerprint, load
+
+    policy = load(spec.policy)
+    sha = fingerprint(spec.policy)
+    check_policy_tasks(policy, spec.tasks)
+    _check_binding(spec, policy)
+    return policy, sha
+
+
+def _check_binding(spec: SweepSpec, policy: ChunkPolicy) -> None:
+    """Bind every selector to the execution context of each latency of the tasks, as the
+    wrappers will: a selector the policy's chunks cannot run (``fixed-20`` on chunks of 16
+    actions, a learned rule of another chunk size) fails before any episode runs."""
+    from geoaac_gym.execution import ExecutionContext
+    from geoaac_gym.selectors import make_selector
+
+    for latency in dict.fromkeys(TaskName.parse(t).latency for t in spec.tasks):
+        timeline = {} if latency is None else latency.wrapper_kwargs()
+        context = ExecutionContext(chunk_size=policy.chunk_size, **timeline)
+        for name in spec.selectors:
+            try:
+                make_selector(name).bind(context)
+            except ValueError as exc:
+                raise ValueError(f"selectors: {exc}") from None
 
 
 def _check_options(spec: object, backend: str, workers: int, block_size: int) -> None:
@@ -439,8 +337,10 @@ def _run_record(
     workers: int,
     sha: str | None,
     done: int,
+    ray_address: str | None = None,
 ) -> dict[str, Any]:
-    """The ``run.json`` of this run (``earlier``: the one it resumes, if any)."""
+    """The ``run.json`` of this run (``earlier``: the one it resumes, if any); that of a ray
+    run names the cluster it joins as ``ray_address`` (``"local"``: a private local Ray)."""
     earlier = earlier or {}
     command = list(sys.argv if command is None else command)
     commands = [
@@ -453,6 +353,7 @@ def _run_record(
         "commands": [*commands, command],
         "backend": backend,
         "workers": workers,
+        **({"ray_address": joined_address(ray_address) or "local"} if backend == "ray" else {}),
         "policy_sha256": sha,
         "versions": versions("torch", "ray"),
         "git": git_commit(),
@@ -476,7 +377,8 @@ def _ordered(spec: SweepSpec, episodes: dict[Key, dict[str, Any]]) -> list[dict[
 
 def format_success_counts(spec: SweepSpec, episodes: Sequence[dict[str, Any]]) -> str:
     """The terminal summary of a sweep: :func:`~geoaac_gym.harness.report.format_summary` of
-    the spec's tasks and methods (``-``: not run yet).
+    the spec's tasks and methods (``-``: not run yet, or the same rule as another method on
+    that task), less a method that is another's rule on every task (:attr:`SweepSpec.same_rules`).
 
     >>> spec = SweepSpec("ckpt", ["metaworld/reach-v3"], ["geoaac", "fixed-4"], episodes=2)
     >>> eps = [{"task": "metaworld/reach-v3", "method": "geoaac", "episode": i, "success": s,
@@ -490,7 +392,8 @@ def format_success_counts(spec: SweepSpec, episodes: Sequence[dict[str, Any]]) -
     """
     from geoaac_gym.harness.report.tables import format_summary
 
-    return format_summary(episodes, spec.tasks, spec.methods)
+    methods = [m for m in spec.methods if any((t, m) not in spec.same_rules for t in spec.tasks)]
+    return format_summary(episodes, spec.tasks, methods)
 
 
 class SweepProgress:
@@ -501,10 +404,15 @@ class SweepProgress:
     """
 
     def __init__(self, spec: SweepSpec, *, enabled: bool = True) -> None:
+        self.spec = spec
         self.counts = {m: [0, 0] for m in spec.methods}
         self.bar = Progress(spec.total_episodes, "sweep", unit="ep", enabled=enabled)
 
     def start(self, done: list[dict[str, Any]]) -> None:
+        """Count the episodes ``done`` before this run, and write the sweep's
+        :func:`sweep_notes` above the bar."""
+        for line in sweep_notes(self.spec):
+            self.bar.write(line)
         for episode in done:
             self._count(episode)
         self.bar.resume(len(done))  # done before this run: not counted as run now

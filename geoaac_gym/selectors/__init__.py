@@ -100,6 +100,8 @@ SELECTOR_NAMES = (
     "pace[threshold=<task threshold>]",
 )
 
+_NAME_LIST = ", ".join(SELECTOR_NAMES)
+
 #: The entry-point group in which installed packages declare selectors (name -> class).
 ENTRY_POINT_GROUP = "geoaac_gym.selectors"
 
@@ -169,7 +171,15 @@ def _import_class(target: str, name: str) -> type[HorizonSelector]:
     return obj
 
 
-def _unknown_selector(name: str, base: str, plugins: dict[str, Any]) -> ValueError:
+class _UnknownSelector(ValueError):
+    """A name whose base is no selector; ``hint``: the closest known names, as a sentence."""
+
+    def __init__(self, message: str, hint: str) -> None:
+        super().__init__(message)
+        self.hint = hint
+
+
+def _unknown_selector(name: str, base: str, plugins: dict[str, Any]) -> _UnknownSelector:
     known = [
         *(parse_selector_name(n.replace("<", "").replace(">", ""))[0] for n in SELECTOR_NAMES[1:]),
         *(f"fixed-{h}" for h in (1, 2, 4, 8, 12, 16)),
@@ -178,11 +188,26 @@ def _unknown_selector(name: str, base: str, plugins: dict[str, Any]) -> ValueErr
     close = difflib.get_close_matches(base.lower(), known, n=3)
     hint = f" Did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
     installed = ", ".join(sorted(plugins)) if plugins else "none installed"
-    return ValueError(
-        f"unknown selector {name!r}; expected one of {', '.join(SELECTOR_NAMES)}, a plugin of "
+    return _UnknownSelector(
+        f"unknown selector {name!r}; expected one of {_NAME_LIST}, a plugin of "
         f"the entry-point group {ENTRY_POINT_GROUP!r} ({installed}) or your own HorizonSelector "
-        f"subclass as 'package.module:Class', each optionally with '[key=value,...]'.{hint}"
+        f"subclass as 'package.module:Class', each optionally with '[key=value,...]'.{hint}",
+        hint,
     )
+
+
+def _control_family(name: str, of: str) -> str:
+    """The family of the method ``of`` whose horizons the control ``name`` draws; a
+    ``ValueError`` naming ``of`` when it is no selector (with the closest names)."""
+    try:
+        return method_spec(of).family
+    except _UnknownSelector as exc:
+        raise ValueError(
+            f"selector {name!r}: of={of!r} names no known selector (of takes the label of the "
+            f"method whose horizons it draws).{exc.hint or f' Selectors: {_NAME_LIST}.'}"
+        ) from None
+    except ValueError as exc:
+        raise ValueError(f"selector {name!r}: of={of!r}: {exc}") from None
 
 
 def _resolve(name: str, base: str) -> tuple[type[HorizonSelector], dict[str, Any]]:
@@ -227,13 +252,14 @@ def method_spec(name: str | HorizonSelector, **kwargs: Any) -> MethodSpec:
 def describe_label(label: str) -> MethodSpec:
     """The spec of a label read back from records that carry no method fields: as
     :func:`method_spec` where this process knows the method, else an adaptive rule named by
-    the label's base (a user's selector that is not installed here).
+    the label's base (a user's selector that is not installed here). Its label stays the
+    one read back, which named those runs.
 
     >>> describe_label("mypkg.rules:Halfway[fraction=0.25]").kind.value
     'adaptive'
     """
     try:
-        return method_spec(label)
+        return dataclasses.replace(_parse(label, {}, strict=False)[0], label=label)
     except ValueError:
         base, options = parse_selector_name(label)
         return MethodSpec(label=label, base=base, options=MethodSpec.sorted_options(options))
@@ -266,9 +292,11 @@ def make_selector(name: str | HorizonSelector, **kwargs: Any) -> HorizonSelector
 
 
 def _parse(
-    name: str | HorizonSelector, kwargs: dict[str, Any]
+    name: str | HorizonSelector, kwargs: dict[str, Any], *, strict: bool = True
 ) -> tuple[MethodSpec, type[HorizonSelector], dict[str, Any]]:
-    """A name's spec, class and constructor arguments: the one parse of a selector name."""
+    """A name's spec, class and constructor arguments: the one parse of a selector name.
+    ``strict=False`` (a label read back from records): a control of a method this process
+    cannot resolve keeps that method's base name as its family."""
     if isinstance(name, HorizonSelector):
         if kwargs:
             raise ValueError(
@@ -300,9 +328,10 @@ def _parse(
     spec = cls.describe({**preset, **options, **shown_options(cls, kwargs)})
     if spec.control_of is not None:  # a control belongs to its method's family
         try:
-            spec = dataclasses.replace(spec, family=method_spec(spec.control_of).family)
-        except ValueError:  # a method this process cannot resolve: its base name stays
-            pass
+            spec = dataclasses.replace(spec, family=_control_family(name, spec.control_of))
+        except ValueError:
+            if strict:
+                raise
     return spec, cls, arguments
 
 

@@ -8,13 +8,16 @@ import functools
 import inspect
 import warnings
 from collections.abc import Callable, Mapping, Sequence
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import gymnasium as gym
 
 from geoaac_gym.execution import DecisionStep, ExecutionContext
 from geoaac_gym.selectors.methods import MethodKind, MethodSpec
 from geoaac_gym.types import ActionLayout, ChunkBatch, ChunkPrediction, Decision
+
+if TYPE_CHECKING:
+    from geoaac_gym.tasks import Latency
 
 __all__ = [
     "HorizonSelector",
@@ -154,7 +157,8 @@ class HorizonSelector(abc.ABC):
     (it must give what :meth:`_select` gives one by one, bit for bit), and :attr:`stateful` =
     ``True`` when a decision depends on state kept between decisions of an episode: such a
     selector is one instance per env, and callers never decide for several envs with one
-    :meth:`select_batch` (its :meth:`_select_batch` should refuse). Constructor options are
+    :meth:`select_batch` (its :meth:`_select_batch` should refuse), and :meth:`same_rule_as`
+    for a variant that is another rule under some latency. Constructor options are
     keyword arguments with defaults; the ones a call sets to another value are part of the
     :attr:`label` (``"halfway[fraction=0.25]"``), so that two configurations never share one.
 
@@ -322,6 +326,13 @@ class HorizonSelector(abc.ABC):
                 "ChunkedExecutionWrapper its own selector (a name or a factory, not one instance)"
             )
         self.context = context
+
+    def same_rule_as(self, latency: Latency | None) -> str | None:
+        """The label of another rule that decides exactly as this configuration, chunk for
+        chunk, when its chunks run under ``latency`` (a task's ``@delay-<d>``/``@async-<d>``;
+        ``None``: no latency); ``None`` when there is none (the default). A sweep that runs
+        both runs that rule once."""
+        return None
 
     def reset(self, seed: int | None = None) -> None:  # noqa: B027 - optional hook
         """Start an episode: ``seed`` is the env's reset seed (``None`` without one).

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -14,6 +14,9 @@ from geoaac_gym.selectors.base import HorizonSelector, decisions
 from geoaac_gym.selectors.methods import MethodKind
 from geoaac_gym.types import ActionLayout, ChunkBatch, ChunkPrediction, Decision
 from geoaac_gym.utils.validation import check_int, check_number
+
+if TYPE_CHECKING:
+    from geoaac_gym.tasks import Latency
 
 __all__ = ["GeoAAC", "GeoAACLatency", "GeoAACScaled"]
 
@@ -179,6 +182,22 @@ class GeoAACLatency(GeoAAC):
                 "wrapper its own selector"
             )
         super().bind(context)
+
+    def same_rule_as(self, latency: Latency | None) -> str | None:
+        """GeoAAC's label with these options without async latency (no latency, a delay of
+        0, or ``hold``): no action runs during an inference, the executable part is the whole
+        chunk, and the decision is GeoAAC's.
+
+        >>> from geoaac_gym.tasks import Latency
+        >>> rule = GeoAACLatency(k_min=6)
+        >>> rule.same_rule_as(Latency(4, "hold")), rule.same_rule_as(None)
+        ('geoaac[k_min=6]', 'geoaac[k_min=6]')
+        >>> rule.same_rule_as(Latency(4, "async")) is None
+        True
+        """
+        if latency is not None and latency.delay and latency.mode != "hold":
+            return None
+        return GeoAAC.describe(self.spec.option_dict).label
 
     @property
     def execution_start(self) -> int:

@@ -23,6 +23,7 @@ entries ``0 .. 2H+1`` at 0. ``docs/learned.md`` describes the features and the e
 
 from __future__ import annotations
 
+import difflib
 import json
 import math
 import os
@@ -49,6 +50,7 @@ __all__ = [
     "WEIGHTS_FILE",
     "LearnedExport",
     "LearnedHorizon",
+    "bundled_exports",
     "feature_names",
     "feature_size",
     "horizon_features",
@@ -199,6 +201,11 @@ class LearnedExport:
         self.motion_scale = None if scale is None else float(scale)
         self.activation = config["network"]["activation"]
         self.max_episode_steps = config.get("max_episode_steps")
+        training = config.get("training") or {}
+        data, settings = training.get("data") or {}, training.get("settings") or {}
+        policy = data.get("policy") or settings.get("policy")
+        #: The policy whose chunks the rule was trained on (its training metadata), if named.
+        self.trained_policy = None if policy is None else str(policy)
 
     def logits(self, features: np.ndarray) -> np.ndarray:
         """(..., 2H + 6) features -> (..., H) logits."""
@@ -301,11 +308,24 @@ def resolve_export(path: str | os.PathLike[str]) -> Path:
     if not directory.is_dir() and (BUNDLED_DIR / str(path)).is_dir():
         directory = BUNDLED_DIR / str(path)
     if not directory.is_dir():
+        bundled = bundled_exports()
+        close = difflib.get_close_matches(str(path), bundled, n=2)
+        hint = f" Did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
         raise ValueError(
-            f"learned horizon export {str(path)!r} is no directory (expected a folder with "
-            f"{CONFIG_FILE} and {WEIGHTS_FILE}, written by geoaac-gym train-horizon)"
+            f"learned horizon export {str(path)!r} is neither a directory (a folder with "
+            f"{CONFIG_FILE} and {WEIGHTS_FILE}, written by geoaac-gym train-horizon) nor a "
+            f"bundled rule; the bundled rules: {', '.join(bundled) or 'none'}.{hint}"
         )
     return directory
+
+
+def bundled_exports() -> list[str]:
+    """The names of the exports that ship with the package (``learned[path=<name>]``).
+
+    >>> bundled_exports()
+    ['mt10', 'mt10-nogeometry']
+    """
+    return sorted(p.name for p in BUNDLED_DIR.iterdir() if (p / CONFIG_FILE).is_file())
 
 
 def load_export(path: str | os.PathLike[str]) -> LearnedExport:
@@ -418,6 +438,16 @@ class LearnedHorizon(HorizonSelector):
         if "path" in shown:
             shown["path"] = Path(str(shown["path"])).name
         return shown
+
+    @property
+    def trained_policy(self) -> str | None:
+        """The policy whose chunks the rule was trained on, as its export records it
+        (``None`` when it names none): run on another, the rule is a transfer.
+
+        >>> LearnedHorizon("mt10").trained_policy
+        'metaworld-mt10'
+        """
+        return self.export.trained_policy
 
     def bind(self, context: ExecutionContext) -> None:
         if context.chunk_size != self.export.chunk_size:

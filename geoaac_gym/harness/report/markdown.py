@@ -8,13 +8,21 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from geoaac_gym.harness.report.comparisons import BEST_FIXED, POOLED, baseline_comparisons
-from geoaac_gym.harness.report.records import method_specs
+from geoaac_gym.harness.report.comparisons import (
+    BEST_FIXED,
+    LEARNED_FAMILY,
+    MAIN_FAMILY,
+    OWN_CONTROL,
+    POOLED,
+    baseline_comparisons,
+)
+from geoaac_gym.harness.report.records import method_specs, run_transfers
 from geoaac_gym.harness.report.summaries import pareto_positions, primitive_horizons
 from geoaac_gym.harness.report.tables import percent
-from geoaac_gym.harness.report.taxonomy import display_name
+from geoaac_gym.harness.report.taxonomy import FIXED_8, KINDS, display_name, method_kind
 from geoaac_gym.harness.rundir import RUN_FILE
-from geoaac_gym.selectors import MethodSpec
+from geoaac_gym.selectors import MethodKind, MethodSpec
+from geoaac_gym.utils.progress import plural
 
 __all__ = ["markdown_report"]
 
@@ -38,11 +46,13 @@ def markdown_report(
     primitive, plots (their paths relative to ``out_dir``). ``specs``: the run's (default
     :func:`~geoaac_gym.harness.report.records.method_specs` of ``episodes``)."""
     specs = method_specs(episodes) if specs is None else specs
-    names = {m: display_name(spec) for m, spec in specs.items()}
+    transfers = {m: p for m, p in run_transfers(run_dir).items() if m in specs}
+    names = {m: _shown_name(spec, m in transfers) for m, spec in specs.items()}
     lines = _header(source, run_dir, episodes, table)
     lines += _success_section(table, names)
+    lines += _transfer_note(transfers, run_dir)
     baselines = baseline_comparisons(episodes, summaries, specs=specs)
-    lines += _baselines_section(baselines, summaries, names)
+    lines += _baselines_section(baselines, summaries, names, specs)
     if comparisons is not None:
         lines += _comparisons_section(comparisons, reference, names)
     lines += _cost_section(summaries, names)
@@ -53,6 +63,40 @@ def markdown_report(
 
 
 # ----------------------------------------------------------------------------- sections
+
+
+def _shown_name(spec: MethodSpec, transfer: bool) -> str:
+    """The name tables print: :func:`display_name`, with ``transfer`` beside the kind's mark
+    for a learned rule run on another policy (``learned[path=mt10] (ours, transfer)``)."""
+    if not transfer:
+        return display_name(spec)
+    marks = [KINDS[method_kind(spec)].strip("()"), "transfer"]
+    return f"{spec.label} ({', '.join(m for m in marks if m)})"
+
+
+def _transfer_note(transfers: Mapping[str, str], run_dir: Path) -> list[str]:
+    """The paragraph naming the learned rules run on another policy than their own."""
+    if not transfers:
+        return []
+    by_policy: dict[str, list[str]] = {}
+    for method, trained in transfers.items():
+        by_policy.setdefault(trained, []).append(f"`{method}`")
+    sources = "; ".join(
+        f"{', '.join(rules)} on the chunks of `{trained}`" for trained, rules in by_policy.items()
+    )
+    return [
+        "",
+        f"**transfer**: these learned rules were trained on another policy than this run's "
+        f"(`{_run_policy(run_dir)}`): {sources}. Their rows test each rule on a policy it was "
+        "not trained for.",
+    ]
+
+
+def _run_policy(run_dir: Path) -> str:
+    try:
+        return str(json.loads((run_dir / RUN_FILE).read_text(encoding="utf-8"))["spec"]["policy"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return "another"
 
 
 def _header(
@@ -129,12 +173,15 @@ def _comparisons_section(
 
 
 def _baselines_section(
-    baselines: dict[str, Any], summaries: dict[str, Any], names: Mapping[str, str]
+    baselines: dict[str, Any],
+    summaries: dict[str, Any],
+    names: Mapping[str, str],
+    specs: Mapping[str, MethodSpec],
 ) -> list[str]:
     rows, best = baselines["rows"], baselines["best_fixed"]
     if not rows:
         return []
-    lines = ["", "## Adaptive methods against the best fixed horizon, fixed-8 and their own control", ""]  # fmt: skip  # the heading whole
+    lines = ["", f"## Adaptive methods against {_baselines_named(rows)}", ""]
     if best is not None:
         s = summaries[best]
         lines += [
@@ -162,31 +209,81 @@ def _baselines_section(
             for r in rows
         ),
     )  # fmt: skip  # the header in two lines
+    control = any(OWN_CONTROL in r["roles"] for r in rows)
     return lines + [
         "",
         "Episodes paired on (task, episode), pooled over tasks. **wins**: the method succeeded "
         "and the one it is tested against failed; **losses**: the reverse. p: exact two-sided "
-        "McNemar test on the discordant pairs; **p (Holm)**: Holm–Bonferroni adjusted over the "
-        f"{tests} test(s) of this table ({_families(rows)}), so p (Holm) ≤ 0.05 keeps the "
-        "chance of any false positive within a family at 5 %. **own control**: "
-        "`shuffled[of=<method>]`, the method's own horizon distribution drawn at random "
-        "(paired): a win says its *timing* "
-        "carries information. (ours): this project's variants, not the paper's rules; "
-        "(control): a null control; (privileged): reads the simulator's true task phase, a "
-        "reference no deployable rule has.",
+        f"McNemar test on the discordant pairs; **p (Holm)**: {_holm_words(rows, tests)}."
+        + (
+            " **own control**: `shuffled[of=<method>]`, the method's own horizon distribution "
+            "drawn at random (paired): a win says its *timing* carries information."
+            if control
+            else ""
+        )
+        + _marks_words(rows, specs),
     ]
 
 
-def _families(rows: list[dict[str, Any]]) -> str:
-    """``one family`` or ``families: second round 20 tests, learned 12`` (the learned rules'
-    tests are a family of their own: :func:`~geoaac_gym.harness.report.comparisons.holm_family`)."""
+def _baselines_named(rows: list[dict[str, Any]]) -> str:
+    """What the section's methods are tested against, as its heading names them: ``"the best
+    fixed horizon, fixed-8 and their own control"`` (those the rows hold)."""
+    roles = {role for r in rows for role in r["roles"]}
+    named = [
+        words
+        for role, words in (
+            (BEST_FIXED, "the best fixed horizon"),
+            (FIXED_8, FIXED_8),
+            (OWN_CONTROL, "their own control"),
+        )
+        if role in roles
+    ]
+    if not named:
+        return "other rules"
+    return named[0] if len(named) == 1 else f"{', '.join(named[:-1])} and {named[-1]}"
+
+
+#: The Holm families (:func:`~geoaac_gym.harness.report.comparisons.holm_family`) in words.
+_FAMILY_WORDS = {LEARNED_FAMILY: "the learned rules", MAIN_FAMILY: "every other method"}
+
+
+def _holm_words(rows: list[dict[str, Any]], tests: int) -> str:
+    """How the p-values are adjusted: over the table's tests, or within each Holm family
+    (the learned rules' tests are a family of their own)."""
     counts: dict[str, int] = {}
     for r in rows:
         if not math.isnan(r["p_value"]):
             counts[r["family"]] = counts.get(r["family"], 0) + 1
     if len(counts) <= 1:
-        return "one family"
-    return "families: " + ", ".join(f"{name} {n} tests" for name, n in counts.items())
+        return (
+            f"Holm–Bonferroni adjusted over the {tests} test(s) of this table (one family), so "
+            "p (Holm) ≤ 0.05 keeps the chance of any false positive within a family at 5 %"
+        )
+    families = ", and ".join(
+        f"the {plural(n, 'test')} of {_FAMILY_WORDS.get(name, name)}" for name, n in counts.items()
+    )
+    return (
+        f"Holm–Bonferroni adjusted within each family of tests: {families}, the learned "
+        "rules a family of their own so that adding one leaves every other adjusted p-value "
+        "as it is; p (Holm) ≤ 0.05 keeps the chance of any false positive within a family at 5 %"
+    )
+
+
+#: What each kind's mark means, in the order the legend gives them.
+_MARK_WORDS = {
+    MethodKind.OURS: "(ours): this project's variants, not the paper's rules",
+    MethodKind.CONTROL: "(control): a null control",
+    MethodKind.PRIVILEGED: "(privileged): reads the simulator's true task phase, a reference "
+    "no deployable rule has",
+}
+
+
+def _marks_words(rows: list[dict[str, Any]], specs: Mapping[str, MethodSpec]) -> str:
+    """The legend of the kind marks the table shows (`` (ours): ...; (control): ...``)."""
+    shown = {m for r in rows for m in (r["method"], r["baseline"])}
+    kinds = {MethodKind.OURS if specs[m].kind.is_ours else specs[m].kind for m in shown}
+    words = [text for kind, text in _MARK_WORDS.items() if kind in kinds]
+    return f" {'; '.join(words)}." if words else ""
 
 
 def _against(row: dict[str, Any], names: Mapping[str, str]) -> str:

@@ -13,11 +13,12 @@ label (:func:`~geoaac_gym.selectors.describe_label`, once per label).
 from __future__ import annotations
 
 import functools
+import json
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
-from geoaac_gym.harness.rundir import episodes_path, read_episodes
+from geoaac_gym.harness.rundir import RUN_FILE, episodes_path, read_episodes
 from geoaac_gym.selectors import MethodSpec, describe_label
 from geoaac_gym.selectors.methods import RECORD_FIELDS
 
@@ -29,6 +30,7 @@ __all__ = [
     "method_specs",
     "normalise_record",
     "record_spec",
+    "run_transfers",
 ]
 
 #: The keys every episode record of a report must have.
@@ -123,3 +125,17 @@ def label_specs(
     """
     known = specs or {}
     return {m: known[m] if m in known else label_spec(m) for m in methods}
+
+
+def run_transfers(run_dir: Path) -> dict[str, str]:
+    """``{label: the policy it was trained on}`` of the learned rules the run in ``run_dir``
+    ran on another policy (:func:`~geoaac_gym.harness.sweep_spec.learned_transfers` of the
+    spec in its ``run.json``); ``{}`` without a readable spec."""
+    from geoaac_gym.harness.sweep_spec import learned_transfers
+
+    try:
+        spec = json.loads((run_dir / RUN_FILE).read_text(encoding="utf-8"))["spec"]
+        policy, selectors = str(spec["policy"]), [str(s) for s in spec["selectors"]]
+    except (OSError, ValueError, KeyError, TypeError):
+        return {}
+    return learned_transfers(policy, selectors)
