@@ -138,7 +138,7 @@ class HorizonSelectionEnv(gym.Env):
         self._rng: np.random.Generator | None = None
         self._pred: ChunkPrediction | None = None
         self._task_obs: Any = None
-        self._steps = self._inferences = 0
+        self._inferences = 0
         self._succeeded = self._done = False
 
     @property
@@ -156,7 +156,7 @@ class HorizonSelectionEnv(gym.Env):
             self.chunked.layout,
             inference_delay=self.chunked.inference_delay,
             delay_mode=self.chunked.delay_mode,
-            step=self._steps,
+            step=self.chunked.decision_step().env_steps,
             max_steps=self.max_steps,
             geometry_features=self.geometry,
             scale=self.motion_scale,
@@ -198,7 +198,7 @@ class HorizonSelectionEnv(gym.Env):
         self._task_obs, _ = self.chunked.reset(seed=self.episode_seed)
         if hasattr(self.policy, "reset"):
             self.policy.reset()  # as evaluate() does with one env
-        self._steps = self._inferences = 0
+        self._inferences = 0
         self._succeeded = self._done = False
         self._predict()
         return self._features(), {"episode_index": self.episode, "episode_seed": self.episode_seed}
@@ -221,7 +221,6 @@ class HorizonSelectionEnv(gym.Env):
             self._pred, Decision(requested)
         )
         self._task_obs = obs
-        self._steps += int(info["env_steps"])
         self._inferences += 1
         first_success = bool(info["success"]) and not self._succeeded
         self._succeeded = self._succeeded or bool(info["success"])

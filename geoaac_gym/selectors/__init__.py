@@ -181,7 +181,7 @@ class _UnknownSelector(ValueError):
 
 def _unknown_selector(name: str, base: str, plugins: dict[str, Any]) -> _UnknownSelector:
     known = [
-        *(parse_selector_name(n.replace("<", "").replace(">", ""))[0] for n in SELECTOR_NAMES[1:]),
+        *_NAMED,
         *(f"fixed-{h}" for h in (1, 2, 4, 8, 12, 16)),
         *plugins,
     ]
@@ -278,13 +278,9 @@ def make_selector(name: str | HorizonSelector, **kwargs: Any) -> HorizonSelector
     options that are not defaults, as for an instance built directly. The name is parsed
     once, into the selector's :attr:`~HorizonSelector.spec`.
     """
+    spec, cls, arguments = _parse(name, kwargs)  # an instance with kwargs is refused here
     if isinstance(name, HorizonSelector):
-        if kwargs:
-            raise ValueError(
-                f"selector kwargs {sorted(kwargs)} given with a selector instance {name!r}"
-            )
         return name
-    spec, cls, arguments = _parse(name, kwargs)
     try:
         return cls.from_spec(spec, arguments)
     except ValueError as exc:  # a bad option value: "k_min must be an integer >= 1, got 'abc'"
